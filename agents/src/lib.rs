@@ -1,0 +1,8 @@
+//! The learners: SAC (the blending agent) and A2C (the hover autopilot) on tch, plus the
+//! synthetic pilots. Synchronous; no tokio, no Zenoh. The device (CPU or CUDA) is chosen at run
+//! time, never at build time.
+
+pub mod selfcheck;
+pub mod torch_runtime;
+
+pub use torch_runtime::{TorchRuntime, torch_runtime};

@@ -1,0 +1,13 @@
+//! Every default of the `blendlab` command line, in one place.
+
+/// Where `doctor` looks for a Zenoh router when `--router` is not given (Zenoh's own default).
+pub const ROUTER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+/// How long `doctor` waits for that router.
+pub const ROUTER_TIMEOUT_MS: u64 = 2_000;
+/// Free space `doctor` requires where studies write (`--data-dir`).
+pub const MIN_FREE_DISK_GIB: f64 = 2.0;
+/// The real face `smoke` runs the Haar cascade on; `scripts/setup.sh` fetches it.
+pub const FACE_IMAGE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../.fixtures/faces/grace_hopper_512x512.jpg");
+/// Where `smoke` writes its recording and checkpoint.
+pub const SMOKE_OUT_DIR: &str = "runs/smoke";
+pub const SMOKE_SEED: i64 = 7;

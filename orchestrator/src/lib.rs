@@ -1,0 +1,9 @@
+//! The async shell around the synchronous core: the Zenoh wire protocol and sessions, the
+//! station and learner services, the orchestrator, telemetry, and the `blendlab` binary's
+//! commands. The only crate that depends on tokio, Zenoh, Rerun and Prometheus.
+
+pub mod defaults;
+pub mod doctor;
+pub mod net;
+pub mod protocol;
+pub mod selfcheck;

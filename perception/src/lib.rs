@@ -1,0 +1,31 @@
+//! From a camera frame to a facial-expression vector: frame sources, face detection (OpenCV)
+//! and emotion models (tch). Synchronous; no tokio, no Zenoh, and no knowledge of the game.
+
+pub mod camera;
+pub mod haar;
+pub mod opencv_info;
+
+pub use haar::{DEFAULT_HAAR_CASCADE, FaceBox, HaarDetector};
+pub use opencv_info::{OpencvInfo, opencv_info};
+
+#[derive(Debug, thiserror::Error)]
+pub enum PerceptionError {
+    #[error("OpenCV: {context}: {source}")]
+    Opencv {
+        context: String,
+        #[source]
+        source: opencv::Error,
+    },
+    #[error("{path}: {reason}")]
+    BadFile { path: String, reason: String },
+}
+
+pub(crate) trait OpencvContext<T> {
+    fn context(self, context: impl FnOnce() -> String) -> Result<T, PerceptionError>;
+}
+
+impl<T> OpencvContext<T> for opencv::Result<T> {
+    fn context(self, context: impl FnOnce() -> String) -> Result<T, PerceptionError> {
+        self.map_err(|source| PerceptionError::Opencv { context: context(), source })
+    }
+}

@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# The main job on embedded defaults. Until the simulated study demo lands, that is
+# `blendlab doctor` followed by `blendlab smoke` (one real run of every dependency).
+# Installs whatever is missing first (scripts/setup.sh); safe to run again.
+set -euo pipefail
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$repo"
+source scripts/lib.sh
+
+bash scripts/setup.sh
+timed "build blendlab" cargo build --locked --bin blendlab
+blendlab=$(cargo_target_dir)/debug/blendlab
+run_blendlab "$blendlab" doctor
+run_blendlab "$blendlab" smoke "$@"

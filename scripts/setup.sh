@@ -1,0 +1,131 @@
+#!/usr/bin/env bash
+# Idempotent set-up for a fresh Debian 12 machine: Debian packages, the PyPI torch wheel that
+# provides libtorch (in a project-local virtualenv), and the path cargo needs to find it.
+# Both README commands call this; running it again does nothing and says so.
+#
+#   BLENDLAB_CUDA=1   install the full CUDA torch wheel (GPU learner box) instead of the CPU subset
+#   BLENDLAB_VENV=DIR virtualenv location (default: <repo>/.venv)
+set -euo pipefail
+
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+venv=${BLENDLAB_VENV:-$repo/.venv}
+cuda=${BLENDLAB_CUDA:-0}
+
+# Pinned here and nowhere else: tch 0.26's build script expects torch 2.13.0, and on the
+# LIBTORCH path torch-sys checks no version, so this pin is what keeps them in step.
+torch_version=2.13.0
+cpu_wheels=(torch==$torch_version nvidia-cuda-runtime==13.0.96 nvidia-cuda-cupti==13.0.85)
+debian_packages=(pkg-config clang libclang-dev libopencv-dev opencv-data)
+
+did_something=0
+step() { # step NAME COMMAND...: run one step, report its duration
+  local name=$1; shift
+  local start=$SECONDS
+  current_step=$name
+  printf '==> %s\n' "$name"
+  "$@"
+  printf '    %s: %ss\n' "$name" $((SECONDS - start))
+}
+fail() { printf 'setup: error: %s\n' "$*" >&2; exit 1; }
+trap 'printf "setup: error: step \"%s\" failed (exit %s at line %s)\n" "${current_step:-?}" "$?" "$LINENO" >&2' ERR
+
+as_root() { if [ "$(id -u)" = 0 ]; then "$@"; else sudo "$@"; fi; }
+
+debian() {
+  local missing=()
+  python3 -m venv --help >/dev/null 2>&1 || missing+=(python3-venv)
+  for p in "${debian_packages[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q 'install ok installed' || missing+=("$p")
+  done
+  if [ ${#missing[@]} -eq 0 ]; then
+    echo "    present: ${debian_packages[*]}"
+    return
+  fi
+  did_something=1
+  echo "    installing: ${missing[*]}"
+  local log; log=$(mktemp -t blendlab-apt.XXXXXX.log)
+  as_root apt-get update >"$log" 2>&1 \
+    || { tail -n 20 "$log" >&2; fail "apt-get update failed: the Debian package registry cannot be reached (log: $log)"; }
+  DEBIAN_FRONTEND=noninteractive as_root apt-get install -y --no-install-recommends "${missing[@]}" >>"$log" 2>&1 \
+    || { tail -n 20 "$log" >&2; fail "apt-get install ${missing[*]} failed (log: $log)"; }
+  rm -f "$log"
+}
+
+site_packages() { "$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])'; }
+
+installed_torch() { # prints the version of the torch wheel in the venv, or nothing
+  local sp; sp=$(site_packages 2>/dev/null) || return 0
+  [ -f "$sp/torch/version.py" ] || return 0
+  sed -n "s/^__version__ = '\([^']*\)'.*/\1/p" "$sp/torch/version.py" | head -n1
+}
+
+torch_wheel() {
+  if [ ! -x "$venv/bin/python" ]; then
+    did_something=1
+    python3 -m venv "$venv" || fail "could not create a virtualenv at $venv"
+  fi
+  local want=$torch_version have; have=$(installed_torch)
+  [ "$cuda" = 1 ] || want="$torch_version (cpu subset)"
+  local marker="$venv/.blendlab-torch"
+  if [ -n "$have" ] && [ "${have%%+*}" = "$torch_version" ] && [ "$(cat "$marker" 2>/dev/null)" = "$want" ]; then
+    echo "    present: torch $have in $venv"
+    return
+  fi
+  did_something=1
+  local pip=("$venv/bin/python" -m pip install --disable-pip-version-check -q)
+  if [ "$cuda" = 1 ]; then
+    "${pip[@]}" "torch==$torch_version" || fail "pip install torch==$torch_version failed: is PyPI reachable?"
+  else
+    # libtorch_cpu.so needs libcudart and libcupti to load and nothing else of CUDA; --no-deps
+    # keeps the 4 GB of GPU wheels out of a CPU-only machine.
+    "${pip[@]}" --no-deps "${cpu_wheels[@]}" || fail "pip install ${cpu_wheels[*]} failed: is PyPI reachable?"
+  fi
+  echo "$want" >"$marker"
+}
+
+libtorch_link() {
+  # .cargo/config.toml points LIBTORCH at this stable link, so the committed config does not
+  # depend on the Python minor version inside the venv.
+  local target; target="$(site_packages)/torch"
+  [ -f "$target/lib/libtorch_cpu.so" ] || fail "$target/lib/libtorch_cpu.so is missing: the torch wheel is incomplete"
+  if [ "$(readlink "$venv/libtorch" 2>/dev/null)" = "$target" ]; then
+    echo "    present: $venv/libtorch -> $target"
+    return
+  fi
+  did_something=1
+  ln -sfn "$target" "$venv/libtorch"
+  if [ "$venv" != "$repo/.venv" ]; then ln -sfn "$venv" "$repo/.venv"; fi
+  echo "    linked: $venv/libtorch -> $target"
+}
+
+fixtures() {
+  # Real faces for the OpenCV and perception tests, taken from Debian packages rather than
+  # committed. facedetect's example is Grace Hopper (Wikimedia Commons, cited in its JPEG comment).
+  local dir="$repo/.fixtures/faces" want=grace_hopper_512x512.jpg
+  if [ -s "$dir/$want" ]; then
+    echo "    present: $dir/$want"
+    return
+  fi
+  did_something=1
+  local tmp; tmp=$(mktemp -d)
+  (cd "$tmp" && apt-get download facedetect >/dev/null 2>&1) \
+    || { as_root apt-get update >/dev/null 2>&1 && (cd "$tmp" && apt-get download facedetect >/dev/null 2>&1); } \
+    || fail "apt-get download facedetect failed: the Debian package registry cannot be reached"
+  dpkg-deb -x "$tmp"/facedetect_*.deb "$tmp/x"
+  mkdir -p "$dir"
+  cp "$tmp/x/usr/share/doc/facedetect/examples/$want" "$dir/$want" \
+    || fail "facedetect no longer ships examples/$want"
+  rm -rf "$tmp"
+  echo "    fetched: $dir/$want"
+}
+
+total=$SECONDS
+step "debian packages" debian
+step "torch wheel (libtorch $torch_version)" torch_wheel
+step "libtorch link for cargo" libtorch_link
+step "test fixtures (real faces from Debian packages)" fixtures
+if [ $did_something = 0 ]; then
+  echo "setup: everything was already present; nothing to do (${SECONDS}s)"
+else
+  echo "setup: done in $((SECONDS - total))s; virtualenv uses $(du -sh "$venv" | cut -f1)"
+fi
