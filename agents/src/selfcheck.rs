@@ -41,7 +41,10 @@ fn network(root: nn::Path) -> nn::Sequential {
 /// Fits `y = 3 x0 - 2 x1 + 0.5` for `steps` Adam steps, then saves to `dir/selfcheck.safetensors`
 /// and reloads.
 pub fn train_and_reload(device: Device, steps: usize, seed: i64, dir: &Path) -> Result<TrainCheck, TorchCheckError> {
-    tch::manual_seed(seed);
+    crate::determinism::with_torch_seed(seed, || fit_save_reload(device, steps, dir))
+}
+
+fn fit_save_reload(device: Device, steps: usize, dir: &Path) -> Result<TrainCheck, TorchCheckError> {
     let vs = nn::VarStore::new(device);
     let net = network(vs.root());
     let mut opt = nn::Adam::default().build(&vs, 1e-2)?;

@@ -1,7 +1,18 @@
-//! The game every study runs on: Lunar Lander on rapier2d, with the study's disturbances and
-//! rewards. Synchronous and deterministic by seed; knows nothing of the network or of people.
-//!
-//! Today this crate holds the physics self-check used by `blendlab doctor`/`smoke` and the tests;
-//! the lander itself follows `shared/reference/lunar-lander.md`.
+//! The game every study runs on: Gymnasium's LunarLander-v3 on rapier2d, with the study's
+//! disturbances, a `hover` reward channel, continuous play, vectorised stepping and rendering.
+//! Synchronous and deterministic by seed; knows nothing of the network or of people.
 
+pub mod bench;
+pub mod continuous;
+pub mod disturbance;
+pub mod eval;
+pub mod heuristic;
+pub mod lander;
+pub mod render;
+pub mod rng;
 pub mod selfcheck;
+pub mod vector;
+
+pub use disturbance::{DisturbanceConfig, DisturbanceKind, DisturbanceSchedule, DisturbanceState, ScheduleConfig};
+pub use lander::{Action, EnvError, LanderConfig, LunarLander, Outcome, Step, StepInfo};
+pub use render::Frame;

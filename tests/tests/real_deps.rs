@@ -96,7 +96,11 @@ fn libtorch_refuses_a_checkpoint_of_other_dimensions() {
     let dir = tempfile::tempdir().expect("tempdir");
     blendlab_agents::selfcheck::train_and_reload(tch::Device::Cpu, 1, 1, dir.path()).expect("train");
     let mut vs = nn::VarStore::new(tch::Device::Cpu);
-    let _wider = nn::linear(vs.root() / "hidden", 2, 32, Default::default());
+    // Initialisation draws from libtorch's global generator: under the lock, or it would
+    // interleave with the seeded run of the test beside this one.
+    let _wider = blendlab_agents::determinism::with_torch_seed(0, || {
+        nn::linear(vs.root() / "hidden", 2, 32, Default::default())
+    });
     let err = vs.load(dir.path().join("selfcheck.safetensors")).expect_err("16 hidden units saved, 32 asked");
     assert!(err.to_string().to_lowercase().contains("shape") || err.to_string().contains("hidden"), "{err}");
 }

@@ -1,0 +1,66 @@
+//! Continuous play: a study trial is a budget of steps, not one episode. When a lander lands,
+//! crashes, leaves the screen or runs out of time, a new one starts at once and play goes on;
+//! the step that ended an episode still says so (`terminated`/`truncated`, `info.outcome`).
+
+use serde::Serialize;
+
+use crate::lander::{Action, EnvError, LunarLander, ResetInfo, Step};
+
+/// One step of continuous play.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PlayStep {
+    /// The step as the lander reported it; its `obs` is the final observation of the episode
+    /// when it ended.
+    pub step: Step,
+    /// The observation to act on next: the new lander's first one after an episode ended.
+    pub next_obs: [f32; 8],
+    /// Index of the episode this step belonged to (0-based, within this play).
+    pub episode: u64,
+}
+
+#[derive(Debug)]
+pub struct ContinuousPlay {
+    lander: LunarLander,
+    obs: [f32; 8],
+    episode: u64,
+    steps: u64,
+}
+
+impl ContinuousPlay {
+    /// Starts play: resets the lander with `seed`; later landers continue its generator.
+    pub fn new(mut lander: LunarLander, seed: u64) -> (Self, ResetInfo) {
+        let (obs, info) = lander.reset(Some(seed));
+        (Self { lander, obs, episode: 0, steps: 0 }, info)
+    }
+
+    pub fn obs(&self) -> [f32; 8] {
+        self.obs
+    }
+
+    pub fn lander(&self) -> &LunarLander {
+        &self.lander
+    }
+
+    pub fn episode(&self) -> u64 {
+        self.episode
+    }
+
+    /// Steps played so far, across episodes.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    pub fn step(&mut self, action: Action) -> Result<PlayStep, EnvError> {
+        let step = self.lander.step(action)?;
+        self.steps += 1;
+        let episode = self.episode;
+        let next_obs = if step.terminated || step.truncated {
+            self.episode += 1;
+            self.lander.reset(None).0
+        } else {
+            step.obs
+        };
+        self.obs = next_obs;
+        Ok(PlayStep { step, next_obs, episode })
+    }
+}

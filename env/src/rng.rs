@@ -1,0 +1,94 @@
+//! The seeded generator every simulation here draws from.
+//!
+//! xoshiro256** seeded through SplitMix64: small, fast, and the same numbers on every platform.
+//! Gymnasium's PCG64 stream is not reproduced (terrain differs per seed, distributions do not).
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Rng {
+    state: [u64; 4],
+}
+
+fn splitmix64(x: &mut u64) -> u64 {
+    *x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *x;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        let mut x = seed;
+        Self { state: [splitmix64(&mut x), splitmix64(&mut x), splitmix64(&mut x), splitmix64(&mut x)] }
+    }
+
+    /// A generator for a named sub-stream of `seed`, independent of the main one, so that adding
+    /// draws to one stream (a disturbance schedule, say) never shifts another (the physics).
+    pub fn derived(seed: u64, stream: u64) -> Self {
+        Self::new(splitmix64(&mut (seed ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03))))
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        let s = &mut self.state;
+        let result = s[1].wrapping_mul(5).rotate_left(7).wrapping_mul(9);
+        let t = s[1] << 17;
+        s[2] ^= s[0];
+        s[3] ^= s[1];
+        s[1] ^= s[2];
+        s[0] ^= s[3];
+        s[2] ^= t;
+        s[3] = s[3].rotate_left(45);
+        result
+    }
+
+    /// Uniform in [0, 1).
+    pub fn unit(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+
+    /// Uniform in [low, high).
+    pub fn uniform(&mut self, low: f64, high: f64) -> f64 {
+        low + (high - low) * self.unit()
+    }
+
+    /// Uniform integer in [low, high), like numpy's `integers`.
+    pub fn integers(&mut self, low: i64, high: i64) -> i64 {
+        debug_assert!(high > low);
+        let span = (high - low) as u64;
+        low + ((u128::from(self.next_u64()) * u128::from(span)) >> 64) as i64
+    }
+
+    pub fn bernoulli(&mut self, p: f64) -> bool {
+        self.unit() < p
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn same_seed_same_stream_and_streams_differ() {
+        let a: Vec<u64> = (0..8).scan(Rng::new(1), |r, _| Some(r.next_u64())).collect();
+        let b: Vec<u64> = (0..8).scan(Rng::new(1), |r, _| Some(r.next_u64())).collect();
+        let c: Vec<u64> = (0..8).scan(Rng::new(2), |r, _| Some(r.next_u64())).collect();
+        let d: Vec<u64> = (0..8).scan(Rng::derived(1, 1), |r, _| Some(r.next_u64())).collect();
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        assert_ne!(a, d);
+    }
+
+    #[test]
+    fn uniform_and_integers_stay_in_range_and_cover_it() {
+        let mut r = Rng::new(9);
+        let draws: Vec<i64> = (0..10_000).map(|_| r.integers(-3, 3)).collect();
+        assert!(draws.iter().all(|&d| (-3..3).contains(&d)));
+        for v in -3..3 {
+            assert!(draws.contains(&v), "{v} never drawn");
+        }
+        let mean = (0..10_000).map(|_| r.uniform(-1.0, 1.0)).sum::<f64>() / 10_000.0;
+        assert!(mean.abs() < 0.03, "{mean}");
+    }
+}

@@ -1,0 +1,28 @@
+//! The subcommands of the `blendlab` binary; errors are `anyhow` here and only here.
+
+pub mod checks;
+pub mod lander;
+
+use std::io::IsTerminal as _;
+use std::time::Duration;
+
+/// A spinner on stderr when it is a terminal; hidden otherwise (CI logs, `--json`).
+pub fn spinner(enabled: bool, message: &str) -> indicatif::ProgressBar {
+    if !enabled || !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new_spinner().with_message(message.to_string());
+    bar.enable_steady_tick(Duration::from_millis(100));
+    bar
+}
+
+/// A bar of `len` steps on stderr when it is a terminal and `enabled`; hidden otherwise.
+pub fn progress_bar(enabled: bool, len: u64, message: &str) -> indicatif::ProgressBar {
+    if !enabled || !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let style = indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} ({eta})")
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    indicatif::ProgressBar::new(len).with_style(style).with_message(message.to_string())
+}
