@@ -128,9 +128,14 @@ impl DisturbanceState {
 /// Noise that depends on the seed and the clock only, never on what was drawn underneath.
 fn fog(frame: &mut Frame, seed: u64, clock_step: u64) {
     let mut rng = Rng::derived(seed, 0xF06 ^ clock_step.wrapping_mul(0x9E37_79B9));
-    for pixel in frame.rgb.chunks_exact_mut(3) {
-        let gray = 96 + (rng.next_u64() >> 56) as u8 % 160;
-        pixel.copy_from_slice(&[gray, gray, gray]);
+    // Eight grey levels in 96..=255 from each draw.
+    for pixels in frame.rgb.chunks_mut(24) {
+        let mut bits = rng.next_u64();
+        for pixel in pixels.chunks_exact_mut(3) {
+            let gray = 96 + (((bits & 0xFF) * 160) >> 8) as u8;
+            bits >>= 8;
+            pixel.copy_from_slice(&[gray, gray, gray]);
+        }
     }
 }
 

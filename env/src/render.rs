@@ -118,20 +118,49 @@ impl Frame {
     }
 }
 
-/// A running-sum box blur along rows (`horizontal`) or columns, clamping at the borders.
+/// A running-sum box blur along rows (`horizontal`) or columns, clamping at the borders. The
+/// column pass keeps one running sum per pixel of a row and walks the rows in order, so both
+/// passes read memory sequentially.
 fn blur_pass(src: &[u8], dst: &mut [u8], width: usize, height: usize, radius: usize, horizontal: bool) {
-    let (lines, length) = if horizontal { (height, width) } else { (width, height) };
-    let index = |line: usize, k: usize| if horizontal { (line * width + k) * 3 } else { (k * width + line) * 3 };
     let window = (2 * radius + 1) as u32;
-    for line in 0..lines {
-        for c in 0..3 {
-            let at = |k: isize| u32::from(src[index(line, k.clamp(0, length as isize - 1) as usize) + c]);
-            let mut sum: u32 = (-(radius as isize)..=radius as isize).map(at).sum();
-            for k in 0..length {
-                dst[index(line, k) + c] = (sum / window) as u8;
-                sum += at(k as isize + radius as isize + 1);
-                sum -= at(k as isize - radius as isize);
+    // sum / window as a multiply and shift: with ceil(2^32 / d) this is exact for sums and
+    // divisors below 2^16, and ours are at most 255 * window.
+    let inverse = (1_u64 << 32).div_ceil(u64::from(window));
+    let mean = |sum: u32| ((u64::from(sum) * inverse) >> 32) as u8;
+    let r = radius as isize;
+    if horizontal {
+        let row_len = width * 3;
+        for (src_row, dst_row) in src.chunks_exact(row_len).zip(dst.chunks_exact_mut(row_len)) {
+            let at = |x: isize, c: usize| u32::from(src_row[x.clamp(0, width as isize - 1) as usize * 3 + c]);
+            for c in 0..3 {
+                let mut sum: u32 = (-r..=r).map(|x| at(x, c)).sum();
+                for x in 0..width {
+                    dst_row[x * 3 + c] = mean(sum);
+                    sum += at(x as isize + r + 1, c);
+                    sum -= at(x as isize - r, c);
+                }
             }
+        }
+        return;
+    }
+    let row_len = width * 3;
+    let row = |y: isize| {
+        let y = y.clamp(0, height as isize - 1) as usize;
+        &src[y * row_len..(y + 1) * row_len]
+    };
+    let mut sums = vec![0_u32; row_len];
+    for y in -r..=r {
+        for (sum, &v) in sums.iter_mut().zip(row(y)) {
+            *sum += u32::from(v);
+        }
+    }
+    for y in 0..height {
+        for (out, sum) in dst[y * row_len..(y + 1) * row_len].iter_mut().zip(&sums) {
+            *out = mean(*sum);
+        }
+        let (incoming, outgoing) = (row(y as isize + r + 1), row(y as isize - r));
+        for ((sum, &add), &sub) in sums.iter_mut().zip(incoming).zip(outgoing) {
+            *sum = *sum + u32::from(add) - u32::from(sub);
         }
     }
 }

@@ -127,3 +127,40 @@ fn smoke_fails_naming_a_missing_face_image() {
     assert_eq!(out.status.code(), Some(1), "{text}");
     assert!(text.lines().any(|l| l.contains("FAIL") && l.contains("/nonexistent/face.jpg")), "{text}");
 }
+
+#[test]
+fn lander_eval_json_has_the_reference_columns() {
+    let (out, text) =
+        run(&mut blendlab(&["lander", "eval", "--policy", "noop", "--episodes", "20", "--seed", "0", "--json"]));
+    assert!(out.status.success(), "{text}");
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {text}"));
+    for key in
+        ["return_mean", "return_std", "return_median", "return_min", "return_max", "frac_return_gt_200", "length_mean"]
+    {
+        assert!(s[key].is_number(), "{key} missing: {s}");
+    }
+    let outcomes = &s["outcomes"];
+    let total: f64 = ["landed", "crash", "out_of_bounds", "time_limit"]
+        .iter()
+        .map(|k| outcomes[k].as_f64().unwrap_or_else(|| panic!("outcomes.{k} missing: {s}")))
+        .sum();
+    assert!((total - 1.0).abs() < 1e-9, "outcome fractions sum to {total}");
+    assert!(outcomes["crash"].as_f64().unwrap_or(0.0) >= 0.95, "no-op landers crash: {s}");
+}
+
+#[test]
+fn lander_eval_rejects_an_unknown_policy_by_name() {
+    let (out, text) = run(&mut blendlab(&["lander", "eval", "--policy", "pilot", "--episodes", "1"]));
+    assert_eq!(out.status.code(), Some(2), "{text}");
+    assert!(text.contains("unknown policy `pilot`"), "{text}");
+}
+
+#[test]
+fn lander_bench_reports_steps_and_rendering() {
+    let (out, text) = run(&mut blendlab(&["lander", "bench", "--duration-s", "0.3", "--render-frames", "3", "--json"]));
+    assert!(out.status.success(), "{text}");
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {text}"));
+    assert!(r["blendlab"]["steps_per_s"].as_f64().unwrap_or(0.0) > 0.0, "{r}");
+    assert!(r["render"]["clear_ms_per_frame"].as_f64().unwrap_or(0.0) > 0.0, "{r}");
+    assert!(r["gymnasium_steps_per_s"].is_null(), "no Gymnasium unless asked: {r}");
+}

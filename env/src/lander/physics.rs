@@ -57,7 +57,7 @@ pub struct Physics {
     motors: [LegMotor; 2],
     hull_collider: ColliderHandle,
     leg_colliders: [ColliderHandle; 2],
-    /// Index 0 is the base edge, then the 10 terrain edges.
+    /// The base edge, then the terrain polyline.
     ground_colliders: Vec<ColliderHandle>,
     /// Per leg, which ground colliders it touched after the last step (bit i = collider i).
     leg_touching: [u32; 2],
@@ -107,11 +107,16 @@ impl Physics {
             ground,
             &mut world.bodies,
         ));
-        for i in 0..CHUNKS - 1 {
-            let a = v(terrain.chunk_x_m[i], terrain.smooth_y_m[i]);
-            let b = v(terrain.chunk_x_m[i + 1], terrain.smooth_y_m[i + 1]);
-            ground_colliders.push(world.colliders.insert_with_parent(edge(a, b, 0.1), ground, &mut world.bodies));
-        }
+        // The ten terrain edges as one polyline: one collider pair per lander body instead of
+        // ten, and no flicker of manifolds between the edges meeting at a vertex.
+        let points: Vec<Vector> = (0..CHUNKS).map(|i| v(terrain.chunk_x_m[i], terrain.smooth_y_m[i])).collect();
+        let terrain_collider = ColliderBuilder::polyline(points, None)
+            .friction(friction(0.1))
+            .friction_combine_rule(CoefficientCombineRule::Multiply)
+            .restitution(0.0)
+            .contact_skin(SKIN_M as f32)
+            .collision_groups(ground_groups());
+        ground_colliders.push(world.colliders.insert_with_parent(terrain_collider, ground, &mut world.bodies));
 
         let start = v(W_M / 2.0, H_M);
         let hull = world.bodies.insert(RigidBodyBuilder::dynamic().translation(start).can_sleep(false));
@@ -288,10 +293,11 @@ impl Physics {
                 }
             }
             // Box2D's flag is set by any BeginContact and cleared by any EndContact, so a leg
-            // that leaves one of two edges it touches reads 0. Rapier's manifolds switch between
-            // the two edges at a terrain vertex from step to step where Box2D's hold, and with
-            // that rule the flag flickered on a resting leg (the heuristic then fires its engines
-            // and the lander never comes to rest); so the flag here is "touches any edge".
+            // that leaves one of two edges it touches reads 0. With ten edge colliders, rapier's
+            // manifolds switched between the two edges at a terrain vertex from step to step
+            // where Box2D's hold, and that rule made the flag flicker on a resting leg (the
+            // heuristic then fired its engines and never came to rest). The terrain is now one
+            // polyline and the flag is "touches the ground", which is what the quirk approximates.
             self.leg_contact[leg] = touching != 0;
             self.leg_touching[leg] = touching;
         }
@@ -476,7 +482,7 @@ fn solver_parameters() -> IntegrationParameters {
     IntegrationParameters {
         dt: DT_S as f32,
         num_solver_iterations: 4,
-        num_internal_pgs_iterations: 10,
+        num_internal_pgs_iterations: 2,
         num_internal_stabilization_iterations: 1,
         warmstart_coefficient: 0.5,
         static_contact_softness: SpringCoefficients { natural_frequency: 30.0, damping_ratio: 10.0 },
