@@ -1,6 +1,7 @@
 //! Prints one episode step by step: `cargo run -p blendlab-env --example trace -- SEED POLICY [continuous]`.
 
 use blendlab_env::heuristic::heuristic;
+use blendlab_env::rng::Rng;
 use blendlab_env::{Action, LanderConfig, LunarLander};
 
 fn main() {
@@ -13,9 +14,12 @@ fn main() {
     let (mut obs, _) = env.reset(Some(seed));
     println!("reset {obs:?} joints {:?}", env.joint_angles());
     let mut total = 0.0;
+    // The same stream as `blendlab lander eval --policy random`.
+    let mut rng = Rng::derived(seed, 0xAC7);
     loop {
         let action = match policy {
             "noop" => env.noop(),
+            "random" => Action::Discrete(rng.integers(0, 4)),
             "gentle" => Action::Discrete(if obs[3] < -0.04 { 2 } else { 0 }),
             _ => heuristic(&obs, continuous),
         };

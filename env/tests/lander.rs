@@ -137,11 +137,10 @@ fn mean_engine_effect(action: Action) -> (f32, f32, f32) {
 #[test]
 fn engines_push_the_way_the_reference_says() {
     let (dvx, _, dw) = mean_engine_effect(Action::Discrete(1));
-    // The push matches; the rotation is within 30% of Box2D's 0.099 (seed 5) and lopsided: ours
-    // averages about +0.121 for action 1 and -0.072 for action 3 (see the env notes).
-    assert!((dvx + 0.0495).abs() < 0.006 && (dw - 0.099).abs() < 0.03, "action 1: dvx {dvx}, dw {dw}");
+    // Ours average +0.105 and -0.094 rad/s (Box2D's seed 5: +0.099 and -0.0985).
+    assert!((dvx + 0.0495).abs() < 0.006 && (dw - 0.099).abs() < 0.015, "action 1: dvx {dvx}, dw {dw}");
     let (dvx, _, dw) = mean_engine_effect(Action::Discrete(3));
-    assert!((dvx - 0.049).abs() < 0.006 && (dw + 0.0985).abs() < 0.03, "action 3: dvx {dvx}, dw {dw}");
+    assert!((dvx - 0.049).abs() < 0.006 && (dw + 0.0985).abs() < 0.015, "action 3: dvx {dvx}, dw {dw}");
     let (_, dvy, _) = mean_engine_effect(Action::Discrete(2));
     assert!((dvy - 0.312).abs() < 0.03, "action 2: dvy {dvy}");
 }
@@ -339,4 +338,56 @@ fn vectorised_stepping_is_deterministic_per_env_whatever_the_threads() {
     actions[3] = Action::Discrete(7);
     assert_eq!(v.step(&actions).map(|_| ()), Err(EnvError::ActionOutOfRange(7)));
     assert_eq!(v.observations(), before, "one bad action moves no env");
+}
+
+#[test]
+fn wind_offsets_are_drawn_from_the_seed() {
+    let config = LanderConfig { enable_wind: true, ..Default::default() };
+    let draw = |seed| LunarLander::new(config.clone()).expect("config").reset(Some(seed)).1;
+    for seed in [0, 10, 20, 30, 40] {
+        let first = draw(seed);
+        assert!(first.wind_idx.is_some() && first.torque_idx.is_some());
+        assert_eq!((first.wind_idx, first.torque_idx), (draw(seed).wind_idx, draw(seed).torque_idx));
+        let differs = (seed + 1..=seed + 10).any(|other| draw(other).wind_idx != first.wind_idx);
+        assert!(differs, "seed {seed}: every neighbour drew the same wind");
+    }
+    assert_eq!(lander(false).reset(Some(0)).1.wind_idx, None, "no wind, no draw");
+}
+
+#[test]
+fn unseeded_resets_continue_the_seeded_stream() {
+    let mut a = lander(false);
+    let mut b = lander(false);
+    assert_eq!(a.reset(Some(123)).0, b.reset(Some(123)).0);
+    assert_eq!(a.reset(None).0, b.reset(None).0, "reset() after equal seeded resets is equal");
+    let mut c = lander(false);
+    c.reset(Some(456));
+    assert_ne!(c.reset(None).0, a.reset(None).0);
+}
+
+#[test]
+fn wind_pushes_an_airborne_lander() {
+    let calm = trajectory(&mut lander(false), 2, 60);
+    let mut windy_env = LunarLander::new(LanderConfig { enable_wind: true, ..Default::default() }).expect("config");
+    let windy = trajectory(&mut windy_env, 2, 60);
+    assert_ne!(calm, windy);
+    let (obs, _) = windy_env.reset(Some(2));
+    let step = windy_env.step(heuristic(&obs, false)).expect("step");
+    assert!(step.info.wind_applied, "airborne landers feel the wind");
+}
+
+#[test]
+fn the_disturbance_clock_runs_across_lander_resets() {
+    // No-op landers crash in about 70 steps; fog from step 150 to 250 spans an episode boundary.
+    let (mut play, _) = ContinuousPlay::new(fogged(5, vec![[150, 250]], DisturbanceKind::Fog), 9);
+    let mut fog = Vec::new();
+    for t in 0..400_u64 {
+        let s = play.step(Action::Discrete(0)).expect("step");
+        assert_eq!(s.step.info.disturbance.clock_step, t, "the clock counts play, not episode steps");
+        if s.step.info.disturbance.is_fog() {
+            fog.push((t, s.episode));
+        }
+    }
+    assert_eq!(fog.iter().map(|&(t, _)| t).collect::<Vec<_>>(), (150..250).collect::<Vec<_>>());
+    assert!(fog.first().map(|f| f.1) != fog.last().map(|f| f.1), "the fog outlived an episode");
 }

@@ -15,10 +15,17 @@ fn lander_groups() -> InteractionGroups {
     InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, InteractionTestMode::And)
 }
 
+/// A fixture as Box2D builds it here: its Box2D friction, no restitution, the 0.01 m skin.
+///
 /// Rapier has no geometric-mean friction rule; with `Multiply`, giving every collider the square
 /// root of its Box2D friction makes each pair's friction `sqrt(f1 f2)` exactly as in Box2D.
-fn friction(box2d: f64) -> f32 {
-    box2d.sqrt() as f32
+fn fixture(shape: ColliderBuilder, box2d_friction: f64, groups: InteractionGroups) -> ColliderBuilder {
+    shape
+        .friction(box2d_friction.sqrt() as f32)
+        .friction_combine_rule(CoefficientCombineRule::Multiply)
+        .restitution(0.0)
+        .contact_skin(SKIN_M as f32)
+        .collision_groups(groups)
 }
 
 fn v(x: f64, y: f64) -> Vector {
@@ -48,6 +55,17 @@ impl Terrain {
         }
         Self { chunk_x_m, smooth_y_m }
     }
+
+    /// Height of the terrain line at `x_m` (0 outside the world, where only the base edge is).
+    pub fn height_at(&self, x_m: f64) -> f64 {
+        let step = self.chunk_x_m[1] - self.chunk_x_m[0];
+        if !(0.0..=W_M).contains(&x_m) {
+            return 0.0;
+        }
+        let i = ((x_m / step) as usize).min(CHUNKS - 2);
+        let t = (x_m - self.chunk_x_m[i]) / step;
+        self.smooth_y_m[i] + t * (self.smooth_y_m[i + 1] - self.smooth_y_m[i])
+    }
 }
 
 pub struct Physics {
@@ -55,6 +73,7 @@ pub struct Physics {
     pub hull: RigidBodyHandle,
     pub legs: [RigidBodyHandle; 2],
     motors: [LegMotor; 2],
+    terrain: Terrain,
     hull_collider: ColliderHandle,
     leg_colliders: [ColliderHandle; 2],
     /// The base edge, then the terrain polyline.
@@ -93,29 +112,13 @@ impl Physics {
 
         let ground = world.bodies.insert(RigidBodyBuilder::fixed());
         let mut ground_colliders = Vec::with_capacity(CHUNKS);
-        let edge = |a: Vector, b: Vector, box2d_friction: f64| {
-            ColliderBuilder::segment(a, b)
-                .friction(friction(box2d_friction))
-                .friction_combine_rule(CoefficientCombineRule::Multiply)
-                .restitution(0.0)
-                .contact_skin(SKIN_M as f32)
-                .collision_groups(ground_groups())
-        };
         // The base edge is made through `shapes=`, so it keeps Box2D's default friction 0.2.
-        ground_colliders.push(world.colliders.insert_with_parent(
-            edge(v(0.0, 0.0), v(W_M, 0.0), 0.2),
-            ground,
-            &mut world.bodies,
-        ));
+        let base = fixture(ColliderBuilder::segment(v(0.0, 0.0), v(W_M, 0.0)), 0.2, ground_groups());
+        ground_colliders.push(world.colliders.insert_with_parent(base, ground, &mut world.bodies));
         // The ten terrain edges as one polyline: one collider pair per lander body instead of
         // ten, and no flicker of manifolds between the edges meeting at a vertex.
         let points: Vec<Vector> = (0..CHUNKS).map(|i| v(terrain.chunk_x_m[i], terrain.smooth_y_m[i])).collect();
-        let terrain_collider = ColliderBuilder::polyline(points, None)
-            .friction(friction(0.1))
-            .friction_combine_rule(CoefficientCombineRule::Multiply)
-            .restitution(0.0)
-            .contact_skin(SKIN_M as f32)
-            .collision_groups(ground_groups());
+        let terrain_collider = fixture(ColliderBuilder::polyline(points, None), 0.1, ground_groups());
         ground_colliders.push(world.colliders.insert_with_parent(terrain_collider, ground, &mut world.bodies));
 
         let start = v(W_M / 2.0, H_M);
@@ -123,13 +126,7 @@ impl Physics {
         let hull_points: Vec<Vector> = LANDER_POLY_PX.iter().map(|&(x, y)| v(x / SCALE, y / SCALE)).collect();
         let hull_shape = ColliderBuilder::convex_hull(&hull_points).unwrap_or_else(|| ColliderBuilder::ball(0.5));
         let hull_collider = world.colliders.insert_with_parent(
-            hull_shape
-                .density(HULL_DENSITY as f32)
-                .friction(friction(0.1))
-                .friction_combine_rule(CoefficientCombineRule::Multiply)
-                .restitution(0.0)
-                .contact_skin(SKIN_M as f32)
-                .collision_groups(lander_groups()),
+            fixture(hull_shape.density(HULL_DENSITY as f32), 0.1, lander_groups()),
             hull,
             &mut world.bodies,
         );
@@ -145,22 +142,15 @@ impl Physics {
                     .rotation((i * 0.05) as f32)
                     .can_sleep(false),
             );
+            // Leg friction is not set in the original, so Box2D's default 0.2 applies.
+            let leg_shape = ColliderBuilder::cuboid((LEG_W_PX / SCALE) as f32, (LEG_H_PX / SCALE) as f32);
             leg_colliders[k] = world.colliders.insert_with_parent(
-                ColliderBuilder::cuboid((LEG_W_PX / SCALE) as f32, (LEG_H_PX / SCALE) as f32)
-                    .density(LEG_DENSITY as f32)
-                    .friction(friction(0.2))
-                    .friction_combine_rule(CoefficientCombineRule::Multiply)
-                    .restitution(0.0)
-                    .contact_skin(SKIN_M as f32)
-                    .collision_groups(lander_groups()),
+                fixture(leg_shape.density(LEG_DENSITY as f32), 0.2, lander_groups()),
                 leg,
                 &mut world.bodies,
             );
             let limits = if i < 0.0 { [0.4, 0.9] } else { [-0.9, -0.4] };
-            // No rapier motor: under load its velocity constraint gives no torque at all (measured:
-            // a 20 N·m load folds the leg whatever the motor's max force). Box2D's leg motor is
-            // saturated at its 40 N·m whenever the leg rests on its limit or is pushed off it, so
-            // `step` applies that torque itself (see `leg_motor_torques`).
+            // No rapier motor: see `LegMotor`, which drives these limits each step.
             let mut joint = RevoluteJointBuilder::new()
                 .local_anchor1(v(0.0, 0.0))
                 .local_anchor2(v(i * LEG_AWAY_PX / SCALE, LEG_DOWN_PX / SCALE))
@@ -176,6 +166,7 @@ impl Physics {
             hull,
             legs,
             motors: [LegMotor::new(0, joints[0]), LegMotor::new(1, joints[1])],
+            terrain: terrain.clone(),
             hull_collider,
             leg_colliders,
             ground_colliders,
@@ -251,13 +242,30 @@ impl Physics {
         self.update_sleep_timers(&before);
     }
 
+    /// Whether leg `k` may reach the ground within the next step: its lowest corner is closer to
+    /// the terrain below it than twice its descent per step plus 5 cm.
+    fn leg_near_ground(&self, k: usize) -> bool {
+        let leg = &self.world.bodies[self.legs[k]];
+        let (hw, hh) = ((LEG_W_PX / SCALE) as f32, (LEG_H_PX / SCALE) as f32);
+        let clearance = [(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh)]
+            .iter()
+            .map(|&(x, y)| {
+                let corner = leg.position() * Vector::new(x, y);
+                f64::from(corner.y) - self.terrain.height_at(f64::from(corner.x))
+            })
+            .fold(f64::INFINITY, f64::min);
+        let descent_m = f64::from((-leg.linvel().y).max(0.0)) * DT_S;
+        clearance < 2.0 * descent_m + 0.05 + 2.0 * SKIN_M
+    }
+
     /// Box2D's leg motors, emulated with the joint limits (see [`LegMotor`]).
     fn apply_leg_motors(&mut self) {
         let hull_angle = self.hull_body().rotation().angle();
         let hull_w = self.hull_body().angvel();
         let substep_s = DT_S as f32 / self.world.integration_parameters.num_solver_iterations.max(1) as f32;
+        let near_ground = [0, 1].map(|k| self.leg_near_ground(k));
         let mut hull_torque = 0.0_f32;
-        for k in 0..2 {
+        for (k, near_ground) in near_ground.into_iter().enumerate() {
             let motor = &mut self.motors[k];
             let leg = &self.world.bodies[self.legs[k]];
             let angle = wrap_pi(leg.rotation().angle() - hull_angle) - motor.reference;
@@ -265,7 +273,7 @@ impl Physics {
             let Some(joint) = self.world.impulse_joints.get_mut(motor.joint, false) else { continue };
             // The limit row pushes against folding: its impulse has the sign of the fold direction.
             let stop_torque = motor.fold_sign * joint.data.limits[JointAxis::AngX as usize].impulse / substep_s;
-            let (limits, torque) = motor.update(self.leg_touching[k] != 0, angle, fold_rate, stop_torque);
+            let (limits, torque) = motor.update(self.leg_touching[k] != 0, near_ground, angle, fold_rate, stop_torque);
             joint.data.set_limits(JointAxis::AngX, limits);
             let leg = &mut self.world.bodies[self.legs[k]];
             leg.reset_torques(false);
@@ -386,11 +394,14 @@ const LEG_PRESS_NM: f32 = 5.0;
 /// 40 N·m) rebuilt from parts rapier solves well. Rapier's own motor gives no holding torque
 /// under load here (measured: a 20 N·m load folds the leg whatever its max force), and an
 /// explicit spring-damper either folds or jitters, which breaks the rest test. So:
-/// - holding: a rigid stop on the fold side of the joint (a limit), which takes whatever load
-///   the motor would, while that load stays within 40 N·m; at rest on the pad nothing moves;
-/// - yielding: once the stop carries more than 40 N·m, it is released and the saturated motor's
-///   40 N·m acts as a torque, as in Box2D, until the leg stops folding;
-/// - returning: the stop then moves back towards the splayed limit at the motor speed.
+/// - holding (in flight, and on the ground under loads the motor bears): a rigid stop on the
+///   fold side of the joint (a limit), which takes whatever load the motor would while it stays
+///   within 40 N·m; the leg moves with the hull as Box2D's motor keeps it, and at rest on the
+///   pad nothing moves;
+/// - yielding (just before touchdown, and once the stop carries more than 40 N·m): the stop is
+///   released and the saturated motor's 40 N·m acts as a torque, as in Box2D, until the leg
+///   stops folding on the ground (or is airborne again);
+/// - returning: the stop moves back towards the splayed limit at the motor speed.
 #[derive(Debug, Clone, Copy)]
 struct LegMotor {
     joint: ImpulseJointHandle,
@@ -402,6 +413,8 @@ struct LegMotor {
     /// Where the fold-side stop is while holding.
     stop: f32,
     yielding: bool,
+    /// False until the reset's step has snapped the legs into their limits.
+    settled: bool,
 }
 
 impl LegMotor {
@@ -415,6 +428,7 @@ impl LegMotor {
                 reference: -0.05,
                 stop: 0.4,
                 yielding: true,
+                settled: false,
             }
         } else {
             Self {
@@ -425,6 +439,7 @@ impl LegMotor {
                 reference: 0.05,
                 stop: -0.4,
                 yielding: true,
+                settled: false,
             }
         }
     }
@@ -434,8 +449,16 @@ impl LegMotor {
         [a.min(b), a.max(b)]
     }
 
-    /// The joint limits and the torque on the leg for the next step.
-    fn update(&mut self, touching: bool, angle: f32, fold_rate: f32, stop_torque: f32) -> ([f32; 2], f32) {
+    /// The joint limits and the torque on the leg for the next step. `near_ground`: the leg
+    /// may reach the ground within the next step.
+    fn update(
+        &mut self,
+        touching: bool,
+        near_ground: bool,
+        angle: f32,
+        fold_rate: f32,
+        stop_torque: f32,
+    ) -> ([f32; 2], f32) {
         let towards_splay = -self.fold_sign;
         let clamp = |a: f32| {
             if self.fold_sign > 0.0 {
@@ -445,16 +468,21 @@ impl LegMotor {
             }
         };
         let max_torque = LEG_SPRING_TORQUE_NM as f32;
-        if !touching {
-            // In flight Box2D's motor is saturated, pressing the leg on its splay limit; staying
-            // in that state lets the first impact fold the leg against 40 N·m, as in Box2D,
-            // rather than meet a rigid stop that only yields a step later.
+        let airborne = !touching && !near_ground;
+        if !self.settled {
+            // The reset's step: the legs start outside their limits and snap into them with the
+            // saturated motor, as in Box2D.
+            self.settled = true;
             self.yielding = true;
         } else if self.yielding {
-            if fold_rate <= 0.0 {
+            if airborne || (touching && fold_rate <= 0.0) {
                 self.yielding = false;
                 self.stop = clamp(angle);
             }
+        } else if near_ground && !touching {
+            // About to land: meet the impact with the saturated motor, which folds the leg under
+            // more than 40 N·m within the step, where a rigid stop would yield a step late.
+            self.yielding = true;
         } else if stop_torque + LEG_PRESS_NM > max_torque {
             self.yielding = true;
         } else {
@@ -469,19 +497,20 @@ impl LegMotor {
 }
 
 /// Rapier's solver settings, chosen by measurement against the reference distributions
-/// (`blendlab lander eval`, 200 seeds, every policy of the reference table):
-/// - 4 substeps: with 1 or 2 the landed fraction of the heuristic collapsed (legs fold, the
-///   lander creeps); 8 or 16 changed the distributions by less than their seed-to-seed noise
-///   and cost 2-4x the time;
-/// - warm-start 0.5 (default 1): with full warm-starting a lander resting on its legs crept
-///   sideways at about 0.012 m/s, above Box2D's 0.01 m/s sleep tolerance, and 77% of the
-///   heuristic's episodes ran into the time limit instead of landing;
-/// - contacts against the ground at 30 Hz natural frequency, damping ratio 10 (rapier's default
-///   for dynamic pairs; its static default of 60 Hz made resting contacts ring).
+/// (`blendlab lander eval`, seeds 0..199, every policy of the reference table) and speed
+/// (`blendlab lander bench`):
+/// - 3 substeps, 2 PGS iterations each: with 1 substep the heuristic's legs folded and nearly
+///   every landing crashed; 2 doubled the heuristic's crashes (7.5% against Box2D's 3.5%);
+///   4 and more matched no better and cost 20-60% more time per step;
+/// - warm-start 0.5 (default 1): fully warm-started, a lander resting on its legs crept sideways
+///   at about 0.012 m/s, above Box2D's 0.01 m/s sleep tolerance, and most heuristic episodes ran
+///   into the time limit instead of landing;
+/// - ground contacts at 30 Hz natural frequency, damping ratio 10 (rapier's default for dynamic
+///   pairs; its static default of 60 Hz made resting contacts ring).
 fn solver_parameters() -> IntegrationParameters {
     IntegrationParameters {
         dt: DT_S as f32,
-        num_solver_iterations: 4,
+        num_solver_iterations: 3,
         num_internal_pgs_iterations: 2,
         num_internal_stabilization_iterations: 1,
         warmstart_coefficient: 0.5,
