@@ -1,8 +1,6 @@
 #!/usr/bin/env bash
 # The test suite: installs whatever is missing first (scripts/setup.sh), then formatting,
 # lints and every test of the workspace. `.ci/run` runs exactly this.
-#
-#   BLENDLAB_SLOW_TESTS=1   also run the tests that take minutes
 set -euo pipefail
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
