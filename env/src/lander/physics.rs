@@ -245,16 +245,12 @@ impl Physics {
     /// Whether leg `k` may reach the ground within the next step: its lowest corner is closer to
     /// the terrain below it than twice its descent per step plus 5 cm.
     fn leg_near_ground(&self, k: usize) -> bool {
-        let leg = &self.world.bodies[self.legs[k]];
-        let (hw, hh) = ((LEG_W_PX / SCALE) as f32, (LEG_H_PX / SCALE) as f32);
-        let clearance = [(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh)]
+        let clearance = self
+            .leg_corners(k)
             .iter()
-            .map(|&(x, y)| {
-                let corner = leg.position() * Vector::new(x, y);
-                f64::from(corner.y) - self.terrain.height_at(f64::from(corner.x))
-            })
+            .map(|c| f64::from(c.y) - self.terrain.height_at(f64::from(c.x)))
             .fold(f64::INFINITY, f64::min);
-        let descent_m = f64::from((-leg.linvel().y).max(0.0)) * DT_S;
+        let descent_m = f64::from((-self.world.bodies[self.legs[k]].linvel().y).max(0.0)) * DT_S;
         clearance < 2.0 * descent_m + 0.05 + 2.0 * SKIN_M
     }
 
@@ -351,18 +347,15 @@ impl Physics {
                 (f64::from(p.x), f64::from(p.y))
             })
             .collect();
-        let leg_poly = |handle: RigidBodyHandle| {
-            let body = &self.world.bodies[handle];
-            let (hw, hh) = (LEG_W_PX / SCALE, LEG_H_PX / SCALE);
-            [(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh)]
-                .iter()
-                .map(|&(x, y)| {
-                    let p = body.position() * v(x, y);
-                    (f64::from(p.x), f64::from(p.y))
-                })
-                .collect()
-        };
-        [hull_poly, leg_poly(self.legs[0]), leg_poly(self.legs[1])]
+        let leg_poly = |k: usize| self.leg_corners(k).iter().map(|p| (f64::from(p.x), f64::from(p.y))).collect();
+        [hull_poly, leg_poly(0), leg_poly(1)]
+    }
+
+    /// World-space corners of leg `k`'s box.
+    fn leg_corners(&self, k: usize) -> [Vector; 4] {
+        let body = &self.world.bodies[self.legs[k]];
+        let (hw, hh) = ((LEG_W_PX / SCALE) as f32, (LEG_H_PX / SCALE) as f32);
+        [(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh)].map(|(x, y)| body.position() * Vector::new(x, y))
     }
 
     /// How far each leg's joint anchor has drifted from the hull's origin, in metres (a rigid
