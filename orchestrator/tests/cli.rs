@@ -164,3 +164,18 @@ fn lander_bench_reports_steps_and_rendering() {
     assert!(r["render"]["clear_ms_per_frame"].as_f64().unwrap_or(0.0) > 0.0, "{r}");
     assert!(r["gymnasium_steps_per_s"].is_null(), "no Gymnasium unless asked: {r}");
 }
+
+#[test]
+fn lander_render_writes_a_png_and_names_a_bad_disturbance() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("frame.png");
+    let out_path = path.to_string_lossy().to_string();
+    let (out, text) = run(&mut blendlab(&["lander", "render", "--seed", "1", "--steps", "30", "--out", &out_path]));
+    assert!(out.status.success(), "{text}");
+    let bytes = std::fs::read(&path).expect("png written");
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "a PNG file");
+    assert!(bytes.len() > 1000, "a 600x400 frame, {} bytes", bytes.len());
+    let (out, text) = run(&mut blendlab(&["lander", "render", "--disturbance", "smoke", "--out", &out_path]));
+    assert_eq!(out.status.code(), Some(2), "{text}");
+    assert!(text.contains("unknown disturbance `smoke`"), "{text}");
+}

@@ -20,6 +20,22 @@ pub enum LanderCommand {
     /// Env steps per second on one core and the cost of a rendered frame; `--gymnasium` runs
     /// Gymnasium's LunarLander side by side and reports the ratio.
     Bench(BenchArgs),
+    /// Fly a seeded episode with the heuristic and write the frame after `--steps` as a PNG.
+    Render(RenderArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct RenderArgs {
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Heuristic steps before the frame is taken (the episode's end stops earlier).
+    #[arg(long, default_value_t = 60)]
+    steps: u32,
+    /// Disturb the whole flight: none, fog, blur or wind.
+    #[arg(long, default_value = "none")]
+    disturbance: String,
+    #[arg(long, value_name = "FILE")]
+    out: PathBuf,
 }
 
 #[derive(Debug, Args)]
@@ -68,7 +84,50 @@ pub fn run(command: LanderCommand) -> anyhow::Result<ExitCode> {
     match command {
         LanderCommand::Eval(args) => eval(args),
         LanderCommand::Bench(args) => bench(args),
+        LanderCommand::Render(args) => render_png(args),
     }
+}
+
+fn render_png(args: RenderArgs) -> anyhow::Result<ExitCode> {
+    use blendlab_env::{DisturbanceConfig, DisturbanceKind, DisturbanceSchedule, LunarLander, ScheduleConfig};
+    let kind = match args.disturbance.as_str() {
+        "none" => None,
+        "fog" => Some(DisturbanceKind::Fog),
+        "blur" => Some(DisturbanceKind::Blur),
+        "wind" => Some(DisturbanceKind::Wind),
+        other => bail!("unknown disturbance `{other}` (none, fog, blur or wind)"),
+    };
+    let config = LanderConfig::default();
+    let mut env = match kind {
+        None => LunarLander::new(config)?,
+        Some(kind) => {
+            let schedule = DisturbanceSchedule::new(DisturbanceConfig {
+                kind,
+                schedule: ScheduleConfig::Intervals { intervals_steps: vec![[0, u64::MAX]] },
+                seed: args.seed,
+                ..Default::default()
+            })?;
+            LunarLander::with_disturbances(config, schedule)?
+        }
+    };
+    let (mut obs, _) = env.reset(Some(args.seed));
+    for _ in 0..args.steps {
+        let step = env.step(blendlab_env::heuristic::heuristic(&obs, false))?;
+        obs = step.obs;
+        if step.terminated || step.truncated {
+            break;
+        }
+    }
+    let frame = blendlab_env::render::render(&env);
+    let file = std::fs::File::create(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), frame.width as u32, frame.height as u32);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().with_context(|| format!("writing {}", args.out.display()))?;
+    writer.write_image_data(&frame.rgb).with_context(|| format!("writing {}", args.out.display()))?;
+    writer.finish().with_context(|| format!("writing {}", args.out.display()))?;
+    println!("{}: frame after step {} of seed {}", args.out.display(), args.steps, args.seed);
+    Ok(ExitCode::SUCCESS)
 }
 
 fn eval(args: EvalArgs) -> anyhow::Result<ExitCode> {
