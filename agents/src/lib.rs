@@ -3,6 +3,8 @@
 //! time, never at build time.
 
 pub mod determinism;
+pub mod optim;
+pub mod replay;
 pub mod selfcheck;
 pub mod torch_runtime;
 
