@@ -3,8 +3,11 @@
 //! time, never at build time.
 
 pub mod determinism;
+pub mod nets;
 pub mod optim;
+pub mod probes;
 pub mod replay;
+pub mod sac;
 pub mod selfcheck;
 pub mod torch_runtime;
 

@@ -1,0 +1,486 @@
+//! Soft Actor-Critic with automatic temperature, as SB3's SAC (`shared/reference/agents.md`):
+//! squashed-Gaussian actor, twin critics with target copies under Polyak averaging, log-alpha
+//! optimised towards entropy -dim(A), terminated and truncated kept apart, uniform random actions
+//! before `learning_starts`, `update(n)` for offline phases. Every random draw (initial weights,
+//! exploration noise, random actions, batch indices) comes from the learner's own seeded
+//! generator: two learners in one process do not disturb each other.
+
+use blendlab_env::rng::Rng;
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module};
+use tch::{Device, Kind, Tensor};
+
+use crate::nets::{Mlp, init_like_pytorch, normal};
+use crate::optim::{Adam, AdamConfig};
+use crate::replay::{ReplayBuffer, ReplayError, Transition};
+
+/// SAC's settings; the defaults are SB3's (with its 1e6 buffer cut to what a study holds).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SacConfig {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub hidden: Vec<i64>,
+    pub learning_rate: f64,
+    pub batch_size: usize,
+    pub tau: f64,
+    pub gamma: f64,
+    pub learning_starts_steps: u64,
+    /// Gradient steps per environment step (the update-to-data ratio).
+    pub gradient_steps_per_env_step: usize,
+    /// `None`: -act_dim.
+    pub target_entropy: Option<f64>,
+    pub initial_alpha: f64,
+    /// A fixed temperature instead of the automatic one (SB3's `ent_coef=<float>`).
+    pub fixed_alpha: Option<f64>,
+    pub buffer_capacity: usize,
+    pub seed: u64,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        Self {
+            obs_dim: 7,
+            act_dim: 1,
+            hidden: vec![256, 256],
+            learning_rate: 3e-4,
+            batch_size: 256,
+            tau: 0.005,
+            gamma: 0.99,
+            learning_starts_steps: 100,
+            gradient_steps_per_env_step: 1,
+            target_entropy: None,
+            initial_alpha: 1.0,
+            fixed_alpha: None,
+            buffer_capacity: 100_000,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SacError {
+    #[error("SAC configuration: {0}")]
+    Config(String),
+    #[error("observation has {got} values, the agent takes {want}")]
+    Observation { got: usize, want: usize },
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+}
+
+/// The losses of one gradient step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SacLosses {
+    pub critic: f64,
+    pub actor: f64,
+    pub alpha: f64,
+    pub alpha_value: f64,
+}
+
+const LOG_STD_MIN: f64 = -20.0;
+const LOG_STD_MAX: f64 = 2.0;
+
+#[derive(Debug)]
+struct Actor {
+    body: Mlp,
+    mean: nn::Linear,
+    log_std: nn::Linear,
+}
+
+impl Actor {
+    fn new(path: &nn::Path, obs_dim: i64, hidden: &[i64], act_dim: i64) -> Self {
+        let mut sizes = vec![obs_dim];
+        sizes.extend_from_slice(hidden);
+        let last = *sizes.last().unwrap_or(&obs_dim);
+        // The body's last layer is hidden: ReLU after it, then the two heads.
+        let body = Mlp::new(&(path / "body"), &sizes);
+        Self {
+            body,
+            mean: nn::linear(path / "mean", last, act_dim, Default::default()),
+            log_std: nn::linear(path / "log_std", last, act_dim, Default::default()),
+        }
+    }
+
+    fn heads(&self, obs: &Tensor) -> (Tensor, Tensor) {
+        let h = self.body.forward(obs).relu();
+        (self.mean.forward(&h), self.log_std.forward(&h).clamp(LOG_STD_MIN, LOG_STD_MAX))
+    }
+
+    /// A reparameterised squashed sample and its log-probability (`noise` is N(0, 1)).
+    fn sample(&self, obs: &Tensor, noise: &Tensor) -> (Tensor, Tensor) {
+        let (mean, log_std) = self.heads(obs);
+        let std = log_std.exp();
+        let u = &mean + &std * noise;
+        let action = u.tanh();
+        let gaussian = (noise.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()).sum_dim_intlist(
+            1,
+            true,
+            Kind::Float,
+        );
+        // log(1 - tanh(u)^2) in its stable form 2 (log 2 - u - softplus(-2u)).
+        let squash = ((-&u * 2.0).softplus() + &u - std::f64::consts::LN_2).sum_dim_intlist(1, true, Kind::Float) * 2.0;
+        (action, gaussian + squash)
+    }
+
+    fn deterministic(&self, obs: &Tensor) -> Tensor {
+        self.heads(obs).0.tanh()
+    }
+}
+
+#[derive(Debug)]
+struct Critics {
+    q: [Mlp; 2],
+}
+
+impl Critics {
+    fn new(path: &nn::Path, obs_dim: i64, act_dim: i64, hidden: &[i64]) -> Self {
+        let mut sizes = vec![obs_dim + act_dim];
+        sizes.extend_from_slice(hidden);
+        sizes.push(1);
+        Self { q: [Mlp::new(&(path / "q0"), &sizes), Mlp::new(&(path / "q1"), &sizes)] }
+    }
+
+    fn both(&self, obs: &Tensor, action: &Tensor) -> [Tensor; 2] {
+        let input = Tensor::cat(&[obs, action], 1);
+        [self.q[0].forward(&input), self.q[1].forward(&input)]
+    }
+
+    fn min(&self, obs: &Tensor, action: &Tensor) -> Tensor {
+        let [a, b] = self.both(obs, action);
+        a.minimum(&b)
+    }
+}
+
+#[derive(Debug)]
+pub struct Sac {
+    config: SacConfig,
+    device: Device,
+    actor_vs: nn::VarStore,
+    actor: Actor,
+    critic_vs: nn::VarStore,
+    critics: Critics,
+    target_vs: nn::VarStore,
+    target: Critics,
+    log_alpha: Tensor,
+    actor_opt: Adam,
+    critic_opt: Adam,
+    alpha_opt: Adam,
+    replay: ReplayBuffer,
+    rng: Rng,
+    env_steps: u64,
+    gradient_steps: u64,
+}
+
+impl Sac {
+    pub fn new(config: SacConfig, device: Device) -> Result<Self, SacError> {
+        if config.obs_dim == 0 || config.act_dim == 0 || config.batch_size == 0 {
+            return Err(SacError::Config("obs_dim, act_dim and batch_size must be at least 1".into()));
+        }
+        if !(0.0..=1.0).contains(&config.gamma) || !(0.0..=1.0).contains(&config.tau) {
+            return Err(SacError::Config(format!("gamma {} and tau {} must lie in [0, 1]", config.gamma, config.tau)));
+        }
+        if config.initial_alpha <= 0.0 || config.fixed_alpha.is_some_and(|a| a.is_nan() || a < 0.0) {
+            return Err(SacError::Config("initial_alpha must be positive, fixed_alpha non-negative".into()));
+        }
+        let (obs, act) = (config.obs_dim as i64, config.act_dim as i64);
+        let mut rng = Rng::derived(config.seed, 0x5AC);
+        let actor_vs = nn::VarStore::new(device);
+        let actor = Actor::new(&actor_vs.root(), obs, &config.hidden, act);
+        init_like_pytorch(&actor_vs, &mut rng);
+        let critic_vs = nn::VarStore::new(device);
+        let critics = Critics::new(&critic_vs.root(), obs, act, &config.hidden);
+        init_like_pytorch(&critic_vs, &mut rng);
+        let mut target_vs = nn::VarStore::new(device);
+        let target = Critics::new(&target_vs.root(), obs, act, &config.hidden);
+        target_vs.copy(&critic_vs).map_err(|e| SacError::Config(e.to_string()))?;
+        target_vs.freeze();
+        let log_alpha = Tensor::from(config.initial_alpha.ln() as f32).to_device(device).set_requires_grad(true);
+        let adam = AdamConfig { lr: config.learning_rate, ..Default::default() };
+        Ok(Self {
+            actor_opt: Adam::new(actor_vs.trainable_variables(), adam),
+            critic_opt: Adam::new(critic_vs.trainable_variables(), adam),
+            alpha_opt: Adam::new(vec![log_alpha.shallow_clone()], adam),
+            replay: ReplayBuffer::new(config.obs_dim, config.act_dim, config.buffer_capacity)?,
+            config,
+            device,
+            actor_vs,
+            actor,
+            critic_vs,
+            critics,
+            target_vs,
+            target,
+            log_alpha,
+            rng,
+            env_steps: 0,
+            gradient_steps: 0,
+        })
+    }
+
+    pub fn config(&self) -> &SacConfig {
+        &self.config
+    }
+
+    /// Number of actor parameters (the size of a policy snapshot).
+    pub fn actor_parameters(&self) -> i64 {
+        self.actor_vs.trainable_variables().iter().map(Tensor::numel).sum::<usize>() as i64
+    }
+
+    pub fn env_steps(&self) -> u64 {
+        self.env_steps
+    }
+
+    pub fn gradient_steps(&self) -> u64 {
+        self.gradient_steps
+    }
+
+    pub fn replay(&self) -> &ReplayBuffer {
+        &self.replay
+    }
+
+    pub fn alpha(&self) -> f64 {
+        self.config.fixed_alpha.unwrap_or_else(|| self.log_alpha.exp().double_value(&[]))
+    }
+
+    fn obs_tensor(&self, obs: &[f32]) -> Result<Tensor, SacError> {
+        if obs.len() != self.config.obs_dim {
+            return Err(SacError::Observation { got: obs.len(), want: self.config.obs_dim });
+        }
+        Ok(Tensor::from_slice(obs).view([1, obs.len() as i64]).to_device(self.device))
+    }
+
+    /// The training action: uniform random before `learning_starts`, then a policy sample.
+    pub fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>, SacError> {
+        if self.env_steps < self.config.learning_starts_steps {
+            return Ok((0..self.config.act_dim).map(|_| self.rng.uniform(-1.0, 1.0) as f32).collect());
+        }
+        let obs = self.obs_tensor(obs)?;
+        let noise = normal(&mut self.rng, 1, self.config.act_dim as i64).to_device(self.device);
+        let action = tch::no_grad(|| self.actor.sample(&obs, &noise).0);
+        Ok(Vec::<f32>::try_from(action.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
+    }
+
+    /// The evaluation action, tanh of the mean.
+    pub fn act_deterministic(&self, obs: &[f32]) -> Result<Vec<f32>, SacError> {
+        let obs = self.obs_tensor(obs)?;
+        let action = tch::no_grad(|| self.actor.deterministic(&obs));
+        Ok(Vec::<f32>::try_from(action.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
+    }
+
+    /// Stores a transition and, once past `learning_starts`, takes the configured number of
+    /// gradient steps; returns their losses.
+    pub fn observe(&mut self, transition: Transition<'_>) -> Result<Vec<SacLosses>, SacError> {
+        self.replay.push(transition)?;
+        self.env_steps += 1;
+        if self.env_steps < self.config.learning_starts_steps {
+            return Ok(Vec::new());
+        }
+        self.update(self.config.gradient_steps_per_env_step)
+    }
+
+    /// `n` gradient steps on the replay buffer (the offline phase of a study).
+    pub fn update(&mut self, n: usize) -> Result<Vec<SacLosses>, SacError> {
+        (0..n).map(|_| self.gradient_step()).collect()
+    }
+
+    fn gradient_step(&mut self) -> Result<SacLosses, SacError> {
+        let (batch_size, act_dim) = (self.config.batch_size as i64, self.config.act_dim as i64);
+        let batch = self.replay.sample(self.config.batch_size, &mut self.rng, self.device)?;
+        let noise = normal(&mut self.rng, batch_size, act_dim).to_device(self.device);
+        let next_noise = normal(&mut self.rng, batch_size, act_dim).to_device(self.device);
+        let target_entropy = self.config.target_entropy.unwrap_or(-(self.config.act_dim as f64));
+
+        let (action_pi, logp_pi) = self.actor.sample(&batch.obs, &noise);
+
+        let (alpha, alpha_loss) = match self.config.fixed_alpha {
+            Some(fixed) => (Tensor::from(fixed as f32).to_device(self.device), Tensor::from(0.0_f32)),
+            None => {
+                let alpha_loss = -(&self.log_alpha * (logp_pi.detach() + target_entropy)).mean(Kind::Float);
+                self.alpha_opt.backward_step(&alpha_loss);
+                (self.log_alpha.exp().detach(), alpha_loss)
+            }
+        };
+
+        let target_q = tch::no_grad(|| {
+            let (next_action, next_logp) = self.actor.sample(&batch.next_obs, &next_noise);
+            let next_q = self.target.min(&batch.next_obs, &next_action) - &alpha * next_logp;
+            // Only a terminal state stops the bootstrap; a truncated episode still has a future.
+            &batch.rewards + (1.0 - &batch.terminated) * self.config.gamma * next_q
+        });
+        let [q0, q1] = self.critics.both(&batch.obs, &batch.actions);
+        let critic_loss =
+            (q0.mse_loss(&target_q, tch::Reduction::Mean) + q1.mse_loss(&target_q, tch::Reduction::Mean)) * 0.5;
+        self.critic_opt.backward_step(&critic_loss);
+
+        let actor_loss = (&alpha * &logp_pi - self.critics.min(&batch.obs, &action_pi)).mean(Kind::Float);
+        self.actor_opt.backward_step(&actor_loss);
+
+        self.polyak();
+        self.gradient_steps += 1;
+        Ok(SacLosses {
+            critic: critic_loss.double_value(&[]),
+            actor: actor_loss.double_value(&[]),
+            alpha: alpha_loss.double_value(&[]),
+            alpha_value: alpha.double_value(&[]),
+        })
+    }
+
+    fn polyak(&mut self) {
+        let tau = self.config.tau;
+        tch::no_grad(|| {
+            let source = self.critic_vs.variables();
+            for (name, target) in self.target_vs.variables() {
+                if let Some(s) = source.get(&name) {
+                    let mut t = target.shallow_clone();
+                    t *= 1.0 - tau;
+                    t += s * tau;
+                }
+            }
+        });
+    }
+
+    /// Q-values of both critics for one state-action pair (diagnostics and value probes).
+    pub fn q_values(&self, obs: &[f32], action: &[f32]) -> Result<[f64; 2], SacError> {
+        let obs = self.obs_tensor(obs)?;
+        let action = Tensor::from_slice(action).view([1, action.len() as i64]).to_device(self.device);
+        let [a, b] = tch::no_grad(|| self.critics.both(&obs, &action));
+        Ok([a.double_value(&[0, 0]), b.double_value(&[0, 0])])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::probes::IdentityTask;
+
+    fn identity_config(seed: u64) -> SacConfig {
+        SacConfig {
+            obs_dim: 1,
+            act_dim: 1,
+            hidden: vec![64, 64],
+            learning_rate: 1e-3,
+            gamma: 0.95,
+            seed,
+            ..Default::default()
+        }
+    }
+
+    /// Trains for `steps` env steps on the identity task; returns the losses seen and the
+    /// deterministic mean episode reward over 5 episodes.
+    fn train_identity(seed: u64, steps: u32) -> (Vec<SacLosses>, f64, Vec<u32>) {
+        let mut agent = Sac::new(identity_config(seed), Device::Cpu).expect("agent");
+        let mut task = IdentityTask::new(seed);
+        let mut losses = Vec::new();
+        let mut actions = Vec::new();
+        for _ in 0..steps {
+            let obs = [task.obs()];
+            let action = agent.act(&obs).expect("act");
+            actions.push(action[0].to_bits());
+            let s = task.step(action[0]);
+            let transition = Transition {
+                obs: &obs,
+                action: &action,
+                reward: s.reward,
+                next_obs: &[s.next_obs],
+                terminated: s.terminated,
+                truncated: s.truncated,
+            };
+            losses.extend(agent.observe(transition).expect("observe"));
+        }
+        let mut eval = IdentityTask::new(seed + 1000);
+        let mut total = 0.0;
+        for _ in 0..5 * eval.episode_steps {
+            let a = agent.act_deterministic(&[eval.obs()]).expect("act");
+            total += f64::from(eval.step(a[0]).reward);
+        }
+        (losses, total / 5.0, actions)
+    }
+
+    #[test]
+    fn learns_the_identity_task_in_400_steps_like_sb3() {
+        for seed in 0..3 {
+            let (losses, mean_reward, _) = train_identity(seed, 400);
+            assert_eq!(losses.len(), 301, "one gradient step per env step from step 100");
+            assert!(mean_reward > 90.0, "seed {seed}: mean episode reward {mean_reward}");
+        }
+    }
+
+    /// The value of an 8-step reward-1 episode cut by a time limit, gamma 0.98: bootstrapping
+    /// through the truncation gives 1/(1-0.98) = 50 (the observation does not show the time).
+    fn value_probe(mask_truncation: bool) -> f64 {
+        let config = SacConfig {
+            obs_dim: 1,
+            act_dim: 1,
+            hidden: vec![64, 64],
+            learning_rate: 1e-3,
+            gamma: 0.98,
+            fixed_alpha: Some(0.0),
+            // A faster target than SB3's 0.005, so that the 50-step horizon is learnt within
+            // the few thousand updates a unit test can afford.
+            tau: 0.05,
+            batch_size: 64,
+            seed: 3,
+            ..Default::default()
+        };
+        let mut agent = Sac::new(config, Device::Cpu).expect("agent");
+        for step in 0..5000_u32 {
+            let action = agent.act(&[0.0]).expect("act");
+            let truncated = step % 8 == 7;
+            let transition = Transition {
+                obs: &[0.0],
+                action: &action,
+                reward: 1.0,
+                next_obs: &[0.0],
+                // The bug the probe exists to catch: a time limit taken for a terminal state.
+                terminated: mask_truncation && truncated,
+                truncated,
+            };
+            agent.observe(transition).expect("observe");
+        }
+        let a = agent.act_deterministic(&[0.0]).expect("act");
+        let [q0, q1] = agent.q_values(&[0.0], &a).expect("q");
+        q0.min(q1)
+    }
+
+    #[test]
+    fn values_bootstrap_through_truncation_and_not_through_termination() {
+        let wrong = std::thread::spawn(|| value_probe(true));
+        let right = value_probe(false);
+        assert!((right - 50.0).abs() < 1.0, "value {right}, expected 50 +- 1");
+        let wrong = wrong.join().expect("probe thread");
+        assert!((wrong - 50.0).abs() > 1.0, "treating truncation as termination must show: {wrong}");
+    }
+
+    #[test]
+    fn same_seed_same_losses_and_actions() {
+        let (la, _, aa) = train_identity(5, 150);
+        let (lb, _, ab) = train_identity(5, 150);
+        assert_eq!(aa, ab);
+        let bits = |l: &[SacLosses]| {
+            l.iter().map(|x| [x.critic.to_bits(), x.actor.to_bits(), x.alpha.to_bits()]).collect::<Vec<_>>()
+        };
+        assert_eq!(bits(&la), bits(&lb));
+        let (lc, _, _) = train_identity(6, 150);
+        assert_ne!(bits(&la), bits(&lc));
+    }
+
+    #[test]
+    fn squashed_actions_stay_in_bounds_and_logp_is_finite() {
+        let agent = Sac::new(SacConfig { obs_dim: 3, act_dim: 2, hidden: vec![16], ..Default::default() }, Device::Cpu)
+            .expect("agent");
+        let mut rng = Rng::new(1);
+        let obs = normal(&mut rng, 64, 3) * 10.0;
+        let noise = normal(&mut rng, 64, 2) * 5.0;
+        let (a, logp) = agent.actor.sample(&obs, &noise);
+        assert!(a.abs().max().double_value(&[]) <= 1.0);
+        assert!(logp.isfinite().all().int64_value(&[]) == 1);
+    }
+
+    #[test]
+    fn bad_configurations_and_observations_are_errors() {
+        assert!(Sac::new(SacConfig { gamma: 1.5, ..Default::default() }, Device::Cpu).is_err());
+        let mut agent =
+            Sac::new(SacConfig { learning_starts_steps: 0, ..Default::default() }, Device::Cpu).expect("agent");
+        let err = agent.act(&[0.0; 3]).expect_err("7 expected");
+        assert!(err.to_string().contains("3 values"), "{err}");
+    }
+}
