@@ -151,6 +151,32 @@ impl Critics {
     }
 }
 
+/// Borrowed internals for the checkpoint module.
+pub(crate) struct SacParts<'a> {
+    pub actor_vs: &'a nn::VarStore,
+    pub critic_vs: &'a nn::VarStore,
+    pub target_vs: &'a nn::VarStore,
+    pub log_alpha: &'a Tensor,
+    pub actor_opt: &'a Adam,
+    pub critic_opt: &'a Adam,
+    pub alpha_opt: &'a Adam,
+    pub rng: &'a Rng,
+}
+
+pub(crate) struct SacPartsMut<'a> {
+    pub actor_vs: &'a nn::VarStore,
+    pub critic_vs: &'a nn::VarStore,
+    pub target_vs: &'a nn::VarStore,
+    pub log_alpha: &'a mut Tensor,
+    pub actor_opt: &'a mut Adam,
+    pub critic_opt: &'a mut Adam,
+    pub alpha_opt: &'a mut Adam,
+    pub rng: &'a mut Rng,
+    pub replay: &'a mut ReplayBuffer,
+    pub env_steps: &'a mut u64,
+    pub gradient_steps: &'a mut u64,
+}
+
 #[derive(Debug)]
 pub struct Sac {
     config: SacConfig,
@@ -336,6 +362,35 @@ impl Sac {
                 }
             }
         });
+    }
+
+    pub(crate) fn parts(&self) -> SacParts<'_> {
+        SacParts {
+            actor_vs: &self.actor_vs,
+            critic_vs: &self.critic_vs,
+            target_vs: &self.target_vs,
+            log_alpha: &self.log_alpha,
+            actor_opt: &self.actor_opt,
+            critic_opt: &self.critic_opt,
+            alpha_opt: &self.alpha_opt,
+            rng: &self.rng,
+        }
+    }
+
+    pub(crate) fn parts_mut(&mut self) -> SacPartsMut<'_> {
+        SacPartsMut {
+            actor_vs: &self.actor_vs,
+            critic_vs: &self.critic_vs,
+            target_vs: &self.target_vs,
+            log_alpha: &mut self.log_alpha,
+            actor_opt: &mut self.actor_opt,
+            critic_opt: &mut self.critic_opt,
+            alpha_opt: &mut self.alpha_opt,
+            rng: &mut self.rng,
+            replay: &mut self.replay,
+            env_steps: &mut self.env_steps,
+            gradient_steps: &mut self.gradient_steps,
+        }
     }
 
     /// Q-values of both critics for one state-action pair (diagnostics and value probes).
