@@ -10,6 +10,7 @@ pub mod probes;
 pub mod replay;
 pub mod sac;
 pub mod selfcheck;
+pub mod snapshot;
 pub mod torch_runtime;
 
 pub use torch_runtime::{TorchRuntime, torch_runtime};

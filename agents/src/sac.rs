@@ -81,14 +81,14 @@ const LOG_STD_MIN: f64 = -20.0;
 const LOG_STD_MAX: f64 = 2.0;
 
 #[derive(Debug)]
-struct Actor {
+pub(crate) struct Actor {
     body: Mlp,
     mean: nn::Linear,
     log_std: nn::Linear,
 }
 
 impl Actor {
-    fn new(path: &nn::Path, obs_dim: i64, hidden: &[i64], act_dim: i64) -> Self {
+    pub(crate) fn new(path: &nn::Path, obs_dim: i64, hidden: &[i64], act_dim: i64) -> Self {
         let mut sizes = vec![obs_dim];
         sizes.extend_from_slice(hidden);
         let last = *sizes.last().unwrap_or(&obs_dim);
@@ -122,7 +122,7 @@ impl Actor {
         (action, gaussian + squash)
     }
 
-    fn deterministic(&self, obs: &Tensor) -> Tensor {
+    pub(crate) fn deterministic(&self, obs: &Tensor) -> Tensor {
         self.heads(obs).0.tanh()
     }
 }

@@ -1,0 +1,195 @@
+//! Policy snapshots: the actor alone, versioned, as bytes for shipping to stations.
+//!
+//! Layout, readable without blendlab (numpy: `frombuffer(data, '<f4', offset=8+n)`):
+//! `b"BLPS"`, a little-endian u32 `n`, `n` bytes of JSON header ([`SnapshotHeader`]), then every
+//! tensor as little-endian f32 in the header's order.
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor, nn};
+
+use crate::sac::{Actor, Sac};
+
+pub const SNAPSHOT_MAGIC: &[u8; 4] = b"BLPS";
+pub const SNAPSHOT_FORMAT_VERSION: u32 = 1;
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SnapshotError {
+    #[error("policy snapshot: {0}")]
+    Malformed(String),
+    #[error("policy snapshot of a {got_obs}->{got_act} actor, a {want_obs}->{want_act} one was expected")]
+    Dimensions { got_obs: usize, got_act: usize, want_obs: usize, want_act: usize },
+    #[error("observation has {got} values, the policy takes {want}")]
+    Observation { got: usize, want: usize },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TensorEntry {
+    pub name: String,
+    pub shape: Vec<i64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SnapshotHeader {
+    pub format_version: u32,
+    pub kind: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub hidden: Vec<i64>,
+    /// The learner's policy version (its gradient steps when the snapshot was taken).
+    pub policy_version: u64,
+    pub tensors: Vec<TensorEntry>,
+}
+
+impl Sac {
+    /// The actor as a snapshot, tagged with the number of gradient steps behind it.
+    pub fn policy_snapshot(&self) -> Vec<u8> {
+        let variables = self.parts().actor_vs.variables();
+        let mut names: Vec<&String> = variables.keys().collect();
+        names.sort();
+        let header = SnapshotHeader {
+            format_version: SNAPSHOT_FORMAT_VERSION,
+            kind: "sac-actor".into(),
+            obs_dim: self.config().obs_dim,
+            act_dim: self.config().act_dim,
+            hidden: self.config().hidden.clone(),
+            policy_version: self.gradient_steps(),
+            tensors: names.iter().map(|n| TensorEntry { name: (*n).clone(), shape: variables[*n].size() }).collect(),
+        };
+        let json = serde_json::to_vec(&header).unwrap_or_default();
+        let mut out = Vec::with_capacity(8 + json.len() + 4 * self.actor_parameters() as usize);
+        out.extend_from_slice(SNAPSHOT_MAGIC);
+        out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        out.extend_from_slice(&json);
+        for name in names {
+            let values = Vec::<f32>::try_from(
+                variables[name].detach().to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1),
+            )
+            .unwrap_or_default();
+            for v in values {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        out
+    }
+}
+
+/// A deployed policy: the deterministic actor of a snapshot.
+#[derive(Debug)]
+pub struct Policy {
+    header: SnapshotHeader,
+    _vs: nn::VarStore,
+    actor: Actor,
+    device: Device,
+}
+
+impl Policy {
+    /// Reads a snapshot; it must be of an `obs_dim -> act_dim` actor.
+    pub fn from_snapshot(bytes: &[u8], obs_dim: usize, act_dim: usize, device: Device) -> Result<Self, SnapshotError> {
+        let bad = |m: String| SnapshotError::Malformed(m);
+        if bytes.len() < 8 || &bytes[..4] != SNAPSHOT_MAGIC {
+            return Err(bad("does not start with BLPS".into()));
+        }
+        let n = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
+        let json = bytes.get(8..8 + n).ok_or_else(|| bad(format!("header of {n} bytes runs past the end")))?;
+        let header: SnapshotHeader = serde_json::from_slice(json).map_err(|e| bad(format!("header: {e}")))?;
+        if header.format_version != SNAPSHOT_FORMAT_VERSION || header.kind != "sac-actor" {
+            return Err(bad(format!(
+                "a `{}` snapshot of format {}, not sac-actor {SNAPSHOT_FORMAT_VERSION}",
+                header.kind, header.format_version
+            )));
+        }
+        if (header.obs_dim, header.act_dim) != (obs_dim, act_dim) {
+            return Err(SnapshotError::Dimensions {
+                got_obs: header.obs_dim,
+                got_act: header.act_dim,
+                want_obs: obs_dim,
+                want_act: act_dim,
+            });
+        }
+        let vs = nn::VarStore::new(device);
+        let actor = Actor::new(&vs.root(), obs_dim as i64, &header.hidden, act_dim as i64);
+        let variables = vs.variables();
+        if variables.len() != header.tensors.len() {
+            return Err(bad(format!("{} tensors, the actor has {}", header.tensors.len(), variables.len())));
+        }
+        let mut data = &bytes[8 + n..];
+        tch::no_grad(|| {
+            for entry in &header.tensors {
+                let var = variables.get(&entry.name).ok_or_else(|| bad(format!("unknown tensor `{}`", entry.name)))?;
+                if var.size() != entry.shape {
+                    return Err(bad(format!(
+                        "`{}` has shape {:?}, {:?} expected",
+                        entry.name,
+                        entry.shape,
+                        var.size()
+                    )));
+                }
+                let count = var.numel();
+                let raw = data.get(..4 * count).ok_or_else(|| bad(format!("data ends inside `{}`", entry.name)))?;
+                let values: Vec<f32> =
+                    raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+                if values.iter().any(|v| !v.is_finite()) {
+                    return Err(bad(format!("`{}` holds values that are not finite", entry.name)));
+                }
+                let mut var = var.shallow_clone();
+                var.copy_(&Tensor::from_slice(&values).view(entry.shape.as_slice()).to_device(device));
+                data = &data[4 * count..];
+            }
+            Ok(())
+        })?;
+        if !data.is_empty() {
+            return Err(bad(format!("{} bytes after the last tensor", data.len())));
+        }
+        Ok(Self { header, _vs: vs, actor, device })
+    }
+
+    pub fn header(&self) -> &SnapshotHeader {
+        &self.header
+    }
+
+    pub fn act(&self, obs: &[f32]) -> Result<Vec<f32>, SnapshotError> {
+        if obs.len() != self.header.obs_dim {
+            return Err(SnapshotError::Observation { got: obs.len(), want: self.header.obs_dim });
+        }
+        let obs = Tensor::from_slice(obs).view([1, obs.len() as i64]).to_device(self.device);
+        let action = tch::no_grad(|| self.actor.deterministic(&obs));
+        Ok(Vec::<f32>::try_from(action.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sac::SacConfig;
+
+    #[test]
+    fn a_snapshot_acts_as_the_learner_does() {
+        let agent =
+            Sac::new(SacConfig { hidden: vec![256, 256], seed: 4, ..Default::default() }, Device::Cpu).expect("agent");
+        let bytes = agent.policy_snapshot();
+        assert!(bytes.len() > 4 * agent.actor_parameters() as usize, "{} bytes", bytes.len());
+        let policy = Policy::from_snapshot(&bytes, 7, 1, Device::Cpu).expect("snapshot");
+        assert_eq!(policy.header().policy_version, 0);
+        for k in 0..5 {
+            let obs: Vec<f32> = (0..7).map(|i| ((i * 7 + k) as f32 * 0.37).sin()).collect();
+            assert_eq!(policy.act(&obs).expect("act"), agent.act_deterministic(&obs).expect("act"));
+        }
+    }
+
+    #[test]
+    fn bad_snapshots_are_refused_with_the_reason() {
+        let agent = Sac::new(SacConfig { hidden: vec![8], ..Default::default() }, Device::Cpu).expect("agent");
+        let bytes = agent.policy_snapshot();
+        let err = Policy::from_snapshot(&bytes, 3, 1, Device::Cpu).expect_err("dims");
+        assert!(err.to_string().contains("7->1 actor, a 3->1"), "{err}");
+        let err = Policy::from_snapshot(&bytes[..bytes.len() - 3], 7, 1, Device::Cpu).expect_err("truncated");
+        assert!(err.to_string().contains("data ends inside"), "{err}");
+        let err = Policy::from_snapshot(b"JUNKJUNK", 7, 1, Device::Cpu).expect_err("magic");
+        assert!(err.to_string().contains("BLPS"), "{err}");
+        let mut longer = bytes.clone();
+        longer.push(0);
+        assert!(Policy::from_snapshot(&longer, 7, 1, Device::Cpu).is_err());
+    }
+}
