@@ -303,6 +303,12 @@ impl Sac {
         self.update(self.config.gradient_steps_per_env_step)
     }
 
+    /// Stores a transition without counting an env step or training (restoring recorded
+    /// experience, benchmarks).
+    pub fn replay_push(&mut self, transition: Transition<'_>) -> Result<(), SacError> {
+        Ok(self.replay.push(transition)?)
+    }
+
     /// `n` gradient steps on the replay buffer (the offline phase of a study).
     pub fn update(&mut self, n: usize) -> Result<Vec<SacLosses>, SacError> {
         (0..n).map(|_| self.gradient_step()).collect()
