@@ -44,3 +44,57 @@ impl IdentityTask {
         ProbeStep { reward, next_obs: self.state, terminated: false, truncated }
     }
 }
+
+/// Gymnasium's Pendulum-v1: swing a pendulum up and hold it, torque in [-2, 2], 200-step
+/// episodes ended by truncation. Observation `[cos θ, sin θ, θ']`; the action here is in [-1, 1]
+/// and scaled to the torque range, as SB3's squashed policies see it.
+#[derive(Debug, Clone)]
+pub struct Pendulum {
+    rng: Rng,
+    theta: f64,
+    theta_dot: f64,
+    step: u32,
+}
+
+impl Pendulum {
+    pub const MAX_SPEED: f64 = 8.0;
+    pub const MAX_TORQUE: f64 = 2.0;
+    pub const DT_S: f64 = 0.05;
+    pub const G: f64 = 10.0;
+    pub const EPISODE_STEPS: u32 = 200;
+
+    pub fn new(seed: u64) -> Self {
+        let mut p = Self { rng: Rng::derived(seed, 0x9E4D), theta: 0.0, theta_dot: 0.0, step: 0 };
+        p.reset();
+        p
+    }
+
+    fn reset(&mut self) {
+        self.theta = self.rng.uniform(-std::f64::consts::PI, std::f64::consts::PI);
+        self.theta_dot = self.rng.uniform(-1.0, 1.0);
+        self.step = 0;
+    }
+
+    pub fn obs(&self) -> [f32; 3] {
+        [self.theta.cos() as f32, self.theta.sin() as f32, self.theta_dot as f32]
+    }
+
+    /// One step; after an episode's last step the pendulum restarts at once (the returned
+    /// `next_obs` is the final one of the episode, `obs()` then shows the new episode).
+    pub fn step(&mut self, action: f32) -> (f32, [f32; 3], bool) {
+        let u = (f64::from(action) * Self::MAX_TORQUE).clamp(-Self::MAX_TORQUE, Self::MAX_TORQUE);
+        let angle = (self.theta + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+        let cost = angle * angle + 0.1 * self.theta_dot * self.theta_dot + 0.001 * u * u;
+        // m = l = 1, as in Gymnasium.
+        self.theta_dot = (self.theta_dot + (3.0 * Self::G / 2.0 * self.theta.sin() + 3.0 * u) * Self::DT_S)
+            .clamp(-Self::MAX_SPEED, Self::MAX_SPEED);
+        self.theta += self.theta_dot * Self::DT_S;
+        self.step += 1;
+        let next_obs = self.obs();
+        let truncated = self.step >= Self::EPISODE_STEPS;
+        if truncated {
+            self.reset();
+        }
+        (-cost as f32, next_obs, truncated)
+    }
+}

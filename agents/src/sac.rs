@@ -524,6 +524,44 @@ mod tests {
         assert_ne!(bits(&la), bits(&lc));
     }
 
+    /// SAC on Pendulum-v1 with SB3 zoo's settings (lr 1e-3) for `steps` env steps; returns the
+    /// mean deterministic return over 10 evaluation episodes.
+    fn pendulum(seed: u64, steps: u32) -> f64 {
+        use crate::probes::Pendulum;
+        let config = SacConfig { obs_dim: 3, act_dim: 1, learning_rate: 1e-3, seed, ..Default::default() };
+        let mut agent = Sac::new(config, Device::Cpu).expect("agent");
+        let mut env = Pendulum::new(seed);
+        for _ in 0..steps {
+            let obs = env.obs();
+            let action = agent.act(&obs).expect("act");
+            let (reward, next_obs, truncated) = env.step(action[0]);
+            let t =
+                Transition { obs: &obs, action: &action, reward, next_obs: &next_obs, terminated: false, truncated };
+            agent.observe(t).expect("observe");
+        }
+        let mut eval = Pendulum::new(seed + 10_000);
+        let mut total = 0.0;
+        for _ in 0..10 * Pendulum::EPISODE_STEPS {
+            let a = agent.act_deterministic(&eval.obs()).expect("act");
+            total += f64::from(eval.step(a[0]).0);
+        }
+        total / 10.0
+    }
+
+    /// Opt-in, minutes: `cargo test -p blendlab-agents pendulum -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "slow (minutes): SAC on Pendulum, three seeds"]
+    fn pendulum_median_of_three_seeds_reaches_minus_250_in_20k_steps() {
+        // One libtorch thread per seed: the three seeds run side by side.
+        tch::set_num_threads(1);
+        let steps = std::env::var("BLENDLAB_PENDULUM_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(20_000);
+        let handles: Vec<_> = (0..3).map(|seed| std::thread::spawn(move || pendulum(seed, steps))).collect();
+        let mut returns: Vec<f64> = handles.into_iter().map(|h| h.join().expect("seed thread")).collect();
+        eprintln!("pendulum returns after {steps} steps: {returns:?}");
+        returns.sort_by(f64::total_cmp);
+        assert!(returns[1] >= -250.0, "median {} of {returns:?}", returns[1]);
+    }
+
     #[test]
     fn squashed_actions_stay_in_bounds_and_logp_is_finite() {
         let agent = Sac::new(SacConfig { obs_dim: 3, act_dim: 2, hidden: vec![16], ..Default::default() }, Device::Cpu)
