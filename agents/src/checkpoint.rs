@@ -165,7 +165,6 @@ impl Sac {
 mod tests {
     use super::*;
     use crate::probes::IdentityTask;
-    use crate::replay::Transition;
     use crate::sac::SacLosses;
 
     fn config() -> SacConfig {
@@ -181,22 +180,7 @@ mod tests {
     }
 
     fn run(agent: &mut Sac, task: &mut IdentityTask, steps: u32) -> Vec<SacLosses> {
-        let mut losses = Vec::new();
-        for _ in 0..steps {
-            let obs = [task.obs()];
-            let action = agent.act(&obs).expect("act");
-            let s = task.step(action[0]);
-            let t = Transition {
-                obs: &obs,
-                action: &action,
-                reward: s.reward,
-                next_obs: &[s.next_obs],
-                terminated: s.terminated,
-                truncated: s.truncated,
-            };
-            losses.extend(agent.observe(t).expect("observe"));
-        }
-        losses
+        crate::probes::train_on_identity(agent, task, steps).expect("train").0
     }
 
     fn bits(losses: &[SacLosses]) -> Vec<[u64; 3]> {

@@ -98,3 +98,29 @@ impl Pendulum {
         (-cost as f32, next_obs, truncated)
     }
 }
+
+/// Trains `agent` on `task` for `steps` env steps; returns the losses of its gradient steps and
+/// the actions it took.
+pub fn train_on_identity(
+    agent: &mut crate::sac::Sac,
+    task: &mut IdentityTask,
+    steps: u32,
+) -> Result<(Vec<crate::sac::SacLosses>, Vec<f32>), crate::sac::SacError> {
+    let mut losses = Vec::new();
+    let mut actions = Vec::new();
+    for _ in 0..steps {
+        let obs = [task.obs()];
+        let action = agent.act(&obs)?;
+        actions.push(action[0]);
+        let s = task.step(action[0]);
+        losses.extend(agent.observe(crate::replay::Transition {
+            obs: &obs,
+            action: &action,
+            reward: s.reward,
+            next_obs: &[s.next_obs],
+            terminated: s.terminated,
+            truncated: s.truncated,
+        })?);
+    }
+    Ok((losses, actions))
+}

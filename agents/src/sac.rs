@@ -430,23 +430,8 @@ mod tests {
     fn train_identity(seed: u64, steps: u32) -> (Vec<SacLosses>, f64, Vec<u32>) {
         let mut agent = Sac::new(identity_config(seed), Device::Cpu).expect("agent");
         let mut task = IdentityTask::new(seed);
-        let mut losses = Vec::new();
-        let mut actions = Vec::new();
-        for _ in 0..steps {
-            let obs = [task.obs()];
-            let action = agent.act(&obs).expect("act");
-            actions.push(action[0].to_bits());
-            let s = task.step(action[0]);
-            let transition = Transition {
-                obs: &obs,
-                action: &action,
-                reward: s.reward,
-                next_obs: &[s.next_obs],
-                terminated: s.terminated,
-                truncated: s.truncated,
-            };
-            losses.extend(agent.observe(transition).expect("observe"));
-        }
+        let (losses, actions) = crate::probes::train_on_identity(&mut agent, &mut task, steps).expect("train");
+        let actions = actions.iter().map(|a| a.to_bits()).collect();
         let mut eval = IdentityTask::new(seed + 1000);
         let mut total = 0.0;
         for _ in 0..5 * eval.episode_steps {
