@@ -52,5 +52,4 @@ fn main() {
             break;
         }
     }
-    let _ = Action::NOOP_DISCRETE;
 }

@@ -256,16 +256,14 @@ impl Physics {
 
     /// Box2D's leg motors, emulated with the joint limits (see [`LegMotor`]).
     fn apply_leg_motors(&mut self) {
-        let hull_angle = self.hull_body().rotation().angle();
         let hull_w = self.hull_body().angvel();
         let substep_s = DT_S as f32 / self.world.integration_parameters.num_solver_iterations.max(1) as f32;
         let near_ground = [0, 1].map(|k| self.leg_near_ground(k));
         let mut hull_torque = 0.0_f32;
         for (k, near_ground) in near_ground.into_iter().enumerate() {
+            let angle = self.joint_angle(k);
             let motor = &mut self.motors[k];
-            let leg = &self.world.bodies[self.legs[k]];
-            let angle = wrap_pi(leg.rotation().angle() - hull_angle) - motor.reference;
-            let fold_rate = (leg.angvel() - hull_w) * motor.fold_sign;
+            let fold_rate = (self.world.bodies[self.legs[k]].angvel() - hull_w) * motor.fold_sign;
             let Some(joint) = self.world.impulse_joints.get_mut(motor.joint, false) else { continue };
             // The limit row pushes against folding: its impulse has the sign of the fold direction.
             let stop_torque = motor.fold_sign * joint.data.limits[JointAxis::AngX as usize].impulse / substep_s;
@@ -371,12 +369,12 @@ impl Physics {
 
     /// Joint angles as Box2D reports them: (leg - hull) - reference angle.
     pub fn joint_angles(&self) -> [f64; 2] {
-        let hull = f64::from(self.hull_body().rotation().angle());
-        [0, 1].map(|k| {
-            let leg = f64::from(self.world.bodies[self.legs[k]].rotation().angle());
-            let reference = if k == 0 { -0.05 } else { 0.05 };
-            f64::from(wrap_pi((leg - hull - reference) as f32))
-        })
+        [0, 1].map(|k| f64::from(self.joint_angle(k)))
+    }
+
+    fn joint_angle(&self, k: usize) -> f32 {
+        let relative = self.world.bodies[self.legs[k]].rotation().angle() - self.hull_body().rotation().angle();
+        wrap_pi(relative) - self.motors[k].reference
     }
 }
 
