@@ -2,6 +2,7 @@
 //! synthetic pilots. Synchronous; no tokio, no Zenoh. The device (CPU or CUDA) is chosen at run
 //! time, never at build time.
 
+pub mod a2c;
 pub mod checkpoint;
 pub mod determinism;
 pub mod nets;

@@ -2,6 +2,8 @@
 
 use blendlab_env::rng::Rng;
 
+use crate::a2c::{ActionSpace, Actions, EnvStep, VecEnv};
+
 /// SB3's `IdentityEnvBox`: the state is uniform in [-1, 1], the reward is 1 when the action is
 /// within `eps` of it; episodes last `episode_steps` and end by truncation.
 #[derive(Debug, Clone)]
@@ -123,4 +125,104 @@ pub fn train_on_identity(
         })?);
     }
     Ok((losses, actions))
+}
+
+/// SB3's `IdentityEnv` / `IdentityEnvBox` as an A2C vector env: the observation is the state
+/// (one-hot of `n` for the discrete kind, a value in [-1, 1] for the continuous one), the reward
+/// 1 when the action matches it (within `eps` for the continuous kind); 100-step episodes end by
+/// truncation.
+#[derive(Debug, Clone)]
+pub struct IdentityVecEnv {
+    envs: Vec<(Rng, f32, u32)>,
+    pub space: ActionSpace,
+    pub eps: f32,
+    pub episode_steps: u32,
+}
+
+impl IdentityVecEnv {
+    pub fn discrete(n: usize, num_envs: usize, seed: u64) -> Self {
+        Self::new(ActionSpace::Discrete { n }, num_envs, seed)
+    }
+
+    pub fn continuous(num_envs: usize, seed: u64) -> Self {
+        Self::new(ActionSpace::Continuous { dim: 1 }, num_envs, seed)
+    }
+
+    fn new(space: ActionSpace, num_envs: usize, seed: u64) -> Self {
+        let mut env = Self { envs: Vec::new(), space, eps: 0.5, episode_steps: 100 };
+        env.envs = (0..num_envs as u64)
+            .map(|i| {
+                let mut rng = Rng::derived(seed, 0x1D0 + i);
+                let state = env.draw(&mut rng);
+                (rng, state, 0)
+            })
+            .collect();
+        env
+    }
+
+    fn draw(&self, rng: &mut Rng) -> f32 {
+        match self.space {
+            ActionSpace::Discrete { n } => rng.integers(0, n as i64) as f32,
+            ActionSpace::Continuous { .. } => rng.uniform(-1.0, 1.0) as f32,
+        }
+    }
+
+    fn encode(&self, state: f32) -> Vec<f32> {
+        match self.space {
+            ActionSpace::Discrete { n } => (0..n).map(|i| if i as f32 == state { 1.0 } else { 0.0 }).collect(),
+            ActionSpace::Continuous { .. } => vec![state],
+        }
+    }
+}
+
+impl VecEnv for IdentityVecEnv {
+    type Error = std::convert::Infallible;
+
+    fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+
+    fn obs_dim(&self) -> usize {
+        match self.space {
+            ActionSpace::Discrete { n } => n,
+            ActionSpace::Continuous { .. } => 1,
+        }
+    }
+
+    fn action_space(&self) -> ActionSpace {
+        self.space
+    }
+
+    fn observations(&self) -> Vec<f32> {
+        self.envs.iter().flat_map(|(_, s, _)| self.encode(*s)).collect()
+    }
+
+    fn step(&mut self, actions: Actions<'_>) -> Result<Vec<EnvStep>, Self::Error> {
+        let actions: Vec<f32> = match actions {
+            Actions::Discrete(a) => a.iter().map(|&a| a as f32).collect(),
+            Actions::Continuous(a) => a.to_vec(),
+        };
+        let mut envs = std::mem::take(&mut self.envs);
+        let steps = envs
+            .iter_mut()
+            .zip(actions)
+            .map(|((rng, state, step), action)| {
+                let hit = match self.space {
+                    ActionSpace::Discrete { .. } => action == *state,
+                    ActionSpace::Continuous { .. } => (action - *state).abs() <= self.eps,
+                };
+                *step += 1;
+                *state = self.draw(rng);
+                let truncated = *step >= self.episode_steps;
+                let final_obs = truncated.then(|| self.encode(*state));
+                if truncated {
+                    *step = 0;
+                    *state = self.draw(rng);
+                }
+                EnvStep { reward: if hit { 1.0 } else { 0.0 }, terminated: false, truncated, final_obs }
+            })
+            .collect();
+        self.envs = envs;
+        Ok(steps)
+    }
 }

@@ -16,7 +16,7 @@ pub const SNAPSHOT_FORMAT_VERSION: u32 = 1;
 pub enum SnapshotError {
     #[error("policy snapshot: {0}")]
     Malformed(String),
-    #[error("policy snapshot of a {got_obs}->{got_act} actor, a {want_obs}->{want_act} one was expected")]
+    #[error("policy snapshot of a {got_obs}->{got_act} network, a {want_obs}->{want_act} one was expected")]
     Dimensions { got_obs: usize, got_act: usize, want_obs: usize, want_act: usize },
     #[error("observation has {got} values, the policy takes {want}")]
     Observation { got: usize, want: usize },
@@ -39,39 +39,129 @@ pub struct SnapshotHeader {
     pub hidden: Vec<i64>,
     /// The learner's policy version (its gradient steps when the snapshot was taken).
     pub policy_version: u64,
+    /// `discrete` or `continuous` where the kind has both (A2C policies).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_space: Option<String>,
     pub tensors: Vec<TensorEntry>,
+}
+
+/// Refuses a snapshot whose network is not `obs_dim -> act_dim`.
+pub fn check_dimensions(header: &SnapshotHeader, obs_dim: usize, act_dim: usize) -> Result<(), SnapshotError> {
+    if (header.obs_dim, header.act_dim) != (obs_dim, act_dim) {
+        return Err(SnapshotError::Dimensions {
+            got_obs: header.obs_dim,
+            got_act: header.act_dim,
+            want_obs: obs_dim,
+            want_act: act_dim,
+        });
+    }
+    Ok(())
+}
+
+impl SnapshotHeader {
+    /// A header for `kind` over `tensors` (names and shapes filled in from them).
+    pub fn new(kind: &str, obs_dim: usize, act_dim: usize, hidden: &[i64], policy_version: u64) -> Self {
+        Self {
+            format_version: SNAPSHOT_FORMAT_VERSION,
+            kind: kind.into(),
+            obs_dim,
+            act_dim,
+            hidden: hidden.to_vec(),
+            policy_version,
+            action_space: None,
+            tensors: Vec::new(),
+        }
+    }
+}
+
+/// The tensors of `vs` whose names `keep` accepts, sorted by name (the snapshot order).
+pub fn named_variables(vs: &nn::VarStore, keep: impl Fn(&str) -> bool) -> Vec<(String, Tensor)> {
+    let mut out: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(name, _)| keep(name)).collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+/// Serialises `tensors` under `header` (whose tensor list is replaced by theirs).
+pub fn encode_snapshot(mut header: SnapshotHeader, tensors: &[(String, Tensor)]) -> Vec<u8> {
+    header.tensors = tensors.iter().map(|(name, t)| TensorEntry { name: name.clone(), shape: t.size() }).collect();
+    let json = serde_json::to_vec(&header).unwrap_or_default();
+    let count: usize = tensors.iter().map(|(_, t)| t.numel()).sum();
+    let mut out = Vec::with_capacity(8 + json.len() + 4 * count);
+    out.extend_from_slice(SNAPSHOT_MAGIC);
+    out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+    out.extend_from_slice(&json);
+    for (_, tensor) in tensors {
+        let values = Vec::<f32>::try_from(tensor.detach().to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1))
+            .unwrap_or_default();
+        for v in values {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    out
+}
+
+/// Parses a snapshot of `kind`; returns its header and its tensors (on the CPU).
+pub fn decode_snapshot(bytes: &[u8], kind: &str) -> Result<(SnapshotHeader, Vec<(String, Tensor)>), SnapshotError> {
+    let bad = |m: String| SnapshotError::Malformed(m);
+    if bytes.len() < 8 || &bytes[..4] != SNAPSHOT_MAGIC {
+        return Err(bad("does not start with BLPS".into()));
+    }
+    let n = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
+    let json = bytes.get(8..8 + n).ok_or_else(|| bad(format!("header of {n} bytes runs past the end")))?;
+    let header: SnapshotHeader = serde_json::from_slice(json).map_err(|e| bad(format!("header: {e}")))?;
+    if header.format_version != SNAPSHOT_FORMAT_VERSION || header.kind != kind {
+        return Err(bad(format!(
+            "a `{}` snapshot of format {}, not {kind} {SNAPSHOT_FORMAT_VERSION}",
+            header.kind, header.format_version
+        )));
+    }
+    let mut data = &bytes[8 + n..];
+    let mut tensors = Vec::with_capacity(header.tensors.len());
+    for entry in &header.tensors {
+        let count =
+            entry.shape.iter().try_fold(1_usize, |acc, &d| usize::try_from(d).ok().and_then(|d| acc.checked_mul(d)));
+        let count = count.ok_or_else(|| bad(format!("`{}` has an impossible shape {:?}", entry.name, entry.shape)))?;
+        let raw = data.get(..4 * count).ok_or_else(|| bad(format!("data ends inside `{}`", entry.name)))?;
+        let values: Vec<f32> = raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(bad(format!("`{}` holds values that are not finite", entry.name)));
+        }
+        tensors.push((entry.name.clone(), Tensor::from_slice(&values).view(entry.shape.as_slice())));
+        data = &data[4 * count..];
+    }
+    if !data.is_empty() {
+        return Err(bad(format!("{} bytes after the last tensor", data.len())));
+    }
+    Ok((header, tensors))
+}
+
+/// Copies decoded `tensors` into `targets` (name -> variable): the two sets of names must be
+/// the same and every shape must match.
+pub fn load_into(targets: &[(String, Tensor)], tensors: &[(String, Tensor)]) -> Result<(), SnapshotError> {
+    let bad = |m: String| SnapshotError::Malformed(m);
+    if targets.len() != tensors.len() {
+        return Err(bad(format!("{} tensors, the network has {}", tensors.len(), targets.len())));
+    }
+    tch::no_grad(|| {
+        for (name, value) in tensors {
+            let (_, var) =
+                targets.iter().find(|(n, _)| n == name).ok_or_else(|| bad(format!("unknown tensor `{name}`")))?;
+            if var.size() != value.size() {
+                return Err(bad(format!("`{name}` has shape {:?}, {:?} expected", value.size(), var.size())));
+            }
+            let mut var = var.shallow_clone();
+            var.copy_(&value.to_device(var.device()));
+        }
+        Ok(())
+    })
 }
 
 impl Sac {
     /// The actor as a snapshot, tagged with the number of gradient steps behind it.
     pub fn policy_snapshot(&self) -> Vec<u8> {
-        let variables = self.parts().actor_vs.variables();
-        let mut names: Vec<&String> = variables.keys().collect();
-        names.sort();
-        let header = SnapshotHeader {
-            format_version: SNAPSHOT_FORMAT_VERSION,
-            kind: "sac-actor".into(),
-            obs_dim: self.config().obs_dim,
-            act_dim: self.config().act_dim,
-            hidden: self.config().hidden.clone(),
-            policy_version: self.gradient_steps(),
-            tensors: names.iter().map(|n| TensorEntry { name: (*n).clone(), shape: variables[*n].size() }).collect(),
-        };
-        let json = serde_json::to_vec(&header).unwrap_or_default();
-        let mut out = Vec::with_capacity(8 + json.len() + 4 * self.actor_parameters() as usize);
-        out.extend_from_slice(SNAPSHOT_MAGIC);
-        out.extend_from_slice(&(json.len() as u32).to_le_bytes());
-        out.extend_from_slice(&json);
-        for name in names {
-            let values = Vec::<f32>::try_from(
-                variables[name].detach().to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1),
-            )
-            .unwrap_or_default();
-            for v in values {
-                out.extend_from_slice(&v.to_le_bytes());
-            }
-        }
-        out
+        let c = self.config();
+        let header = SnapshotHeader::new("sac-actor", c.obs_dim, c.act_dim, &c.hidden, self.gradient_steps());
+        encode_snapshot(header, &named_variables(self.parts().actor_vs, |_| true))
     }
 }
 
@@ -87,61 +177,11 @@ pub struct Policy {
 impl Policy {
     /// Reads a snapshot; it must be of an `obs_dim -> act_dim` actor.
     pub fn from_snapshot(bytes: &[u8], obs_dim: usize, act_dim: usize, device: Device) -> Result<Self, SnapshotError> {
-        let bad = |m: String| SnapshotError::Malformed(m);
-        if bytes.len() < 8 || &bytes[..4] != SNAPSHOT_MAGIC {
-            return Err(bad("does not start with BLPS".into()));
-        }
-        let n = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
-        let json = bytes.get(8..8 + n).ok_or_else(|| bad(format!("header of {n} bytes runs past the end")))?;
-        let header: SnapshotHeader = serde_json::from_slice(json).map_err(|e| bad(format!("header: {e}")))?;
-        if header.format_version != SNAPSHOT_FORMAT_VERSION || header.kind != "sac-actor" {
-            return Err(bad(format!(
-                "a `{}` snapshot of format {}, not sac-actor {SNAPSHOT_FORMAT_VERSION}",
-                header.kind, header.format_version
-            )));
-        }
-        if (header.obs_dim, header.act_dim) != (obs_dim, act_dim) {
-            return Err(SnapshotError::Dimensions {
-                got_obs: header.obs_dim,
-                got_act: header.act_dim,
-                want_obs: obs_dim,
-                want_act: act_dim,
-            });
-        }
+        let (header, tensors) = decode_snapshot(bytes, "sac-actor")?;
+        check_dimensions(&header, obs_dim, act_dim)?;
         let vs = nn::VarStore::new(device);
         let actor = Actor::new(&vs.root(), obs_dim as i64, &header.hidden, act_dim as i64);
-        let variables = vs.variables();
-        if variables.len() != header.tensors.len() {
-            return Err(bad(format!("{} tensors, the actor has {}", header.tensors.len(), variables.len())));
-        }
-        let mut data = &bytes[8 + n..];
-        tch::no_grad(|| {
-            for entry in &header.tensors {
-                let var = variables.get(&entry.name).ok_or_else(|| bad(format!("unknown tensor `{}`", entry.name)))?;
-                if var.size() != entry.shape {
-                    return Err(bad(format!(
-                        "`{}` has shape {:?}, {:?} expected",
-                        entry.name,
-                        entry.shape,
-                        var.size()
-                    )));
-                }
-                let count = var.numel();
-                let raw = data.get(..4 * count).ok_or_else(|| bad(format!("data ends inside `{}`", entry.name)))?;
-                let values: Vec<f32> =
-                    raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-                if values.iter().any(|v| !v.is_finite()) {
-                    return Err(bad(format!("`{}` holds values that are not finite", entry.name)));
-                }
-                let mut var = var.shallow_clone();
-                var.copy_(&Tensor::from_slice(&values).view(entry.shape.as_slice()).to_device(device));
-                data = &data[4 * count..];
-            }
-            Ok(())
-        })?;
-        if !data.is_empty() {
-            return Err(bad(format!("{} bytes after the last tensor", data.len())));
-        }
+        load_into(&named_variables(&vs, |_| true), &tensors)?;
         Ok(Self { header, _vs: vs, actor, device })
     }
 
@@ -183,7 +223,7 @@ mod tests {
         let agent = Sac::new(SacConfig { hidden: vec![8], ..Default::default() }, Device::Cpu).expect("agent");
         let bytes = agent.policy_snapshot();
         let err = Policy::from_snapshot(&bytes, 3, 1, Device::Cpu).expect_err("dims");
-        assert!(err.to_string().contains("7->1 actor, a 3->1"), "{err}");
+        assert!(err.to_string().contains("7->1 network, a 3->1"), "{err}");
         let err = Policy::from_snapshot(&bytes[..bytes.len() - 3], 7, 1, Device::Cpu).expect_err("truncated");
         assert!(err.to_string().contains("data ends inside"), "{err}");
         let err = Policy::from_snapshot(b"JUNKJUNK", 7, 1, Device::Cpu).expect_err("magic");

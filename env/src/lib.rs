@@ -8,6 +8,7 @@ pub mod disturbance;
 pub mod eval;
 pub mod heuristic;
 pub mod lander;
+pub mod parallel;
 pub mod render;
 pub mod rng;
 pub mod selfcheck;

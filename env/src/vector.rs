@@ -40,31 +40,6 @@ impl VecLander {
         for action in actions {
             check_action(*action, continuous)?;
         }
-        if self.threads == 1 || self.envs.len() < 2 {
-            return self.envs.iter_mut().zip(actions).map(|(env, &a)| env.step(a)).collect();
-        }
-        let chunk = self.envs.len().div_ceil(self.threads);
-        let mut results: Vec<Result<Vec<PlayStep>, EnvError>> = Vec::new();
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = self
-                .envs
-                .chunks_mut(chunk)
-                .zip(actions.chunks(chunk))
-                .map(|(envs, acts)| {
-                    scope.spawn(move || {
-                        envs.iter_mut().zip(acts).map(|(env, &a)| env.step(a)).collect::<Result<Vec<_>, _>>()
-                    })
-                })
-                .collect();
-            results = handles
-                .into_iter()
-                .map(|h| h.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)))
-                .collect();
-        });
-        let mut out = Vec::with_capacity(self.envs.len());
-        for r in results {
-            out.extend(r?);
-        }
-        Ok(out)
+        crate::parallel::map_mut(&mut self.envs, self.threads, |i, env| env.step(actions[i])).into_iter().collect()
     }
 }

@@ -1,0 +1,147 @@
+use super::*;
+use crate::probes::IdentityVecEnv;
+
+/// Mean deterministic reward per 100-step episode on fresh identity envs.
+fn evaluate(agent: &A2c, mut env: IdentityVecEnv, episodes: u32) -> f64 {
+    let mut total = 0.0;
+    for _ in 0..episodes * env.episode_steps {
+        let actions = agent.act_deterministic(&env.observations()).expect("act");
+        let steps = match env.space {
+            ActionSpace::Discrete { .. } => {
+                let a: Vec<i64> = actions.iter().map(|&a| a as i64).collect();
+                env.step(Actions::Discrete(&a))
+            }
+            ActionSpace::Continuous { .. } => env.step(Actions::Continuous(&actions)),
+        }
+        .expect("step");
+        total += steps.iter().map(|s| f64::from(s.reward)).sum::<f64>();
+    }
+    total / f64::from(episodes) / env.num_envs() as f64
+}
+
+fn identity_agent(space: ActionSpace, seed: u64) -> A2c {
+    // SB3's identity tests: gamma 0.4, otherwise A2C's defaults.
+    let obs_dim = if let ActionSpace::Discrete { n } = space { n } else { 1 };
+    A2c::new(A2cConfig { obs_dim, action_space: space, gamma: 0.4, seed, ..Default::default() }, Device::Cpu)
+        .expect("agent")
+}
+
+#[test]
+fn learns_the_discrete_identity_task() {
+    let mut agent = identity_agent(ActionSpace::Discrete { n: 4 }, 1);
+    let mut env = IdentityVecEnv::discrete(4, 4, 1);
+    let before = evaluate(&agent, IdentityVecEnv::discrete(4, 2, 99), 2);
+    agent.learn(&mut env, 6000, |_| {}).expect("learn");
+    let after = evaluate(&agent, IdentityVecEnv::discrete(4, 2, 99), 5);
+    assert!(after > 90.0, "mean episode reward {after} (before training {before})");
+}
+
+#[test]
+fn learns_the_continuous_identity_task() {
+    let mut agent = identity_agent(ActionSpace::Continuous { dim: 1 }, 2);
+    let mut env = IdentityVecEnv::continuous(4, 2);
+    agent.learn(&mut env, 40_000, |_| {}).expect("learn");
+    let after = evaluate(&agent, IdentityVecEnv::continuous(2, 98), 5);
+    assert!(after > 90.0, "mean episode reward {after}");
+}
+
+fn reports(seed: u64) -> Vec<(u64, u64, u64, u64)> {
+    let mut agent = identity_agent(ActionSpace::Discrete { n: 3 }, seed);
+    let mut env = IdentityVecEnv::discrete(3, 2, seed);
+    let mut out = Vec::new();
+    agent
+        .learn(&mut env, 400, |r| {
+            out.push((r.policy_loss.to_bits(), r.value_loss.to_bits(), r.entropy.to_bits(), r.grad_norm.to_bits()))
+        })
+        .expect("learn");
+    out
+}
+
+#[test]
+fn same_seed_same_updates() {
+    let a = reports(3);
+    assert_eq!(a.len(), 40, "400 steps / (5 steps x 2 envs)");
+    assert_eq!(a, reports(3));
+    assert_ne!(a, reports(4));
+}
+
+/// Reward 1 every step of 8-step episodes cut by a time limit; the observation never changes, so
+/// V is 1/(1-gamma) when truncation bootstraps and much less when it is taken for termination.
+struct ConstantTask {
+    steps: Vec<u32>,
+    terminate_at_limit: bool,
+}
+
+impl VecEnv for ConstantTask {
+    type Error = std::convert::Infallible;
+    fn num_envs(&self) -> usize {
+        self.steps.len()
+    }
+    fn obs_dim(&self) -> usize {
+        1
+    }
+    fn action_space(&self) -> ActionSpace {
+        ActionSpace::Discrete { n: 2 }
+    }
+    fn observations(&self) -> Vec<f32> {
+        vec![0.0; self.steps.len()]
+    }
+    fn step(&mut self, _: Actions<'_>) -> Result<Vec<EnvStep>, Self::Error> {
+        let terminate = self.terminate_at_limit;
+        Ok(self
+            .steps
+            .iter_mut()
+            .map(|s| {
+                *s += 1;
+                let limit = *s % 8 == 0;
+                EnvStep { reward: 1.0, terminated: limit && terminate, truncated: limit, final_obs: Some(vec![0.0]) }
+            })
+            .collect())
+    }
+}
+
+fn constant_task_value(terminate_at_limit: bool) -> f32 {
+    let config = A2cConfig {
+        obs_dim: 1,
+        action_space: ActionSpace::Discrete { n: 2 },
+        gamma: 0.9,
+        learning_rate: 3e-3,
+        seed: 5,
+        ..Default::default()
+    };
+    let mut agent = A2c::new(config, Device::Cpu).expect("agent");
+    let mut env = ConstantTask { steps: vec![0, 3, 5, 6], terminate_at_limit };
+    agent.learn(&mut env, 40_000, |_| {}).expect("learn");
+    agent.values(&[0.0]).expect("value")[0]
+}
+
+#[test]
+fn truncation_bootstraps_and_termination_does_not() {
+    let right = constant_task_value(false);
+    let wrong = constant_task_value(true);
+    assert!((right - 10.0).abs() < 1.0, "value {right}, expected 1/(1-0.9) = 10");
+    assert!(wrong < 7.0, "termination at the limit must cut the value: {wrong}");
+}
+
+#[test]
+fn a_snapshot_acts_as_the_agent_and_refuses_other_shapes() {
+    let agent = identity_agent(ActionSpace::Discrete { n: 4 }, 7);
+    let bytes = agent.policy_snapshot();
+    let policy = A2cPolicy::from_snapshot(&bytes, 4, ActionSpace::Discrete { n: 4 }, Device::Cpu).expect("load");
+    let obs: Vec<f32> = (0..40).map(|i| ((i * 13) as f32 * 0.31).sin()).collect();
+    assert_eq!(policy.act(&obs).expect("act"), agent.act_deterministic(&obs).expect("act"));
+    let err = A2cPolicy::from_snapshot(&bytes, 4, ActionSpace::Continuous { dim: 4 }, Device::Cpu).expect_err("kind");
+    assert!(err.to_string().contains("continuous"), "{err}");
+    let err = A2cPolicy::from_snapshot(&bytes, 5, ActionSpace::Discrete { n: 4 }, Device::Cpu).expect_err("dims");
+    assert!(err.to_string().contains("4->4 network, a 5->4"), "{err}");
+    let err = policy.act(&[0.0; 3]).expect_err("ragged batch");
+    assert!(err.to_string().contains("multiple of 4"), "{err}");
+}
+
+#[test]
+fn an_env_of_other_shape_is_refused() {
+    let mut agent = identity_agent(ActionSpace::Discrete { n: 4 }, 0);
+    let mut env = IdentityVecEnv::discrete(3, 1, 0);
+    let err = agent.learn(&mut env, 10, |_| {}).expect_err("3 vs 4");
+    assert!(matches!(err, A2cError::EnvMismatch { .. }), "{err}");
+}
