@@ -13,6 +13,7 @@ fn main() {
     let threads: i32 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(1);
     let seconds: f64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(5.0);
     tch::set_num_threads(threads);
+    blendlab_agents::torch_runtime::keep_tensor_memory_mapped();
     let mut agent = Sac::new(SacConfig::default(), Device::Cpu).expect("agent");
     let mut rng = Rng::new(0);
     for _ in 0..1000 {

@@ -14,7 +14,8 @@ use crate::optim::OptimError;
 use crate::replay::{ReplayBuffer, ReplayError};
 use crate::sac::{Sac, SacConfig, SacError};
 
-pub const CHECKPOINT_FORMAT_VERSION: u32 = 1;
+// 2: the critics became one batched ensemble (`critic/q.lN.weight` of shape [N, in, out]).
+pub const CHECKPOINT_FORMAT_VERSION: u32 = 2;
 const WEIGHTS: &str = "sac.safetensors";
 const REPLAY: &str = "replay.safetensors";
 const SIDECAR: &str = "sac.json";
@@ -213,7 +214,11 @@ mod tests {
 
         let sidecar = dir.path().join("sac.json");
         let text = std::fs::read_to_string(&sidecar).expect("read");
-        std::fs::write(&sidecar, text.replace("\"format_version\": 1", "\"format_version\": 99")).expect("write");
+        std::fs::write(
+            &sidecar,
+            text.replace(&format!("\"format_version\": {CHECKPOINT_FORMAT_VERSION}"), "\"format_version\": 99"),
+        )
+        .expect("write");
         let err = Sac::load_checkpoint(dir.path(), 1, 1, Device::Cpu).expect_err("version");
         assert!(err.to_string().contains("format version 99"), "{err}");
 

@@ -3,6 +3,8 @@
 //! time, never at build time.
 
 pub mod a2c;
+pub mod autopilot;
+pub mod bench;
 pub mod checkpoint;
 pub mod determinism;
 pub mod nets;

@@ -133,13 +133,17 @@ impl Adam {
                 if !grad.defined() {
                     continue;
                 }
-                *m *= beta1;
-                *m += &grad * (1.0 - beta1);
+                // PyTorch's single-tensor Adam, op for op, in place where it is.
+                let _ = m.lerp_(&grad, 1.0 - beta1);
                 *v *= beta2;
-                *v += &grad * &grad * (1.0 - beta2);
-                let denom = v.sqrt() / bias_correction2_sqrt + eps;
+                let _ = v.addcmul_(&(&grad * (1.0 - beta2)), &grad);
+                let mut denom = v.sqrt();
+                denom /= bias_correction2_sqrt;
+                denom += eps;
+                let mut update = &*m / &denom;
+                update *= step_size;
                 let mut p = p.shallow_clone();
-                p -= (&*m / denom) * step_size;
+                p -= update;
             }
         });
     }

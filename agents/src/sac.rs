@@ -33,6 +33,11 @@ pub struct SacConfig {
     pub initial_alpha: f64,
     /// A fixed temperature instead of the automatic one (SB3's `ent_coef=<float>`).
     pub fixed_alpha: Option<f64>,
+    /// Critics in the ensemble: 2 is SB3's twin critics, REDQ uses 10.
+    pub critics: usize,
+    /// The target takes the minimum over this many critics, drawn at random each step when fewer
+    /// than `critics` (REDQ: 2 of 10). With more than two critics the actor maximises their mean.
+    pub target_critics: usize,
     pub buffer_capacity: usize,
     pub seed: u64,
 }
@@ -52,6 +57,8 @@ impl Default for SacConfig {
             target_entropy: None,
             initial_alpha: 1.0,
             fixed_alpha: None,
+            critics: 2,
+            target_critics: 2,
             buffer_capacity: 100_000,
             seed: 0,
         }
@@ -127,27 +134,45 @@ impl Actor {
     }
 }
 
+/// N critics as one network: layer weights `[N, in, out]`, so that every layer of every critic
+/// is a single batched matrix product (N = 2 is SB3's twin critics; REDQ uses 10).
 #[derive(Debug)]
-struct Critics {
-    q: [Mlp; 2],
+struct CriticEnsemble {
+    weights: Vec<Tensor>,
+    biases: Vec<Tensor>,
 }
 
-impl Critics {
-    fn new(path: &nn::Path, obs_dim: i64, act_dim: i64, hidden: &[i64]) -> Self {
+impl CriticEnsemble {
+    fn new(path: &nn::Path, n: i64, obs_dim: i64, act_dim: i64, hidden: &[i64]) -> Self {
         let mut sizes = vec![obs_dim + act_dim];
         sizes.extend_from_slice(hidden);
         sizes.push(1);
-        Self { q: [Mlp::new(&(path / "q0"), &sizes), Mlp::new(&(path / "q1"), &sizes)] }
+        let (mut weights, mut biases) = (Vec::new(), Vec::new());
+        for (i, io) in sizes.windows(2).enumerate() {
+            // `init_like_pytorch` reads fan-in from dimension 1 of the weight: `in` here too.
+            let layer = path / format!("l{i}");
+            weights.push(layer.zeros("weight", &[n, io[0], io[1]]));
+            biases.push(layer.zeros("bias", &[n, 1, io[1]]));
+        }
+        Self { weights, biases }
     }
 
-    fn both(&self, obs: &Tensor, action: &Tensor) -> [Tensor; 2] {
-        let input = Tensor::cat(&[obs, action], 1);
-        [self.q[0].forward(&input), self.q[1].forward(&input)]
-    }
-
-    fn min(&self, obs: &Tensor, action: &Tensor) -> Tensor {
-        let [a, b] = self.both(obs, action);
-        a.minimum(&b)
+    /// Q of every critic, `[N, B, 1]`. With `detached_weights` the graph reaches the inputs
+    /// only: the actor's loss needs dQ/da, not gradients for the critics' weights.
+    fn all(&self, obs: &Tensor, action: &Tensor, detached_weights: bool) -> Tensor {
+        let mut h = Tensor::cat(&[obs, action], 1);
+        let last = self.weights.len() - 1;
+        for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
+            let (w, b) =
+                if detached_weights { (w.detach(), b.detach()) } else { (w.shallow_clone(), b.shallow_clone()) };
+            // [B, in] x [N, in, out] broadcasts to [N, B, out] for the first layer.
+            h = if i == 0 { h.matmul(&w) + b } else { b.baddbmm(&h, &w, 1.0, 1.0) };
+            if i < last {
+                // In place: ReLU's backward needs only its output.
+                let _ = h.relu_();
+            }
+        }
+        h
     }
 }
 
@@ -184,9 +209,9 @@ pub struct Sac {
     actor_vs: nn::VarStore,
     actor: Actor,
     critic_vs: nn::VarStore,
-    critics: Critics,
+    critics: CriticEnsemble,
     target_vs: nn::VarStore,
-    target: Critics,
+    target: CriticEnsemble,
     log_alpha: Tensor,
     actor_opt: Adam,
     critic_opt: Adam,
@@ -205,6 +230,12 @@ impl Sac {
         if !(0.0..=1.0).contains(&config.gamma) || !(0.0..=1.0).contains(&config.tau) {
             return Err(SacError::Config(format!("gamma {} and tau {} must lie in [0, 1]", config.gamma, config.tau)));
         }
+        if config.critics < 2 || !(1..=config.critics).contains(&config.target_critics) {
+            return Err(SacError::Config(format!(
+                "critics {} must be at least 2 and target_critics {} within 1..=critics",
+                config.critics, config.target_critics
+            )));
+        }
         if config.initial_alpha <= 0.0 || config.fixed_alpha.is_some_and(|a| a.is_nan() || a < 0.0) {
             return Err(SacError::Config("initial_alpha must be positive, fixed_alpha non-negative".into()));
         }
@@ -213,11 +244,12 @@ impl Sac {
         let actor_vs = nn::VarStore::new(device);
         let actor = Actor::new(&actor_vs.root(), obs, &config.hidden, act);
         init_like_pytorch(&actor_vs, &mut rng);
+        let n = config.critics as i64;
         let critic_vs = nn::VarStore::new(device);
-        let critics = Critics::new(&critic_vs.root(), obs, act, &config.hidden);
+        let critics = CriticEnsemble::new(&(critic_vs.root() / "q"), n, obs, act, &config.hidden);
         init_like_pytorch(&critic_vs, &mut rng);
         let mut target_vs = nn::VarStore::new(device);
-        let target = Critics::new(&target_vs.root(), obs, act, &config.hidden);
+        let target = CriticEnsemble::new(&(target_vs.root() / "q"), n, obs, act, &config.hidden);
         target_vs.copy(&critic_vs).map_err(|e| SacError::Config(e.to_string()))?;
         target_vs.freeze();
         let log_alpha = Tensor::from(config.initial_alpha.ln() as f32).to_device(device).set_requires_grad(true);
@@ -332,18 +364,27 @@ impl Sac {
             }
         };
 
-        let target_q = tch::no_grad(|| {
+        let subset = self.target_subset();
+        let target_q: Tensor = tch::no_grad(|| {
             let (next_action, next_logp) = self.actor.sample(&batch.next_obs, &next_noise);
-            let next_q = self.target.min(&batch.next_obs, &next_action) - &alpha * next_logp;
+            let all = self.target.all(&batch.next_obs, &next_action, false);
+            let chosen = match &subset {
+                Some(indices) => all.index_select(0, indices),
+                None => all,
+            };
+            let next_q = chosen.amin(0, false) - &alpha * next_logp;
             // Only a terminal state stops the bootstrap; a truncated episode still has a future.
             &batch.rewards + (1.0 - &batch.terminated) * self.config.gamma * next_q
         });
-        let [q0, q1] = self.critics.both(&batch.obs, &batch.actions);
+        let q = self.critics.all(&batch.obs, &batch.actions, false);
+        // SB3's 0.5 * sum over critics of each critic's mean squared error.
         let critic_loss =
-            (q0.mse_loss(&target_q, tch::Reduction::Mean) + q1.mse_loss(&target_q, tch::Reduction::Mean)) * 0.5;
+            (q - target_q.unsqueeze(0)).square().mean_dim(&[1_i64, 2][..], false, Kind::Float).sum(Kind::Float) * 0.5;
         self.critic_opt.backward_step(&critic_loss);
 
-        let actor_loss = (&alpha * &logp_pi - self.critics.min(&batch.obs, &action_pi)).mean(Kind::Float);
+        let q_pi = self.critics.all(&batch.obs, &action_pi, true);
+        let q_pi = if self.config.critics == 2 { q_pi.amin(0, false) } else { q_pi.mean_dim(0, false, Kind::Float) };
+        let actor_loss = (&alpha * &logp_pi - q_pi).mean(Kind::Float);
         self.actor_opt.backward_step(&actor_loss);
 
         self.polyak();
@@ -356,6 +397,21 @@ impl Sac {
         })
     }
 
+    /// REDQ's random subset of critics for this step's target; `None` when the target uses all.
+    fn target_subset(&mut self) -> Option<Tensor> {
+        let (n, m) = (self.config.critics, self.config.target_critics);
+        if m >= n {
+            return None;
+        }
+        let mut indices: Vec<i64> = (0..n as i64).collect();
+        for i in 0..m {
+            let j = self.rng.integers(i as i64, n as i64) as usize;
+            indices.swap(i, j);
+        }
+        indices.truncate(m);
+        Some(Tensor::from_slice(&indices).to_device(self.device))
+    }
+
     fn polyak(&mut self) {
         let tau = self.config.tau;
         tch::no_grad(|| {
@@ -363,8 +419,7 @@ impl Sac {
             for (name, target) in self.target_vs.variables() {
                 if let Some(s) = source.get(&name) {
                     let mut t = target.shallow_clone();
-                    t *= 1.0 - tau;
-                    t += s * tau;
+                    let _ = t.lerp_(s, tau);
                 }
             }
         });
@@ -399,12 +454,12 @@ impl Sac {
         }
     }
 
-    /// Q-values of both critics for one state-action pair (diagnostics and value probes).
-    pub fn q_values(&self, obs: &[f32], action: &[f32]) -> Result<[f64; 2], SacError> {
+    /// Q-values of every critic for one state-action pair (diagnostics and value probes).
+    pub fn q_values(&self, obs: &[f32], action: &[f32]) -> Result<Vec<f64>, SacError> {
         let obs = self.obs_tensor(obs)?;
         let action = Tensor::from_slice(action).view([1, action.len() as i64]).to_device(self.device);
-        let [a, b] = tch::no_grad(|| self.critics.both(&obs, &action));
-        Ok([a.double_value(&[0, 0]), b.double_value(&[0, 0])])
+        let q = tch::no_grad(|| self.critics.all(&obs, &action, false));
+        Ok(Vec::<f64>::try_from(q.flatten(0, -1).to_kind(Kind::Double).to_device(Device::Cpu)).unwrap_or_default())
     }
 }
 
@@ -483,8 +538,7 @@ mod tests {
             agent.observe(transition).expect("observe");
         }
         let a = agent.act_deterministic(&[0.0]).expect("act");
-        let [q0, q1] = agent.q_values(&[0.0], &a).expect("q");
-        q0.min(q1)
+        agent.q_values(&[0.0], &a).expect("q").into_iter().fold(f64::INFINITY, f64::min)
     }
 
     #[test]

@@ -26,15 +26,27 @@ enum Command {
     /// The Lunar Lander environment: evaluate fixed policies, measure its speed.
     #[command(subcommand)]
     Lander(cli::lander::LanderCommand),
+    /// Faces to emotion vectors: `--source images:DIR|video:FILE|camera:N`, or `perceive bench`.
+    Perceive(cli::perceive::PerceiveArgs),
+    /// The learners: throughput benchmarks against Stable-Baselines3.
+    #[command(subcommand)]
+    Agents(cli::agents::AgentsCommand),
+    /// The hover autopilot (A2C): train it, evaluate it from reset and hand-over states.
+    #[command(subcommand)]
+    Autopilot(cli::autopilot::AutopilotCommand),
 }
 
 #[tokio::main]
 async fn main() -> ExitCode {
+    blendlab_agents::torch_runtime::keep_tensor_memory_mapped();
     let parsed = Cli::parse();
     let result = match parsed.command {
         Command::Doctor(args) => cli::checks::run_doctor(args).await,
         Command::Smoke(args) => cli::checks::run_smoke(args).await,
         Command::Lander(command) => cli::lander::run(command),
+        Command::Autopilot(command) => cli::autopilot::run(command),
+        Command::Agents(command) => cli::agents::run(command),
+        Command::Perceive(args) => cli::perceive::run_perceive(args),
     };
     match result {
         Ok(code) => code,

@@ -179,3 +179,128 @@ fn lander_render_writes_a_png_and_names_a_bad_disturbance() {
     assert_eq!(out.status.code(), Some(2), "{text}");
     assert!(text.contains("unknown disturbance `smoke`"), "{text}");
 }
+
+fn json_of(args: &[&str]) -> serde_json::Value {
+    let (out, text) = run(&mut blendlab(args));
+    assert!(out.status.success(), "{args:?}: {text}");
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{args:?} --json is JSON ({e}): {text}"))
+}
+
+#[test]
+fn autopilot_eval_json_has_the_contract_keys_and_the_committed_policy_hovers() {
+    let report = json_of(&["autopilot", "eval", "--episodes", "6", "--steps-per-run", "800", "--seed", "3", "--json"]);
+    for scope in [&report, &report["from_reset"], &report["from_handover"]] {
+        for key in ["airborne_fraction", "landed_fraction", "reward_per_1000_steps"] {
+            assert!(scope[key].is_number(), "{key} missing in {scope}");
+        }
+    }
+    assert_eq!(report["from_reset"]["runs"], 6);
+    assert_eq!(report["from_handover"]["runs"], 6);
+    assert_eq!(report["from_reset"]["airborne_fraction"], 1.0, "{report}");
+    assert_eq!(report["landed_fraction"], 0.0, "{report}");
+    // Hovering costs fuel; a committed policy that crashes would lose far more.
+    let per_1000 = report["from_reset"]["reward_per_1000_steps"].as_f64().unwrap_or(f64::NAN);
+    assert!(per_1000 > -250.0, "{per_1000}");
+}
+
+#[test]
+fn autopilot_baselines_show_what_the_evaluation_tells_apart() {
+    let noop =
+        json_of(&["autopilot", "eval", "--baseline", "noop", "--episodes", "4", "--steps-per-run", "400", "--json"]);
+    assert_eq!(noop["from_reset"]["crash_fraction"], 1.0, "{noop}");
+    let landing = json_of(&[
+        "autopilot",
+        "eval",
+        "--baseline",
+        "heuristic",
+        "--episodes",
+        "6",
+        "--steps-per-run",
+        "1000",
+        "--json",
+    ]);
+    assert!(landing["from_reset"]["landed_fraction"].as_f64().unwrap_or(0.0) >= 0.5, "{landing}");
+    let (out, text) = run(&mut blendlab(&["autopilot", "eval", "--policy", "/nonexistent/hover.blps"]));
+    assert!(!out.status.success() && text.contains("/nonexistent/hover.blps"), "{text}");
+}
+
+#[test]
+fn autopilot_train_writes_a_policy_that_eval_reads() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().to_string_lossy().to_string();
+    let trained = json_of(&[
+        "autopilot",
+        "train",
+        "--steps",
+        "4000",
+        "--envs",
+        "4",
+        "--eval-episodes",
+        "2",
+        "--out",
+        &out,
+        "--json",
+    ]);
+    assert_eq!(trained["env_steps"], 4000, "{trained}");
+    assert!(trained["command"].as_str().is_some_and(|c| c.contains("autopilot train")), "{trained}");
+    assert_eq!(trained["evaluation"]["from_reset"]["runs"], 2, "{trained}");
+    let sidecar: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("hover-a2c.json")).expect("sidecar"))
+            .expect("json");
+    assert_eq!(sidecar["config"]["total_env_steps"], 4000);
+    let policy = dir.path().join("hover-a2c.blps").to_string_lossy().to_string();
+    let report =
+        json_of(&["autopilot", "eval", "--policy", &policy, "--episodes", "2", "--steps-per-run", "50", "--json"]);
+    assert_eq!(report["runs"], 4, "{report}");
+}
+
+fn fixture(name: &str) -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.fixtures").join(name)
+}
+
+#[test]
+fn perceive_prints_one_json_line_per_image_with_path_face_and_probs() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::copy(fixture("faces/astronaut.png"), dir.path().join("1-astronaut.png")).expect("copy");
+    std::fs::copy(fixture("faces/grace_hopper_512x512.jpg"), dir.path().join("2-grace.jpg")).expect("copy");
+    let source = format!("images:{}", dir.path().display());
+    let (out, text) = run(&mut blendlab(&["perceive", "--source", &source, "--json"]));
+    assert!(out.status.success(), "{text}");
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON ({e}): {l}")))
+        .collect();
+    assert_eq!(lines.len(), 2, "{text}");
+    assert!(lines[0]["path"].as_str().is_some_and(|p| p.ends_with("1-astronaut.png")));
+    assert!(lines[0]["face"]["width"].as_i64().unwrap_or(0) > 50, "{}", lines[0]);
+    assert!(lines[0]["probs"]["happy"].as_f64().unwrap_or(0.0) > 0.9, "{}", lines[0]);
+    assert!(lines[1]["probs"]["neutral"].as_f64().unwrap_or(0.0) > 0.9, "{}", lines[1]);
+    assert_eq!(lines[1]["probs"].as_object().map(|o| o.len()), Some(7));
+}
+
+#[test]
+fn perceive_names_what_is_missing() {
+    let (out, text) = run(&mut blendlab(&["perceive", "--source", "images:/nonexistent/faces"]));
+    assert!(!out.status.success() && text.contains("/nonexistent/faces"), "{text}");
+    let (out, text) = run(&mut blendlab(&["perceive", "--source", "video:/nonexistent/clip.mp4"]));
+    assert!(!out.status.success() && text.contains("/nonexistent/clip.mp4"), "{text}");
+    let (out, text) = run(&mut blendlab(&["perceive", "--source", "camera:/dev/video-none"]));
+    assert!(!out.status.success() && text.contains("camera:/dev/video-none"), "{text}");
+    let (out, text) = run(&mut blendlab(&["perceive", "--source", "webcam:0"]));
+    assert!(!out.status.success() && text.contains("unknown source kind `webcam`"), "{text}");
+    let (out, text) =
+        run(&mut blendlab(&["perceive", "--source", "images:/tmp", "--model-file", "/nonexistent/model.hdf5"]));
+    assert!(!out.status.success() && text.contains("/nonexistent/model.hdf5"), "{text}");
+}
+
+#[test]
+fn perceive_bench_reports_rate_and_latency_against_the_per_frame_baseline() {
+    let report = json_of(&["perceive", "bench", "--frames", "40", "--json"]);
+    for scope in ["pipeline", "baseline_per_frame_detection"] {
+        for key in ["frames_per_s", "p50_ms", "p99_ms", "face_found_fraction"] {
+            assert!(report[scope][key].is_number(), "{scope}.{key} in {report}");
+        }
+    }
+    assert_eq!(report["pipeline"]["frames"], 40);
+    assert!(report["speedup_vs_baseline"].is_number());
+}

@@ -28,6 +28,27 @@ impl FaceBox {
     pub fn area(&self) -> i64 {
         i64::from(self.width) * i64::from(self.height)
     }
+
+    /// Intersection over union.
+    pub fn iou(&self, other: &FaceBox) -> f64 {
+        let x1 = self.x.max(other.x);
+        let y1 = self.y.max(other.y);
+        let x2 = (self.x + self.width).min(other.x + other.width);
+        let y2 = (self.y + self.height).min(other.y + other.height);
+        let inter = i64::from((x2 - x1).max(0)) * i64::from((y2 - y1).max(0));
+        let union = self.area() + other.area() - inter;
+        if union <= 0 { 0.0 } else { inter as f64 / union as f64 }
+    }
+
+    /// This box in a frame scaled by `factor` (a detection at reduced resolution, mapped back).
+    pub fn scaled(&self, factor: f64, dx: i32, dy: i32) -> FaceBox {
+        FaceBox {
+            x: (f64::from(self.x) * factor).round() as i32 + dx,
+            y: (f64::from(self.y) * factor).round() as i32 + dy,
+            width: (f64::from(self.width) * factor).round() as i32,
+            height: (f64::from(self.height) * factor).round() as i32,
+        }
+    }
 }
 
 impl From<Rect> for FaceBox {
@@ -102,6 +123,36 @@ impl HaarDetector {
         // detectMultiScale may return the same boxes in another order between calls.
         let mut faces: Vec<FaceBox> = found.iter().map(FaceBox::from).collect();
         faces.sort_by_key(|f| (std::cmp::Reverse(f.area()), f.x, f.y));
+        Ok(faces)
+    }
+
+    /// Faces in an 8-bit grayscale image with the cascade's final-stage weight of each (higher
+    /// is surer), largest first. `min_face_px` overrides the detector's minimum size.
+    pub fn detect_scored(&mut self, gray: &Mat, min_face_px: i32) -> Result<Vec<(FaceBox, f64)>, PerceptionError> {
+        let mut found = Vector::<Rect>::new();
+        let mut levels = Vector::<i32>::new();
+        let mut weights = Vector::<f64>::new();
+        let min = Size::new(min_face_px.max(1), min_face_px.max(1));
+        self.classifier
+            .detect_multi_scale3(
+                gray,
+                &mut found,
+                &mut levels,
+                &mut weights,
+                self.scale_factor,
+                self.min_neighbors,
+                CASCADE_SCALE_IMAGE,
+                min,
+                Size::new(0, 0),
+                true,
+            )
+            .context(|| "detectMultiScale3".into())?;
+        let mut faces: Vec<(FaceBox, f64)> = found
+            .iter()
+            .zip(weights.iter().chain(std::iter::repeat(0.0)))
+            .map(|(r, w)| (FaceBox::from(r), w))
+            .collect();
+        faces.sort_by_key(|(f, _)| (std::cmp::Reverse(f.area()), f.x, f.y));
         Ok(faces)
     }
 

@@ -6,7 +6,8 @@
 //! ```text
 //! d      = sqrt((s0 - target_x_obs)^2 + (s1 - target_y_obs)^2)   distance to the hover point
 //! speed  = sqrt(s2^2 + s3^2)
-//! hover  = alive_bonus - distance_weight*d - speed_weight*speed - attitude_weight*|s4|
+//! hover  = max(per_step_floor, alive_bonus - distance_weight*d - speed_weight*speed
+//!                              - attitude_weight*|s4|)
 //!          - main_fuel_per_step*main_power - side_fuel_per_step*side_power
 //! crash or out of bounds: hover = -terminal_penalty   (replaces the per-step value)
 //! landed:                 hover = 0                   (landing is never rewarded; it ends the
@@ -15,6 +16,11 @@
 //!
 //! With the defaults, hovering motionless on target earns +1 per step, and a lander 1 unit away
 //! (10 m sideways) or moving at 1 unit (5 m/s) earns nothing.
+//!
+//! The floor matters: without it a lander far from the hover point loses more per step than a
+//! crash costs over the horizon, and A2C learns to crash at once (measured: every training run
+//! collapsed onto flights about 50 steps long that end in the ground). With the floor at 0 no
+//! flight is worth less than staying airborne with fuel spent, so a crash is always the worst.
 
 use serde::{Deserialize, Serialize};
 
@@ -31,6 +37,8 @@ pub struct HoverConfig {
     pub distance_weight: f64,
     pub speed_weight: f64,
     pub attitude_weight: f64,
+    /// Lower bound of the position, speed and attitude part of the per-step reward.
+    pub per_step_floor: f64,
     pub main_fuel_per_step: f64,
     pub side_fuel_per_step: f64,
     pub terminal_penalty: f64,
@@ -45,6 +53,7 @@ impl Default for HoverConfig {
             distance_weight: 1.0,
             speed_weight: 1.0,
             attitude_weight: 1.0,
+            per_step_floor: 0.0,
             main_fuel_per_step: 0.30,
             side_fuel_per_step: 0.03,
             terminal_penalty: 100.0,
@@ -61,12 +70,9 @@ impl HoverConfig {
         }
         let d = ((s[0] - self.target_x_obs).powi(2) + (s[1] - self.target_y_obs).powi(2)).sqrt();
         let speed = (s[2] * s[2] + s[3] * s[3]).sqrt();
-        self.alive_bonus
-            - self.distance_weight * d
-            - self.speed_weight * speed
-            - self.attitude_weight * s[4].abs()
-            - self.main_fuel_per_step * main_power
-            - self.side_fuel_per_step * side_power
+        let shaped =
+            self.alive_bonus - self.distance_weight * d - self.speed_weight * speed - self.attitude_weight * s[4].abs();
+        shaped.max(self.per_step_floor) - self.main_fuel_per_step * main_power - self.side_fuel_per_step * side_power
     }
 }
 
@@ -85,6 +91,8 @@ mod tests {
         assert!((c.reward(&moving, 0.0, 0.0, None) - 0.5).abs() < 1e-12);
         assert!((c.reward(&on_target, 1.0, 0.0, None) - 0.7).abs() < 1e-12, "fuel is charged");
         assert_eq!(c.reward(&on_target, 0.0, 0.0, Some(Outcome::Landed)), 0.0);
+        let falling_far = [0.9, 1.4, 0.1, -1.2, 0.3, 0.0, 0.0, 0.0];
+        assert!((c.reward(&falling_far, 1.0, 0.0, None) + 0.3).abs() < 1e-12, "floored, then fuel");
         assert_eq!(c.reward(&on_target, 0.0, 0.0, Some(Outcome::Crash)), -100.0);
         assert_eq!(c.reward(&on_target, 0.0, 0.0, Some(Outcome::OutOfBounds)), -100.0);
     }

@@ -1,7 +1,7 @@
 //! `blendlab lander eval` and `blendlab lander bench`.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, ExitCode};
+use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::{Context as _, bail};
@@ -225,38 +225,10 @@ print(json.dumps({"steps": steps, "elapsed_s": elapsed, "steps_per_s": steps / e
 "#;
 
 fn gymnasium_steps_per_s(venv: &Path, duration_s: f64, continuous: bool, show: bool) -> anyhow::Result<f64> {
-    let python = venv.join("bin/python");
-    if !python.is_file() {
-        let spin = spinner(show, "creating a virtualenv for Gymnasium");
-        let status =
-            Command::new("python3").arg("-m").arg("venv").arg(venv).status().context("running python3 -m venv")?;
-        if !status.success() {
-            bail!("python3 -m venv {} failed", venv.display());
-        }
-        spin.set_message("pip install gymnasium[box2d]==1.4.0");
-        let out = Command::new(&python)
-            .args(["-m", "pip", "install", "--disable-pip-version-check", "-q", "gymnasium[box2d]==1.4.0"])
-            .output()
-            .context("running pip")?;
-        spin.finish_and_clear();
-        if !out.status.success() {
-            let _ = std::fs::remove_dir_all(venv);
-            bail!(
-                "pip install gymnasium[box2d]==1.4.0 failed (is PyPI reachable?): {}",
-                String::from_utf8_lossy(&out.stderr).trim()
-            );
-        }
-    }
+    let python = super::pyvenv::ensure(venv, &["gymnasium[box2d]==1.4.0"], show)?;
     let spin = spinner(show, "stepping Gymnasium's lander");
-    let out = Command::new(&python)
-        .args(["-c", GYMNASIUM_BENCH, &duration_s.to_string(), if continuous { "1" } else { "0" }])
-        .output()
-        .context("running the Gymnasium benchmark")?;
+    let args = [duration_s.to_string(), if continuous { "1" } else { "0" }.to_string()];
+    let report = super::pyvenv::run_json(&python, GYMNASIUM_BENCH, &args, "the Gymnasium benchmark");
     spin.finish_and_clear();
-    if !out.status.success() {
-        bail!("the Gymnasium benchmark failed: {}", String::from_utf8_lossy(&out.stderr).trim());
-    }
-    let report: serde_json::Value =
-        serde_json::from_slice(&out.stdout).context("reading the Gymnasium benchmark's output")?;
-    report["steps_per_s"].as_f64().context("the Gymnasium benchmark printed no steps_per_s")
+    report?["steps_per_s"].as_f64().context("the Gymnasium benchmark printed no steps_per_s")
 }

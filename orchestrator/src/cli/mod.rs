@@ -1,7 +1,11 @@
 //! The subcommands of the `blendlab` binary; errors are `anyhow` here and only here.
 
+pub mod agents;
+pub mod autopilot;
 pub mod checks;
 pub mod lander;
+pub mod perceive;
+pub mod pyvenv;
 
 use std::io::IsTerminal as _;
 use std::time::Duration;

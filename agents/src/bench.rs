@@ -1,0 +1,143 @@
+//! Learner throughput: SAC gradient steps per second and A2C env steps per second while
+//! training, with the floating-point work behind a SAC step counted from the layer shapes.
+
+use std::time::{Duration, Instant};
+
+use blendlab_env::LanderConfig;
+use blendlab_env::rng::Rng;
+use serde::Serialize;
+use tch::Device;
+
+use crate::a2c::{A2c, A2cConfig, A2cError};
+use crate::autopilot::train_env::{HoverTrainEnv, StartMix};
+use crate::replay::Transition;
+use crate::sac::{Sac, SacConfig, SacError};
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SacRate {
+    pub hidden: Vec<i64>,
+    pub batch_size: usize,
+    pub threads: usize,
+    pub gradient_steps: u64,
+    pub gradient_steps_per_s: f64,
+    /// Multiply-adds x 2 of the matrix products this implementation runs per step.
+    pub gflop_per_step: f64,
+    pub achieved_gflop_per_s: f64,
+    /// The work of SB3's step for the same shape (it also back-propagates the actor's loss into
+    /// the critics' weights), for comparing like with like.
+    pub sb3_gflop_per_step: f64,
+}
+
+/// Forward FLOPs of one MLP over `batch` rows.
+fn mlp_flops(sizes: &[i64], batch: f64) -> f64 {
+    sizes.windows(2).map(|w| 2.0 * batch * (w[0] * w[1]) as f64).sum()
+}
+
+/// (ours, SB3's) FLOPs of one SAC gradient step. A backward pass through a layer costs its
+/// forward twice (input and weight gradients) or once (input gradients only).
+pub fn sac_step_flops(config: &SacConfig) -> (f64, f64) {
+    let batch = config.batch_size as f64;
+    let (obs, act) = (config.obs_dim as i64, config.act_dim as i64);
+    let mut actor_sizes = vec![obs];
+    actor_sizes.extend_from_slice(&config.hidden);
+    let last = *actor_sizes.last().unwrap_or(&obs);
+    let actor = mlp_flops(&actor_sizes, batch) + 2.0 * 2.0 * batch * (last * act) as f64;
+    let mut critic_sizes = vec![obs + act];
+    critic_sizes.extend_from_slice(&config.hidden);
+    critic_sizes.push(1);
+    let critics = config.critics as f64 * mlp_flops(&critic_sizes, batch);
+    // actor(s) with grad + actor(s') + target critics + critics fwd/bwd + critics on a_pi + actor bwd.
+    let common = actor + actor + critics + 3.0 * critics + critics + 2.0 * actor;
+    (common + critics, common + 2.0 * critics)
+}
+
+/// Gradient steps per second on a buffer of 1000 random transitions.
+pub fn sac_rate(config: SacConfig, threads: usize, duration: Duration) -> Result<SacRate, SacError> {
+    tch::set_num_threads(threads as i32);
+    let (obs_dim, act_dim) = (config.obs_dim, config.act_dim);
+    let mut agent = Sac::new(config.clone(), Device::Cpu)?;
+    let mut rng = Rng::new(0);
+    for _ in 0..1000 {
+        let obs: Vec<f32> = (0..obs_dim).map(|_| rng.uniform(0.0, 1.0) as f32).collect();
+        let next_obs: Vec<f32> = (0..obs_dim).map(|_| rng.uniform(0.0, 1.0) as f32).collect();
+        let action: Vec<f32> = (0..act_dim).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+        let t = Transition {
+            obs: &obs,
+            action: &action,
+            reward: 1.0,
+            next_obs: &next_obs,
+            terminated: false,
+            truncated: false,
+        };
+        agent.replay_push(t)?;
+    }
+    agent.update(20)?;
+    let started = Instant::now();
+    let mut steps = 0_u64;
+    while started.elapsed() < duration {
+        agent.update(10)?;
+        steps += 10;
+    }
+    let rate = steps as f64 / started.elapsed().as_secs_f64();
+    let (ours, sb3) = sac_step_flops(&config);
+    Ok(SacRate {
+        hidden: config.hidden,
+        batch_size: config.batch_size,
+        threads,
+        gradient_steps: steps,
+        gradient_steps_per_s: rate,
+        gflop_per_step: ours / 1e9,
+        achieved_gflop_per_s: rate * ours / 1e9,
+        sb3_gflop_per_step: sb3 / 1e9,
+    })
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct A2cRate {
+    pub num_envs: usize,
+    pub threads: usize,
+    pub env_steps: u64,
+    pub env_steps_per_s: f64,
+}
+
+/// Env steps per second of A2C (SB3's defaults) training on the hover task with `num_envs`
+/// landers: rollouts, env stepping and updates all counted.
+pub fn a2c_rate(num_envs: usize, threads: usize, duration: Duration) -> Result<A2cRate, A2cError> {
+    tch::set_num_threads(threads as i32);
+    let lander = LanderConfig::default();
+    let mut env = HoverTrainEnv::new(&lander, StartMix::default(), num_envs, 0, threads)
+        .map_err(|e| A2cError::Env(Box::new(e)))?;
+    let mut agent = A2c::new(A2cConfig::default(), Device::Cpu)?;
+    let mut starts = Vec::new();
+    for _ in 0..20 {
+        agent.update(&mut env, 1.0, &mut starts)?;
+    }
+    let (first, started) = (agent.env_steps(), Instant::now());
+    while started.elapsed() < duration {
+        agent.update(&mut env, 1.0, &mut starts)?;
+    }
+    let steps = agent.env_steps() - first;
+    Ok(A2cRate { num_envs, threads, env_steps: steps, env_steps_per_s: steps as f64 / started.elapsed().as_secs_f64() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_sac_step_of_the_blending_shape_is_about_0_6_gflop_as_sb3_runs_it() {
+        let (ours, sb3) = sac_step_flops(&SacConfig::default());
+        assert!((sb3 / 1e9 - 0.626).abs() < 0.01, "{sb3}");
+        assert!(ours < sb3);
+    }
+
+    #[test]
+    fn rates_are_measured_on_real_updates() {
+        let sac =
+            sac_rate(SacConfig { hidden: vec![16], batch_size: 8, ..Default::default() }, 1, Duration::from_millis(50))
+                .expect("sac");
+        assert!(sac.gradient_steps >= 10 && sac.gradient_steps_per_s > 0.0, "{sac:?}");
+        let a2c = a2c_rate(2, 1, Duration::from_millis(50)).expect("a2c");
+        assert!(a2c.env_steps >= 10 && a2c.env_steps_per_s > 0.0, "{a2c:?}");
+    }
+}
