@@ -63,6 +63,21 @@ pub fn version_of_libtorch_tree(lib_dir: &Path) -> Option<String> {
     std::fs::read_to_string(root.join("build-version")).ok().map(|v| v.trim().to_string())
 }
 
+/// Keeps glibc from returning tensor-sized blocks to the kernel after every free. A SAC step
+/// allocates dozens of 256x256 f32 tensors (256-512 KB, above glibc's mmap threshold): each was
+/// an mmap, 64-128 page faults and an munmap, about a quarter of a CPU gradient step (measured:
+/// 66 -> 84 gradient steps/s on one thread). Process-wide, so binaries call it once at start.
+// The workspace denies unsafe code; this is its one exception, a libc call with no pointers.
+#[allow(unsafe_code)]
+pub fn keep_tensor_memory_mapped() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator thresholds; it is called before worker threads start.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -84,20 +99,5 @@ mod tests {
         assert_eq!(version_of_libtorch_tree(&tmp.path().join("lib")).as_deref(), Some("2.13.0+cpu"));
         std::fs::write(tmp.path().join("version.py"), "x = 1\n__version__ = '2.13.0+cu130'\n").expect("write");
         assert_eq!(version_of_libtorch_tree(&tmp.path().join("lib")).as_deref(), Some("2.13.0+cu130"));
-    }
-}
-
-/// Keeps glibc from returning tensor-sized blocks to the kernel after every free. A SAC step
-/// allocates dozens of 256x256 f32 tensors (256-512 KB, above glibc's mmap threshold): each was
-/// an mmap, 64-128 page faults and an munmap, about a quarter of a CPU gradient step (measured:
-/// 66 -> 84 gradient steps/s on one thread). Process-wide, so binaries call it once at start.
-// The workspace denies unsafe code; this is its one exception, a libc call with no pointers.
-#[allow(unsafe_code)]
-pub fn keep_tensor_memory_mapped() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only changes allocator thresholds; it is called before worker threads start.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
     }
 }
