@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod determinism;
 pub mod nets;
 pub mod optim;
+pub mod pilot;
 pub mod probes;
 pub mod replay;
 pub mod sac;

@@ -602,6 +602,23 @@ mod tests {
     }
 
     #[test]
+    fn a_redq_ensemble_learns_the_identity_task_too() {
+        let config = SacConfig { critics: 10, target_critics: 2, ..identity_config(1) };
+        let mut agent = Sac::new(config, Device::Cpu).expect("agent");
+        let mut task = IdentityTask::new(1);
+        crate::probes::train_on_identity(&mut agent, &mut task, 400).expect("train");
+        let mut eval = IdentityTask::new(1001);
+        let mut total = 0.0;
+        for _ in 0..5 * eval.episode_steps {
+            let a = agent.act_deterministic(&[eval.obs()]).expect("act");
+            total += f64::from(eval.step(a[0]).reward);
+        }
+        assert!(total / 5.0 > 90.0, "REDQ mean episode reward {}", total / 5.0);
+        assert_eq!(agent.q_values(&[0.0], &[0.0]).expect("q").len(), 10);
+        assert!(Sac::new(SacConfig { critics: 2, target_critics: 3, ..Default::default() }, Device::Cpu).is_err());
+    }
+
+    #[test]
     fn squashed_actions_stay_in_bounds_and_logp_is_finite() {
         let agent = Sac::new(SacConfig { obs_dim: 3, act_dim: 2, hidden: vec![16], ..Default::default() }, Device::Cpu)
             .expect("agent");

@@ -30,6 +30,27 @@ pub enum ScheduleConfig {
     Intervals { intervals_steps: Vec<[u64; 2]> },
 }
 
+/// The rate the default schedule's steps are counted at (the paper's protocol).
+pub const DEFAULT_SCHEDULE_STEPS_PER_S: f64 = 10.0;
+
+impl ScheduleConfig {
+    /// The default schedule's timing in seconds, counted in steps of a study at `steps_per_s`
+    /// (at Gymnasium's 50 steps/s: a 50% chance every 500 steps of 500-1000 steps of fog).
+    pub fn default_at(steps_per_s: f64) -> Self {
+        let scale = steps_per_s / DEFAULT_SCHEDULE_STEPS_PER_S;
+        let steps = |s: u64| ((s as f64) * scale).round().max(1.0) as u64;
+        match Self::default() {
+            Self::Random { check_every_steps, onset_probability, min_steps, max_steps } => Self::Random {
+                check_every_steps: steps(check_every_steps),
+                onset_probability,
+                min_steps: steps(min_steps),
+                max_steps: steps(max_steps),
+            },
+            other => other,
+        }
+    }
+}
+
 impl Default for ScheduleConfig {
     /// The paper's fog at its observed ~10 steps/s: a 50% chance every 10 s of 10-20 s of fog.
     fn default() -> Self {

@@ -10,8 +10,11 @@ pub mod heuristic;
 pub mod lander;
 pub mod parallel;
 pub mod render;
-pub mod rng;
 pub mod selfcheck;
+
+/// The generator lives in its own crate so that perception and the synthetic subjects share it
+/// without depending on the game.
+pub use blendlab_rng as rng;
 pub mod vector;
 
 pub use disturbance::{DisturbanceConfig, DisturbanceKind, DisturbanceSchedule, DisturbanceState, ScheduleConfig};

@@ -7,3 +7,4 @@ pub mod doctor;
 pub mod net;
 pub mod protocol;
 pub mod selfcheck;
+pub mod subjects;

@@ -28,6 +28,9 @@ enum Command {
     Lander(cli::lander::LanderCommand),
     /// Faces to emotion vectors: `--source images:DIR|video:FILE|camera:N`, or `perceive bench`.
     Perceive(cli::perceive::PerceiveArgs),
+    /// Synthetic subjects: their profiles, separability and baselines.
+    #[command(subcommand)]
+    Subjects(cli::subjects::SubjectsCommand),
     /// The learners: throughput benchmarks against Stable-Baselines3.
     #[command(subcommand)]
     Agents(cli::agents::AgentsCommand),
@@ -47,6 +50,7 @@ async fn main() -> ExitCode {
         Command::Autopilot(command) => cli::autopilot::run(command),
         Command::Agents(command) => cli::agents::run(command),
         Command::Perceive(args) => cli::perceive::run_perceive(args),
+        Command::Subjects(command) => cli::subjects::run(command),
     };
     match result {
         Ok(code) => code,

@@ -304,3 +304,26 @@ fn perceive_bench_reports_rate_and_latency_against_the_per_frame_baseline() {
     assert_eq!(report["pipeline"]["frames"], 40);
     assert!(report["speedup_vs_baseline"].is_number());
 }
+
+#[test]
+fn subjects_baselines_json_has_the_contract_keys() {
+    let report = json_of(&["subjects", "baselines", "--trials", "2", "--seed", "1", "--json"]);
+    let profiles = report["profiles"].as_array().expect("profiles list");
+    assert_eq!(profiles.len(), 6, "{report}");
+    for p in profiles {
+        assert!(p["name"].is_string() && p["separability_auc"].is_number(), "{p}");
+        for s in ["oracle", "always_human", "always_autopilot", "random"] {
+            assert!(p[s]["mean"].is_number() && p[s]["ci95"].is_number(), "{s} in {p}");
+        }
+    }
+    let (out, text) = run(&mut blendlab(&["subjects", "list", "--profiles", "/nonexistent/subjects.json"]));
+    assert!(!out.status.success() && text.contains("/nonexistent/subjects.json"), "{text}");
+}
+
+#[test]
+fn agents_bench_measures_both_learners() {
+    let report = json_of(&["agents", "bench", "--duration-s", "0.2", "--sac-hidden", "32,32", "--json"]);
+    assert!(report["sac"][0]["blendlab"]["gradient_steps_per_s"].as_f64().unwrap_or(0.0) > 0.0, "{report}");
+    assert!(report["a2c"][0]["blendlab"]["env_steps_per_s"].as_f64().unwrap_or(0.0) > 0.0, "{report}");
+    assert!(report["sac"][0]["sb3"].is_null(), "no SB3 unless asked");
+}

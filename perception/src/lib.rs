@@ -7,7 +7,10 @@ pub mod emotion;
 pub mod haar;
 pub mod opencv_info;
 pub mod pipeline;
+pub mod replay;
+pub mod separability;
 pub mod source;
+pub mod synthetic_face;
 pub mod tracker;
 
 pub use haar::{DEFAULT_HAAR_CASCADE, FaceBox, HaarDetector};

@@ -249,3 +249,16 @@ fn an_onnx_export_run_by_opencv_dnn_agrees_with_the_tch_model() {
     assert!(worst <= 1e-4, "max |tch - OpenCV DNN| = {worst}");
     eprintln!("max |tch - OpenCV DNN| over {} real face crops: {worst:.2e}", crops.len());
 }
+
+#[test]
+fn the_face_images_subject_drives_the_real_model_end_to_end() {
+    use blendlab_perception::replay::FaceImagesSubject;
+    use blendlab_perception::synthetic_face::LatentState;
+    let mapping =
+        FaceImagesSubject::fixture_mapping(&fixture("faces/astronaut.png"), &fixture("faces/grace_hopper_512x512.jpg"));
+    let mut subject = FaceImagesSubject::new(perceiver(), mapping).expect("subject");
+    let calm = subject.sample(LatentState::InControl).expect("sample").probs.expect("a face");
+    let lost = subject.sample(LatentState::LostInFog).expect("sample").probs.expect("a face");
+    assert!(calm.get("happy").unwrap_or(0.0) > 0.9, "{calm:?}");
+    assert!(lost.get("neutral").unwrap_or(0.0) > 0.9, "{lost:?}");
+}

@@ -6,6 +6,7 @@ pub mod checks;
 pub mod lander;
 pub mod perceive;
 pub mod pyvenv;
+pub mod subjects;
 
 use std::io::IsTerminal as _;
 use std::time::Duration;

@@ -63,6 +63,13 @@ impl Rng {
     pub fn bernoulli(&mut self, p: f64) -> bool {
         self.unit() < p
     }
+
+    /// A standard-normal draw (Box-Muller, one of the pair; two uniforms per call).
+    pub fn normal(&mut self) -> f64 {
+        let u1 = self.unit().max(f64::MIN_POSITIVE);
+        let u2 = self.unit();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
 }
 
 #[cfg(test)]

@@ -1,0 +1,146 @@
+//! `blendlab subjects`: the synthetic subjects, their separability and their baselines.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context as _;
+use clap::{Args, Subcommand};
+use tch::Device;
+
+use blendlab_agents::autopilot::builtin_policy;
+use blendlab_orchestrator::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
+use blendlab_orchestrator::subjects::{SubjectProfile, builtin_profiles, load_profiles};
+use blendlab_perception::separability::face_separability;
+
+use super::progress_bar;
+
+#[derive(Debug, Subcommand)]
+pub enum SubjectsCommand {
+    /// The profiles and the separability of each face (held-out AUC, fog on vs off).
+    List(CommonArgs),
+    /// Reward per 1000-step trial of the oracle, always-human, always-autopilot and random
+    /// blending for every profile, with 95% intervals.
+    Baselines(BaselineArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct CommonArgs {
+    /// A profile file (default: the six built in; format in `orchestrator/src/subjects/mod.rs`).
+    #[arg(long, value_name = "FILE")]
+    profiles: Option<PathBuf>,
+    /// 0: the profiles as written; 1: their shifts shrunk to nothing, noise tripled.
+    #[arg(long, default_value_t = 0.0)]
+    difficulty: f64,
+    /// Face samples per second.
+    #[arg(long, default_value_t = 3.0)]
+    face_rate_hz: f64,
+    /// Length of the session the separability is measured on.
+    #[arg(long, default_value_t = 20.0)]
+    separability_minutes: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BaselineArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    #[arg(long, default_value_t = 10)]
+    trials: u32,
+    /// The study's real-time rate (the pilot's delays are seconds at this rate).
+    #[arg(long, default_value_t = 50.0)]
+    steps_per_s: f64,
+}
+
+fn profiles(args: &CommonArgs) -> anyhow::Result<Vec<SubjectProfile>> {
+    Ok(match &args.profiles {
+        Some(path) => load_profiles(path)?,
+        None => builtin_profiles()?,
+    })
+}
+
+fn separability(profile: &SubjectProfile, args: &CommonArgs) -> anyhow::Result<f64> {
+    let s = face_separability(&profile.face, args.face_rate_hz, args.difficulty, args.separability_minutes, args.seed)
+        .with_context(|| format!("separability of `{}`", profile.name))?;
+    Ok(s.auc)
+}
+
+pub fn run(command: SubjectsCommand) -> anyhow::Result<ExitCode> {
+    match command {
+        SubjectsCommand::List(args) => list(&args),
+        SubjectsCommand::Baselines(args) => baselines(&args),
+    }
+}
+
+fn list(args: &CommonArgs) -> anyhow::Result<ExitCode> {
+    let profiles = profiles(args)?;
+    let mut rows = Vec::new();
+    for p in &profiles {
+        rows.push(serde_json::json!({ "name": p.name, "description": p.description, "separability_auc": separability(p, args)? }));
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "profiles": rows }))?);
+    } else {
+        for r in &rows {
+            println!(
+                "{:<18} AUC {:.3}  {}",
+                r["name"].as_str().unwrap_or(""),
+                r["separability_auc"].as_f64().unwrap_or(0.0),
+                r["description"].as_str().unwrap_or("")
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn baselines(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
+    let profiles = profiles(&args.common)?;
+    let autopilot = builtin_policy(Device::Cpu).context("loading the committed autopilot")?;
+    let settings = TrialSettings {
+        trials: args.trials,
+        seed: args.common.seed,
+        steps_per_s: args.steps_per_s,
+        ..Default::default()
+    };
+    if settings.trials < 2 {
+        anyhow::bail!("--trials must be at least 2 for a confidence interval");
+    }
+    let bar = progress_bar(!args.common.json, profiles.len() as u64, "profiles");
+    let mut out: Vec<ProfileBaselines> = Vec::new();
+    for p in &profiles {
+        let auc = separability(p, &args.common)?;
+        out.push(
+            profile_baselines(p, &autopilot, &settings, auc).with_context(|| format!("baselines of `{}`", p.name))?,
+        );
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if args.common.json {
+        let report = serde_json::json!({ "settings": settings, "difficulty": args.common.difficulty, "profiles": out });
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "reward per {}-step trial, {} trials, blending every {} steps, default fog, seed {}",
+        settings.trial_steps, settings.trials, settings.decision_period_steps, settings.seed
+    );
+    println!(
+        "{:<18} {:>6} {:>18} {:>18} {:>18} {:>18}",
+        "profile", "AUC", "oracle", "always human", "always autopilot", "random"
+    );
+    let cell = |e: &blendlab_orchestrator::subjects::baselines::Estimate| format!("{:>8.1} ± {:<7.1}", e.mean, e.ci95);
+    for b in &out {
+        println!(
+            "{:<18} {:>6.3} {:>18} {:>18} {:>18} {:>18}",
+            b.name,
+            b.separability_auc,
+            cell(&b.oracle),
+            cell(&b.always_human),
+            cell(&b.always_autopilot),
+            cell(&b.random)
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
