@@ -17,3 +17,5 @@ pub const EMOTION_MODEL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../.fixtur
 pub const BENCH_FACE_IMAGE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../.fixtures/faces/astronaut.png");
 /// Frames of that video.
 pub const PERCEIVE_BENCH_FRAMES: usize = 300;
+/// Where `scripts/setup.sh` puts the SSD face detector's two files.
+pub const MODELS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../.fixtures/models");

@@ -23,6 +23,8 @@ pub struct DoctorOptions {
     /// The Rerun viewer must be on PATH.
     pub viz: bool,
     pub cascade: PathBuf,
+    /// The built-in emotion model (required on a station).
+    pub emotion_model: PathBuf,
     pub data_dir: PathBuf,
     pub min_free_disk_gib: f64,
 }
@@ -62,6 +64,7 @@ pub async fn examine(options: &DoctorOptions) -> DoctorReport {
         finding("opencv", true, opencv()),
         finding("haar cascade", true, cascade(&options.cascade)),
         finding("camera", options.station, camera(options.camera.as_deref())),
+        finding("emotion model", options.station, emotion_model(&options.emotion_model)),
         finding("zenoh router", options.router.is_some(), router(options.router.as_deref()).await),
         finding("rerun viewer", options.viz, rerun_viewer()),
         finding("disk", true, disk(&options.data_dir, options.min_free_disk_gib)),
@@ -147,6 +150,15 @@ fn opencv() -> Result<String, String> {
 fn cascade(path: &Path) -> Result<String, String> {
     blendlab_perception::HaarDetector::open(path)
         .map(|d| d.cascade_path().display().to_string())
+        .map_err(|e| e.to_string())
+}
+
+fn emotion_model(path: &Path) -> Result<String, String> {
+    blendlab_perception::emotion::mini_xception::MiniXception::load(path, tch::Device::Cpu)
+        .map(|m| {
+            use blendlab_perception::emotion::EmotionModel as _;
+            format!("{} ({})", m.id(), path.display())
+        })
         .map_err(|e| e.to_string())
 }
 

@@ -27,7 +27,7 @@ enum Command {
     #[command(subcommand)]
     Lander(cli::lander::LanderCommand),
     /// Faces to emotion vectors: `--source images:DIR|video:FILE|camera:N`, or `perceive bench`.
-    Perceive(cli::perceive::PerceiveArgs),
+    Perceive(Box<cli::perceive::PerceiveArgs>),
     /// Synthetic subjects: their profiles, separability and baselines.
     #[command(subcommand)]
     Subjects(cli::subjects::SubjectsCommand),
@@ -49,7 +49,7 @@ async fn main() -> ExitCode {
         Command::Lander(command) => cli::lander::run(command),
         Command::Autopilot(command) => cli::autopilot::run(command),
         Command::Agents(command) => cli::agents::run(command),
-        Command::Perceive(args) => cli::perceive::run_perceive(args),
+        Command::Perceive(args) => cli::perceive::run_perceive(*args),
         Command::Subjects(command) => cli::subjects::run(command),
     };
     match result {

@@ -276,6 +276,9 @@ fn perceive_prints_one_json_line_per_image_with_path_face_and_probs() {
     assert!(lines[0]["probs"]["happy"].as_f64().unwrap_or(0.0) > 0.9, "{}", lines[0]);
     assert!(lines[1]["probs"]["neutral"].as_f64().unwrap_or(0.0) > 0.9, "{}", lines[1]);
     assert_eq!(lines[1]["probs"].as_object().map(|o| o.len()), Some(7));
+    let (out, text) = run(&mut blendlab(&["perceive", "--source", &source, "--detector", "ssd", "--json"]));
+    assert!(out.status.success(), "{text}");
+    assert_eq!(String::from_utf8_lossy(&out.stdout).lines().count(), 2, "{text}");
 }
 
 #[test]

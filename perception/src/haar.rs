@@ -128,14 +128,21 @@ impl HaarDetector {
 
     /// Faces in an 8-bit grayscale image with the cascade's final-stage weight of each (higher
     /// is surer), largest first. `min_face_px` overrides the detector's minimum size.
-    pub fn detect_scored(&mut self, gray: &Mat, min_face_px: i32) -> Result<Vec<(FaceBox, f64)>, PerceptionError> {
+    pub fn detect_scored(&mut self, image: &Mat, min_face_px: i32) -> Result<Vec<(FaceBox, f64)>, PerceptionError> {
+        let gray = if image.channels() == 1 {
+            image.clone()
+        } else {
+            let mut g = Mat::default();
+            imgproc::cvt_color_def(image, &mut g, imgproc::COLOR_BGR2GRAY).context(|| "converting to gray".into())?;
+            g
+        };
         let mut found = Vector::<Rect>::new();
         let mut levels = Vector::<i32>::new();
         let mut weights = Vector::<f64>::new();
         let min = Size::new(min_face_px.max(1), min_face_px.max(1));
         self.classifier
             .detect_multi_scale3(
-                gray,
+                &gray,
                 &mut found,
                 &mut levels,
                 &mut weights,

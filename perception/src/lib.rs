@@ -10,6 +10,7 @@ pub mod pipeline;
 pub mod replay;
 pub mod separability;
 pub mod source;
+pub mod ssd;
 pub mod synthetic_face;
 pub mod tracker;
 

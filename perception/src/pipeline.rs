@@ -91,7 +91,7 @@ impl Perceiver {
                 .context(|| "converting to gray".into())?;
             g
         };
-        let observation = self.tracker.locate(&gray)?;
+        let observation = self.tracker.locate(&frame.image)?;
         let probs = match observation {
             None => None,
             Some(o) => {

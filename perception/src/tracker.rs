@@ -69,9 +69,21 @@ pub struct FaceObservation {
     pub located: Located,
 }
 
+/// A face detector the tracker can drive: scored boxes, largest first, in `image` (8-bit, gray
+/// or BGR) of at least `min_face_px`.
+pub trait FaceDetector: std::fmt::Debug {
+    fn detect_scored(&mut self, image: &Mat, min_face_px: i32) -> Result<Vec<(FaceBox, f64)>, PerceptionError>;
+}
+
+impl FaceDetector for HaarDetector {
+    fn detect_scored(&mut self, image: &Mat, min_face_px: i32) -> Result<Vec<(FaceBox, f64)>, PerceptionError> {
+        HaarDetector::detect_scored(self, image, min_face_px)
+    }
+}
+
 #[derive(Debug)]
 pub struct FaceTracker {
-    haar: HaarDetector,
+    haar: Box<dyn FaceDetector>,
     settings: TrackerSettings,
     track: Option<FaceBox>,
     since_detection: u32,
@@ -94,7 +106,12 @@ fn resize(image: &Mat, factor: f64) -> Result<Mat, PerceptionError> {
 
 impl FaceTracker {
     pub fn new(haar: HaarDetector, settings: TrackerSettings) -> Self {
-        Self { haar, settings, track: None, since_detection: 0, misses: 0 }
+        Self::with_detector(Box::new(haar), settings)
+    }
+
+    /// A tracker over any detector (the SSD one, say).
+    pub fn with_detector(detector: Box<dyn FaceDetector>, settings: TrackerSettings) -> Self {
+        Self { haar: detector, settings, track: None, since_detection: 0, misses: 0 }
     }
 
     pub fn settings(&self) -> &TrackerSettings {
@@ -107,15 +124,15 @@ impl FaceTracker {
         self.misses = 0;
     }
 
-    /// The operator's face in `gray` (8-bit, full resolution), or `None`.
-    pub fn locate(&mut self, gray: &Mat) -> Result<Option<FaceObservation>, PerceptionError> {
+    /// The operator's face in `image` (the frame as captured, 8-bit gray or BGR), or `None`.
+    pub fn locate(&mut self, image: &Mat) -> Result<Option<FaceObservation>, PerceptionError> {
         let due = self.since_detection + 1 >= self.settings.redetect_every_frames.max(1);
         if self.track.is_none() || due {
             self.since_detection = 0;
-            return self.detect_full(gray);
+            return self.detect_full(image);
         }
         self.since_detection += 1;
-        self.detect_in_window(gray)
+        self.detect_in_window(image)
     }
 
     fn choose(&self, faces: Vec<(FaceBox, f64)>) -> Option<(FaceBox, f64)> {

@@ -262,3 +262,25 @@ fn the_face_images_subject_drives_the_real_model_end_to_end() {
     assert!(calm.get("happy").unwrap_or(0.0) > 0.9, "{calm:?}");
     assert!(lost.get("neutral").unwrap_or(0.0) > 0.9, "{lost:?}");
 }
+
+#[test]
+fn the_ssd_detector_finds_the_same_faces_and_drives_the_pipeline() {
+    use blendlab_perception::ssd::SsdDetector;
+    use blendlab_perception::tracker::FaceDetector;
+    let mut ssd = SsdDetector::open_dir(&repo().join(".fixtures/models")).expect("ssd files from setup");
+    let mut haar = HaarDetector::open(Path::new(DEFAULT_HAAR_CASCADE)).expect("cascade");
+    for name in ["faces/astronaut.png", "faces/grace_hopper_512x512.jpg"] {
+        let image = read_image(&fixture(name)).expect("read");
+        let found = ssd.detect_scored(&image, 30).expect("detect");
+        let reference = haar.detect(&image).expect("haar")[0];
+        assert!(!found.is_empty(), "{name}: no face");
+        assert!(found[0].0.iou(&reference) > 0.3, "{name}: {:?} vs Haar {reference:?}", found[0]);
+        assert!(found.iter().all(|(f, s)| f.x >= 0 && f.y >= 0 && f.x + f.width <= image.cols() && *s >= 0.5));
+    }
+    let tracker = FaceTracker::with_detector(Box::new(ssd), TrackerSettings::per_image());
+    let mut p = Perceiver::new(tracker, Box::new(model()));
+    let sample = p.process(&frame(read_image(&fixture("faces/astronaut.png")).expect("read"))).expect("process");
+    assert!(sample.probs.is_some_and(|pr| pr.get("happy").unwrap_or(0.0) > 0.5), "{sample:?}");
+    let err = SsdDetector::open_dir(Path::new("/nonexistent")).expect_err("missing");
+    assert!(err.to_string().contains("/nonexistent/res10_deploy.prototxt"), "{err}");
+}

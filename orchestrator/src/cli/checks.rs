@@ -32,6 +32,9 @@ pub struct DoctorArgs {
     /// Haar cascade to load.
     #[arg(long, value_name = "FILE", default_value = blendlab_perception::DEFAULT_HAAR_CASCADE)]
     cascade: PathBuf,
+    /// The built-in emotion model a station runs (fetched by scripts/setup.sh).
+    #[arg(long, value_name = "FILE", default_value = defaults::EMOTION_MODEL)]
+    emotion_model: PathBuf,
     /// Where studies will write; its free space is checked.
     #[arg(long, value_name = "DIR", default_value = ".")]
     data_dir: PathBuf,
@@ -65,6 +68,7 @@ pub async fn run_doctor(args: DoctorArgs) -> anyhow::Result<ExitCode> {
         router: args.router,
         viz: args.viz,
         cascade: args.cascade,
+        emotion_model: args.emotion_model,
         data_dir: args.data_dir,
         min_free_disk_gib: args.min_free_disk_gib,
     };
@@ -87,7 +91,7 @@ fn print_doctor(report: &DoctorReport) {
             (false, true) => "FAIL",
             (false, false) => "--  ",
         };
-        println!("  {mark}  {:<13} {}", f.part, f.summary);
+        println!("  {mark}  {:<14} {}", f.part, f.summary);
     }
     let missing: Vec<_> = report.missing_required().collect();
     if missing.is_empty() {

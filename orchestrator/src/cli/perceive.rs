@@ -17,7 +17,8 @@ use blendlab_perception::emotion::mini_xception::MiniXception;
 use blendlab_perception::haar::{HaarDetector, read_image};
 use blendlab_perception::pipeline::{Perceiver, PerceptionEvent, RetrySettings, run};
 use blendlab_perception::source::{CameraSettings, SourceSpec, open_source};
-use blendlab_perception::tracker::{FaceTracker, TrackerSettings};
+use blendlab_perception::ssd::SsdDetector;
+use blendlab_perception::tracker::{FaceDetector, FaceTracker, TrackerSettings};
 
 use blendlab_orchestrator::defaults;
 
@@ -66,6 +67,12 @@ pub struct ModelArgs {
     sidecar: Option<PathBuf>,
     #[arg(long, value_name = "FILE", default_value = DEFAULT_HAAR_CASCADE)]
     cascade: PathBuf,
+    /// Face detector: haar (fer's cascade) or ssd (OpenCV's res10; its files come from setup).
+    #[arg(long, default_value = "haar")]
+    detector: String,
+    /// Where the SSD detector's files are.
+    #[arg(long, value_name = "DIR", default_value = defaults::MODELS_DIR)]
+    ssd_dir: PathBuf,
 }
 
 #[derive(Debug, Args)]
@@ -91,8 +98,12 @@ fn load_model(args: &ModelArgs) -> anyhow::Result<Box<dyn EmotionModel>> {
 }
 
 fn perceiver(args: &ModelArgs, tracking: TrackerSettings) -> anyhow::Result<Perceiver> {
-    let haar = HaarDetector::open(&args.cascade)?;
-    Ok(Perceiver::new(FaceTracker::new(haar, tracking), load_model(args)?))
+    let detector: Box<dyn FaceDetector> = match args.detector.as_str() {
+        "haar" => Box::new(HaarDetector::open(&args.cascade)?),
+        "ssd" => Box::new(SsdDetector::open_dir(&args.ssd_dir)?),
+        other => anyhow::bail!("--detector `{other}`: expected haar or ssd"),
+    };
+    Ok(Perceiver::new(FaceTracker::with_detector(detector, tracking), load_model(args)?))
 }
 
 pub fn run_perceive(args: PerceiveArgs) -> anyhow::Result<ExitCode> {
