@@ -5,16 +5,13 @@
 
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use opencv::core::Mat;
-use opencv::imgproc;
-use opencv::prelude::*;
 use serde::Serialize;
 
+use crate::PerceptionError;
 use crate::emotion::preprocess::PaddedFrame;
 use crate::emotion::{EmotionModel, EmotionProbs};
 use crate::source::{Frame, FrameSource};
 use crate::tracker::{FaceObservation, FaceTracker, Located};
-use crate::{OpencvContext, PerceptionError};
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FaceReport {
@@ -83,21 +80,13 @@ impl Perceiver {
 
     pub fn process(&mut self, frame: &Frame) -> Result<EmotionSample, PerceptionError> {
         let started = Instant::now();
-        let gray = if frame.image.channels() == 1 {
-            frame.image.clone()
-        } else {
-            let mut g = Mat::default();
-            imgproc::cvt_color_def(&frame.image, &mut g, imgproc::COLOR_BGR2GRAY)
-                .context(|| "converting to gray".into())?;
-            g
-        };
         let observation = self.tracker.locate(&frame.image)?;
         let probs = match observation {
             None => None,
             Some(o) => {
                 let input = self.model.input().clone();
-                let padded =
-                    PaddedFrame::new(if input.channels == 3 { &frame.image } else { &gray }, input.channels == 3)?;
+                // Gray only for a face that was found; a colour model also gets the colour frame.
+                let padded = PaddedFrame::new(&frame.image, input.channels == 3)?;
                 let crop = padded.crop(o.face, &input)?;
                 self.model.predict(&[crop])?.into_iter().next()
             }

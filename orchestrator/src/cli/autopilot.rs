@@ -181,10 +181,8 @@ fn run_train(args: TrainArgs) -> anyhow::Result<ExitCode> {
             policy_path.display(),
             sidecar.display()
         );
-        if let Ok(eval) = serde_json::from_value::<serde_json::Value>(provenance.evaluation.clone())
-            && !eval.is_null()
-        {
-            println!("{}", serde_json::to_string_pretty(&eval)?);
+        if !provenance.evaluation.is_null() {
+            println!("{}", serde_json::to_string_pretty(&provenance.evaluation)?);
         }
     }
     Ok(ExitCode::SUCCESS)

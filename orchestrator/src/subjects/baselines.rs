@@ -4,16 +4,11 @@
 //! always the human, always the autopilot, and a coin.
 
 use blendlab_agents::a2c::A2cPolicy;
-use blendlab_agents::autopilot::discrete_actions;
-use blendlab_agents::pilot::SyntheticPilot;
-use blendlab_env::continuous::ContinuousPlay;
 use blendlab_env::rng::Rng;
-use blendlab_env::{
-    DisturbanceConfig, DisturbanceKind, DisturbanceSchedule, LanderConfig, LunarLander, ScheduleConfig,
-};
 use serde::Serialize;
 
 use super::SubjectProfile;
+use super::trial::BlendingTrial;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -36,11 +31,13 @@ pub struct TrialSettings {
     pub steps_per_s: f64,
     pub trials: u32,
     pub seed: u64,
+    /// The synthetic face's sample rate (the face does not change these baselines).
+    pub face_rate_hz: f64,
 }
 
 impl Default for TrialSettings {
     fn default() -> Self {
-        Self { trial_steps: 1000, decision_period_steps: 50, steps_per_s: 50.0, trials: 10, seed: 0 }
+        Self { trial_steps: 1000, decision_period_steps: 50, steps_per_s: 50.0, trials: 10, seed: 0, face_rate_hz: 3.0 }
     }
 }
 
@@ -80,9 +77,11 @@ pub enum BaselineError {
     Pilot(#[from] blendlab_agents::pilot::PilotError),
     #[error("autopilot: {0}")]
     Autopilot(String),
+    #[error("face: {0}")]
+    Face(String),
 }
 
-/// One trial's standard reward: `strategy` blends `profile`'s pilot with `autopilot`.
+/// One trial's standard reward per 1000 steps: `strategy` blends `profile`'s pilot with `autopilot`.
 pub fn run_trial(
     profile: &SubjectProfile,
     autopilot: &A2cPolicy,
@@ -91,43 +90,21 @@ pub fn run_trial(
     trial: u32,
 ) -> Result<f64, BaselineError> {
     let trial_seed = Rng::derived(settings.seed, u64::from(trial)).next_u64();
-    // The default fog in seconds (the paper's), counted at the study's rate.
-    let schedule = DisturbanceSchedule::new(DisturbanceConfig {
-        kind: DisturbanceKind::Fog,
-        schedule: ScheduleConfig::default_at(settings.steps_per_s),
-        seed: trial_seed,
-        ..DisturbanceConfig::default()
-    })?;
-    let lander = LunarLander::with_disturbances(LanderConfig::default(), schedule)?;
-    let (mut play, _) = ContinuousPlay::new(lander, trial_seed);
-    let mut pilot = SyntheticPilot::new(profile.pilot.clone(), settings.steps_per_s, trial_seed)?;
+    let mut play = BlendingTrial::new(profile, settings.steps_per_s, settings.face_rate_hz, trial_seed)?;
     let mut coin = Rng::derived(trial_seed, 0xC017);
-    let mut autopilot_flies = false;
+    let period = settings.decision_period_steps.max(1);
     let mut total = 0.0;
-    for t in 0..settings.trial_steps {
-        let obs = play.obs();
-        let fogged = play.lander().disturbance().is_fog();
-        if t % settings.decision_period_steps.max(1) == 0 {
-            autopilot_flies = match strategy {
-                Strategy::Oracle => fogged,
-                Strategy::AlwaysHuman => false,
-                Strategy::AlwaysAutopilot => true,
-                Strategy::Random => coin.bernoulli(0.5),
-            };
-        }
-        // The person keeps watching (and pressing) while the autopilot flies.
-        let human = pilot.act(&obs, !fogged);
-        let action = if autopilot_flies {
-            let a = discrete_actions(autopilot, &obs).map_err(|e| BaselineError::Autopilot(e.to_string()))?;
-            blendlab_env::Action::Discrete(a.first().copied().unwrap_or(0))
-        } else {
-            human
+    let mut done = 0;
+    while done < settings.trial_steps {
+        let steps = period.min(settings.trial_steps - done);
+        let autopilot_flies = match strategy {
+            Strategy::Oracle => play.fogged(),
+            Strategy::AlwaysHuman => false,
+            Strategy::AlwaysAutopilot => true,
+            Strategy::Random => coin.bernoulli(0.5),
         };
-        let step = play.step(action)?;
-        total += step.step.reward;
-        if step.step.terminated || step.step.truncated {
-            pilot.new_episode();
-        }
+        total += play.window(steps, autopilot_flies, autopilot)?;
+        done += steps;
     }
     Ok(total * 1000.0 / f64::from(settings.trial_steps.max(1)))
 }

@@ -1,0 +1,111 @@
+//! One subject's trial of continuous play, window by window: the synthetic pilot flies unless
+//! the autopilot has the window, the fog follows the default schedule (its seconds at the study's
+//! rate), and the synthetic face reacts to the latent state the game implies. The sync core of a
+//! station, shared by the baselines and the in-process blending probe.
+
+use blendlab_agents::a2c::A2cPolicy;
+use blendlab_agents::autopilot::discrete_actions;
+use blendlab_agents::pilot::SyntheticPilot;
+use blendlab_env::continuous::ContinuousPlay;
+use blendlab_env::{
+    Action, DisturbanceConfig, DisturbanceKind, DisturbanceSchedule, LanderConfig, LunarLander, Outcome, ScheduleConfig,
+};
+use blendlab_perception::synthetic_face::{LatentState, SyntheticFace};
+
+use super::SubjectProfile;
+use super::baselines::BaselineError;
+
+/// How long after a landing or a crash the face shows it.
+const AFTERMATH_S: f64 = 2.0;
+
+#[derive(Debug)]
+pub struct BlendingTrial {
+    play: ContinuousPlay,
+    pilot: SyntheticPilot,
+    face: SyntheticFace,
+    steps_per_s: f64,
+    step: u64,
+    last_outcome: Option<(Outcome, u64)>,
+    newest_probs: [f32; 7],
+}
+
+impl BlendingTrial {
+    pub fn new(
+        profile: &SubjectProfile,
+        steps_per_s: f64,
+        face_rate_hz: f64,
+        seed: u64,
+    ) -> Result<Self, BaselineError> {
+        let schedule = DisturbanceSchedule::new(DisturbanceConfig {
+            kind: DisturbanceKind::Fog,
+            schedule: ScheduleConfig::default_at(steps_per_s),
+            seed,
+            ..DisturbanceConfig::default()
+        })?;
+        let lander = LunarLander::with_disturbances(LanderConfig::default(), schedule)?;
+        let mut face = SyntheticFace::new(profile.face.clone(), face_rate_hz, 0.0, seed)
+            .map_err(|e| BaselineError::Face(e.to_string()))?;
+        let newest_probs =
+            face.advance(0.0, LatentState::InControl).iter().rev().find_map(|s| s.probs).map_or([0.0; 7], |p| p.0);
+        Ok(Self {
+            play: ContinuousPlay::new(lander, seed).0,
+            pilot: SyntheticPilot::new(profile.pilot.clone(), steps_per_s, seed)?,
+            face,
+            steps_per_s,
+            step: 0,
+            last_outcome: None,
+            newest_probs,
+        })
+    }
+
+    /// Whether the lander is hidden right now (what an oracle decides on).
+    pub fn fogged(&self) -> bool {
+        self.play.lander().disturbance().is_fog()
+    }
+
+    /// The newest emotion sample the face produced (the blending agent's state).
+    pub fn newest_probs(&self) -> [f32; 7] {
+        self.newest_probs
+    }
+
+    fn latent(&self, autopilot_flies: bool) -> LatentState {
+        let aftermath = (AFTERMATH_S * self.steps_per_s) as u64;
+        match self.last_outcome {
+            Some((Outcome::Crash | Outcome::OutOfBounds, at)) if self.step - at < aftermath => LatentState::JustCrashed,
+            Some((Outcome::Landed, at)) if self.step - at < aftermath => LatentState::JustLanded,
+            _ if self.pilot.is_lost() => LatentState::LostInFog,
+            _ if autopilot_flies => LatentState::WatchingAutopilot,
+            _ => LatentState::InControl,
+        }
+    }
+
+    /// `steps` steps with the autopilot or the person flying; the summed standard reward.
+    pub fn window(&mut self, steps: u32, autopilot_flies: bool, autopilot: &A2cPolicy) -> Result<f64, BaselineError> {
+        let mut total = 0.0;
+        for _ in 0..steps {
+            let obs = self.play.obs();
+            // The person keeps watching (and pressing) while the autopilot flies.
+            let human = self.pilot.act(&obs, !self.fogged());
+            let action = if autopilot_flies {
+                let a = discrete_actions(autopilot, &obs).map_err(|e| BaselineError::Autopilot(e.to_string()))?;
+                Action::Discrete(a.first().copied().unwrap_or(0))
+            } else {
+                human
+            };
+            let step = self.play.step(action)?;
+            total += step.step.reward;
+            self.step += 1;
+            if let Some(outcome) = step.step.info.outcome {
+                self.last_outcome = Some((outcome, self.step));
+                self.pilot.new_episode();
+            }
+            let latent = self.latent(autopilot_flies);
+            for sample in self.face.advance(self.step as f64 / self.steps_per_s, latent) {
+                if let Some(p) = sample.probs {
+                    self.newest_probs = p.0;
+                }
+            }
+        }
+        Ok(total)
+    }
+}
