@@ -41,3 +41,366 @@ pub struct SelfcheckEcho {
     /// Zenoh id of the session that answered.
     pub served_by: String,
 }
+
+/// Largest payload of each stream, bytes; larger ones are refused before parsing.
+pub mod limits {
+    pub const GAME_STATE: usize = 2 * 1024;
+    pub const EMOTION: usize = 2 * 1024;
+    pub const DECISION: usize = 2 * 1024;
+    pub const TRANSITION: usize = 4 * 1024;
+    pub const STATUS: usize = 8 * 1024;
+    pub const COMMAND: usize = 8 * 1024;
+    /// A [256, 256] 7 -> 1 actor is about 270 KB; a margin for wider networks.
+    pub const POLICY: usize = 4 * 1024 * 1024;
+}
+
+/// Study, station, agent and subject ids: 1-64 of `[A-Za-z0-9_-]`, so that no id can add a key
+/// level or a wildcard.
+pub fn valid_id(id: &str) -> bool {
+    (1..=64).contains(&id.len()) && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum WireError {
+    #[error("`{0}` is not a valid id (1-64 of A-Z a-z 0-9 _ -)")]
+    BadId(String),
+    #[error("payload of {len} bytes exceeds the {max}-byte limit of this key")]
+    Oversized { len: usize, max: usize },
+    #[error("payload is not JSON: {0}")]
+    NotJson(String),
+    #[error("protocol version {got}, this build speaks {PROTOCOL_VERSION}")]
+    WrongVersion { got: u64 },
+    #[error("message of study `{got}` on a key of study `{want}`")]
+    UnknownStudy { got: String, want: String },
+    #[error("message does not match its schema: {0}")]
+    Schema(String),
+    #[error("policy payload: {0}")]
+    BadPolicyFrame(String),
+}
+
+impl WireError {
+    /// A stable label for the rejection counter of each reason.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            Self::BadId(_) => "bad_id",
+            Self::Oversized { .. } => "oversized",
+            Self::NotJson(_) => "not_json",
+            Self::WrongVersion { .. } => "wrong_version",
+            Self::UnknownStudy { .. } => "unknown_study",
+            Self::Schema(_) => "schema",
+            Self::BadPolicyFrame(_) => "bad_policy_frame",
+        }
+    }
+}
+
+/// The key-space of one study (see the table in `ARCHITECTURE.md`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StudyKeys {
+    study: String,
+}
+
+impl StudyKeys {
+    pub fn new(study: &str) -> Result<Self, WireError> {
+        if !valid_id(study) {
+            return Err(WireError::BadId(study.into()));
+        }
+        Ok(Self { study: study.into() })
+    }
+
+    pub fn study(&self) -> &str {
+        &self.study
+    }
+
+    fn station(&self, station: &str, stream: &str) -> Result<String, WireError> {
+        if !valid_id(station) {
+            return Err(WireError::BadId(station.into()));
+        }
+        Ok(format!("{ROOT}/{}/station/{station}/{stream}", self.study))
+    }
+
+    fn learner(&self, agent: &str, stream: &str) -> Result<String, WireError> {
+        if !valid_id(agent) {
+            return Err(WireError::BadId(agent.into()));
+        }
+        Ok(format!("{ROOT}/{}/learner/{agent}/{stream}", self.study))
+    }
+
+    pub fn game_state(&self, station: &str) -> Result<String, WireError> {
+        self.station(station, "state")
+    }
+    pub fn emotion(&self, station: &str) -> Result<String, WireError> {
+        self.station(station, "emotion")
+    }
+    pub fn decision(&self, station: &str) -> Result<String, WireError> {
+        self.station(station, "decision")
+    }
+    pub fn transition(&self, station: &str) -> Result<String, WireError> {
+        self.station(station, "transition")
+    }
+    pub fn station_status(&self, station: &str) -> Result<String, WireError> {
+        self.station(station, "status")
+    }
+    pub fn policy(&self, agent: &str) -> Result<String, WireError> {
+        self.learner(agent, "policy")
+    }
+    pub fn learner_status(&self, agent: &str) -> Result<String, WireError> {
+        self.learner(agent, "status")
+    }
+    /// Queryable: a station registers and gets the current policy back.
+    pub fn register(&self, agent: &str) -> Result<String, WireError> {
+        self.learner(agent, "register")
+    }
+    pub fn control(&self, target: &str) -> Result<String, WireError> {
+        if !valid_id(target) {
+            return Err(WireError::BadId(target.into()));
+        }
+        Ok(format!("{ROOT}/{}/control/{target}", self.study))
+    }
+    /// Liveliness tokens: `kind` is `station` or `learner`.
+    pub fn alive(&self, kind: &str, id: &str) -> Result<String, WireError> {
+        if !valid_id(kind) || !valid_id(id) {
+            return Err(WireError::BadId(format!("{kind}/{id}")));
+        }
+        Ok(format!("{ROOT}/{}/alive/{kind}/{id}", self.study))
+    }
+    /// Every transition of the study, for a learner's subscriber.
+    pub fn all_transitions(&self) -> String {
+        format!("{ROOT}/{}/station/*/transition", self.study)
+    }
+}
+
+/// What every study message carries, flattened beside its body. Unknown fields are ignored
+/// (serde cannot deny them through `flatten`), so a newer sender's additions pass.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Envelope<T> {
+    pub protocol_version: u32,
+    pub study: String,
+    pub session: String,
+    pub subject: String,
+    pub station: String,
+    /// Per stream and station, from 0, without gaps.
+    pub seq: u64,
+    /// Sender's clock, seconds since the Unix epoch (Zenoh's timestamps order across machines).
+    pub t_unix_s: f64,
+    #[serde(flatten)]
+    pub body: T,
+}
+
+/// One emotion sample of a station's operator.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EmotionBody {
+    /// Seven probabilities keyed by class (angry, disgust, fear, happy, sad, surprise, neutral);
+    /// `None`: no face in the frame.
+    pub probs: Option<std::collections::BTreeMap<String, f32>>,
+    pub model_id: String,
+}
+
+/// A blending decision, published when it is applied.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecisionBody {
+    pub decision_index: u64,
+    pub game_step: u64,
+    pub action: f32,
+    /// `human` or `autopilot`.
+    pub controller: String,
+    pub policy_version: u64,
+    /// The emotion sample was older than the station's limit: the autopilot took over.
+    pub stale_emotion: bool,
+}
+
+/// One window's transition for the learner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransitionBody {
+    pub agent: String,
+    pub decision_index: u64,
+    pub obs: Vec<f32>,
+    pub action: Vec<f32>,
+    /// The window's summed standard reward.
+    pub reward: f32,
+    pub next_obs: Vec<f32>,
+    pub terminated: bool,
+    pub truncated: bool,
+    /// From a trial that was interrupted and is re-run (kept, but not counted in results).
+    #[serde(default)]
+    pub partial_trial: bool,
+}
+
+/// Parses a study message from `payload` received on a key of `study`, checking size, JSON,
+/// version and study before the schema, in that order; each failure has its own reason.
+pub fn decode<T: serde::de::DeserializeOwned>(
+    study: &str,
+    payload: &[u8],
+    max: usize,
+) -> Result<Envelope<T>, WireError> {
+    if payload.len() > max {
+        return Err(WireError::Oversized { len: payload.len(), max });
+    }
+    let value: serde_json::Value = serde_json::from_slice(payload).map_err(|e| WireError::NotJson(e.to_string()))?;
+    let version = value.get("protocol_version").and_then(serde_json::Value::as_u64).unwrap_or(0);
+    if version != u64::from(PROTOCOL_VERSION) {
+        return Err(WireError::WrongVersion { got: version });
+    }
+    let got = value.get("study").and_then(serde_json::Value::as_str).unwrap_or_default();
+    if got != study {
+        return Err(WireError::UnknownStudy { got: got.into(), want: study.into() });
+    }
+    serde_json::from_value(value).map_err(|e| WireError::Schema(e.to_string()))
+}
+
+/// Header of a policy payload: `u32` little-endian header length, this JSON, then the snapshot
+/// bytes (`BLPS`, see `blendlab_agents::snapshot`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyHeader {
+    pub protocol_version: u32,
+    pub study: String,
+    pub agent: String,
+    pub policy_version: u64,
+    pub snapshot_bytes: u64,
+}
+
+pub fn encode_policy(header: &PolicyHeader, snapshot: &[u8]) -> Vec<u8> {
+    let json = serde_json::to_vec(header).unwrap_or_default();
+    let mut out = Vec::with_capacity(4 + json.len() + snapshot.len());
+    out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(snapshot);
+    out
+}
+
+/// Splits a policy payload into its header and snapshot bytes, checked as [`decode`] checks.
+pub fn decode_policy<'a>(study: &str, payload: &'a [u8]) -> Result<(PolicyHeader, &'a [u8]), WireError> {
+    if payload.len() > limits::POLICY {
+        return Err(WireError::Oversized { len: payload.len(), max: limits::POLICY });
+    }
+    let bad = |m: &str| WireError::BadPolicyFrame(m.into());
+    let len = payload
+        .get(..4)
+        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+        .ok_or_else(|| bad("shorter than its length prefix"))?;
+    let json = payload.get(4..4 + len).ok_or_else(|| bad("header runs past the end"))?;
+    let value: serde_json::Value = serde_json::from_slice(json).map_err(|e| WireError::NotJson(e.to_string()))?;
+    let version = value.get("protocol_version").and_then(serde_json::Value::as_u64).unwrap_or(0);
+    if version != u64::from(PROTOCOL_VERSION) {
+        return Err(WireError::WrongVersion { got: version });
+    }
+    let header: PolicyHeader = serde_json::from_value(value).map_err(|e| WireError::Schema(e.to_string()))?;
+    if header.study != study {
+        return Err(WireError::UnknownStudy { got: header.study, want: study.into() });
+    }
+    let snapshot = &payload[4 + len..];
+    if snapshot.len() as u64 != header.snapshot_bytes {
+        return Err(bad("snapshot length differs from its header"));
+    }
+    Ok((header, snapshot))
+}
+
+/// Exactly-once ingest: remembers which sequence numbers of each (station, session) stream were
+/// taken, so that a repeated or replayed message is dropped and gaps are visible.
+#[derive(Debug, Default)]
+pub struct SeqTracker {
+    seen: std::collections::HashMap<(String, String), std::collections::BTreeSet<u64>>,
+}
+
+impl SeqTracker {
+    /// `true` the first time a (station, session, seq) is offered.
+    pub fn accept(&mut self, station: &str, session: &str, seq: u64) -> bool {
+        self.seen.entry((station.into(), session.into())).or_default().insert(seq)
+    }
+
+    /// Sequence numbers below the highest seen that never arrived.
+    pub fn missing(&self, station: &str, session: &str) -> Vec<u64> {
+        self.seen.get(&(station.into(), session.into())).map_or_else(Vec::new, |s| {
+            let top = s.iter().next_back().copied().unwrap_or(0);
+            (0..top).filter(|q| !s.contains(q)).collect()
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn transition(study: &str, seq: u64) -> Envelope<TransitionBody> {
+        Envelope {
+            protocol_version: PROTOCOL_VERSION,
+            study: study.into(),
+            session: "s1".into(),
+            subject: "p01".into(),
+            station: "st-a".into(),
+            seq,
+            t_unix_s: 1.5,
+            body: TransitionBody {
+                agent: "p01".into(),
+                decision_index: seq,
+                obs: vec![0.1; 7],
+                action: vec![0.5],
+                reward: -3.0,
+                next_obs: vec![0.2; 7],
+                terminated: false,
+                truncated: true,
+                partial_trial: false,
+            },
+        }
+    }
+
+    #[test]
+    fn keys_are_rooted_per_study_and_ids_cannot_add_levels() {
+        let keys = StudyKeys::new("fog-2026").expect("study");
+        assert_eq!(keys.transition("st-a").expect("key"), "blendlab/fog-2026/station/st-a/transition");
+        assert_eq!(keys.policy("p01").expect("key"), "blendlab/fog-2026/learner/p01/policy");
+        assert_eq!(keys.all_transitions(), "blendlab/fog-2026/station/*/transition");
+        for bad in ["", "a/b", "*", "**", "a b", &"x".repeat(65)] {
+            assert!(keys.emotion(bad).is_err(), "{bad:?}");
+        }
+        assert!(StudyKeys::new("a/b").is_err());
+    }
+
+    #[test]
+    fn messages_round_trip_and_bad_input_is_refused_with_its_reason() {
+        let msg = transition("fog", 3);
+        let bytes = serde_json::to_vec(&msg).expect("json");
+        assert!(bytes.len() < limits::TRANSITION);
+        let back: Envelope<TransitionBody> = decode("fog", &bytes, limits::TRANSITION).expect("decode");
+        assert_eq!(back, msg);
+        let reason = |payload: &[u8], study: &str| {
+            decode::<TransitionBody>(study, payload, limits::TRANSITION).expect_err("refused").reason()
+        };
+        assert_eq!(reason(b"\x00\xff garbage", "fog"), "not_json");
+        assert_eq!(reason(&bytes, "other"), "unknown_study");
+        assert_eq!(reason(&vec![b' '; limits::TRANSITION + 1], "fog"), "oversized");
+        let old =
+            String::from_utf8(bytes.clone()).expect("utf8").replace("\"protocol_version\":1", "\"protocol_version\":0");
+        assert_eq!(reason(old.as_bytes(), "fog"), "wrong_version");
+        let broken = String::from_utf8(bytes).expect("utf8").replace("\"reward\":-3.0", "\"reward\":\"lots\"");
+        assert_eq!(reason(broken.as_bytes(), "fog"), "schema");
+    }
+
+    #[test]
+    fn policy_frames_carry_a_json_header_and_the_snapshot_bytes() {
+        let snapshot = b"BLPS....weights";
+        let header = PolicyHeader {
+            protocol_version: PROTOCOL_VERSION,
+            study: "fog".into(),
+            agent: "p01".into(),
+            policy_version: 41,
+            snapshot_bytes: snapshot.len() as u64,
+        };
+        let frame = encode_policy(&header, snapshot);
+        let (h, s) = decode_policy("fog", &frame).expect("decode");
+        assert_eq!((h, s), (header, &snapshot[..]));
+        assert_eq!(decode_policy("other", &frame).expect_err("study").reason(), "unknown_study");
+        assert_eq!(decode_policy("fog", &frame[..frame.len() - 1]).expect_err("cut").reason(), "bad_policy_frame");
+        assert_eq!(decode_policy("fog", b"\x01").expect_err("short").reason(), "bad_policy_frame");
+    }
+
+    #[test]
+    fn a_sequence_is_taken_once_and_gaps_show() {
+        let mut seen = SeqTracker::default();
+        assert!(seen.accept("st-a", "s1", 0));
+        assert!(seen.accept("st-a", "s1", 2));
+        assert!(!seen.accept("st-a", "s1", 2));
+        assert!(seen.accept("st-b", "s1", 2), "streams are per station");
+        assert_eq!(seen.missing("st-a", "s1"), vec![1]);
+    }
+}
