@@ -83,7 +83,7 @@ impl FaceDetector for HaarDetector {
 
 #[derive(Debug)]
 pub struct FaceTracker {
-    haar: Box<dyn FaceDetector>,
+    detector: Box<dyn FaceDetector>,
     settings: TrackerSettings,
     track: Option<FaceBox>,
     since_detection: u32,
@@ -111,7 +111,7 @@ impl FaceTracker {
 
     /// A tracker over any detector (the SSD one, say).
     pub fn with_detector(detector: Box<dyn FaceDetector>, settings: TrackerSettings) -> Self {
-        Self { haar: detector, settings, track: None, since_detection: 0, misses: 0 }
+        Self { detector, settings, track: None, since_detection: 0, misses: 0 }
     }
 
     pub fn settings(&self) -> &TrackerSettings {
@@ -153,8 +153,12 @@ impl FaceTracker {
         };
         let small = resize(gray, factor)?;
         let min = (f64::from(self.settings.min_face_px) * factor).round() as i32;
-        let faces: Vec<(FaceBox, f64)> =
-            self.haar.detect_scored(&small, min)?.into_iter().map(|(f, s)| (f.scaled(1.0 / factor, 0, 0), s)).collect();
+        let faces: Vec<(FaceBox, f64)> = self
+            .detector
+            .detect_scored(&small, min)?
+            .into_iter()
+            .map(|(f, s)| (f.scaled(1.0 / factor, 0, 0), s))
+            .collect();
         Ok(self.settle(self.choose(faces), Located::Detected))
     }
 
@@ -174,7 +178,7 @@ impl FaceTracker {
         // Faces may shrink between frames, but not to less than half.
         let min = ((f64::from(last.width) * factor * 0.5).round() as i32).max(12);
         let faces: Vec<(FaceBox, f64)> = self
-            .haar
+            .detector
             .detect_scored(&small, min)?
             .into_iter()
             .map(|(f, s)| (f.scaled(1.0 / factor, x1, y1), s))
