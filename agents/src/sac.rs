@@ -114,7 +114,7 @@ impl Actor {
     }
 
     /// A reparameterised squashed sample and its log-probability (`noise` is N(0, 1)).
-    fn sample(&self, obs: &Tensor, noise: &Tensor) -> (Tensor, Tensor) {
+    pub(crate) fn sample(&self, obs: &Tensor, noise: &Tensor) -> (Tensor, Tensor) {
         let (mean, log_std) = self.heads(obs);
         let std = log_std.exp();
         let u = &mean + &std * noise;

@@ -7,6 +7,9 @@
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn};
 
+use blendlab_env::rng::Rng;
+
+use crate::nets::normal;
 use crate::sac::{Actor, Sac};
 
 pub const SNAPSHOT_MAGIC: &[u8; 4] = b"BLPS";
@@ -197,6 +200,18 @@ impl Policy {
         let action = tch::no_grad(|| self.actor.deterministic(&obs));
         Ok(Vec::<f32>::try_from(action.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
     }
+
+    /// A training action: a squashed-Gaussian sample with its noise from `rng`, so that a
+    /// station explores reproducibly wherever its policy copy came from.
+    pub fn sample(&self, obs: &[f32], rng: &mut Rng) -> Result<Vec<f32>, SnapshotError> {
+        if obs.len() != self.header.obs_dim {
+            return Err(SnapshotError::Observation { got: obs.len(), want: self.header.obs_dim });
+        }
+        let obs = Tensor::from_slice(obs).view([1, obs.len() as i64]).to_device(self.device);
+        let noise = normal(rng, 1, self.header.act_dim as i64).to_device(self.device);
+        let action = tch::no_grad(|| self.actor.sample(&obs, &noise).0);
+        Ok(Vec::<f32>::try_from(action.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
+    }
 }
 
 #[cfg(test)]
@@ -216,6 +231,23 @@ mod tests {
             let obs: Vec<f32> = (0..7).map(|i| ((i * 7 + k) as f32 * 0.37).sin()).collect();
             assert_eq!(policy.act(&obs).expect("act"), agent.act_deterministic(&obs).expect("act"));
         }
+    }
+
+    #[test]
+    fn a_snapshot_samples_reproducibly_from_the_callers_generator() {
+        let agent = Sac::new(SacConfig { hidden: vec![16], seed: 2, ..Default::default() }, Device::Cpu).expect("agent");
+        let policy = Policy::from_snapshot(&agent.policy_snapshot(), 7, 1, Device::Cpu).expect("snapshot");
+        let obs = [0.1_f32, 0.0, 0.2, 0.3, 0.1, 0.1, 0.2];
+        let draw = |seed| {
+            let mut rng = Rng::new(seed);
+            (0..20).map(|_| policy.sample(&obs, &mut rng).expect("sample")[0]).collect::<Vec<f32>>()
+        };
+        let (a, b, c) = (draw(5), draw(5), draw(6));
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        assert!(a.iter().all(|v| v.abs() <= 1.0));
+        let mean = policy.act(&obs).expect("act")[0];
+        assert!(a.iter().any(|v| (v - mean).abs() > 1e-3), "a sample is not the mean");
     }
 
     #[test]

@@ -4,7 +4,10 @@
 
 pub mod defaults;
 pub mod doctor;
+pub mod learner;
 pub mod net;
 pub mod protocol;
 pub mod selfcheck;
+pub mod station;
+pub mod study;
 pub mod subjects;

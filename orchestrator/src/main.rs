@@ -37,6 +37,18 @@ enum Command {
     /// The hover autopilot (A2C): train it, evaluate it from reset and hand-over states.
     #[command(subcommand)]
     Autopilot(cli::autopilot::AutopilotCommand),
+    /// The paper's protocol with every shipped synthetic subject, in this process: Table 1
+    /// per subject beside its baselines.
+    Demo(cli::study::DemoArgs),
+    /// Studies declared in a file: run one in this process, or check it.
+    #[command(subcommand)]
+    Study(cli::study::StudyCommand),
+    /// A Zenoh router for a study's processes.
+    Router(cli::parts::RouterArgs),
+    /// The central SAC learner of a study, as its own process.
+    Learner(cli::parts::LearnerArgs),
+    /// Simulated stations of a study (some or all of its subjects), as their own process.
+    Station(cli::parts::StationArgs),
 }
 
 #[tokio::main]
@@ -51,6 +63,11 @@ async fn main() -> ExitCode {
         Command::Agents(command) => cli::agents::run(command),
         Command::Perceive(args) => cli::perceive::run_perceive(*args),
         Command::Subjects(command) => cli::subjects::run(command),
+        Command::Demo(args) => tokio::task::block_in_place(|| cli::study::demo(args)),
+        Command::Study(command) => tokio::task::block_in_place(|| cli::study::run(command)),
+        Command::Router(args) => cli::parts::router(args).await,
+        Command::Learner(args) => cli::parts::learner(args).await,
+        Command::Station(args) => cli::parts::station(args).await,
     };
     match result {
         Ok(code) => code,

@@ -63,6 +63,16 @@ pub fn client_config(connect: &[String], timeout: Duration) -> Result<zenoh::Con
     Ok(config)
 }
 
+/// A peer that neither listens nor connects: the one session of a study run in one process
+/// (stations, learner and recorders meet inside it, and nothing outside can reach it).
+pub fn local_config() -> Result<zenoh::Config, NetError> {
+    let mut config = base("peer")?;
+    set(&mut config, "listen/endpoints", "[]")?;
+    set(&mut config, "connect/endpoints", "[]")?;
+    set(&mut config, "scouting/gossip/enabled", "false")?;
+    Ok(config)
+}
+
 /// A TCP port on 127.0.0.1 that was free a moment ago. Another process may take it before we
 /// bind it again; callers that can retry should.
 pub fn free_local_port() -> Result<u16, NetError> {

@@ -167,6 +167,23 @@ impl StudyKeys {
     pub fn all_transitions(&self) -> String {
         format!("{ROOT}/{}/station/*/transition", self.study)
     }
+    /// Every agent's register queryable, for the learner that hosts them.
+    pub fn all_registers(&self) -> String {
+        format!("{ROOT}/{}/learner/*/register", self.study)
+    }
+    /// Every station's status, for learners and orchestrators.
+    pub fn all_station_status(&self) -> String {
+        format!("{ROOT}/{}/station/*/status", self.study)
+    }
+    /// Every key of the study (recorders, viewers).
+    pub fn everything(&self) -> String {
+        format!("{ROOT}/{}/**", self.study)
+    }
+}
+
+/// The id at the station or agent level of a study key (`blendlab/<study>/<kind>/<id>/...`).
+pub fn id_in_key(key: &str) -> Option<&str> {
+    key.split('/').nth(3)
 }
 
 /// What every study message carries, flattened beside its body. Unknown fields are ignored
@@ -225,6 +242,79 @@ pub struct TransitionBody {
     pub partial_trial: bool,
 }
 
+/// A station's game, every few steps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GameStateBody {
+    /// `training` or `evaluation`.
+    pub phase: String,
+    pub trial: u32,
+    pub game_step: u64,
+    /// The lander's observation: x, y, vx, vy, angle, angular velocity, left and right contact.
+    pub lander: Vec<f32>,
+    /// The true disturbance state (never shown to the blending agent).
+    pub disturbed: bool,
+    /// `human` or `autopilot`.
+    pub controller: String,
+    /// Standard reward of the trial so far.
+    pub trial_reward: f64,
+    /// Set on the step a flight ended: `landed`, `crash` or `out_of_bounds`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub outcome: Option<String>,
+}
+
+/// A station's state, on every change and at the end with its results.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StationStatusBody {
+    /// `registering`, `training`, `offline_wait`, `evaluating`, `done` or `failed`.
+    pub state: String,
+    pub agent: String,
+    pub trial: u32,
+    pub decision_index: u64,
+    pub policy_version: u64,
+    /// The newest emotion sample is older than the station's limit right now.
+    pub stale_emotion: bool,
+    pub stale_steps_total: u64,
+    /// Lockstep waits that ran past their timeout (the station went on with its last policy).
+    pub lockstep_timeouts: u64,
+    pub rejected_total: u64,
+    /// On `done`: mean standard reward per evaluation trial after each training stage.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage_means: Option<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+/// A learner agent's state, after every ingest and offline phase.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LearnerStatusBody {
+    pub agent: String,
+    pub policy_version: u64,
+    pub transitions_ingested: u64,
+    pub gradient_steps: u64,
+    pub replay_size: u64,
+    pub offline_done_trials: u32,
+    pub alpha: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic_loss: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actor_loss: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub entropy: Option<f64>,
+    pub duplicates_total: u64,
+    /// Rejected messages by reason (`WireError::reason` and the learner's own checks).
+    pub rejected: std::collections::BTreeMap<String, u64>,
+}
+
+/// A command on a control key. Learners take `offline_update`, `checkpoint` and `shutdown`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "command", rename_all = "snake_case")]
+pub enum ControlBody {
+    /// Extra offline gradient steps for one agent (beyond the study's own phases).
+    OfflineUpdate { agent: String, gradient_steps: u32 },
+    Checkpoint,
+    Shutdown,
+}
+
 /// Parses a study message from `payload` received on a key of `study`, checking size, JSON,
 /// version and study before the schema, in that order; each failure has its own reason.
 pub fn decode<T: serde::de::DeserializeOwned>(
@@ -255,8 +345,22 @@ pub struct PolicyHeader {
     pub protocol_version: u32,
     pub study: String,
     pub agent: String,
+    /// Counts up from 0 with every snapshot the agent publishes.
     pub policy_version: u64,
     pub snapshot_bytes: u64,
+    /// Lockstep: every contributor's transitions up to this decision index are in the policy.
+    #[serde(default)]
+    pub ingested_through: Option<u64>,
+    /// Training trials whose offline phase is behind this policy.
+    #[serde(default)]
+    pub offline_done_trials: u32,
+    /// The agent has not reached its learning start: stations act uniformly at random.
+    #[serde(default)]
+    pub warmup: bool,
+    #[serde(default)]
+    pub transitions_ingested: u64,
+    #[serde(default)]
+    pub gradient_steps: u64,
 }
 
 pub fn encode_policy(header: &PolicyHeader, snapshot: &[u8]) -> Vec<u8> {
@@ -306,6 +410,23 @@ impl SeqTracker {
     /// `true` the first time a (station, session, seq) is offered.
     pub fn accept(&mut self, station: &str, session: &str, seq: u64) -> bool {
         self.seen.entry((station.into(), session.into())).or_default().insert(seq)
+    }
+
+    /// Every stream's accepted numbers, for saving: (station, session, numbers).
+    pub fn entries(&self) -> Vec<(String, String, Vec<u64>)> {
+        let mut out: Vec<_> =
+            self.seen.iter().map(|((st, se), nums)| (st.clone(), se.clone(), nums.iter().copied().collect())).collect();
+        out.sort();
+        out
+    }
+
+    pub fn from_entries(entries: Vec<(String, String, Vec<u64>)>) -> Self {
+        Self { seen: entries.into_iter().map(|(st, se, nums)| ((st, se), nums.into_iter().collect())).collect() }
+    }
+
+    /// Accepted messages over all streams.
+    pub fn accepted(&self) -> u64 {
+        self.seen.values().map(|s| s.len() as u64).sum()
     }
 
     /// Sequence numbers below the highest seen that never arrived.
@@ -385,6 +506,11 @@ mod tests {
             agent: "p01".into(),
             policy_version: 41,
             snapshot_bytes: snapshot.len() as u64,
+            ingested_through: Some(40),
+            offline_done_trials: 0,
+            warmup: false,
+            transitions_ingested: 41,
+            gradient_steps: 820,
         };
         let frame = encode_policy(&header, snapshot);
         let (h, s) = decode_policy("fog", &frame).expect("decode");

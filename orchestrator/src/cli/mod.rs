@@ -4,8 +4,10 @@ pub mod agents;
 pub mod autopilot;
 pub mod checks;
 pub mod lander;
+pub mod parts;
 pub mod perceive;
 pub mod pyvenv;
+pub mod study;
 pub mod subjects;
 
 use std::io::IsTerminal as _;

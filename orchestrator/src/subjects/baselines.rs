@@ -4,6 +4,7 @@
 //! always the human, always the autopilot, and a coin.
 
 use blendlab_agents::a2c::A2cPolicy;
+use blendlab_env::DisturbanceKind;
 use blendlab_env::rng::Rng;
 use serde::Serialize;
 
@@ -33,16 +34,17 @@ pub struct TrialSettings {
     pub seed: u64,
     /// The synthetic face's sample rate (the face does not change these baselines).
     pub face_rate_hz: f64,
+    pub disturbance: DisturbanceKind,
 }
 
 impl Default for TrialSettings {
     fn default() -> Self {
-        Self { trial_steps: 1000, decision_period_steps: 50, steps_per_s: 50.0, trials: 10, seed: 0, face_rate_hz: 3.0 }
+        Self { trial_steps: 1000, decision_period_steps: 50, steps_per_s: 50.0, trials: 10, seed: 0, face_rate_hz: 3.0, disturbance: DisturbanceKind::Fog }
     }
 }
 
 /// Mean with a 95% confidence interval (Student's t) over trials.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct Estimate {
     pub mean: f64,
     /// Half-width of the 95% interval.
@@ -81,6 +83,12 @@ pub enum BaselineError {
     Face(String),
 }
 
+/// The seed of trial `trial` of a block seeded `seed` (baselines and evaluations share it, so
+/// that they fly the same trials).
+pub fn trial_seed(seed: u64, trial: u32) -> u64 {
+    Rng::derived(seed, u64::from(trial)).next_u64()
+}
+
 /// One trial's standard reward per 1000 steps: `strategy` blends `profile`'s pilot with `autopilot`.
 pub fn run_trial(
     profile: &SubjectProfile,
@@ -89,8 +97,14 @@ pub fn run_trial(
     settings: &TrialSettings,
     trial: u32,
 ) -> Result<f64, BaselineError> {
-    let trial_seed = Rng::derived(settings.seed, u64::from(trial)).next_u64();
-    let mut play = BlendingTrial::new(profile, settings.steps_per_s, settings.face_rate_hz, trial_seed)?;
+    let trial_seed = trial_seed(settings.seed, trial);
+    let mut play = BlendingTrial::with_disturbance(
+        profile,
+        settings.disturbance,
+        settings.steps_per_s,
+        settings.face_rate_hz,
+        trial_seed,
+    )?;
     let mut coin = Rng::derived(trial_seed, 0xC017);
     let period = settings.decision_period_steps.max(1);
     let mut total = 0.0;
@@ -98,7 +112,7 @@ pub fn run_trial(
     while done < settings.trial_steps {
         let steps = period.min(settings.trial_steps - done);
         let autopilot_flies = match strategy {
-            Strategy::Oracle => play.fogged(),
+            Strategy::Oracle => play.disturbed(),
             Strategy::AlwaysHuman => false,
             Strategy::AlwaysAutopilot => true,
             Strategy::Random => coin.bernoulli(0.5),

@@ -27,17 +27,41 @@ pub struct BlendingTrial {
     step: u64,
     last_outcome: Option<(Outcome, u64)>,
     newest_probs: [f32; 7],
+    /// Game time of the newest sample that had a face (the staleness clock of a station).
+    newest_face_t_s: f64,
+    /// Samples the face produced since the last [`take_face_samples`](Self::take_face_samples).
+    fresh_samples: Vec<blendlab_perception::synthetic_face::FaceSample>,
+}
+
+/// What one step did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrialStep {
+    pub reward: f64,
+    pub outcome: Option<Outcome>,
 }
 
 impl BlendingTrial {
+    /// A trial under the default fog schedule.
     pub fn new(
         profile: &SubjectProfile,
         steps_per_s: f64,
         face_rate_hz: f64,
         seed: u64,
     ) -> Result<Self, BaselineError> {
+        Self::with_disturbance(profile, DisturbanceKind::Fog, steps_per_s, face_rate_hz, seed)
+    }
+
+    /// A trial under the default schedule of `kind`. The synthetic pilot loses sight of the
+    /// lander only in fog; blur and wind it flies through with what it sees.
+    pub fn with_disturbance(
+        profile: &SubjectProfile,
+        kind: DisturbanceKind,
+        steps_per_s: f64,
+        face_rate_hz: f64,
+        seed: u64,
+    ) -> Result<Self, BaselineError> {
         let schedule = DisturbanceSchedule::new(DisturbanceConfig {
-            kind: DisturbanceKind::Fog,
+            kind,
             schedule: ScheduleConfig::default_at(steps_per_s),
             seed,
             ..DisturbanceConfig::default()
@@ -45,8 +69,8 @@ impl BlendingTrial {
         let lander = LunarLander::with_disturbances(LanderConfig::default(), schedule)?;
         let mut face = SyntheticFace::new(profile.face.clone(), face_rate_hz, 0.0, seed)
             .map_err(|e| BaselineError::Face(e.to_string()))?;
-        let newest_probs =
-            face.advance(0.0, LatentState::InControl).iter().rev().find_map(|s| s.probs).map_or([0.0; 7], |p| p.0);
+        let first = face.advance(0.0, LatentState::InControl);
+        let newest_probs = first.iter().rev().find_map(|s| s.probs).map_or([0.0; 7], |p| p.0);
         Ok(Self {
             play: ContinuousPlay::new(lander, seed).0,
             pilot: SyntheticPilot::new(profile.pilot.clone(), steps_per_s, seed)?,
@@ -55,12 +79,19 @@ impl BlendingTrial {
             step: 0,
             last_outcome: None,
             newest_probs,
+            newest_face_t_s: 0.0,
+            fresh_samples: first,
         })
     }
 
-    /// Whether the lander is hidden right now (what an oracle decides on).
+    /// Whether the lander is hidden right now.
     pub fn fogged(&self) -> bool {
         self.play.lander().disturbance().is_fog()
+    }
+
+    /// Whether the disturbance is on right now (what an oracle decides on).
+    pub fn disturbed(&self) -> bool {
+        self.play.lander().disturbance().active
     }
 
     /// The newest emotion sample the face produced (the blending agent's state).
@@ -79,32 +110,69 @@ impl BlendingTrial {
         }
     }
 
+    /// Game time, seconds at the study's rate.
+    pub fn time_s(&self) -> f64 {
+        self.step as f64 / self.steps_per_s
+    }
+
+    pub fn game_step(&self) -> u64 {
+        self.step
+    }
+
+    /// Seconds since the face last showed (game time): what a station's stale limit checks.
+    pub fn emotion_age_s(&self) -> f64 {
+        self.time_s() - self.newest_face_t_s
+    }
+
+    /// The face's samples since the last call, for publishing on the station's emotion key.
+    pub fn take_face_samples(&mut self) -> Vec<blendlab_perception::synthetic_face::FaceSample> {
+        std::mem::take(&mut self.fresh_samples)
+    }
+
+    /// The lander's observation (what the game-state stream carries).
+    pub fn lander_obs(&self) -> [f32; 8] {
+        self.play.obs()
+    }
+
+    /// One step with the autopilot or the person flying.
+    pub fn step(&mut self, autopilot_flies: bool, autopilot: &A2cPolicy) -> Result<TrialStep, BaselineError> {
+        let obs = self.play.obs();
+        // The person keeps watching (and pressing) while the autopilot flies.
+        let human = self.pilot.act(&obs, !self.fogged());
+        let action = if autopilot_flies {
+            let a = discrete_actions(autopilot, &obs).map_err(|e| BaselineError::Autopilot(e.to_string()))?;
+            Action::Discrete(a.first().copied().unwrap_or(0))
+        } else {
+            human
+        };
+        let step = self.play.step(action)?;
+        self.step += 1;
+        let outcome = step.step.info.outcome;
+        if let Some(outcome) = outcome {
+            self.last_outcome = Some((outcome, self.step));
+            self.pilot.new_episode();
+        }
+        let latent = self.latent(autopilot_flies);
+        let samples = self.face.advance(self.time_s(), latent);
+        for sample in &samples {
+            if let Some(p) = sample.probs {
+                self.newest_probs = p.0;
+                self.newest_face_t_s = sample.t_s;
+            }
+        }
+        // Bounded: a station that never publishes keeps only the last minute of samples.
+        if self.fresh_samples.len() > 1024 {
+            self.fresh_samples.drain(..512);
+        }
+        self.fresh_samples.extend(samples);
+        Ok(TrialStep { reward: step.step.reward, outcome })
+    }
+
     /// `steps` steps with the autopilot or the person flying; the summed standard reward.
     pub fn window(&mut self, steps: u32, autopilot_flies: bool, autopilot: &A2cPolicy) -> Result<f64, BaselineError> {
         let mut total = 0.0;
         for _ in 0..steps {
-            let obs = self.play.obs();
-            // The person keeps watching (and pressing) while the autopilot flies.
-            let human = self.pilot.act(&obs, !self.fogged());
-            let action = if autopilot_flies {
-                let a = discrete_actions(autopilot, &obs).map_err(|e| BaselineError::Autopilot(e.to_string()))?;
-                Action::Discrete(a.first().copied().unwrap_or(0))
-            } else {
-                human
-            };
-            let step = self.play.step(action)?;
-            total += step.step.reward;
-            self.step += 1;
-            if let Some(outcome) = step.step.info.outcome {
-                self.last_outcome = Some((outcome, self.step));
-                self.pilot.new_episode();
-            }
-            let latent = self.latent(autopilot_flies);
-            for sample in self.face.advance(self.step as f64 / self.steps_per_s, latent) {
-                if let Some(p) = sample.probs {
-                    self.newest_probs = p.0;
-                }
-            }
+            total += self.step(autopilot_flies, autopilot)?.reward;
         }
         Ok(total)
     }

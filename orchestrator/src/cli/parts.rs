@@ -1,0 +1,162 @@
+//! The parts of a study as separate processes: `blendlab router`, `blendlab learner` and
+//! `blendlab station`, which find each other through a Zenoh router endpoint.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use anyhow::{Context as _, bail};
+use clap::Args;
+
+use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
+use blendlab_orchestrator::net;
+use blendlab_orchestrator::study::Study;
+use blendlab_orchestrator::study::run::run_stations;
+
+#[derive(Debug, Args)]
+pub struct RouterArgs {
+    /// Endpoints to listen on; bind to 127.0.0.1 unless the study spans machines.
+    #[arg(long, value_name = "ENDPOINT", default_value = blendlab_orchestrator::defaults::ROUTER_ENDPOINT)]
+    listen: Vec<String>,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct LearnerArgs {
+    #[arg(long, value_name = "FILE")]
+    study: PathBuf,
+    /// The router to join.
+    #[arg(long, value_name = "ENDPOINT", default_value = blendlab_orchestrator::defaults::ROUTER_ENDPOINT)]
+    connect: Vec<String>,
+    /// Checkpoints of every agent (restored from here at start).
+    #[arg(long, value_name = "DIR")]
+    checkpoint_dir: Option<PathBuf>,
+    /// Exit once training is over and every station of the study has finished.
+    #[arg(long)]
+    until_done: bool,
+    /// Overrides the study's `learner.device` (`cpu`, `cuda`, `cuda:N`).
+    #[arg(long)]
+    device: Option<String>,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct StationArgs {
+    #[arg(long, value_name = "FILE")]
+    study: PathBuf,
+    #[arg(long, value_name = "ENDPOINT", default_value = blendlab_orchestrator::defaults::ROUTER_ENDPOINT)]
+    connect: Vec<String>,
+    /// Subject ids of the study to run here, comma-separated (default: all), each at its own
+    /// station id.
+    #[arg(long, value_delimiter = ',')]
+    subjects: Vec<String>,
+    #[arg(long)]
+    json: bool,
+}
+
+/// Sets `stop` on SIGINT or SIGTERM.
+fn stop_on_signal(stop: Arc<AtomicBool>) {
+    tokio::spawn(async move {
+        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(s) => s,
+            Err(_) => return,
+        };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+        stop.store(true, Ordering::Relaxed);
+    });
+}
+
+fn client(connect: &[String]) -> anyhow::Result<zenoh::Session> {
+    let config = net::client_config(connect, Duration::from_secs(10))?;
+    zenoh::Wait::wait(zenoh::open(config)).map_err(|e| anyhow::anyhow!("no router answered at {}: {e}", connect.join(", ")))
+}
+
+pub async fn router(args: RouterArgs) -> anyhow::Result<ExitCode> {
+    let session = zenoh::open(net::router_config(&args.listen)?)
+        .await
+        .map_err(|e| anyhow::anyhow!("opening a router on {}: {e}", args.listen.join(", ")))?;
+    if args.json {
+        println!("{}", serde_json::json!({"zid": session.zid().to_string(), "listen": args.listen}));
+    } else {
+        eprintln!("router {} listening on {}; Ctrl-C or SIGTERM stops it", session.zid(), args.listen.join(", "));
+    }
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term.recv() => {}
+    }
+    session.close().await.map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
+    Ok(ExitCode::SUCCESS)
+}
+
+pub async fn learner(args: LearnerArgs) -> anyhow::Result<ExitCode> {
+    let mut study = Study::load(&args.study)?;
+    if let Some(device) = &args.device {
+        study.file.learner.device = device.clone();
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    stop_on_signal(stop.clone());
+    let options = LearnerOptions { checkpoint_dir: args.checkpoint_dir.clone(), until_done: args.until_done };
+    let json = args.json;
+    let report = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+        tch::set_num_threads(study.file.learner.torch_threads);
+        let session = client(&args.connect)?;
+        if !json {
+            eprintln!("learner for study {}: {} agents, on {}", study.id(), study.agents().len(), study.file.learner.device);
+        }
+        let report = run_learner(&session, &study, &options, stop)?;
+        let _ = zenoh::Wait::wait(session.close());
+        Ok(report)
+    })
+    .await
+    .context("the learner's thread")??;
+    if json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        eprintln!(
+            "learner: {} transitions received, {} accepted, {} duplicates, rejected {:?}",
+            report.counts.received, report.counts.accepted, report.counts.duplicates, report.counts.rejected
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub async fn station(args: StationArgs) -> anyhow::Result<ExitCode> {
+    let study = Study::load(&args.study)?;
+    let subjects = if args.subjects.is_empty() {
+        study.subjects.clone()
+    } else {
+        let mut chosen = Vec::new();
+        for id in &args.subjects {
+            match study.subject(id) {
+                Some(s) => chosen.push(s.clone()),
+                None => bail!("--subjects: `{id}` is not a subject of {}", study.source),
+            }
+        }
+        chosen
+    };
+    let json = args.json;
+    let results = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+        let session = client(&args.connect)?;
+        let results = run_stations(&session, &study, &subjects, &|r| {
+            if !json {
+                eprintln!("station {}: session of {} done, stage means {:?}", r.station, r.subject, r.stage_means);
+            }
+        })?;
+        let _ = zenoh::Wait::wait(session.close());
+        Ok(results)
+    })
+    .await
+    .context("the stations' thread")??;
+    if json {
+        println!("{}", serde_json::to_string(&results)?);
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,128 @@
+//! `blendlab study run FILE` and `blendlab demo`: a whole study in this process.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context as _;
+use clap::{Args, Subcommand};
+
+use blendlab_orchestrator::study::Study;
+use blendlab_orchestrator::study::results::StudyResults;
+use blendlab_orchestrator::study::run::{run_in_process, write_results};
+
+use super::progress_bar;
+
+#[derive(Debug, Subcommand)]
+pub enum StudyCommand {
+    /// Run a whole study in this process: every station and the learner over in-process Zenoh.
+    Run(StudyRunArgs),
+    /// Check a study file and print it resolved (every default filled in), without running it.
+    Check(StudyCheckArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct StudyRunArgs {
+    /// The study file (TOML; `studies/paper.toml` is the paper's protocol).
+    file: PathBuf,
+    #[command(flatten)]
+    output: OutputArgs,
+}
+
+#[derive(Debug, Args)]
+pub struct StudyCheckArgs {
+    file: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct OutputArgs {
+    /// Where results.json, the resolved study.toml and the agents' checkpoints go
+    /// (default: runs/<study id>).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// One JSON object on stdout, nothing else.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    #[command(flatten)]
+    output: OutputArgs,
+}
+
+pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
+    match command {
+        StudyCommand::Run(args) => {
+            let study = Study::load(&args.file)?;
+            run_study(&study, &args.output)
+        }
+        StudyCommand::Check(args) => {
+            let study = Study::load(&args.file)?;
+            print!("{}", study.resolved_toml());
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+pub fn demo(args: DemoArgs) -> anyhow::Result<ExitCode> {
+    let study = Study::paper()?;
+    run_study(&study, &args.output)
+}
+
+fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
+    let out = output.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(study.id()));
+    if !output.json {
+        let p = &study.file.protocol;
+        let l = &study.file.learner;
+        eprintln!(
+            "study {} from {}: {} subjects, {:?} timing; {} training trials x {} decisions of {} steps at {} steps/s, \
+             {} offline gradient steps after each, evaluation {} x {} steps; SAC {:?}, {} gradient steps per transition, \
+             batch {}, gamma {}, reward scale {}, learning starts after {}, lr {}, {} torch thread(s) on {}",
+            study.id(),
+            study.source,
+            study.subjects.len(),
+            study.file.study.timing,
+            p.training_trials,
+            p.decisions_per_trial,
+            p.decision_period_steps,
+            p.steps_per_s,
+            p.offline_gradient_steps,
+            p.evaluation_trials,
+            p.evaluation_trial_steps,
+            l.hidden,
+            l.gradient_steps_per_transition,
+            l.batch_size,
+            l.gamma,
+            l.reward_scale,
+            l.learning_starts_transitions,
+            l.learning_rate,
+            l.torch_threads,
+            l.device,
+        );
+    }
+    let bar = progress_bar(!output.json, study.subjects.len() as u64, "sessions");
+    let (mut results, _learner) = run_in_process(study, Some(out.join("checkpoints")), &|session| {
+        bar.inc(1);
+        bar.set_message(format!("{} done", session.subject));
+    })?;
+    bar.finish_and_clear();
+    results.out_dir = Some(out.display().to_string());
+    write_results(&out, study, &results).with_context(|| format!("writing results into {}", out.display()))?;
+    print_results(&results, output.json)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn print_results(results: &StudyResults, json: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(results)?);
+    } else {
+        print!("{}", results.table());
+        println!(
+            "mean reward per 1000-step evaluation trial; normalised: 0 = the better of always-human and \
+             always-autopilot, 1 = the oracle. {:.0} s. Results in {}",
+            results.wall_s,
+            results.out_dir.as_deref().unwrap_or("-")
+        );
+    }
+    Ok(())
+}

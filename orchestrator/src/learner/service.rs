@@ -1,0 +1,347 @@
+//! The learner process's Zenoh side: one dispatcher that decodes and checks every message, one
+//! worker thread per agent (its own SAC, replay and policy key), the register queryable, and
+//! the counters a researcher reads in the learner's status.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use serde::Serialize;
+use zenoh::Wait as _;
+use zenoh::qos::CongestionControl;
+
+use super::agent::{AgentError, AgentLearner, AgentSettings};
+use crate::protocol::{
+    self, ControlBody, Envelope, LearnerStatusBody, StationStatusBody, StudyKeys, TransitionBody, WireError, limits,
+};
+use crate::study::Study;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    #[error("learner: {0}")]
+    Zenoh(String),
+    #[error(transparent)]
+    Agent(#[from] AgentError),
+    #[error("learner: device `{0}` is not `cpu`, `cuda` or `cuda:N`")]
+    Device(String),
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct LearnerOptions {
+    /// Agents are checkpointed here after every offline phase and at the end, and restored
+    /// from here at start.
+    pub checkpoint_dir: Option<PathBuf>,
+    /// Return once every agent has finished and every contributing station reported its end.
+    pub until_done: bool,
+}
+
+/// Counts of everything the learner was offered.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct LearnerCounts {
+    pub received: u64,
+    /// Passed the checks and offered to its agent (duplicates not included).
+    pub accepted: u64,
+    pub duplicates: u64,
+    /// By reason: the wire's (`not_json`, `oversized`, ...) and the learner's own.
+    pub rejected: BTreeMap<String, u64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LearnerReport {
+    pub counts: LearnerCounts,
+    pub agents: Vec<LearnerStatusBody>,
+}
+
+pub fn parse_device(name: &str) -> Result<tch::Device, LearnerError> {
+    match name {
+        "cpu" => Ok(tch::Device::Cpu),
+        "cuda" => Ok(tch::Device::Cuda(0)),
+        other => other
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse().ok())
+            .map(tch::Device::Cuda)
+            .ok_or_else(|| LearnerError::Device(other.into())),
+    }
+}
+
+/// Shared between the dispatcher and the workers.
+#[derive(Debug, Default)]
+struct Shared {
+    counts: Mutex<LearnerCounts>,
+    frames: Mutex<HashMap<String, Vec<u8>>>,
+    finished: Mutex<BTreeSet<String>>,
+}
+
+impl Shared {
+    fn reject(&self, reason: &str, key: &str, detail: &str) {
+        let Ok(mut counts) = self.counts.lock() else { return };
+        let n = counts.rejected.entry(reason.into()).or_default();
+        *n += 1;
+        if *n <= 10 || n.is_multiple_of(1000) {
+            eprintln!("learner: rejected a message on {key} ({reason}: {detail}); {n} so far");
+        }
+    }
+
+    fn rejected(&self) -> BTreeMap<String, u64> {
+        self.counts.lock().map(|c| c.rejected.clone()).unwrap_or_default()
+    }
+}
+
+enum Inbound {
+    Transition(String, Vec<u8>),
+    Control(String, Vec<u8>),
+    Status(String, Vec<u8>),
+}
+
+enum Work {
+    Transition(Box<Envelope<TransitionBody>>),
+    Extra(u32),
+    Checkpoint,
+}
+
+struct Worker {
+    agent: AgentLearner,
+    session: zenoh::Session,
+    keys: StudyKeys,
+    shared: Arc<Shared>,
+    checkpoint_dir: Option<PathBuf>,
+}
+
+impl Worker {
+    fn publish(&self) -> Result<(), LearnerError> {
+        let frame = self.agent.policy_frame(self.keys.study());
+        let name = self.agent.name().to_string();
+        let key = self.keys.policy(&name).map_err(|e| LearnerError::Zenoh(e.to_string()))?;
+        self.session
+            .put(&key, frame.clone())
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(|e| LearnerError::Zenoh(format!("put on {key}: {e}")))?;
+        if let Ok(mut frames) = self.shared.frames.lock() {
+            frames.insert(name.clone(), frame);
+        }
+        let status = self.agent.status(self.shared.rejected());
+        let key = self.keys.learner_status(&name).map_err(|e| LearnerError::Zenoh(e.to_string()))?;
+        let _ = self.session.put(&key, serde_json::to_vec(&status).unwrap_or_default()).wait();
+        if self.agent.finished()
+            && let Ok(mut finished) = self.shared.finished.lock()
+        {
+            finished.insert(name);
+        }
+        Ok(())
+    }
+
+    fn checkpoint(&self) -> Result<(), LearnerError> {
+        if let Some(dir) = &self.checkpoint_dir {
+            self.agent.save(&dir.join(self.agent.name()))?;
+        }
+        Ok(())
+    }
+
+    fn run(mut self, inbox: Receiver<Work>) -> Result<LearnerStatusBody, LearnerError> {
+        self.publish()?;
+        let mut offline_done = self.agent.status(BTreeMap::new()).offline_done_trials;
+        while let Ok(work) = inbox.recv() {
+            match work {
+                Work::Transition(envelope) => {
+                    let envelope = *envelope;
+                    let (station, subject) = (envelope.station.clone(), envelope.subject.clone());
+                    if let Err(refusal) = self.agent.check(&station, &subject, &envelope.body) {
+                        self.shared.reject(refusal.reason(), &station, &refusal.to_string());
+                        continue;
+                    }
+                    let duplicates = self.agent.duplicates;
+                    let changed =
+                        self.agent.offer(&station, &subject, &envelope.session, envelope.seq, envelope.body)?;
+                    if let Ok(mut counts) = self.shared.counts.lock() {
+                        if self.agent.duplicates > duplicates {
+                            counts.duplicates += 1;
+                        } else {
+                            counts.accepted += 1;
+                        }
+                    }
+                    if changed {
+                        let now_done = self.agent.status(BTreeMap::new()).offline_done_trials;
+                        if now_done > offline_done {
+                            offline_done = now_done;
+                            self.checkpoint()?;
+                        }
+                        self.publish()?;
+                    }
+                }
+                Work::Extra(steps) => {
+                    self.agent.extra_updates(steps)?;
+                    self.agent.bump_version();
+                    self.publish()?;
+                }
+                Work::Checkpoint => self.checkpoint()?,
+            }
+        }
+        self.checkpoint()?;
+        Ok(self.agent.status(self.shared.rejected()))
+    }
+}
+
+/// Serves `study`'s agents on `session` until `stop` is set (or, with `until_done`, until the
+/// study's training is over and its stations have said so).
+pub fn run_learner(
+    session: &zenoh::Session,
+    study: &Study,
+    options: &LearnerOptions,
+    stop: Arc<AtomicBool>,
+) -> Result<LearnerReport, LearnerError> {
+    let zerr = |what: &str| {
+        let what = what.to_string();
+        move |e: zenoh::Error| LearnerError::Zenoh(format!("{what}: {e}"))
+    };
+    let keys = StudyKeys::new(study.id()).map_err(|e| LearnerError::Zenoh(e.to_string()))?;
+    let device = parse_device(&study.file.learner.device)?;
+    let shared = Arc::new(Shared::default());
+    let (inbound_tx, inbound) = sync_channel::<Inbound>(1 << 16);
+    let subscribe = |key: String, wrap: fn(String, Vec<u8>) -> Inbound| {
+        let tx = inbound_tx.clone();
+        session
+            .declare_subscriber(&key)
+            .callback(move |sample| {
+                let _ = tx.send(wrap(sample.key_expr().to_string(), sample.payload().to_bytes().into_owned()));
+            })
+            .wait()
+    };
+    let _transitions = subscribe(keys.all_transitions(), Inbound::Transition).map_err(zerr("subscribing"))?;
+    let control_key = keys.control("learner").map_err(|e| LearnerError::Zenoh(e.to_string()))?;
+    let _control = subscribe(control_key, Inbound::Control).map_err(zerr("subscribing"))?;
+    let _statuses = subscribe(keys.all_station_status(), Inbound::Status).map_err(zerr("subscribing"))?;
+    drop(inbound_tx);
+
+    let register_key = keys.all_registers();
+    let frames = shared.clone();
+    let queryable = session
+        .declare_queryable(&register_key)
+        .callback(move |query| {
+            let agent = protocol::id_in_key(query.key_expr().as_str()).unwrap_or_default().to_string();
+            let frame = frames.frames.lock().ok().and_then(|f| f.get(&agent).cloned());
+            match frame {
+                Some(frame) => {
+                    let _ = query.reply(query.key_expr().clone(), frame).wait();
+                }
+                None => {
+                    let _ = query.reply_err(format!("no agent `{agent}` here")).wait();
+                }
+            }
+        })
+        .wait()
+        .map_err(zerr("declaring the register queryable"))?;
+    let _alive = session
+        .liveliness()
+        .declare_token(keys.alive("learner", "learner").map_err(|e| LearnerError::Zenoh(e.to_string()))?)
+        .wait()
+        .map_err(zerr("liveliness"))?;
+
+    let mut inboxes: HashMap<String, SyncSender<Work>> = HashMap::new();
+    let mut handles = Vec::new();
+    for name in study.agents() {
+        let settings = AgentSettings::from_study(study, &name);
+        let restored = match &options.checkpoint_dir {
+            Some(dir) => AgentLearner::restore(&name, settings.clone(), &dir.join(&name), device)?,
+            None => None,
+        };
+        let agent = match restored {
+            Some(agent) => {
+                eprintln!("learner: agent {name} resumed from {}", options.checkpoint_dir.as_ref().map_or(String::new(), |d| d.display().to_string()));
+                agent
+            }
+            None => AgentLearner::new(&name, settings, device)?,
+        };
+        let worker = Worker {
+            agent,
+            session: session.clone(),
+            keys: keys.clone(),
+            shared: shared.clone(),
+            checkpoint_dir: options.checkpoint_dir.clone(),
+        };
+        let (tx, rx) = sync_channel(1 << 14);
+        inboxes.insert(name.clone(), tx);
+        handles.push(std::thread::Builder::new().name(format!("learner-{name}")).spawn(move || worker.run(rx)).map_err(|e| LearnerError::Zenoh(e.to_string()))?);
+    }
+
+    let expected_stations: BTreeSet<String> = study.subjects.iter().map(|s| s.station.clone()).collect();
+    let mut ended_stations = BTreeSet::new();
+    let study_id = study.id().to_string();
+    while !stop.load(Ordering::Relaxed) {
+        if options.until_done {
+            let finished = shared.finished.lock().map(|f| f.len()).unwrap_or(0);
+            if finished == inboxes.len() && ended_stations.is_superset(&expected_stations) {
+                break;
+            }
+        }
+        let message = match inbound.recv_timeout(Duration::from_millis(50)) {
+            Ok(m) => m,
+            Err(RecvTimeoutError::Timeout) => continue,
+            Err(RecvTimeoutError::Disconnected) => break,
+        };
+        match message {
+            Inbound::Transition(key, bytes) => {
+                if let Ok(mut counts) = shared.counts.lock() {
+                    counts.received += 1;
+                }
+                match protocol::decode::<TransitionBody>(&study_id, &bytes, limits::TRANSITION) {
+                    Err(e) => shared.reject(e.reason(), &key, &e.to_string()),
+                    Ok(envelope) if protocol::id_in_key(&key) != Some(envelope.station.as_str()) => {
+                        let e = WireError::Schema(format!("station `{}` on another station's key", envelope.station));
+                        shared.reject("key_mismatch", &key, &e.to_string());
+                    }
+                    Ok(envelope) => match inboxes.get(&envelope.body.agent) {
+                        Some(inbox) => {
+                            let _ = inbox.send(Work::Transition(Box::new(envelope)));
+                        }
+                        None => shared.reject("unknown_agent", &key, &format!("no agent `{}`", envelope.body.agent)),
+                    },
+                }
+            }
+            Inbound::Control(key, bytes) => {
+                if bytes.len() > limits::COMMAND {
+                    shared.reject("oversized", &key, "command");
+                    continue;
+                }
+                match serde_json::from_slice::<ControlBody>(&bytes) {
+                    Ok(ControlBody::OfflineUpdate { agent, gradient_steps }) => match inboxes.get(&agent) {
+                        Some(inbox) => {
+                            let _ = inbox.send(Work::Extra(gradient_steps));
+                        }
+                        None => shared.reject("unknown_agent", &key, &agent),
+                    },
+                    Ok(ControlBody::Checkpoint) => {
+                        for inbox in inboxes.values() {
+                            let _ = inbox.send(Work::Checkpoint);
+                        }
+                    }
+                    Ok(ControlBody::Shutdown) => break,
+                    Err(e) => shared.reject("schema", &key, &e.to_string()),
+                }
+            }
+            Inbound::Status(key, bytes) => {
+                match protocol::decode::<StationStatusBody>(&study_id, &bytes, limits::STATUS) {
+                    Ok(envelope) if matches!(envelope.body.state.as_str(), "done" | "failed") => {
+                        ended_stations.insert(envelope.station);
+                    }
+                    Ok(_) => {}
+                    Err(e) => shared.reject(e.reason(), &key, &e.to_string()),
+                }
+            }
+        }
+    }
+    drop(inboxes);
+    let mut agents = Vec::new();
+    for handle in handles {
+        match handle.join() {
+            Ok(result) => agents.push(result?),
+            Err(_) => return Err(LearnerError::Zenoh("an agent's thread panicked".into())),
+        }
+    }
+    let _ = queryable.undeclare().wait();
+    let counts = shared.counts.lock().map(|c| c.clone()).unwrap_or_default();
+    Ok(LearnerReport { counts, agents })
+}

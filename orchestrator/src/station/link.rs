@@ -1,0 +1,262 @@
+//! The station's Zenoh side: its streams, its liveliness token, and the policy copy it keeps
+//! from its agent's policy key and the learner's register queryable.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use blendlab_perception::emotion::EMOTION_CLASSES;
+use blendlab_perception::synthetic_face::FaceSample;
+use serde::Serialize;
+use zenoh::Wait as _;
+use zenoh::qos::CongestionControl;
+
+use super::session::{StationError, StationLink};
+use crate::protocol::{
+    self, DecisionBody, EmotionBody, Envelope, GameStateBody, PolicyHeader, StationStatusBody, StudyKeys, TransitionBody,
+};
+use crate::study::{ResolvedSubject, Study};
+
+type Frame = (PolicyHeader, Vec<u8>);
+
+#[derive(Debug, Default)]
+struct PolicySlot {
+    newest: Mutex<Option<Frame>>,
+    arrived: Condvar,
+}
+
+impl PolicySlot {
+    /// Keeps `frame` if it is newer than what the slot holds.
+    fn offer(&self, frame: Frame) {
+        let Ok(mut newest) = self.newest.lock() else { return };
+        if newest.as_ref().is_none_or(|(h, _)| frame.0.policy_version > h.policy_version) {
+            *newest = Some(frame);
+            self.arrived.notify_all();
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Stream {
+    Emotion,
+    Decision,
+    Transition,
+    State,
+    Status,
+}
+
+pub struct ZenohStationLink {
+    session: zenoh::Session,
+    keys: StudyKeys,
+    study_id: String,
+    session_id: String,
+    subject: String,
+    station: String,
+    agent: String,
+    model_id: String,
+    seqs: [u64; 5],
+    slot: Arc<PolicySlot>,
+    rejected: Arc<AtomicU64>,
+    _policy_subscriber: zenoh::pubsub::Subscriber<()>,
+    _alive: zenoh::liveliness::LivelinessToken,
+}
+
+impl std::fmt::Debug for ZenohStationLink {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ZenohStationLink").field("station", &self.station).field("agent", &self.agent).finish()
+    }
+}
+
+impl ZenohStationLink {
+    pub fn open(
+        session: &zenoh::Session,
+        study: &Study,
+        subject: &ResolvedSubject,
+        session_id: &str,
+    ) -> Result<Self, StationError> {
+        let station = subject.station.clone();
+        let fail = |m: String| StationError::Link { station: station.clone(), message: m };
+        let keys = StudyKeys::new(study.id()).map_err(|e| fail(e.to_string()))?;
+        let slot = Arc::new(PolicySlot::default());
+        let rejected = Arc::new(AtomicU64::new(0));
+        let policy_key = keys.policy(&subject.agent).map_err(|e| fail(e.to_string()))?;
+        let subscriber = {
+            let (slot, rejected) = (slot.clone(), rejected.clone());
+            let (study_id, agent, station) = (study.id().to_string(), subject.agent.clone(), station.clone());
+            session
+                .declare_subscriber(&policy_key)
+                .callback(move |sample| {
+                    let bytes = sample.payload().to_bytes();
+                    match accept_policy(&study_id, &agent, &bytes) {
+                        Ok(frame) => slot.offer(frame),
+                        Err(reason) => {
+                            let n = rejected.fetch_add(1, Ordering::Relaxed);
+                            if n < 10 || n % 1000 == 0 {
+                                eprintln!("station {station}: rejected a policy frame ({reason}); {} so far", n + 1);
+                            }
+                        }
+                    }
+                })
+                .wait()
+                .map_err(|e| fail(format!("subscribing to {policy_key}: {e}")))?
+        };
+        let alive_key = keys.alive("station", &station).map_err(|e| fail(e.to_string()))?;
+        let alive =
+            session.liveliness().declare_token(&alive_key).wait().map_err(|e| fail(format!("liveliness: {e}")))?;
+        Ok(Self {
+            session: session.clone(),
+            keys,
+            study_id: study.id().into(),
+            session_id: session_id.into(),
+            subject: subject.id.clone(),
+            station,
+            agent: subject.agent.clone(),
+            model_id: format!("synthetic:{}", subject.profile.name),
+            seqs: [0; 5],
+            slot,
+            rejected,
+            _policy_subscriber: subscriber,
+            _alive: alive,
+        })
+    }
+
+    fn envelope<T>(&mut self, stream: Stream, body: T) -> Envelope<T> {
+        let seq = &mut self.seqs[stream as usize];
+        let envelope = Envelope {
+            protocol_version: protocol::PROTOCOL_VERSION,
+            study: self.study_id.clone(),
+            session: self.session_id.clone(),
+            subject: self.subject.clone(),
+            station: self.station.clone(),
+            seq: *seq,
+            t_unix_s: unix_now_s(),
+            body,
+        };
+        *seq += 1;
+        envelope
+    }
+
+    fn put<T: Serialize>(&mut self, stream: Stream, body: T, reliable: bool) -> Result<(), StationError> {
+        let key = match stream {
+            Stream::Emotion => self.keys.emotion(&self.station),
+            Stream::Decision => self.keys.decision(&self.station),
+            Stream::Transition => self.keys.transition(&self.station),
+            Stream::State => self.keys.game_state(&self.station),
+            Stream::Status => self.keys.station_status(&self.station),
+        }
+        .map_err(|e| self.fail(e.to_string()))?;
+        let envelope = self.envelope(stream, body);
+        let bytes = serde_json::to_vec(&envelope).map_err(|e| self.fail(e.to_string()))?;
+        // Transitions and status must arrive; viewers' streams may drop under congestion.
+        let congestion = if reliable { CongestionControl::Block } else { CongestionControl::Drop };
+        self.session
+            .put(&key, bytes)
+            .congestion_control(congestion)
+            .wait()
+            .map_err(|e| self.fail(format!("put on {key}: {e}")))
+    }
+
+    fn fail(&self, message: String) -> StationError {
+        StationError::Link { station: self.station.clone(), message }
+    }
+
+    /// Asks the learner's register queryable for the current policy.
+    fn register(&self, timeout: Duration) {
+        let Ok(key) = self.keys.register(&self.agent) else { return };
+        let Ok(replies) = self.session.get(&key).timeout(timeout).wait() else { return };
+        while let Ok(reply) = replies.recv() {
+            if let Ok(sample) = reply.result() {
+                let bytes = sample.payload().to_bytes();
+                if let Ok(frame) = accept_policy(&self.study_id, &self.agent, &bytes) {
+                    self.slot.offer(frame);
+                }
+            }
+        }
+    }
+}
+
+fn accept_policy(study: &str, agent: &str, bytes: &[u8]) -> Result<Frame, String> {
+    let (header, _) = protocol::decode_policy(study, bytes).map_err(|e| e.reason().to_string())?;
+    if header.agent != agent {
+        return Err("wrong_agent".into());
+    }
+    Ok((header, bytes.to_vec()))
+}
+
+pub fn unix_now_s() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
+}
+
+impl StationLink for ZenohStationLink {
+    fn publish_emotion(&mut self, samples: &[FaceSample]) -> Result<(), StationError> {
+        for sample in samples {
+            let probs = sample
+                .probs
+                .map(|p| EMOTION_CLASSES.iter().zip(p.0).map(|(name, v)| ((*name).to_string(), v)).collect());
+            let body = EmotionBody { probs, model_id: self.model_id.clone() };
+            self.put(Stream::Emotion, body, false)?;
+        }
+        Ok(())
+    }
+
+    fn publish_decision(&mut self, body: DecisionBody) -> Result<(), StationError> {
+        self.put(Stream::Decision, body, true)
+    }
+
+    fn publish_transition(&mut self, body: TransitionBody) -> Result<(), StationError> {
+        self.put(Stream::Transition, body, true)
+    }
+
+    fn publish_state(&mut self, body: GameStateBody) -> Result<(), StationError> {
+        self.put(Stream::State, body, false)
+    }
+
+    /// Policy frames refused so far (wrong study or agent, broken frames).
+    fn rejected(&self) -> u64 {
+        self.rejected.load(Ordering::Relaxed)
+    }
+
+    fn publish_status(&mut self, mut body: StationStatusBody) -> Result<(), StationError> {
+        body.rejected_total = self.rejected();
+        self.put(Stream::Status, body, true)
+    }
+
+    fn await_policy(
+        &mut self,
+        want: &dyn Fn(&PolicyHeader) -> bool,
+        timeout: Duration,
+    ) -> Result<Option<(PolicyHeader, Vec<u8>)>, StationError> {
+        let deadline = Instant::now() + timeout;
+        // Registered stations hear new policies on the policy key; the queryable is for the
+        // first one and for a policy published before the subscription was in place.
+        let registered = self.slot.newest.lock().map(|n| n.is_some()).unwrap_or(false);
+        let mut next_register = Instant::now() + if registered { Duration::from_millis(500) } else { Duration::ZERO };
+        loop {
+            {
+                let newest = self.slot.newest.lock().map_err(|_| self.fail("policy slot poisoned".into()))?;
+                if let Some((header, bytes)) = newest.as_ref()
+                    && want(header)
+                {
+                    return Ok(Some((header.clone(), bytes.clone())));
+                }
+                let now = Instant::now();
+                if now >= deadline {
+                    return Ok(None);
+                }
+                // Between asks, sleep on the slot: a published policy wakes us at once.
+                let until = deadline.min(next_register.max(now + Duration::from_millis(1)));
+                if now < next_register {
+                    let _ = self.slot.arrived.wait_timeout(newest, until - now);
+                    continue;
+                }
+            }
+            // Nothing suitable yet: the learner may have published before we subscribed, or
+            // not started; ask its queryable, then wait on the slot for a while.
+            let ask = (deadline - Instant::now()).min(Duration::from_millis(500));
+            if !ask.is_zero() {
+                self.register(ask);
+            }
+            next_register = Instant::now() + Duration::from_millis(500);
+        }
+    }
+}

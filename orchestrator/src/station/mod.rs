@@ -1,0 +1,6 @@
+//! A station: the game with its operator, deciding every window who flies. `session.rs` is the
+//! session logic without the network (the paper's Algorithm 1 from the station's side, the stale
+//! check, lockstep waits, evaluation blocks); `link.rs` is its Zenoh side.
+
+pub mod link;
+pub mod session;

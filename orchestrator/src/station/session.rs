@@ -1,0 +1,384 @@
+//! A station's session for one subject, without the network: the paper's Algorithm 1 from the
+//! station's side. Training trials of continuous play, a blending decision every
+//! `decision_period_steps` from the newest emotion sample, a transition per window, the stale
+//! check every step; after each training trial the post-offline policy and an evaluation block
+//! with the deterministic policy. What it sends and receives goes through a [`StationLink`].
+
+use std::time::{Duration, Instant};
+
+use blendlab_agents::a2c::A2cPolicy;
+use blendlab_agents::snapshot::Policy;
+use blendlab_env::Outcome;
+use blendlab_env::rng::Rng;
+use blendlab_perception::synthetic_face::FaceSample;
+use serde::Serialize;
+
+use crate::learner::agent::{ACT_DIM, OBS_DIM};
+use crate::protocol::{DecisionBody, GameStateBody, PolicyHeader, StationStatusBody, TransitionBody};
+use crate::study::{Pace, ResolvedSubject, Study, Timing};
+use crate::subjects::baselines::trial_seed;
+use crate::subjects::trial::BlendingTrial;
+
+/// Random streams of a session, apart from the trials' own.
+const ACTION_STREAM: u64 = 0xAC7;
+const TRAINING_STREAM: u64 = 0x7AA1;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StationError {
+    #[error("station `{station}`: {message}")]
+    Link { station: String, message: String },
+    #[error("station `{station}`: no policy from agent `{agent}` within {waited:?} (is the learner running?)")]
+    NoPolicy { station: String, agent: String, waited: Duration },
+    #[error("station `{station}`: policy from agent `{agent}` unusable: {message}")]
+    BadPolicy { station: String, agent: String, message: String },
+    #[error("station `{station}`: {message}")]
+    Game { station: String, message: String },
+}
+
+/// The station's side of the network.
+pub trait StationLink {
+    fn publish_emotion(&mut self, samples: &[FaceSample]) -> Result<(), StationError>;
+    fn publish_decision(&mut self, body: DecisionBody) -> Result<(), StationError>;
+    fn publish_transition(&mut self, body: TransitionBody) -> Result<(), StationError>;
+    fn publish_state(&mut self, body: GameStateBody) -> Result<(), StationError>;
+    fn publish_status(&mut self, body: StationStatusBody) -> Result<(), StationError>;
+    /// Messages the link refused so far (broken or foreign policy frames), each logged.
+    fn rejected(&self) -> u64;
+    /// The newest policy frame received whose header satisfies `want`, waiting up to `timeout`;
+    /// `None` when none did in time.
+    fn await_policy(
+        &mut self,
+        want: &dyn Fn(&PolicyHeader) -> bool,
+        timeout: Duration,
+    ) -> Result<Option<(PolicyHeader, Vec<u8>)>, StationError>;
+}
+
+/// What a finished session reports.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct SessionResult {
+    pub subject: String,
+    pub profile: String,
+    pub agent: String,
+    pub station: String,
+    /// Mean standard reward per evaluation trial after each training stage.
+    pub stage_means: Vec<f64>,
+    /// Every evaluation trial's reward, per stage.
+    pub stage_trial_rewards: Vec<Vec<f64>>,
+    /// Standard reward of each training trial (per 1000 steps).
+    pub training_rewards: Vec<f64>,
+    /// Training decisions that gave the human control.
+    pub human_decisions: u64,
+    pub decisions: u64,
+    pub stale_steps: u64,
+    pub lockstep_timeouts: u64,
+    /// Policy version each evaluation block flew.
+    pub evaluation_policy_versions: Vec<u64>,
+    /// Incoming messages the station refused (see its log for each reason).
+    pub rejected_messages: u64,
+}
+
+struct Held {
+    header: PolicyHeader,
+    policy: Policy,
+}
+
+struct Session<'a, L: StationLink> {
+    study: &'a Study,
+    subject: &'a ResolvedSubject,
+    autopilot: &'a A2cPolicy,
+    link: &'a mut L,
+    held: Held,
+    status: StationStatusBody,
+}
+
+impl<L: StationLink> Session<'_, L> {
+    fn err(&self, message: impl std::fmt::Display) -> StationError {
+        StationError::Game { station: self.subject.station.clone(), message: message.to_string() }
+    }
+
+    fn adopt(&mut self, header: PolicyHeader, bytes: &[u8]) -> Result<(), StationError> {
+        let snapshot = &bytes[bytes.len() - header.snapshot_bytes as usize..];
+        let policy = Policy::from_snapshot(snapshot, OBS_DIM, ACT_DIM, tch::Device::Cpu).map_err(|e| {
+            StationError::BadPolicy {
+                station: self.subject.station.clone(),
+                agent: self.subject.agent.clone(),
+                message: e.to_string(),
+            }
+        })?;
+        self.status.policy_version = header.policy_version;
+        self.held = Held { header, policy };
+        Ok(())
+    }
+
+    /// Waits for a policy satisfying `want`; past the timeout, goes on with the one it has.
+    fn wait_for(&mut self, want: &dyn Fn(&PolicyHeader) -> bool) -> Result<(), StationError> {
+        if want(&self.held.header) {
+            return Ok(());
+        }
+        let timeout = Duration::from_secs_f64(self.study.file.station.lockstep_timeout_s);
+        match self.link.await_policy(want, timeout)? {
+            Some((header, bytes)) => self.adopt(header, &bytes),
+            None => {
+                self.status.lockstep_timeouts += 1;
+                eprintln!(
+                    "station {}: no policy of agent {} arrived within {timeout:?}; going on with version {}",
+                    self.subject.station, self.subject.agent, self.held.header.policy_version
+                );
+                Ok(())
+            }
+        }
+    }
+
+    /// Adopts any newer policy that has arrived, without waiting (async timing).
+    fn poll_newer(&mut self) -> Result<(), StationError> {
+        let have = self.held.header.policy_version;
+        if let Some((header, bytes)) = self.link.await_policy(&|h| h.policy_version > have, Duration::ZERO)? {
+            self.adopt(header, &bytes)?;
+        }
+        Ok(())
+    }
+
+    fn set_state(&mut self, state: &str) -> Result<(), StationError> {
+        self.status.state = state.into();
+        self.link.publish_status(self.status.clone())
+    }
+
+    /// One window of `steps` steps; the autopilot flies when `autopilot_flies` or the emotion
+    /// sample is stale. Returns the window's summed standard reward.
+    #[allow(clippy::too_many_arguments)]
+    fn window(
+        &mut self,
+        trial: &mut BlendingTrial,
+        steps: u32,
+        autopilot_flies: bool,
+        phase: &str,
+        trial_index: u32,
+        trial_reward: &mut f64,
+        pacer: &mut Pacer,
+    ) -> Result<f64, StationError> {
+        let stale_limit = self.study.file.station.stale_emotion_s;
+        let state_period = u64::from(self.study.file.station.game_state_period_steps);
+        let mut total = 0.0;
+        for _ in 0..steps {
+            let stale = trial.emotion_age_s() > stale_limit;
+            if stale != self.status.stale_emotion {
+                self.status.stale_emotion = stale;
+                self.link.publish_status(self.status.clone())?;
+            }
+            if stale {
+                self.status.stale_steps_total += 1;
+            }
+            let autopilot = autopilot_flies || stale;
+            let step = trial.step(autopilot, self.autopilot).map_err(|e| self.err(e))?;
+            total += step.reward;
+            *trial_reward += step.reward;
+            self.link.publish_emotion(&trial.take_face_samples())?;
+            if trial.game_step().is_multiple_of(state_period) || step.outcome.is_some() {
+                self.link.publish_state(GameStateBody {
+                    phase: phase.into(),
+                    trial: trial_index,
+                    game_step: trial.game_step(),
+                    lander: trial.lander_obs().to_vec(),
+                    disturbed: trial.disturbed(),
+                    controller: if autopilot { "autopilot" } else { "human" }.into(),
+                    trial_reward: *trial_reward,
+                    outcome: step.outcome.map(outcome_name),
+                })?;
+            }
+            pacer.tick();
+        }
+        Ok(total)
+    }
+
+    fn new_trial(&self, seed: u64) -> Result<BlendingTrial, StationError> {
+        let p = &self.study.file.protocol;
+        BlendingTrial::with_disturbance(
+            &self.subject.profile,
+            p.disturbance.kind(),
+            p.steps_per_s,
+            self.study.file.station.face_rate_hz,
+            seed,
+        )
+        .map_err(|e| self.err(e))
+    }
+}
+
+fn outcome_name(outcome: Outcome) -> String {
+    match outcome {
+        Outcome::Landed => "landed",
+        Outcome::Crash => "crash",
+        Outcome::OutOfBounds => "out_of_bounds",
+        Outcome::TimeLimit => "time_limit",
+    }
+    .into()
+}
+
+/// Real-time pacing: one step per `1 / steps_per_s` of wall-clock time; nothing when simulated.
+struct Pacer {
+    period: Option<Duration>,
+    next: Instant,
+}
+
+impl Pacer {
+    fn new(pace: Pace, steps_per_s: f64) -> Self {
+        let period = (pace == Pace::RealTime).then(|| Duration::from_secs_f64(1.0 / steps_per_s));
+        Self { period, next: Instant::now() }
+    }
+
+    fn tick(&mut self) {
+        if let Some(period) = self.period {
+            self.next += period;
+            let now = Instant::now();
+            if self.next > now {
+                std::thread::sleep(self.next - now);
+            } else if now - self.next > period * 10 {
+                // Far behind (the machine stalled): do not sprint to catch up.
+                self.next = now;
+            }
+        }
+    }
+}
+
+/// Runs `subject`'s whole session: registration, the training trials with their decisions and
+/// transitions, and an evaluation block after each.
+pub fn run_session<L: StationLink>(
+    study: &Study,
+    subject: &ResolvedSubject,
+    autopilot: &A2cPolicy,
+    link: &mut L,
+) -> Result<SessionResult, StationError> {
+    let p = study.file.protocol.clone();
+    let register_timeout = Duration::from_secs_f64(study.file.station.register_timeout_s);
+    let mut status = StationStatusBody {
+        state: "registering".into(),
+        agent: subject.agent.clone(),
+        trial: 0,
+        decision_index: 0,
+        policy_version: 0,
+        stale_emotion: false,
+        stale_steps_total: 0,
+        lockstep_timeouts: 0,
+        rejected_total: 0,
+        stage_means: None,
+        error: None,
+    };
+    link.publish_status(status.clone())?;
+    let (header, bytes) = link.await_policy(&|_| true, register_timeout)?.ok_or_else(|| StationError::NoPolicy {
+        station: subject.station.clone(),
+        agent: subject.agent.clone(),
+        waited: register_timeout,
+    })?;
+    let snapshot = &bytes[bytes.len() - header.snapshot_bytes as usize..];
+    let policy = Policy::from_snapshot(snapshot, OBS_DIM, ACT_DIM, tch::Device::Cpu).map_err(|e| {
+        StationError::BadPolicy { station: subject.station.clone(), agent: subject.agent.clone(), message: e.to_string() }
+    })?;
+    status.policy_version = header.policy_version;
+    let mut s = Session { study, subject, autopilot, link, held: Held { header, policy }, status };
+
+    let lockstep = study.file.study.timing == Timing::Lockstep;
+    let mut actions = Rng::derived(subject.seed, ACTION_STREAM);
+    let mut pacer = Pacer::new(study.file.station.pace, p.steps_per_s);
+    let mut result = SessionResult {
+        subject: subject.id.clone(),
+        profile: subject.profile.name.clone(),
+        agent: subject.agent.clone(),
+        station: subject.station.clone(),
+        stage_means: Vec::new(),
+        stage_trial_rewards: Vec::new(),
+        training_rewards: Vec::new(),
+        human_decisions: 0,
+        decisions: 0,
+        stale_steps: 0,
+        lockstep_timeouts: 0,
+        evaluation_policy_versions: Vec::new(),
+        rejected_messages: 0,
+    };
+    let dpt = u64::from(p.decisions_per_trial);
+    for t in 0..p.training_trials {
+        s.status.trial = t;
+        s.set_state("training")?;
+        let mut trial = s.new_trial(trial_seed(Rng::derived(subject.seed, TRAINING_STREAM).next_u64(), t))?;
+        let mut trial_reward = 0.0;
+        for d in 0..dpt {
+            let index = u64::from(t) * dpt + d;
+            if lockstep && index > 0 {
+                s.wait_for(&|h: &PolicyHeader| h.ingested_through.is_some_and(|i| i + 1 >= index))?;
+            } else if !lockstep {
+                s.poll_newer()?;
+            }
+            let obs = trial.newest_probs().to_vec();
+            let action = if s.held.header.warmup {
+                vec![actions.uniform(-1.0, 1.0) as f32]
+            } else {
+                s.held.policy.sample(&obs, &mut actions).map_err(|e| s.err(e))?
+            };
+            let human = action.first().copied().unwrap_or(0.0) > 0.0;
+            let stale_now = trial.emotion_age_s() > study.file.station.stale_emotion_s;
+            s.status.decision_index = index;
+            s.link.publish_decision(DecisionBody {
+                decision_index: index,
+                game_step: trial.game_step(),
+                action: action.first().copied().unwrap_or(0.0),
+                controller: if human && !stale_now { "human" } else { "autopilot" }.into(),
+                policy_version: s.held.header.policy_version,
+                stale_emotion: stale_now,
+            })?;
+            result.decisions += 1;
+            result.human_decisions += u64::from(human);
+            let reward =
+                s.window(&mut trial, p.decision_period_steps, !human, "training", t, &mut trial_reward, &mut pacer)?;
+            s.link.publish_transition(TransitionBody {
+                agent: subject.agent.clone(),
+                decision_index: index,
+                obs,
+                action,
+                reward: reward as f32,
+                next_obs: trial.newest_probs().to_vec(),
+                // The blending task never terminates: landers restart inside the trial.
+                terminated: false,
+                truncated: d + 1 == dpt,
+                partial_trial: false,
+            })?;
+        }
+        let steps = dpt * u64::from(p.decision_period_steps);
+        result.training_rewards.push(trial_reward * 1000.0 / steps as f64);
+
+        s.set_state("offline_wait")?;
+        let done = t + 1;
+        s.wait_for(&|h: &PolicyHeader| h.offline_done_trials >= done)?;
+        s.set_state("evaluating")?;
+        let rewards = evaluate(&mut s, &mut pacer, t)?;
+        result.stage_means.push(rewards.iter().sum::<f64>() / rewards.len().max(1) as f64);
+        result.stage_trial_rewards.push(rewards);
+        result.evaluation_policy_versions.push(s.held.header.policy_version);
+    }
+    result.stale_steps = s.status.stale_steps_total;
+    result.lockstep_timeouts = s.status.lockstep_timeouts;
+    result.rejected_messages = s.link.rejected();
+    s.status.stage_means = Some(result.stage_means.clone());
+    s.set_state("done")?;
+    Ok(result)
+}
+
+/// The evaluation block after training stage `stage`: the deterministic policy on the study's
+/// evaluation trials (the baselines fly the same ones). Reward per trial, scaled to 1000 steps.
+fn evaluate<L: StationLink>(s: &mut Session<'_, L>, pacer: &mut Pacer, stage: u32) -> Result<Vec<f64>, StationError> {
+    let p = s.study.file.protocol.clone();
+    let eval_seed = s.study.evaluation_seed();
+    let mut rewards = Vec::new();
+    for i in 0..p.evaluation_trials {
+        let mut trial = s.new_trial(trial_seed(eval_seed, i))?;
+        let mut total = 0.0;
+        let mut done = 0;
+        while done < p.evaluation_trial_steps {
+            let steps = p.decision_period_steps.min(p.evaluation_trial_steps - done);
+            let action = s.held.policy.act(&trial.newest_probs()).map_err(|e| s.err(e))?;
+            let human = action.first().copied().unwrap_or(0.0) > 0.0;
+            let mut running = total;
+            total += s.window(&mut trial, steps, !human, "evaluation", stage, &mut running, pacer)?;
+            done += steps;
+        }
+        rewards.push(total * 1000.0 / f64::from(p.evaluation_trial_steps));
+    }
+    Ok(rewards)
+}

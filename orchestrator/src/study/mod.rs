@@ -1,0 +1,449 @@
+//! Study files: what a study runs, declared in TOML.
+//!
+//! Every field has a default, documented here and only here (the `Default` impls below);
+//! `studies/paper.toml` spells all of them out for the paper's protocol, and `blendlab demo` runs
+//! it. Unknown fields are errors, so a misspelt setting cannot silently take its default. A
+//! study is resolved (defaults filled, subjects checked against the profiles) before anything
+//! starts, and the resolved file is saved with the results.
+//!
+//! ```toml
+//! [study]      # format_version = 1, id, seed, timing = "lockstep" | "async"
+//! [protocol]   # training_trials, decisions_per_trial, offline_gradient_steps,
+//!              # evaluation_trials, evaluation_trial_steps, decision_period_steps, steps_per_s,
+//!              # disturbance = "fog" | "blur" | "wind"
+//! [station]    # pace = "simulated" | "real_time", face_rate_hz, stale_emotion_s,
+//!              # lockstep_timeout_s, register_timeout_s, game_state_period_steps
+//! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
+//!              # reward_scale, learning_starts_transitions, seed, torch_threads, device
+//! [[subjects]] # id, profile, agent (default: the subject's own), station (default: st-<id>), seed
+//! ```
+
+pub mod results;
+pub mod run;
+
+use std::path::{Path, PathBuf};
+
+use blendlab_env::DisturbanceKind;
+use blendlab_env::rng::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::protocol::valid_id;
+use crate::subjects::{SubjectProfile, builtin_profiles, load_profiles};
+
+pub const STUDY_FORMAT_VERSION: u32 = 1;
+/// The paper's protocol with the six built-in subjects: what `blendlab demo` runs.
+pub const PAPER_STUDY: &str = include_str!("../../../studies/paper.toml");
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Timing {
+    /// Stations wait for the policy that includes their previous transition; the learner ingests
+    /// in a fixed order. Results depend on the seeds only.
+    Lockstep,
+    /// Stations use the newest policy they have; the learner ingests as transitions arrive.
+    Async,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Pace {
+    /// As fast as the machine goes (simulated operators).
+    Simulated,
+    /// `steps_per_s` of wall-clock time (a person at the keyboard).
+    RealTime,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StudySection {
+    pub format_version: u32,
+    pub id: String,
+    pub seed: u64,
+    pub timing: Timing,
+}
+
+impl Default for StudySection {
+    fn default() -> Self {
+        Self { format_version: STUDY_FORMAT_VERSION, id: String::new(), seed: 0, timing: Timing::Lockstep }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ProtocolSection {
+    pub training_trials: u32,
+    pub decisions_per_trial: u32,
+    /// Gradient steps of the offline phase after each training trial (the paper's 2 minutes).
+    pub offline_gradient_steps: u32,
+    pub evaluation_trials: u32,
+    pub evaluation_trial_steps: u32,
+    pub decision_period_steps: u32,
+    pub steps_per_s: f64,
+    pub disturbance: DisturbanceName,
+}
+
+impl Default for ProtocolSection {
+    fn default() -> Self {
+        Self {
+            training_trials: 3,
+            decisions_per_trial: 120,
+            offline_gradient_steps: 500,
+            evaluation_trials: 10,
+            evaluation_trial_steps: 1000,
+            decision_period_steps: 50,
+            steps_per_s: 10.0,
+            disturbance: DisturbanceName::Fog,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DisturbanceName {
+    Fog,
+    Blur,
+    Wind,
+}
+
+impl DisturbanceName {
+    pub fn kind(self) -> DisturbanceKind {
+        match self {
+            Self::Fog => DisturbanceKind::Fog,
+            Self::Blur => DisturbanceKind::Blur,
+            Self::Wind => DisturbanceKind::Wind,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StationSection {
+    pub pace: Pace,
+    pub face_rate_hz: f64,
+    /// An emotion sample older than this hands the lander to the autopilot at once.
+    pub stale_emotion_s: f64,
+    /// A lockstep station waits this long for its policy, then goes on with the last one.
+    pub lockstep_timeout_s: f64,
+    /// How long a station keeps asking for its agent's first policy.
+    pub register_timeout_s: f64,
+    /// Game state is published every this many steps.
+    pub game_state_period_steps: u32,
+}
+
+impl Default for StationSection {
+    fn default() -> Self {
+        Self {
+            pace: Pace::Simulated,
+            face_rate_hz: 3.0,
+            stale_emotion_s: 2.0,
+            lockstep_timeout_s: 60.0,
+            register_timeout_s: 20.0,
+            game_state_period_steps: 5,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerSection {
+    pub hidden: Vec<i64>,
+    /// The update-to-data ratio: gradient steps per ingested transition.
+    pub gradient_steps_per_transition: u32,
+    pub batch_size: u32,
+    pub learning_rate: f64,
+    pub gamma: f64,
+    /// Window rewards (summed standard reward over 50 steps, hundreds) are scaled by this
+    /// before the learner sees them.
+    pub reward_scale: f64,
+    /// Transitions per agent before it trains; until then stations act uniformly at random.
+    pub learning_starts_transitions: u32,
+    pub seed: u64,
+    /// libtorch intra-op threads; pinned so that results do not depend on the machine.
+    pub torch_threads: i32,
+    /// `cpu` or `cuda` / `cuda:N`.
+    pub device: String,
+}
+
+impl Default for LearnerSection {
+    fn default() -> Self {
+        // Chosen with `orchestrator/examples/blend_sim.rs`: a small network, a high
+        // update-to-data ratio (360 transitions per subject are all the data there is) and a
+        // short horizon (a window's consequences are mostly inside it).
+        Self {
+            hidden: vec![64, 64],
+            gradient_steps_per_transition: 20,
+            batch_size: 128,
+            learning_rate: 3e-4,
+            gamma: 0.5,
+            reward_scale: 0.01,
+            learning_starts_transitions: 60,
+            seed: 1,
+            torch_threads: 1,
+            device: "cpu".into(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SubjectEntry {
+    /// Pseudonymous id, used on the wire and in files.
+    pub id: String,
+    /// A built-in profile, or one of `profiles_file`.
+    pub profile: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agent: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub station: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StudyFile {
+    pub study: StudySection,
+    #[serde(default)]
+    pub protocol: ProtocolSection,
+    #[serde(default)]
+    pub station: StationSection,
+    #[serde(default)]
+    pub learner: LearnerSection,
+    /// Extra profiles (the JSON format of `orchestrator/src/subjects/mod.rs`), relative to the
+    /// study file.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub profiles_file: Option<PathBuf>,
+    pub subjects: Vec<SubjectEntry>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StudyError {
+    #[error("{file}:{line}: {reason}")]
+    Invalid { file: String, line: usize, reason: String },
+    #[error("{file}: {reason}")]
+    File { file: String, reason: String },
+}
+
+/// One subject as the study runs it: everything resolved.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResolvedSubject {
+    pub id: String,
+    pub profile: SubjectProfile,
+    pub agent: String,
+    pub station: String,
+    pub seed: u64,
+}
+
+/// A checked study: the file with its defaults, and its subjects resolved.
+#[derive(Debug, Clone)]
+pub struct Study {
+    pub file: StudyFile,
+    pub subjects: Vec<ResolvedSubject>,
+    /// Where it was read from (for messages).
+    pub source: String,
+}
+
+/// Trial seeds of the evaluation blocks: the same ten trials for every subject and stage, and
+/// for the baselines, so that every comparison is paired.
+const EVALUATION_STREAM: u64 = 0xE7A1;
+
+impl Study {
+    pub fn id(&self) -> &str {
+        &self.file.study.id
+    }
+
+    pub fn evaluation_seed(&self) -> u64 {
+        Rng::derived(self.file.study.seed, EVALUATION_STREAM).next_u64()
+    }
+
+    /// Subjects that feed `agent`, in the study's order.
+    pub fn contributors(&self, agent: &str) -> Vec<&ResolvedSubject> {
+        self.subjects.iter().filter(|s| s.agent == agent).collect()
+    }
+
+    /// Agents in order of first appearance.
+    pub fn agents(&self) -> Vec<String> {
+        let mut agents: Vec<String> = Vec::new();
+        for s in &self.subjects {
+            if !agents.contains(&s.agent) {
+                agents.push(s.agent.clone());
+            }
+        }
+        agents
+    }
+
+    pub fn subject(&self, id: &str) -> Option<&ResolvedSubject> {
+        self.subjects.iter().find(|s| s.id == id)
+    }
+
+    /// The decision index of the last transition of the whole training of one subject.
+    pub fn total_decisions(&self) -> u64 {
+        u64::from(self.file.protocol.training_trials) * u64::from(self.file.protocol.decisions_per_trial)
+    }
+
+    /// The resolved file as TOML (saved beside results).
+    pub fn resolved_toml(&self) -> String {
+        toml::to_string(&self.file).unwrap_or_default()
+    }
+
+    pub fn load(path: &Path) -> Result<Self, StudyError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| StudyError::File { file: path.display().to_string(), reason: format!("cannot read: {e}") })?;
+        Self::parse(&text, &path.display().to_string(), path.parent())
+    }
+
+    /// The built-in paper study.
+    pub fn paper() -> Result<Self, StudyError> {
+        Self::parse(PAPER_STUDY, "studies/paper.toml (built in)", None)
+    }
+
+    /// Parses and checks a study; `source` names it in errors, `base_dir` resolves
+    /// `profiles_file`.
+    pub fn parse(text: &str, source: &str, base_dir: Option<&Path>) -> Result<Self, StudyError> {
+        let at = |span: Option<std::ops::Range<usize>>, reason: String| StudyError::Invalid {
+            file: source.into(),
+            line: span.map_or(1, |s| line_of(text, s.start)),
+            reason,
+        };
+        let file: StudyFile = toml::from_str(text).map_err(|e| at(e.span(), e.message().to_string()))?;
+        // Where a field sits, for the checks below that serde cannot do.
+        let line_for = |needle: &str, nth: usize| -> Option<std::ops::Range<usize>> {
+            text.match_indices(needle).nth(nth).map(|(i, _)| i..i)
+        };
+        let s = &file.study;
+        if s.format_version != STUDY_FORMAT_VERSION {
+            return Err(at(
+                line_for("format_version", 0),
+                format!("format_version {} (this build reads {STUDY_FORMAT_VERSION})", s.format_version),
+            ));
+        }
+        if !valid_id(&s.id) {
+            return Err(at(line_for("id", 0), format!("study id `{}` is not 1-64 of A-Z a-z 0-9 _ -", s.id)));
+        }
+        check_numbers(&file).map_err(|(field, reason)| at(line_for(field, 0), format!("`{field}` {reason}")))?;
+
+        let mut profiles = builtin_profiles().map_err(|e| at(None, e.to_string()))?;
+        if let Some(extra) = &file.profiles_file {
+            let path = base_dir.map_or_else(|| extra.clone(), |d| d.join(extra));
+            let loaded = load_profiles(&path).map_err(|e| at(line_for("profiles_file", 0), e.to_string()))?;
+            profiles.retain(|p| !loaded.iter().any(|l| l.name == p.name));
+            profiles.extend(loaded);
+        }
+        if file.subjects.is_empty() {
+            return Err(at(None, "a study needs at least one [[subjects]] entry".into()));
+        }
+        let mut subjects = Vec::new();
+        for (i, entry) in file.subjects.iter().enumerate() {
+            let here = line_for("[[subjects]]", i);
+            let profile = profiles.iter().find(|p| p.name == entry.profile).ok_or_else(|| {
+                let known: Vec<&str> = profiles.iter().map(|p| p.name.as_str()).collect();
+                at(
+                    line_for(&format!("\"{}\"", entry.profile), 0).or(here.clone()),
+                    format!("subject `{}`: unknown profile `{}` (known: {})", entry.id, entry.profile, known.join(", ")),
+                )
+            })?;
+            let agent = entry.agent.clone().unwrap_or_else(|| entry.id.clone());
+            let station = entry.station.clone().unwrap_or_else(|| format!("st-{}", entry.id));
+            for (what, id) in [("subject id", &entry.id), ("agent", &agent), ("station", &station)] {
+                if !valid_id(id) {
+                    return Err(at(here.clone(), format!("{what} `{id}` is not 1-64 of A-Z a-z 0-9 _ -")));
+                }
+            }
+            if subjects.iter().any(|s: &ResolvedSubject| s.id == entry.id) {
+                return Err(at(here, format!("subject `{}` appears twice", entry.id)));
+            }
+            if subjects.iter().any(|s: &ResolvedSubject| s.station == station) {
+                return Err(at(here, format!("station `{station}` is given two subjects")));
+            }
+            let seed = entry.seed.unwrap_or_else(|| Rng::derived(s.seed, i as u64 + 1).next_u64());
+            subjects.push(ResolvedSubject { id: entry.id.clone(), profile: profile.clone(), agent, station, seed });
+        }
+        Ok(Self { file, subjects, source: source.into() })
+    }
+}
+
+fn line_of(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())].bytes().filter(|b| *b == b'\n').count() + 1
+}
+
+/// The ranges serde cannot express; the field's name and what is wrong with it.
+fn check_numbers(file: &StudyFile) -> Result<(), (&'static str, String)> {
+    let p = &file.protocol;
+    let positive_u = [
+        ("training_trials", p.training_trials),
+        ("decisions_per_trial", p.decisions_per_trial),
+        ("evaluation_trial_steps", p.evaluation_trial_steps),
+        ("decision_period_steps", p.decision_period_steps),
+        ("gradient_steps_per_transition", file.learner.gradient_steps_per_transition),
+        ("batch_size", file.learner.batch_size),
+        ("game_state_period_steps", file.station.game_state_period_steps),
+    ];
+    for (name, v) in positive_u {
+        if v == 0 {
+            return Err((name, "must be at least 1".into()));
+        }
+    }
+    let positive_f = [
+        ("steps_per_s", p.steps_per_s),
+        ("face_rate_hz", file.station.face_rate_hz),
+        ("stale_emotion_s", file.station.stale_emotion_s),
+        ("lockstep_timeout_s", file.station.lockstep_timeout_s),
+        ("register_timeout_s", file.station.register_timeout_s),
+        ("learning_rate", file.learner.learning_rate),
+        ("reward_scale", file.learner.reward_scale),
+    ];
+    for (name, v) in positive_f {
+        if !(v.is_finite() && v > 0.0) {
+            return Err((name, format!("must be a positive number, not {v}")));
+        }
+    }
+    if !(0.0..1.0).contains(&file.learner.gamma) {
+        return Err(("gamma", format!("must be in [0, 1), not {}", file.learner.gamma)));
+    }
+    if file.learner.hidden.is_empty() || file.learner.hidden.iter().any(|h| *h <= 0 || *h > 4096) {
+        return Err(("hidden", format!("must be 1-4096 units per layer, not {:?}", file.learner.hidden)));
+    }
+    if file.learner.torch_threads < 1 {
+        return Err(("torch_threads", "must be at least 1".into()));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_paper_study_resolves_with_six_subjects_and_personal_agents() {
+        let study = Study::paper().expect("paper");
+        assert_eq!(study.subjects.len(), 6);
+        assert_eq!(study.agents().len(), 6);
+        assert_eq!(study.file.protocol.decisions_per_trial, 120);
+        assert_eq!(study.subjects[0].station, "st-s01");
+        let again = Study::parse(&study.resolved_toml(), "resolved", None).expect("resolved file parses");
+        assert_eq!(again.file, study.file);
+        assert_eq!(again.subjects, study.subjects);
+    }
+
+    fn error(text: &str) -> String {
+        Study::parse(text, "bad.toml", None).expect_err("refused").to_string()
+    }
+
+    #[test]
+    fn bad_files_are_refused_with_file_line_and_reason() {
+        let base = "[study]\nid = \"x\"\n\n[[subjects]]\nid = \"a\"\nprofile = \"expressive\"\n";
+        assert!(Study::parse(base, "ok.toml", None).is_ok());
+        let e = error(&base.replace("\"expressive\"", "\"nobody\""));
+        assert!(e.starts_with("bad.toml:6:") && e.contains("unknown profile `nobody`"), "{e}");
+        let e = error(&format!("{base}\n[protocol]\ntraining_trials = -3\n"));
+        assert!(e.starts_with("bad.toml:9:"), "{e}");
+        let e = error(&format!("{base}\n[protocol]\ndecisions_per_trial = 0\n"));
+        assert!(e.starts_with("bad.toml:9:") && e.contains("at least 1"), "{e}");
+        let e = error(&format!("{base}\n[learner]\ngama = 0.9\n"));
+        assert!(e.contains("unknown field `gama`"), "{e}");
+        let e = error(&base.replace("id = \"x\"", "id = \"a/b\""));
+        assert!(e.starts_with("bad.toml:2:") && e.contains("a/b"), "{e}");
+        let twice = format!("{base}\n[[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n");
+        assert!(error(&twice).contains("appears twice"), "{}", error(&twice));
+    }
+}

@@ -1,0 +1,158 @@
+//! A study's results: per subject, the paper's Table 1 (mean evaluation reward after each
+//! training stage) between the subject's baselines on the same evaluation trials, and the
+//! normalised score (0: the better of always-human and always-autopilot, 1: the oracle).
+
+use serde::{Deserialize, Serialize};
+
+use crate::station::session::SessionResult;
+use crate::subjects::baselines::{Estimate, ProfileBaselines, estimate};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SubjectResult {
+    /// The profile's name (`blendlab subjects list`).
+    pub name: String,
+    /// The pseudonymous subject id of the study file.
+    pub subject: String,
+    pub agent: String,
+    pub station: String,
+    pub separability_auc: f64,
+    /// Mean reward per evaluation trial after each training stage.
+    pub stage_means: Vec<f64>,
+    pub stages: Vec<Estimate>,
+    pub oracle: Estimate,
+    pub always_human: Estimate,
+    pub always_autopilot: Estimate,
+    pub random: Estimate,
+    /// After the last stage; `null` where the oracle does no better than the better floor
+    /// (a subject with nothing to learn: no blending can beat its floor).
+    pub normalised_score: Option<f64>,
+    pub normalised_stage_scores: Vec<Option<f64>>,
+    pub training_rewards: Vec<f64>,
+    /// Fraction of training decisions that gave the human control.
+    pub human_decision_fraction: f64,
+    pub stale_steps: u64,
+    pub lockstep_timeouts: u64,
+}
+
+/// 0 at the better floor, 1 at the oracle. `None` where the oracle is no better than the floor
+/// (nothing to learn).
+pub fn normalised(value: f64, baselines: &ProfileBaselines) -> Option<f64> {
+    let floor = baselines.always_human.mean.max(baselines.always_autopilot.mean);
+    let span = baselines.oracle.mean - floor;
+    (span > 1e-9).then(|| (value - floor) / span)
+}
+
+pub fn subject_result(session: &SessionResult, baselines: &ProfileBaselines) -> SubjectResult {
+    let normalised_stage_scores: Vec<Option<f64>> = session.stage_means.iter().map(|m| normalised(*m, baselines)).collect();
+    SubjectResult {
+        name: session.profile.clone(),
+        subject: session.subject.clone(),
+        agent: session.agent.clone(),
+        station: session.station.clone(),
+        separability_auc: baselines.separability_auc,
+        stage_means: session.stage_means.clone(),
+        stages: session.stage_trial_rewards.iter().map(|r| estimate(r)).collect(),
+        oracle: baselines.oracle.clone(),
+        always_human: baselines.always_human.clone(),
+        always_autopilot: baselines.always_autopilot.clone(),
+        random: baselines.random.clone(),
+        normalised_score: normalised_stage_scores.last().copied().flatten(),
+        normalised_stage_scores,
+        training_rewards: session.training_rewards.clone(),
+        human_decision_fraction: session.human_decisions as f64 / session.decisions.max(1) as f64,
+        stale_steps: session.stale_steps,
+        lockstep_timeouts: session.lockstep_timeouts,
+    }
+}
+
+fn score_text(score: Option<f64>) -> String {
+    score.map_or_else(|| "n/a".into(), |s| format!("{s:.2}"))
+}
+
+pub fn median(values: &[f64]) -> f64 {
+    let mut sorted: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    sorted.sort_by(f64::total_cmp);
+    match sorted.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => sorted[n / 2],
+        n => (sorted[n / 2 - 1] + sorted[n / 2]) / 2.0,
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StudyResults {
+    pub study: String,
+    pub timing: String,
+    pub subjects: Vec<SubjectResult>,
+    /// Over the subjects whose score is defined; `null` when none is.
+    pub median_normalised_score: Option<f64>,
+    /// Subjects whose oracle does no better than their better floor (score `null`).
+    pub subjects_without_headroom: usize,
+    /// The median over subjects of each stage's mean reward (the paper's learning curve).
+    pub median_stage_means: Vec<f64>,
+    pub wall_s: f64,
+    /// Where the results, the resolved study file and the checkpoints were written.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub out_dir: Option<String>,
+    /// What the learner was offered (received, accepted, duplicates, rejected by reason).
+    pub learner: serde_json::Value,
+}
+
+impl StudyResults {
+    pub fn new(study: &str, timing: &str, subjects: Vec<SubjectResult>) -> Self {
+        let stages = subjects.iter().map(|s| s.stage_means.len()).max().unwrap_or(0);
+        let median_stage_means = (0..stages)
+            .map(|i| median(&subjects.iter().filter_map(|s| s.stage_means.get(i).copied()).collect::<Vec<_>>()))
+            .collect();
+        Self {
+            study: study.into(),
+            timing: timing.into(),
+            median_normalised_score: {
+                let scores: Vec<f64> = subjects.iter().filter_map(|s| s.normalised_score).collect();
+                (!scores.is_empty()).then(|| median(&scores))
+            },
+            subjects_without_headroom: subjects.iter().filter(|s| s.normalised_score.is_none()).count(),
+            median_stage_means,
+            subjects,
+            wall_s: 0.0,
+            out_dir: None,
+            learner: serde_json::Value::Null,
+        }
+    }
+
+    /// The paper's Table 1 per subject, beside the baselines, as text.
+    pub fn table(&self) -> String {
+        let stages = self.median_stage_means.len();
+        let mut out = String::new();
+        let mut header = format!("{:<24} {:>5} ", "subject", "AUC");
+        for i in 0..stages {
+            header.push_str(&format!("{:>9}", format!("stage {}", i + 1)));
+        }
+        header.push_str(&format!(
+            " {:>8} {:>8} {:>9} {:>10}\n",
+            "oracle", "human", "autopilot", "normalised"
+        ));
+        out.push_str(&header);
+        for s in &self.subjects {
+            let mut line = format!("{:<24} {:>5.3} ", format!("{} ({})", s.subject, s.name), s.separability_auc);
+            for m in &s.stage_means {
+                line.push_str(&format!("{m:>9.1}"));
+            }
+            line.push_str(&format!(
+                " {:>8.1} {:>8.1} {:>9.1} {:>10}\n",
+                s.oracle.mean,
+                s.always_human.mean,
+                s.always_autopilot.mean,
+                score_text(s.normalised_score)
+            ));
+            out.push_str(&line);
+        }
+        let mut line = format!("{:<24} {:>5} ", "median", "");
+        for m in &self.median_stage_means {
+            line.push_str(&format!("{m:>9.1}"));
+        }
+        line.push_str(&format!(" {:>8} {:>8} {:>9} {:>10}\n", "", "", "", score_text(self.median_normalised_score)));
+        out.push_str(&line);
+        out
+    }
+}

@@ -1,0 +1,165 @@
+//! Running a study: every station and the learner on one Zenoh session in this process
+//! (`blendlab study run`, `blendlab demo`), or the stations of some subjects against a learner
+//! elsewhere (`blendlab station`). The same session code runs in both, so the same study gives
+//! the same numbers either way (lockstep timing).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use blendlab_agents::autopilot::builtin_policy;
+use blendlab_perception::separability::face_separability;
+
+use super::results::{StudyResults, subject_result};
+use super::{ResolvedSubject, Study};
+use crate::learner::service::{LearnerOptions, LearnerReport, run_learner};
+use crate::net;
+use crate::station::link::ZenohStationLink;
+use crate::station::session::{SessionResult, run_session};
+use crate::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("{0}")]
+    Net(#[from] net::NetError),
+    #[error("{0}")]
+    Station(#[from] crate::station::session::StationError),
+    #[error("{0}")]
+    Learner(#[from] crate::learner::service::LearnerError),
+    #[error("baselines of `{subject}`: {message}")]
+    Baselines { subject: String, message: String },
+    #[error("{path}: {message}")]
+    Output { path: String, message: String },
+    #[error("{0}")]
+    Thread(String),
+}
+
+/// The session id of a subject's (only) session in this studies; the orchestrator
+/// will number re-runs.
+pub fn session_id(subject: &ResolvedSubject) -> String {
+    format!("{}-1", subject.id)
+}
+
+/// Runs the sessions of `subjects` on `session`, one thread per station, and returns their
+/// results in the order given. `progress` hears of each finished session.
+pub fn run_stations(
+    session: &zenoh::Session,
+    study: &Study,
+    subjects: &[ResolvedSubject],
+    progress: &(dyn Fn(&SessionResult) + Sync),
+) -> Result<Vec<SessionResult>, RunError> {
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = subjects
+            .iter()
+            .map(|subject| {
+                scope.spawn(move || -> Result<SessionResult, RunError> {
+                    tch::set_num_threads(study.file.learner.torch_threads);
+                    let autopilot = builtin_policy(tch::Device::Cpu)
+                        .map_err(|e| RunError::Thread(format!("loading the autopilot: {e}")))?;
+                    let mut link = ZenohStationLink::open(session, study, subject, &session_id(subject))?;
+                    let result = run_session(study, subject, &autopilot, &mut link);
+                    if let Err(e) = &result {
+                        use crate::station::session::StationLink as _;
+                        let mut status = crate::protocol::StationStatusBody {
+                            state: "failed".into(),
+                            agent: subject.agent.clone(),
+                            trial: 0,
+                            decision_index: 0,
+                            policy_version: 0,
+                            stale_emotion: false,
+                            stale_steps_total: 0,
+                            lockstep_timeouts: 0,
+                            rejected_total: 0,
+                            stage_means: None,
+                            error: None,
+                        };
+                        status.error = Some(e.to_string());
+                        let _ = link.publish_status(status);
+                    }
+                    let result = result?;
+                    progress(&result);
+                    Ok(result)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().map_err(|_| RunError::Thread("a station thread panicked".into()))?)
+            .collect()
+    })
+}
+
+/// Every subject's baselines on the study's evaluation trials (the ones its stations fly).
+pub fn study_baselines(study: &Study) -> Result<Vec<ProfileBaselines>, RunError> {
+    let p = &study.file.protocol;
+    let settings = TrialSettings {
+        trial_steps: p.evaluation_trial_steps,
+        decision_period_steps: p.decision_period_steps,
+        steps_per_s: p.steps_per_s,
+        trials: p.evaluation_trials,
+        seed: study.evaluation_seed(),
+        face_rate_hz: study.file.station.face_rate_hz,
+        disturbance: p.disturbance.kind(),
+    };
+    let autopilot =
+        builtin_policy(tch::Device::Cpu).map_err(|e| RunError::Thread(format!("loading the autopilot: {e}")))?;
+    study
+        .subjects
+        .iter()
+        .map(|s| {
+            let fail = |message: String| RunError::Baselines { subject: s.id.clone(), message };
+            let auc = face_separability(&s.profile.face, study.file.station.face_rate_hz, 0.0, 20.0, 0)
+                .map_err(|e| fail(e.to_string()))?
+                .auc;
+            profile_baselines(&s.profile, &autopilot, &settings, auc).map_err(|e| fail(e.to_string()))
+        })
+        .collect()
+}
+
+/// The whole study in this process: the learner and every station on one in-process Zenoh
+/// session, the baselines computed beside them.
+pub fn run_in_process(
+    study: &Study,
+    checkpoint_dir: Option<PathBuf>,
+    progress: &(dyn Fn(&SessionResult) + Sync),
+) -> Result<(StudyResults, LearnerReport), RunError> {
+    let started = Instant::now();
+    tch::set_num_threads(study.file.learner.torch_threads);
+    let session = zenoh::Wait::wait(zenoh::open(net::local_config()?))
+        .map_err(net::zenoh_err("opening the study's in-process Zenoh session"))?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let options = LearnerOptions { checkpoint_dir, until_done: true };
+    let (sessions, learner, baselines) = std::thread::scope(|scope| {
+        let learner = scope.spawn(|| run_learner(&session, study, &options, stop.clone()));
+        let baselines = scope.spawn(|| study_baselines(study));
+        let sessions = run_stations(&session, study, &study.subjects, progress);
+        if sessions.is_err() {
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+        let learner = learner.join().map_err(|_| RunError::Thread("the learner thread panicked".into()));
+        let baselines = baselines.join().map_err(|_| RunError::Thread("the baselines thread panicked".into()));
+        (sessions, learner, baselines)
+    });
+    let sessions = sessions?;
+    let learner = learner??;
+    let baselines = baselines??;
+    let _ = zenoh::Wait::wait(session.close());
+    let subjects = sessions.iter().zip(&baselines).map(|(s, b)| subject_result(s, b)).collect();
+    let timing = format!("{:?}", study.file.study.timing).to_lowercase();
+    let mut results = StudyResults::new(study.id(), &timing, subjects);
+    results.wall_s = started.elapsed().as_secs_f64();
+    results.learner = serde_json::to_value(&learner.counts).unwrap_or_default();
+    Ok((results, learner))
+}
+
+/// Writes `results.json` and the resolved `study.toml` into `dir`.
+pub fn write_results(dir: &Path, study: &Study, results: &StudyResults) -> Result<(), RunError> {
+    let out = |path: &Path, e: std::io::Error| RunError::Output { path: path.display().to_string(), message: e.to_string() };
+    std::fs::create_dir_all(dir).map_err(|e| out(dir, e))?;
+    let path = dir.join("study.toml");
+    std::fs::write(&path, study.resolved_toml()).map_err(|e| out(&path, e))?;
+    let path = dir.join("results.json");
+    let text = serde_json::to_string_pretty(results).unwrap_or_default();
+    std::fs::write(&path, text).map_err(|e| out(&path, e))
+}

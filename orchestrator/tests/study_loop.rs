@@ -1,0 +1,282 @@
+//! The study loop over real Zenoh sessions on 127.0.0.1: one process against several, 32 async
+//! stations against one learner, and hostile input on every key the processes listen to.
+
+use std::io::Read as _;
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use blendlab_orchestrator::learner::service::{LearnerOptions, LearnerReport, run_learner};
+use blendlab_orchestrator::net;
+use blendlab_orchestrator::protocol::{self, StudyKeys};
+use blendlab_orchestrator::station::session::SessionResult;
+use blendlab_orchestrator::study::Study;
+use blendlab_orchestrator::study::run::run_stations;
+use zenoh::Wait as _;
+
+const PROFILES: [&str; 6] = ["expressive", "smiler", "noisy-detections", "confused-fearful", "subtle", "stoic"];
+
+/// A short study: `subjects` subjects cycling through the built-in profiles, `pools` of them
+/// sharing an agent when `pools` is given.
+fn study_text(id: &str, timing: &str, subjects: usize, pools: Option<usize>, decisions: u32) -> String {
+    let mut text = format!(
+        "[study]\nid = \"{id}\"\nseed = 11\ntiming = \"{timing}\"\n\n[protocol]\ntraining_trials = 2\n\
+         decisions_per_trial = {decisions}\noffline_gradient_steps = 10\nevaluation_trials = 2\n\
+         evaluation_trial_steps = 100\n\n[station]\nlockstep_timeout_s = 30.0\n\n[learner]\n\
+         learning_starts_transitions = 4\ngradient_steps_per_transition = 1\nbatch_size = 8\nhidden = [16, 16]\n"
+    );
+    for i in 0..subjects {
+        text.push_str(&format!("\n[[subjects]]\nid = \"p{i:02}\"\nprofile = \"{}\"\n", PROFILES[i % PROFILES.len()]));
+        if let Some(pools) = pools {
+            text.push_str(&format!("agent = \"pool{}\"\n", i % pools));
+        }
+    }
+    text
+}
+
+fn router() -> (zenoh::Session, String) {
+    for _ in 0..5 {
+        let endpoint = net::tcp_endpoint(net::free_local_port().expect("port"));
+        let config = net::router_config(std::slice::from_ref(&endpoint)).expect("config");
+        if let Ok(session) = zenoh::open(config).wait() {
+            return (session, endpoint);
+        }
+    }
+    panic!("no router could bind 127.0.0.1");
+}
+
+fn client(endpoint: &str) -> zenoh::Session {
+    zenoh::open(net::client_config(&[endpoint.to_string()], Duration::from_secs(5)).expect("config"))
+        .wait()
+        .expect("client")
+}
+
+fn learner_thread(endpoint: &str, study: &Study) -> std::thread::JoinHandle<LearnerReport> {
+    let session = client(endpoint);
+    let study = study.clone();
+    std::thread::spawn(move || {
+        let options = LearnerOptions { checkpoint_dir: None, until_done: true };
+        let report = run_learner(&session, &study, &options, Arc::new(AtomicBool::new(false))).expect("learner");
+        let _ = session.close().wait();
+        report
+    })
+}
+
+/// Kills the child when the test ends, however it ends.
+struct Reaped(Child);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn(args: &[&str]) -> Reaped {
+    Reaped(
+        Command::new(env!("CARGO_BIN_EXE_blendlab"))
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn blendlab"),
+    )
+}
+
+/// Waits for the child to exit (at most `limit`) and returns its stdout.
+fn finish(mut child: Reaped, limit: Duration) -> String {
+    let started = Instant::now();
+    loop {
+        if let Some(status) = child.0.try_wait().expect("wait") {
+            let mut out = String::new();
+            if let Some(mut stdout) = child.0.stdout.take() {
+                stdout.read_to_string(&mut out).expect("stdout");
+            }
+            assert!(status.success(), "blendlab exited with {status}");
+            return out;
+        }
+        assert!(started.elapsed() < limit, "blendlab still running after {limit:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn a_lockstep_study_gives_the_same_numbers_in_one_process_and_in_four() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let file = dir.path().join("study.toml");
+    // Three subjects, two of them pooled into one agent, so the lockstep order matters.
+    let mut text = study_text("same-everywhere", "lockstep", 3, None, 10);
+    text = text.replacen("profile = \"smiler\"\n", "profile = \"smiler\"\nagent = \"pool\"\n", 1);
+    text = text.replacen("profile = \"noisy-detections\"\n", "profile = \"noisy-detections\"\nagent = \"pool\"\n", 1);
+    std::fs::write(&file, text).expect("write");
+    let file = file.to_str().expect("utf8");
+    let out = dir.path().join("one");
+
+    let one = finish(spawn(&["study", "run", file, "--json", "--out", out.to_str().expect("utf8")]), Duration::from_secs(300));
+    let one: serde_json::Value = serde_json::from_str(&one).expect("study run --json");
+
+    let port = net::free_local_port().expect("port");
+    let endpoint = net::tcp_endpoint(port);
+    let _router = spawn(&["router", "--listen", &endpoint]);
+    let learner = spawn(&["learner", "--study", file, "--connect", &endpoint, "--until-done", "--json"]);
+    let a = spawn(&["station", "--study", file, "--connect", &endpoint, "--subjects", "p00,p02", "--json"]);
+    let b = spawn(&["station", "--study", file, "--connect", &endpoint, "--subjects", "p01", "--json"]);
+    let mut sessions: Vec<SessionResult> = serde_json::from_str(&finish(a, Duration::from_secs(300))).expect("a");
+    sessions.extend(serde_json::from_str::<Vec<SessionResult>>(&finish(b, Duration::from_secs(300))).expect("b"));
+    let report: serde_json::Value =
+        serde_json::from_str(&finish(learner, Duration::from_secs(60))).expect("learner --json");
+
+    let subjects = one["subjects"].as_array().expect("subjects");
+    assert_eq!(subjects.len(), 3);
+    for subject in subjects {
+        let id = subject["subject"].as_str().expect("id");
+        let remote = sessions.iter().find(|s| s.subject == id).expect("a session per subject");
+        let local_stages: Vec<f64> = serde_json::from_value(subject["stage_means"].clone()).expect("stages");
+        let local_training: Vec<f64> = serde_json::from_value(subject["training_rewards"].clone()).expect("training");
+        assert_eq!(local_stages, remote.stage_means, "{id}: evaluation differs");
+        assert_eq!(local_training, remote.training_rewards, "{id}: training differs");
+        assert_eq!(remote.lockstep_timeouts, 0);
+    }
+    assert_eq!(report["counts"]["accepted"], 60, "{report}");
+    assert_eq!(one["learner"]["accepted"], 60);
+}
+
+#[test]
+fn thirty_two_async_stations_deliver_every_transition_exactly_once() {
+    let study = Study::parse(&study_text("crowd", "async", 32, Some(4), 12), "crowd.toml", None).expect("study");
+    let (router, endpoint) = router();
+    let learner = learner_thread(&endpoint, &study);
+    // Four station machines of eight stations each, each machine its own Zenoh session.
+    let results: Vec<SessionResult> = std::thread::scope(|scope| {
+        let handles: Vec<_> = study
+            .subjects
+            .chunks(8)
+            .map(|group| {
+                let (endpoint, study) = (&endpoint, &study);
+                scope.spawn(move || {
+                    let session = client(endpoint);
+                    let results = run_stations(&session, study, group, &|_| {}).expect("stations");
+                    let _ = session.close().wait();
+                    results
+                })
+            })
+            .collect();
+        handles.into_iter().flat_map(|h| h.join().expect("stations")).collect()
+    });
+    let report = learner.join().expect("learner");
+    let _ = router.close().wait();
+
+    assert_eq!(results.len(), 32);
+    let sent: u64 = results.iter().map(|r| r.decisions).sum();
+    assert_eq!(sent, 32 * 2 * 12);
+    assert_eq!(report.counts.received, sent, "{:?}", report.counts);
+    assert_eq!(report.counts.accepted, sent);
+    assert_eq!(report.counts.duplicates, 0);
+    assert!(report.counts.rejected.is_empty(), "{:?}", report.counts.rejected);
+    let ingested: u64 = report.agents.iter().map(|a| a.transitions_ingested).sum();
+    assert_eq!(ingested, sent, "every accepted transition reached its agent's replay");
+    assert!(report.agents.iter().all(|a| a.offline_done_trials == 2));
+}
+
+#[test]
+fn bad_input_on_every_key_is_refused_with_its_reason_and_stops_nothing() {
+    let study = Study::parse(&study_text("hostile", "lockstep", 2, None, 8), "hostile.toml", None).expect("study");
+    let keys = StudyKeys::new(study.id()).expect("keys");
+    let (router, endpoint) = router();
+    let learner = learner_thread(&endpoint, &study);
+    let attacker = client(&endpoint);
+
+    // Wait for the learner's register queryable, so that its subscribers are in place.
+    let register = keys.register("p00").expect("key");
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !attacker
+        .get(&register)
+        .timeout(Duration::from_millis(500))
+        .wait()
+        .expect("get")
+        .recv()
+        .is_ok_and(|r| r.result().is_ok())
+    {
+        assert!(Instant::now() < deadline, "the learner never answered");
+    }
+
+    let good = |station: &str, subject: &str, agent: &str, seq: u64| {
+        serde_json::json!({
+            "protocol_version": protocol::PROTOCOL_VERSION, "study": "hostile", "session": "x", "subject": subject,
+            "station": station, "seq": seq, "t_unix_s": 0.0, "agent": agent, "decision_index": 0,
+            "obs": vec![0.1; 7], "action": [0.5], "reward": 1.0, "next_obs": vec![0.1; 7],
+            "terminated": false, "truncated": false
+        })
+    };
+    let own = keys.transition("st-p00").expect("key");
+    let mut wrong_version = good("st-p00", "p00", "p00", 900);
+    wrong_version["protocol_version"] = 99.into();
+    let mut other_study = good("st-p00", "p00", "p00", 901);
+    other_study["study"] = "elsewhere".into();
+    let mut bad_schema = good("st-p00", "p00", "p00", 902);
+    bad_schema["reward"] = "lots".into();
+    let mut short_obs = good("st-p00", "p00", "p00", 903);
+    short_obs["obs"] = serde_json::json!([0.1, 0.2]);
+    let mut huge_action = good("st-p00", "p00", "p00", 904);
+    huge_action["action"] = serde_json::json!([7.0]);
+    let attacks: Vec<(String, Vec<u8>, &str)> = vec![
+        (own.clone(), b"\x00\xffnot json at all".to_vec(), "not_json"),
+        (own.clone(), vec![b' '; protocol::limits::TRANSITION + 10], "oversized"),
+        (own.clone(), serde_json::to_vec(&wrong_version).expect("json"), "wrong_version"),
+        (own.clone(), serde_json::to_vec(&other_study).expect("json"), "unknown_study"),
+        (own.clone(), serde_json::to_vec(&bad_schema).expect("json"), "schema"),
+        (own.clone(), serde_json::to_vec(&good("st-p00", "p00", "nobody", 905)).expect("json"), "unknown_agent"),
+        (own.clone(), serde_json::to_vec(&good("st-p01", "p01", "p01", 906)).expect("json"), "key_mismatch"),
+        (
+            keys.transition("st-p01").expect("key"),
+            serde_json::to_vec(&good("st-p01", "p00", "p00", 907)).expect("json"),
+            "not_a_contributor",
+        ),
+        (own.clone(), serde_json::to_vec(&short_obs).expect("json"), "bad_transition"),
+        (own.clone(), serde_json::to_vec(&huge_action).expect("json"), "bad_transition"),
+        (keys.control("learner").expect("key"), b"{\"command\": \"explode\"}".to_vec(), "schema"),
+        (keys.control("learner").expect("key"), vec![b'{'; protocol::limits::COMMAND + 1], "oversized"),
+        (keys.station_status("st-p00").expect("key"), b"[1, 2, 3]".to_vec(), "wrong_version"),
+    ];
+    for (key, payload, _) in &attacks {
+        attacker.put(key, payload.clone()).wait().expect("put");
+    }
+
+    // Garbage on the stations' policy keys while they run.
+    let running = Arc::new(AtomicBool::new(true));
+    let flood = {
+        let (running, attacker, keys) = (running.clone(), attacker.clone(), keys.clone());
+        std::thread::spawn(move || {
+            let mut sent = 0;
+            while running.load(Ordering::Relaxed) {
+                for agent in ["p00", "p01"] {
+                    let key = keys.policy(agent).expect("key");
+                    attacker.put(&key, b"BLPS garbage".to_vec()).wait().expect("put");
+                    attacker.put(&key, vec![0u8; protocol::limits::POLICY + 1]).wait().expect("put");
+                    sent += 2;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            sent
+        })
+    };
+    let session = client(&endpoint);
+    let results = run_stations(&session, &study, &study.subjects, &|_| {}).expect("the stations finish");
+    running.store(false, Ordering::Relaxed);
+    let flooded = flood.join().expect("flood");
+    let report = learner.join().expect("the learner finishes");
+    let _ = session.close().wait();
+    let _ = attacker.close().wait();
+    let _ = router.close().wait();
+
+    for (_, _, reason) in &attacks {
+        assert!(report.counts.rejected.contains_key(*reason), "{reason} not counted: {:?}", report.counts.rejected);
+    }
+    let rejected: u64 = report.counts.rejected.values().sum();
+    assert_eq!(rejected, attacks.len() as u64, "{:?}", report.counts.rejected);
+    assert_eq!(report.counts.accepted, 2 * 2 * 8, "the real transitions all went in");
+    assert_eq!(results.len(), 2);
+    assert!(results.iter().all(|r| r.stage_means.len() == 2));
+    assert!(flooded > 0 && results.iter().all(|r| r.rejected_messages > 0), "{results:?}");
+}
