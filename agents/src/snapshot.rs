@@ -235,7 +235,8 @@ mod tests {
 
     #[test]
     fn a_snapshot_samples_reproducibly_from_the_callers_generator() {
-        let agent = Sac::new(SacConfig { hidden: vec![16], seed: 2, ..Default::default() }, Device::Cpu).expect("agent");
+        let agent =
+            Sac::new(SacConfig { hidden: vec![16], seed: 2, ..Default::default() }, Device::Cpu).expect("agent");
         let policy = Policy::from_snapshot(&agent.policy_snapshot(), 7, 1, Device::Cpu).expect("snapshot");
         let obs = [0.1_f32, 0.0, 0.2, 0.3, 0.1, 0.1, 0.2];
         let draw = |seed| {

@@ -4,6 +4,7 @@
 
 pub mod defaults;
 pub mod doctor;
+pub mod latency;
 pub mod learner;
 pub mod net;
 pub mod protocol;

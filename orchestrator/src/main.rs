@@ -61,7 +61,7 @@ async fn main() -> ExitCode {
         Command::Lander(command) => cli::lander::run(command),
         Command::Autopilot(command) => cli::autopilot::run(command),
         Command::Agents(command) => cli::agents::run(command),
-        Command::Perceive(args) => cli::perceive::run_perceive(*args),
+        Command::Perceive(args) => tokio::task::block_in_place(|| cli::perceive::run_perceive(*args)),
         Command::Subjects(command) => cli::subjects::run(command),
         Command::Demo(args) => tokio::task::block_in_place(|| cli::study::demo(args)),
         Command::Study(command) => tokio::task::block_in_place(|| cli::study::run(command)),

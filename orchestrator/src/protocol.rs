@@ -310,7 +310,10 @@ pub struct LearnerStatusBody {
 #[serde(tag = "command", rename_all = "snake_case")]
 pub enum ControlBody {
     /// Extra offline gradient steps for one agent (beyond the study's own phases).
-    OfflineUpdate { agent: String, gradient_steps: u32 },
+    OfflineUpdate {
+        agent: String,
+        gradient_steps: u32,
+    },
     Checkpoint,
     Shutdown,
 }
@@ -361,6 +364,10 @@ pub struct PolicyHeader {
     pub transitions_ingested: u64,
     #[serde(default)]
     pub gradient_steps: u64,
+    /// The learner's clock when it published this frame (adoption latency, across machines
+    /// with the clock offset of the telemetry issue).
+    #[serde(default)]
+    pub published_unix_s: f64,
 }
 
 pub fn encode_policy(header: &PolicyHeader, snapshot: &[u8]) -> Vec<u8> {
@@ -511,6 +518,7 @@ mod tests {
             warmup: false,
             transitions_ingested: 41,
             gradient_steps: 820,
+            published_unix_s: 1.0,
         };
         let frame = encode_policy(&header, snapshot);
         let (h, s) = decode_policy("fog", &frame).expect("decode");

@@ -113,7 +113,10 @@ fn a_lockstep_study_gives_the_same_numbers_in_one_process_and_in_four() {
     let file = file.to_str().expect("utf8");
     let out = dir.path().join("one");
 
-    let one = finish(spawn(&["study", "run", file, "--json", "--out", out.to_str().expect("utf8")]), Duration::from_secs(300));
+    let one = finish(
+        spawn(&["study", "run", file, "--json", "--out", out.to_str().expect("utf8")]),
+        Duration::from_secs(300),
+    );
     let one: serde_json::Value = serde_json::from_str(&one).expect("study run --json");
 
     let port = net::free_local_port().expect("port");
@@ -279,4 +282,58 @@ fn bad_input_on_every_key_is_refused_with_its_reason_and_stops_nothing() {
     assert_eq!(results.len(), 2);
     assert!(results.iter().all(|r| r.stage_means.len() == 2));
     assert!(flooded > 0 && results.iter().all(|r| r.rejected_messages > 0), "{results:?}");
+}
+
+#[test]
+fn a_face_that_stays_away_hands_the_lander_to_the_autopilot_and_is_flagged() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(
+        dir.path().join("faces.json"),
+        r#"{"format_version": 1, "profiles": [{"name": "turned-away", "face": {"no_face_fraction": 0.95}}]}"#,
+    )
+    .expect("profiles");
+    let mut text = study_text("stale", "lockstep", 1, None, 10);
+    // A top-level key: before the first table.
+    text = format!("profiles_file = \"faces.json\"\n\n{text}");
+    text.push_str("\n[[subjects]]\nid = \"away\"\nprofile = \"turned-away\"\n");
+    let study = Study::parse(&text, "stale.toml", Some(dir.path())).expect("study");
+    let (results, _) =
+        blendlab_orchestrator::study::run::run_in_process(&study, None, &|_| {}).expect("the study runs");
+    let by = |id: &str| results.subjects.iter().find(|s| s.subject == id).expect("subject").stale_steps;
+    assert_eq!(by("p00"), 0, "an expressive face in view is never stale");
+    assert!(by("away") > 100, "a face missing 95% of samples goes stale: {}", by("away"));
+}
+
+#[test]
+fn a_perception_process_feeds_the_stations_newest_sample_slot() {
+    let faces = concat!(env!("CARGO_MANIFEST_DIR"), "/../.fixtures/faces");
+    let (router, endpoint) = router();
+    let station = client(&endpoint);
+    let key = StudyKeys::new("cam").expect("keys").emotion("st-a").expect("key");
+    let slot =
+        blendlab_orchestrator::station::emotion_slot::EmotionSlot::subscribe(&station, "cam", &key).expect("slot");
+    let source = format!("images:{faces}");
+    let perceive = spawn(&[
+        "perceive",
+        "--source",
+        &source,
+        "--publish",
+        "--study",
+        "cam",
+        "--station",
+        "st-a",
+        "--subject",
+        "p01",
+        "--connect",
+        &endpoint,
+        "--json",
+    ]);
+    let out = finish(perceive, Duration::from_secs(120));
+    let faces_seen = out.lines().filter(|l| l.contains("\"probs\":{")).count();
+    assert!(faces_seen >= 2, "the fixtures have faces: {out}");
+    let newest = slot.wait_for(0, Duration::from_secs(5)).expect("a sample reached the slot");
+    assert!((newest.probs.iter().sum::<f32>() - 1.0).abs() < 1e-3, "{:?}", newest.probs);
+    assert_eq!(slot.rejected(), 0);
+    let _ = station.close().wait();
+    let _ = router.close().wait();
 }

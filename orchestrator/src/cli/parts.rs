@@ -75,7 +75,8 @@ fn stop_on_signal(stop: Arc<AtomicBool>) {
 
 fn client(connect: &[String]) -> anyhow::Result<zenoh::Session> {
     let config = net::client_config(connect, Duration::from_secs(10))?;
-    zenoh::Wait::wait(zenoh::open(config)).map_err(|e| anyhow::anyhow!("no router answered at {}: {e}", connect.join(", ")))
+    zenoh::Wait::wait(zenoh::open(config))
+        .map_err(|e| anyhow::anyhow!("no router answered at {}: {e}", connect.join(", ")))
 }
 
 pub async fn router(args: RouterArgs) -> anyhow::Result<ExitCode> {
@@ -109,7 +110,12 @@ pub async fn learner(args: LearnerArgs) -> anyhow::Result<ExitCode> {
         tch::set_num_threads(study.file.learner.torch_threads);
         let session = client(&args.connect)?;
         if !json {
-            eprintln!("learner for study {}: {} agents, on {}", study.id(), study.agents().len(), study.file.learner.device);
+            eprintln!(
+                "learner for study {}: {} agents, on {}",
+                study.id(),
+                study.agents().len(),
+                study.file.learner.device
+            );
         }
         let report = run_learner(&session, &study, &options, stop)?;
         let _ = zenoh::Wait::wait(session.close());

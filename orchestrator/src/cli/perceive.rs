@@ -21,6 +21,7 @@ use blendlab_perception::ssd::SsdDetector;
 use blendlab_perception::tracker::{FaceDetector, FaceTracker, TrackerSettings};
 
 use blendlab_orchestrator::defaults;
+use blendlab_orchestrator::station::emotion_slot::EmotionPublisher;
 
 #[derive(Debug, Args)]
 #[command(args_conflicts_with_subcommands = true)]
@@ -45,6 +46,45 @@ pub struct PerceiveArgs {
     /// One JSON object per frame on stdout (`path`, `face`, `probs`, ...); status on stderr.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    publish: PublishArgs,
+}
+
+/// Publishing samples on a station's emotion key, for a station whose study reads
+/// `emotion_source = "external"` (the paper ran its model as a separate script).
+#[derive(Debug, Args)]
+pub struct PublishArgs {
+    /// Publish every sample on the station's emotion key.
+    #[arg(long, requires_all = ["study", "station"])]
+    publish: bool,
+    /// The study id (the key-space is blendlab/<study>/...).
+    #[arg(long)]
+    study: Option<String>,
+    #[arg(long)]
+    station: Option<String>,
+    /// The subject's pseudonymous id (default: the station's).
+    #[arg(long)]
+    subject: Option<String>,
+    #[arg(long, default_value = "perception-1")]
+    session: String,
+    /// The study's router.
+    #[arg(long, value_name = "ENDPOINT", default_value = defaults::ROUTER_ENDPOINT)]
+    connect: Vec<String>,
+}
+
+fn publisher(args: &PublishArgs) -> anyhow::Result<Option<(zenoh::Session, EmotionPublisher)>> {
+    if !args.publish {
+        return Ok(None);
+    }
+    let (Some(study), Some(station)) = (&args.study, &args.station) else {
+        anyhow::bail!("--publish needs --study and --station");
+    };
+    let config = blendlab_orchestrator::net::client_config(&args.connect, std::time::Duration::from_secs(10))?;
+    let session = zenoh::Wait::wait(zenoh::open(config))
+        .map_err(|e| anyhow::anyhow!("no router answered at {}: {e}", args.connect.join(", ")))?;
+    let subject = args.subject.as_deref().unwrap_or(station);
+    let publisher = EmotionPublisher::new(&session, study, station, subject, &args.session)?;
+    Ok(Some((session, publisher)))
 }
 
 #[derive(Debug, Subcommand)]
@@ -121,10 +161,17 @@ pub fn run_perceive(args: PerceiveArgs) -> anyhow::Result<ExitCode> {
         frames_per_s: args.camera_fps,
     };
     let mut source = open_source(&spec, camera)?;
+    let mut publishing = publisher(&args.publish)?;
     let json = args.json;
     let stdout = std::io::stdout();
     let mut write_error = None;
+    let mut publish_error = None;
     let summary = run(source.as_mut(), &mut perceiver, RetrySettings::default(), args.frames, |event| {
+        if let (Some((_, publisher)), PerceptionEvent::Sample(sample)) = (publishing.as_mut(), &event)
+            && let Err(e) = publisher.publish(sample.probs.map(|p| p.0), &sample.model_id, sample.captured_at_s)
+        {
+            publish_error.get_or_insert(e);
+        }
         let line = match &event {
             PerceptionEvent::Sample(sample) if json => serde_json::to_string(sample).unwrap_or_default(),
             PerceptionEvent::Sample(sample) => {
@@ -151,6 +198,12 @@ pub fn run_perceive(args: PerceiveArgs) -> anyhow::Result<ExitCode> {
     })?;
     if let Some(e) = write_error {
         return Err(e).context("writing samples to stdout");
+    }
+    if let Some(e) = publish_error {
+        return Err(e).context("publishing samples");
+    }
+    if let Some((session, _)) = publishing {
+        let _ = zenoh::Wait::wait(session.close());
     }
     if summary.source_lost {
         eprintln!("blendlab perceive: the source stopped delivering frames after {} frames", summary.frames);

@@ -18,6 +18,23 @@ pub enum StudyCommand {
     Run(StudyRunArgs),
     /// Check a study file and print it resolved (every default filled in), without running it.
     Check(StudyCheckArgs),
+    /// Latencies of the study loop over a Zenoh router on 127.0.0.1 (p50, p99 against targets).
+    Bench(StudyBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct StudyBenchArgs {
+    /// Emotion samples sent through the router.
+    #[arg(long, default_value_t = 2000)]
+    samples: usize,
+    /// Decisions per station in the lockstep run (two stations).
+    #[arg(long, default_value_t = 300)]
+    decisions: u32,
+    /// Hidden layers of the SAC networks (the policy frame's size follows): [256, 256] is SB3's.
+    #[arg(long, value_delimiter = ',', default_values_t = [256, 256])]
+    hidden: Vec<i64>,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -55,6 +72,32 @@ pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
         StudyCommand::Run(args) => {
             let study = Study::load(&args.file)?;
             run_study(&study, &args.output)
+        }
+        StudyCommand::Bench(args) => {
+            let spinner = super::spinner(!args.json, "measuring the study loop over 127.0.0.1");
+            let bench = blendlab_orchestrator::study::bench::run(args.samples, args.decisions, &args.hidden)?;
+            spinner.finish_and_clear();
+            if args.json {
+                println!("{}", serde_json::to_string(&bench)?);
+            } else {
+                println!(
+                    "study loop over a Zenoh router at {} (policy frames of {} bytes)",
+                    bench.endpoint, bench.policy_frame_bytes
+                );
+                for l in &bench.latencies {
+                    println!(
+                        "{:<42} n {:>5}  p50 {:>8.3} ms  p99 {:>8.3} ms  max {:>8.3} ms  target p99 < {:>4} ms  {}",
+                        l.stage,
+                        l.stats.n,
+                        l.stats.p50_ms,
+                        l.stats.p99_ms,
+                        l.stats.max_ms,
+                        l.target_p99_ms,
+                        if l.meets_target { "ok" } else { "MISSED" }
+                    );
+                }
+            }
+            Ok(ExitCode::SUCCESS)
         }
         StudyCommand::Check(args) => {
             let study = Study::load(&args.file)?;

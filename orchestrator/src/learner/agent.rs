@@ -120,8 +120,8 @@ pub struct AgentLearner {
 
 impl AgentLearner {
     pub fn new(name: &str, settings: AgentSettings, device: Device) -> Result<Self, AgentError> {
-        let sac = Sac::new(settings.sac.clone(), device)
-            .map_err(|source| AgentError::Sac { agent: name.into(), source })?;
+        let sac =
+            Sac::new(settings.sac.clone(), device).map_err(|source| AgentError::Sac { agent: name.into(), source })?;
         Ok(Self {
             name: name.into(),
             settings,
@@ -192,7 +192,11 @@ impl AgentLearner {
         }
         let bad = |m: String| Err(Refusal::BadTransition(m));
         if body.obs.len() != OBS_DIM || body.next_obs.len() != OBS_DIM {
-            return bad(format!("observations of {} and {} values, {OBS_DIM} expected", body.obs.len(), body.next_obs.len()));
+            return bad(format!(
+                "observations of {} and {} values, {OBS_DIM} expected",
+                body.obs.len(),
+                body.next_obs.len()
+            ));
         }
         if body.action.len() != ACT_DIM {
             return bad(format!("action of {} values, {ACT_DIM} expected", body.action.len()));
@@ -215,8 +219,11 @@ impl AgentLearner {
         let mut changed = false;
         loop {
             let round = self.progress.next_round;
-            let ready: Vec<_> =
-                self.pending.range((round, String::new(), String::new())..(round + 1, String::new(), String::new())).map(|(k, _)| k.clone()).collect();
+            let ready: Vec<_> = self
+                .pending
+                .range((round, String::new(), String::new())..(round + 1, String::new(), String::new()))
+                .map(|(k, _)| k.clone())
+                .collect();
             if ready.len() < self.settings.contributors.len() {
                 return Ok(changed);
             }
@@ -244,7 +251,8 @@ impl AgentLearner {
             terminated: body.terminated,
             truncated: body.truncated,
         };
-        let losses = self.sac.observe(transition).map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
+        let losses =
+            self.sac.observe(transition).map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
         if let Some(last) = losses.last() {
             self.last_losses = Some(*last);
         }
@@ -287,6 +295,7 @@ impl AgentLearner {
             warmup: self.sac.env_steps() < self.settings.sac.learning_starts_steps,
             transitions_ingested: self.progress.ingested,
             gradient_steps: self.sac.gradient_steps(),
+            published_unix_s: crate::station::link::unix_now_s(),
         }
     }
 
@@ -331,16 +340,18 @@ impl AgentLearner {
     }
 
     /// Restores an agent saved by [`save`](Self::save); `None` when `dir` holds none.
-    pub fn restore(name: &str, settings: AgentSettings, dir: &Path, device: Device) -> Result<Option<Self>, AgentError> {
+    pub fn restore(
+        name: &str,
+        settings: AgentSettings,
+        dir: &Path,
+        device: Device,
+    ) -> Result<Option<Self>, AgentError> {
         let progress_path = dir.join("learner.json");
         if !progress_path.exists() {
             return Ok(None);
         }
-        let fail = |reason: String| AgentError::Checkpoint {
-            agent: name.into(),
-            path: dir.display().to_string(),
-            reason,
-        };
+        let fail =
+            |reason: String| AgentError::Checkpoint { agent: name.into(), path: dir.display().to_string(), reason };
         let sac = Sac::load_checkpoint(dir, OBS_DIM, ACT_DIM, device).map_err(|e| fail(e.to_string()))?;
         let text = std::fs::read_to_string(&progress_path).map_err(|e| fail(e.to_string()))?;
         let mut progress: Progress = serde_json::from_str(&text).map_err(|e| fail(e.to_string()))?;

@@ -14,6 +14,10 @@ use zenoh::Wait as _;
 use zenoh::qos::CongestionControl;
 
 use super::agent::{AgentError, AgentLearner, AgentSettings};
+use crate::latency::{LatencyStats, summarise};
+use crate::station::link::unix_now_s;
+
+const MAX_LATENCY_SAMPLES: usize = 1_000_000;
 use crate::protocol::{
     self, ControlBody, Envelope, LearnerStatusBody, StationStatusBody, StudyKeys, TransitionBody, WireError, limits,
 };
@@ -52,6 +56,8 @@ pub struct LearnerCounts {
 #[derive(Debug, Clone, Serialize)]
 pub struct LearnerReport {
     pub counts: LearnerCounts,
+    /// From a station's publication (its envelope's clock) to the agent taking the transition.
+    pub transition_to_ingest_ms: LatencyStats,
     pub agents: Vec<LearnerStatusBody>,
 }
 
@@ -73,6 +79,7 @@ struct Shared {
     counts: Mutex<LearnerCounts>,
     frames: Mutex<HashMap<String, Vec<u8>>>,
     finished: Mutex<BTreeSet<String>>,
+    ingest_ms: Mutex<Vec<f64>>,
 }
 
 impl Shared {
@@ -148,6 +155,11 @@ impl Worker {
             match work {
                 Work::Transition(envelope) => {
                     let envelope = *envelope;
+                    if let Ok(mut samples) = self.shared.ingest_ms.lock()
+                        && samples.len() < MAX_LATENCY_SAMPLES
+                    {
+                        samples.push((unix_now_s() - envelope.t_unix_s) * 1e3);
+                    }
                     let (station, subject) = (envelope.station.clone(), envelope.subject.clone());
                     if let Err(refusal) = self.agent.check(&station, &subject, &envelope.body) {
                         self.shared.reject(refusal.reason(), &station, &refusal.to_string());
@@ -250,7 +262,10 @@ pub fn run_learner(
         };
         let agent = match restored {
             Some(agent) => {
-                eprintln!("learner: agent {name} resumed from {}", options.checkpoint_dir.as_ref().map_or(String::new(), |d| d.display().to_string()));
+                eprintln!(
+                    "learner: agent {name} resumed from {}",
+                    options.checkpoint_dir.as_ref().map_or(String::new(), |d| d.display().to_string())
+                );
                 agent
             }
             None => AgentLearner::new(&name, settings, device)?,
@@ -264,7 +279,12 @@ pub fn run_learner(
         };
         let (tx, rx) = sync_channel(1 << 14);
         inboxes.insert(name.clone(), tx);
-        handles.push(std::thread::Builder::new().name(format!("learner-{name}")).spawn(move || worker.run(rx)).map_err(|e| LearnerError::Zenoh(e.to_string()))?);
+        handles.push(
+            std::thread::Builder::new()
+                .name(format!("learner-{name}"))
+                .spawn(move || worker.run(rx))
+                .map_err(|e| LearnerError::Zenoh(e.to_string()))?,
+        );
     }
 
     let expected_stations: BTreeSet<String> = study.subjects.iter().map(|s| s.station.clone()).collect();
@@ -343,5 +363,6 @@ pub fn run_learner(
     }
     let _ = queryable.undeclare().wait();
     let counts = shared.counts.lock().map(|c| c.clone()).unwrap_or_default();
-    Ok(LearnerReport { counts, agents })
+    let transition_to_ingest_ms = summarise(&shared.ingest_ms.lock().map(|s| s.clone()).unwrap_or_default());
+    Ok(LearnerReport { counts, transition_to_ingest_ms, agents })
 }

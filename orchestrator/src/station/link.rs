@@ -11,11 +11,13 @@ use serde::Serialize;
 use zenoh::Wait as _;
 use zenoh::qos::CongestionControl;
 
+use super::emotion_slot::EmotionSlot;
 use super::session::{StationError, StationLink};
 use crate::protocol::{
-    self, DecisionBody, EmotionBody, Envelope, GameStateBody, PolicyHeader, StationStatusBody, StudyKeys, TransitionBody,
+    self, DecisionBody, EmotionBody, Envelope, GameStateBody, PolicyHeader, StationStatusBody, StudyKeys,
+    TransitionBody,
 };
-use crate::study::{ResolvedSubject, Study};
+use crate::study::{EmotionSource, ResolvedSubject, Study};
 
 type Frame = (PolicyHeader, Vec<u8>);
 
@@ -57,6 +59,7 @@ pub struct ZenohStationLink {
     seqs: [u64; 5],
     slot: Arc<PolicySlot>,
     rejected: Arc<AtomicU64>,
+    emotion_slot: Option<EmotionSlot>,
     _policy_subscriber: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::liveliness::LivelinessToken,
 }
@@ -100,6 +103,15 @@ impl ZenohStationLink {
                 .wait()
                 .map_err(|e| fail(format!("subscribing to {policy_key}: {e}")))?
         };
+        let emotion_slot = if study.file.station.emotion_source == EmotionSource::External {
+            let key = keys.emotion(&station).map_err(|e| fail(e.to_string()))?;
+            Some(
+                EmotionSlot::subscribe(session, study.id(), &key)
+                    .map_err(|e| fail(format!("subscribing to {key}: {e}")))?,
+            )
+        } else {
+            None
+        };
         let alive_key = keys.alive("station", &station).map_err(|e| fail(e.to_string()))?;
         let alive =
             session.liveliness().declare_token(&alive_key).wait().map_err(|e| fail(format!("liveliness: {e}")))?;
@@ -115,6 +127,7 @@ impl ZenohStationLink {
             seqs: [0; 5],
             slot,
             rejected,
+            emotion_slot,
             _policy_subscriber: subscriber,
             _alive: alive,
         })
@@ -189,6 +202,10 @@ pub fn unix_now_s() -> f64 {
 
 impl StationLink for ZenohStationLink {
     fn publish_emotion(&mut self, samples: &[FaceSample]) -> Result<(), StationError> {
+        // With a perception process on the emotion key, the synthetic face only drives the game.
+        if self.emotion_slot.is_some() {
+            return Ok(());
+        }
         for sample in samples {
             let probs = sample
                 .probs
@@ -211,9 +228,13 @@ impl StationLink for ZenohStationLink {
         self.put(Stream::State, body, false)
     }
 
-    /// Policy frames refused so far (wrong study or agent, broken frames).
+    /// Policy frames and emotion samples refused so far.
     fn rejected(&self) -> u64 {
-        self.rejected.load(Ordering::Relaxed)
+        self.rejected.load(Ordering::Relaxed) + self.emotion_slot.as_ref().map_or(0, EmotionSlot::rejected)
+    }
+
+    fn external_emotion(&self) -> Option<([f32; 7], f64)> {
+        self.emotion_slot.as_ref()?.newest().map(|s| (s.probs, s.arrived.elapsed().as_secs_f64()))
     }
 
     fn publish_status(&mut self, mut body: StationStatusBody) -> Result<(), StationError> {

@@ -13,15 +13,19 @@ use blendlab_env::rng::Rng;
 use blendlab_perception::synthetic_face::FaceSample;
 use serde::Serialize;
 
+use crate::latency::{LatencyStats, summarise};
 use crate::learner::agent::{ACT_DIM, OBS_DIM};
 use crate::protocol::{DecisionBody, GameStateBody, PolicyHeader, StationStatusBody, TransitionBody};
-use crate::study::{Pace, ResolvedSubject, Study, Timing};
+use crate::station::link::unix_now_s;
+use crate::study::{EmotionSource, Pace, ResolvedSubject, Study, Timing};
 use crate::subjects::baselines::trial_seed;
 use crate::subjects::trial::BlendingTrial;
 
 /// Random streams of a session, apart from the trials' own.
 const ACTION_STREAM: u64 = 0xAC7;
 const TRAINING_STREAM: u64 = 0x7AA1;
+/// Latency samples kept per session (a whole paper session has 360 decisions).
+const MAX_LATENCY_SAMPLES: usize = 100_000;
 
 #[derive(Debug, thiserror::Error)]
 pub enum StationError {
@@ -44,6 +48,9 @@ pub trait StationLink {
     fn publish_status(&mut self, body: StationStatusBody) -> Result<(), StationError>;
     /// Messages the link refused so far (broken or foreign policy frames), each logged.
     fn rejected(&self) -> u64;
+    /// The newest sample from the station's emotion key and its age in seconds; `None` until
+    /// one arrived (or where the study's faces are synthetic).
+    fn external_emotion(&self) -> Option<([f32; 7], f64)>;
     /// The newest policy frame received whose header satisfies `want`, waiting up to `timeout`;
     /// `None` when none did in time.
     fn await_policy(
@@ -75,6 +82,12 @@ pub struct SessionResult {
     pub evaluation_policy_versions: Vec<u64>,
     /// Incoming messages the station refused (see its log for each reason).
     pub rejected_messages: u64,
+    /// From the policy's output to the game taking it (the stale check in between; the
+    /// decision message goes out after the step).
+    pub decision_to_applied_ms: LatencyStats,
+    /// From the learner's publication of a policy to this station flying it (waits included
+    /// only in lockstep, where the station is blocked on it).
+    pub policy_adoption_ms: LatencyStats,
 }
 
 struct Held {
@@ -89,6 +102,13 @@ struct Session<'a, L: StationLink> {
     link: &'a mut L,
     held: Held,
     status: StationStatusBody,
+    external: bool,
+    decision_ms: Vec<f64>,
+    adoption_ms: Vec<f64>,
+    /// Set when a decision is taken; cleared by the first step flown under it.
+    decided_at: Option<Instant>,
+    /// Published once the decision is applied, so that the message never delays the game.
+    unpublished_decision: Option<DecisionBody>,
 }
 
 impl<L: StationLink> Session<'_, L> {
@@ -106,8 +126,21 @@ impl<L: StationLink> Session<'_, L> {
             }
         })?;
         self.status.policy_version = header.policy_version;
+        if header.published_unix_s > 0.0 && self.adoption_ms.len() < MAX_LATENCY_SAMPLES {
+            self.adoption_ms.push((unix_now_s() - header.published_unix_s) * 1e3);
+        }
         self.held = Held { header, policy };
         Ok(())
+    }
+
+    /// The agent's state and its age: the synthetic face's newest sample in game time, or the
+    /// newest on the emotion key in wall-clock time (none yet: stale).
+    fn emotion(&self, trial: &BlendingTrial) -> ([f32; 7], f64) {
+        if self.external {
+            self.link.external_emotion().unwrap_or(([1.0 / 7.0; 7], f64::INFINITY))
+        } else {
+            (trial.newest_probs(), trial.emotion_age_s())
+        }
     }
 
     /// Waits for a policy satisfying `want`; past the timeout, goes on with the one it has.
@@ -160,7 +193,7 @@ impl<L: StationLink> Session<'_, L> {
         let state_period = u64::from(self.study.file.station.game_state_period_steps);
         let mut total = 0.0;
         for _ in 0..steps {
-            let stale = trial.emotion_age_s() > stale_limit;
+            let stale = self.emotion(trial).1 > stale_limit;
             if stale != self.status.stale_emotion {
                 self.status.stale_emotion = stale;
                 self.link.publish_status(self.status.clone())?;
@@ -169,7 +202,15 @@ impl<L: StationLink> Session<'_, L> {
                 self.status.stale_steps_total += 1;
             }
             let autopilot = autopilot_flies || stale;
+            if let Some(at) = self.decided_at.take()
+                && self.decision_ms.len() < MAX_LATENCY_SAMPLES
+            {
+                self.decision_ms.push(at.elapsed().as_secs_f64() * 1e3);
+            }
             let step = trial.step(autopilot, self.autopilot).map_err(|e| self.err(e))?;
+            if let Some(decision) = self.unpublished_decision.take() {
+                self.link.publish_decision(decision)?;
+            }
             total += step.reward;
             *trial_reward += step.reward;
             self.link.publish_emotion(&trial.take_face_samples())?;
@@ -269,11 +310,26 @@ pub fn run_session<L: StationLink>(
         waited: register_timeout,
     })?;
     let snapshot = &bytes[bytes.len() - header.snapshot_bytes as usize..];
-    let policy = Policy::from_snapshot(snapshot, OBS_DIM, ACT_DIM, tch::Device::Cpu).map_err(|e| {
-        StationError::BadPolicy { station: subject.station.clone(), agent: subject.agent.clone(), message: e.to_string() }
-    })?;
+    let policy =
+        Policy::from_snapshot(snapshot, OBS_DIM, ACT_DIM, tch::Device::Cpu).map_err(|e| StationError::BadPolicy {
+            station: subject.station.clone(),
+            agent: subject.agent.clone(),
+            message: e.to_string(),
+        })?;
     status.policy_version = header.policy_version;
-    let mut s = Session { study, subject, autopilot, link, held: Held { header, policy }, status };
+    let mut s = Session {
+        study,
+        subject,
+        autopilot,
+        link,
+        held: Held { header, policy },
+        status,
+        external: study.file.station.emotion_source == EmotionSource::External,
+        decision_ms: Vec::new(),
+        adoption_ms: Vec::new(),
+        decided_at: None,
+        unpublished_decision: None,
+    };
 
     let lockstep = study.file.study.timing == Timing::Lockstep;
     let mut actions = Rng::derived(subject.seed, ACTION_STREAM);
@@ -292,6 +348,8 @@ pub fn run_session<L: StationLink>(
         lockstep_timeouts: 0,
         evaluation_policy_versions: Vec::new(),
         rejected_messages: 0,
+        decision_to_applied_ms: LatencyStats::default(),
+        policy_adoption_ms: LatencyStats::default(),
     };
     let dpt = u64::from(p.decisions_per_trial);
     for t in 0..p.training_trials {
@@ -306,23 +364,25 @@ pub fn run_session<L: StationLink>(
             } else if !lockstep {
                 s.poll_newer()?;
             }
-            let obs = trial.newest_probs().to_vec();
+            let (probs, age_s) = s.emotion(&trial);
+            let obs = probs.to_vec();
             let action = if s.held.header.warmup {
                 vec![actions.uniform(-1.0, 1.0) as f32]
             } else {
                 s.held.policy.sample(&obs, &mut actions).map_err(|e| s.err(e))?
             };
+            s.decided_at = Some(Instant::now());
             let human = action.first().copied().unwrap_or(0.0) > 0.0;
-            let stale_now = trial.emotion_age_s() > study.file.station.stale_emotion_s;
+            let stale_now = age_s > study.file.station.stale_emotion_s;
             s.status.decision_index = index;
-            s.link.publish_decision(DecisionBody {
+            s.unpublished_decision = Some(DecisionBody {
                 decision_index: index,
                 game_step: trial.game_step(),
                 action: action.first().copied().unwrap_or(0.0),
                 controller: if human && !stale_now { "human" } else { "autopilot" }.into(),
                 policy_version: s.held.header.policy_version,
                 stale_emotion: stale_now,
-            })?;
+            });
             result.decisions += 1;
             result.human_decisions += u64::from(human);
             let reward =
@@ -333,7 +393,7 @@ pub fn run_session<L: StationLink>(
                 obs,
                 action,
                 reward: reward as f32,
-                next_obs: trial.newest_probs().to_vec(),
+                next_obs: s.emotion(&trial).0.to_vec(),
                 // The blending task never terminates: landers restart inside the trial.
                 terminated: false,
                 truncated: d + 1 == dpt,
@@ -355,6 +415,8 @@ pub fn run_session<L: StationLink>(
     result.stale_steps = s.status.stale_steps_total;
     result.lockstep_timeouts = s.status.lockstep_timeouts;
     result.rejected_messages = s.link.rejected();
+    result.decision_to_applied_ms = summarise(&s.decision_ms);
+    result.policy_adoption_ms = summarise(&s.adoption_ms);
     s.status.stage_means = Some(result.stage_means.clone());
     s.set_state("done")?;
     Ok(result)
@@ -372,7 +434,8 @@ fn evaluate<L: StationLink>(s: &mut Session<'_, L>, pacer: &mut Pacer, stage: u3
         let mut done = 0;
         while done < p.evaluation_trial_steps {
             let steps = p.decision_period_steps.min(p.evaluation_trial_steps - done);
-            let action = s.held.policy.act(&trial.newest_probs()).map_err(|e| s.err(e))?;
+            let action = s.held.policy.act(&s.emotion(&trial).0).map_err(|e| s.err(e))?;
+            s.decided_at = Some(Instant::now());
             let human = action.first().copied().unwrap_or(0.0) > 0.0;
             let mut running = total;
             total += s.window(&mut trial, steps, !human, "evaluation", stage, &mut running, pacer)?;

@@ -12,12 +12,14 @@
 //!              # evaluation_trials, evaluation_trial_steps, decision_period_steps, steps_per_s,
 //!              # disturbance = "fog" | "blur" | "wind"
 //! [station]    # pace = "simulated" | "real_time", face_rate_hz, stale_emotion_s,
-//!              # lockstep_timeout_s, register_timeout_s, game_state_period_steps
+//!              # lockstep_timeout_s, register_timeout_s, game_state_period_steps,
+//!              # emotion_source = "synthetic" | "external"
 //! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
 //!              # reward_scale, learning_starts_transitions, seed, torch_threads, device
 //! [[subjects]] # id, profile, agent (default: the subject's own), station (default: st-<id>), seed
 //! ```
 
+pub mod bench;
 pub mod results;
 pub mod run;
 
@@ -128,6 +130,16 @@ pub struct StationSection {
     pub register_timeout_s: f64,
     /// Game state is published every this many steps.
     pub game_state_period_steps: u32,
+    /// `synthetic`: the subject's synthetic face inside the station; `external`: the newest
+    /// sample on the station's emotion key (a `blendlab perceive --publish` process).
+    pub emotion_source: EmotionSource,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EmotionSource {
+    Synthetic,
+    External,
 }
 
 impl Default for StationSection {
@@ -139,6 +151,7 @@ impl Default for StationSection {
             lockstep_timeout_s: 60.0,
             register_timeout_s: 20.0,
             game_state_period_steps: 5,
+            emotion_source: EmotionSource::Synthetic,
         }
     }
 }
@@ -339,7 +352,12 @@ impl Study {
                 let known: Vec<&str> = profiles.iter().map(|p| p.name.as_str()).collect();
                 at(
                     line_for(&format!("\"{}\"", entry.profile), 0).or(here.clone()),
-                    format!("subject `{}`: unknown profile `{}` (known: {})", entry.id, entry.profile, known.join(", ")),
+                    format!(
+                        "subject `{}`: unknown profile `{}` (known: {})",
+                        entry.id,
+                        entry.profile,
+                        known.join(", ")
+                    ),
                 )
             })?;
             let agent = entry.agent.clone().unwrap_or_else(|| entry.id.clone());

@@ -23,8 +23,8 @@ pub struct SubjectResult {
     pub always_human: Estimate,
     pub always_autopilot: Estimate,
     pub random: Estimate,
-    /// After the last stage; `null` where the oracle does no better than the better floor
-    /// (a subject with nothing to learn: no blending can beat its floor).
+    /// After the last stage; `null` where the oracle is not measurably better than the better
+    /// floor (see [`normalised`]).
     pub normalised_score: Option<f64>,
     pub normalised_stage_scores: Vec<Option<f64>>,
     pub training_rewards: Vec<f64>,
@@ -34,16 +34,18 @@ pub struct SubjectResult {
     pub lockstep_timeouts: u64,
 }
 
-/// 0 at the better floor, 1 at the oracle. `None` where the oracle is no better than the floor
-/// (nothing to learn).
+/// 0 at the better floor, 1 at the oracle. `None` where the oracle's headroom over the better
+/// floor is within the oracle's own 95% interval: with the evaluation's few trials such a
+/// subject has nothing measurable to learn, and dividing by the headroom would only amplify noise.
 pub fn normalised(value: f64, baselines: &ProfileBaselines) -> Option<f64> {
     let floor = baselines.always_human.mean.max(baselines.always_autopilot.mean);
     let span = baselines.oracle.mean - floor;
-    (span > 1e-9).then(|| (value - floor) / span)
+    (span > 1e-9 && span > baselines.oracle.ci95).then(|| (value - floor) / span)
 }
 
 pub fn subject_result(session: &SessionResult, baselines: &ProfileBaselines) -> SubjectResult {
-    let normalised_stage_scores: Vec<Option<f64>> = session.stage_means.iter().map(|m| normalised(*m, baselines)).collect();
+    let normalised_stage_scores: Vec<Option<f64>> =
+        session.stage_means.iter().map(|m| normalised(*m, baselines)).collect();
     SubjectResult {
         name: session.profile.clone(),
         subject: session.subject.clone(),
@@ -86,7 +88,7 @@ pub struct StudyResults {
     pub subjects: Vec<SubjectResult>,
     /// Over the subjects whose score is defined; `null` when none is.
     pub median_normalised_score: Option<f64>,
-    /// Subjects whose oracle does no better than their better floor (score `null`).
+    /// Subjects whose oracle is not measurably better than their better floor (score `null`).
     pub subjects_without_headroom: usize,
     /// The median over subjects of each stage's mean reward (the paper's learning curve).
     pub median_stage_means: Vec<f64>,
@@ -128,10 +130,7 @@ impl StudyResults {
         for i in 0..stages {
             header.push_str(&format!("{:>9}", format!("stage {}", i + 1)));
         }
-        header.push_str(&format!(
-            " {:>8} {:>8} {:>9} {:>10}\n",
-            "oracle", "human", "autopilot", "normalised"
-        ));
+        header.push_str(&format!(" {:>8} {:>8} {:>9} {:>10}\n", "oracle", "human", "autopilot", "normalised"));
         out.push_str(&header);
         for s in &self.subjects {
             let mut line = format!("{:<24} {:>5.3} ", format!("{} ({})", s.subject, s.name), s.separability_auc);

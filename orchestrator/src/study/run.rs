@@ -155,7 +155,8 @@ pub fn run_in_process(
 
 /// Writes `results.json` and the resolved `study.toml` into `dir`.
 pub fn write_results(dir: &Path, study: &Study, results: &StudyResults) -> Result<(), RunError> {
-    let out = |path: &Path, e: std::io::Error| RunError::Output { path: path.display().to_string(), message: e.to_string() };
+    let out =
+        |path: &Path, e: std::io::Error| RunError::Output { path: path.display().to_string(), message: e.to_string() };
     std::fs::create_dir_all(dir).map_err(|e| out(dir, e))?;
     let path = dir.join("study.toml");
     std::fs::write(&path, study.resolved_toml()).map_err(|e| out(&path, e))?;

@@ -39,7 +39,15 @@ pub struct TrialSettings {
 
 impl Default for TrialSettings {
     fn default() -> Self {
-        Self { trial_steps: 1000, decision_period_steps: 50, steps_per_s: 50.0, trials: 10, seed: 0, face_rate_hz: 3.0, disturbance: DisturbanceKind::Fog }
+        Self {
+            trial_steps: 1000,
+            decision_period_steps: 50,
+            steps_per_s: 50.0,
+            trials: 10,
+            seed: 0,
+            face_rate_hz: 3.0,
+            disturbance: DisturbanceKind::Fog,
+        }
     }
 }
 
