@@ -284,6 +284,25 @@ pub struct StationStatusBody {
     pub error: Option<String>,
 }
 
+impl StationStatusBody {
+    /// A station in `state` for `agent`, with nothing counted yet.
+    pub fn new(state: &str, agent: &str) -> Self {
+        Self {
+            state: state.into(),
+            agent: agent.into(),
+            trial: 0,
+            decision_index: 0,
+            policy_version: 0,
+            stale_emotion: false,
+            stale_steps_total: 0,
+            lockstep_timeouts: 0,
+            rejected_total: 0,
+            stage_means: None,
+            error: None,
+        }
+    }
+}
+
 /// A learner agent's state, after every ingest and offline phase.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LearnerStatusBody {

@@ -118,6 +118,13 @@ fn a_lockstep_study_gives_the_same_numbers_in_one_process_and_in_four() {
         Duration::from_secs(300),
     );
     let one: serde_json::Value = serde_json::from_str(&one).expect("study run --json");
+    // Again into the same directory: a fresh run, not a resumption of the last one's agents.
+    let again = finish(
+        spawn(&["study", "run", file, "--json", "--out", out.to_str().expect("utf8")]),
+        Duration::from_secs(300),
+    );
+    let again: serde_json::Value = serde_json::from_str(&again).expect("study run --json");
+    assert_eq!(again["subjects"], one["subjects"], "a second run in the same directory gives the same numbers");
 
     let port = net::free_local_port().expect("port");
     let endpoint = net::tcp_endpoint(port);

@@ -143,8 +143,15 @@ fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
             l.device,
         );
     }
+    // A study run in one process starts from nothing: checkpoints of an earlier run in the same
+    // directory would be resumed by the learner while the stations start again from decision 0.
+    let checkpoints = out.join("checkpoints");
+    if checkpoints.exists() {
+        std::fs::remove_dir_all(&checkpoints)
+            .with_context(|| format!("clearing the checkpoints of an earlier run in {}", checkpoints.display()))?;
+    }
     let bar = progress_bar(!output.json, study.subjects.len() as u64, "sessions");
-    let (mut results, _learner) = run_in_process(study, Some(out.join("checkpoints")), &|session| {
+    let (mut results, _learner) = run_in_process(study, Some(checkpoints), &|session| {
         bar.inc(1);
         bar.set_message(format!("{} done", session.subject));
     })?;

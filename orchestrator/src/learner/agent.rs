@@ -360,3 +360,121 @@ impl AgentLearner {
         Ok(Some(Self { name: name.into(), settings, sac, progress, pending, seen, last_losses: None, duplicates: 0 }))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn study(timing: &str) -> Study {
+        let text = format!(
+            "[study]\nid = \"t\"\ntiming = \"{timing}\"\n[protocol]\ntraining_trials = 2\ndecisions_per_trial = 5\n\
+             offline_gradient_steps = 7\n[learner]\nhidden = [8]\nbatch_size = 4\nlearning_starts_transitions = 3\n\
+             gradient_steps_per_transition = 2\n[[subjects]]\nid = \"a\"\nprofile = \"stoic\"\nagent = \"pool\"\n\
+             [[subjects]]\nid = \"b\"\nprofile = \"smiler\"\nagent = \"pool\"\n"
+        );
+        Study::parse(&text, "t.toml", None).expect("study")
+    }
+
+    fn body(decision: u64, subject: &str) -> TransitionBody {
+        let x = decision as f32 * 0.1 + if subject == "a" { 0.0 } else { 0.05 };
+        TransitionBody {
+            agent: "pool".into(),
+            decision_index: decision,
+            obs: vec![x; 7],
+            action: vec![(x * 3.0).sin()],
+            reward: -10.0 * x,
+            next_obs: vec![x + 0.1; 7],
+            terminated: false,
+            truncated: decision % 5 == 4,
+            partial_trial: false,
+        }
+    }
+
+    fn agent(study: &Study) -> AgentLearner {
+        AgentLearner::new("pool", AgentSettings::from_study(study, "pool"), Device::Cpu).expect("agent")
+    }
+
+    fn offer(agent: &mut AgentLearner, decision: u64, subject: &str) -> bool {
+        let station = format!("st-{subject}");
+        agent.check(&station, subject, &body(decision, subject)).expect("valid");
+        agent.offer(&station, subject, "s", decision, body(decision, subject)).expect("offer")
+    }
+
+    #[test]
+    fn lockstep_order_does_not_depend_on_arrival_order() {
+        let study = study("lockstep");
+        let (mut first, mut second) = (agent(&study), agent(&study));
+        for d in 0..10 {
+            offer(&mut first, d, "a");
+            offer(&mut first, d, "b");
+        }
+        // All of b's first, then a's: nothing moves until a round is complete.
+        for d in 0..10 {
+            assert!(!offer(&mut second, d, "b"), "a round without a is not ingested");
+        }
+        for d in 0..10 {
+            offer(&mut second, d, "a");
+        }
+        assert_eq!(first.sac.policy_snapshot(), second.sac.policy_snapshot());
+        let header = first.header("t", 0);
+        assert_eq!((header.ingested_through, header.offline_done_trials), (Some(9), 2));
+        assert!(first.finished());
+        assert!(!offer(&mut first, 3, "a"), "a repeated sequence number is a duplicate");
+        assert_eq!(first.duplicates, 1);
+    }
+
+    #[test]
+    fn a_restored_agent_goes_on_exactly_as_the_one_that_never_stopped() {
+        let study = study("lockstep");
+        let dir = tempfile::tempdir().expect("dir");
+        let mut running = agent(&study);
+        for d in 0..6 {
+            offer(&mut running, d, "a");
+            offer(&mut running, d, "b");
+        }
+        // Half a round pending at the checkpoint.
+        offer(&mut running, 6, "a");
+        running.save(dir.path()).expect("save");
+        let mut restored =
+            AgentLearner::restore("pool", AgentSettings::from_study(&study, "pool"), dir.path(), Device::Cpu)
+                .expect("restore")
+                .expect("a checkpoint");
+        assert!(!offer(&mut restored, 6, "a") && restored.duplicates == 1, "what was taken stays taken");
+        for agent in [&mut running, &mut restored] {
+            offer(agent, 6, "b");
+            for d in 7..10 {
+                offer(agent, d, "a");
+                offer(agent, d, "b");
+            }
+        }
+        assert_eq!(running.sac.policy_snapshot(), restored.sac.policy_snapshot());
+        assert_eq!(running.header("t", 0).policy_version, restored.header("t", 0).policy_version);
+        assert!(
+            AgentLearner::restore(
+                "pool",
+                AgentSettings::from_study(&study, "pool"),
+                &dir.path().join("none"),
+                Device::Cpu
+            )
+            .expect("no checkpoint is not an error")
+            .is_none()
+        );
+    }
+
+    #[test]
+    fn transitions_from_outside_the_agent_are_refused_with_a_reason() {
+        let study = study("async");
+        let agent = agent(&study);
+        let reason = |station: &str, subject: &str, b: TransitionBody| {
+            agent.check(station, subject, &b).expect_err("refused").reason()
+        };
+        assert_eq!(reason("st-a", "b", body(0, "b")), "not_a_contributor");
+        let mut long = body(0, "a");
+        long.obs.push(0.0);
+        assert_eq!(reason("st-a", "a", long), "bad_transition");
+        let mut nan = body(0, "a");
+        nan.reward = f32::NAN;
+        assert_eq!(reason("st-a", "a", nan), "bad_transition");
+        assert_eq!(reason("st-a", "a", body(10, "a")), "bad_transition");
+    }
+}

@@ -290,19 +290,7 @@ pub fn run_session<L: StationLink>(
 ) -> Result<SessionResult, StationError> {
     let p = study.file.protocol.clone();
     let register_timeout = Duration::from_secs_f64(study.file.station.register_timeout_s);
-    let mut status = StationStatusBody {
-        state: "registering".into(),
-        agent: subject.agent.clone(),
-        trial: 0,
-        decision_index: 0,
-        policy_version: 0,
-        stale_emotion: false,
-        stale_steps_total: 0,
-        lockstep_timeouts: 0,
-        rejected_total: 0,
-        stage_means: None,
-        error: None,
-    };
+    let mut status = StationStatusBody::new("registering", &subject.agent);
     link.publish_status(status.clone())?;
     let (header, bytes) = link.await_policy(&|_| true, register_timeout)?.ok_or_else(|| StationError::NoPolicy {
         station: subject.station.clone(),

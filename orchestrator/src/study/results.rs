@@ -23,6 +23,8 @@ pub struct SubjectResult {
     pub always_human: Estimate,
     pub always_autopilot: Estimate,
     pub random: Estimate,
+    /// The oracle minus the better floor, paired by trial.
+    pub oracle_headroom: Estimate,
     /// After the last stage; `null` where the oracle is not measurably better than the better
     /// floor (see [`normalised`]).
     pub normalised_score: Option<f64>,
@@ -34,13 +36,15 @@ pub struct SubjectResult {
     pub lockstep_timeouts: u64,
 }
 
-/// 0 at the better floor, 1 at the oracle. `None` where the oracle's headroom over the better
-/// floor is within the oracle's own 95% interval: with the evaluation's few trials such a
-/// subject has nothing measurable to learn, and dividing by the headroom would only amplify noise.
+/// 0 at the better floor, 1 at the oracle. `None` where the oracle's paired headroom over the
+/// better floor is not significant (its 95% interval reaches 0): with the evaluation's few
+/// trials such a subject has nothing measurable to learn, and dividing by the headroom would
+/// only amplify noise.
 pub fn normalised(value: f64, baselines: &ProfileBaselines) -> Option<f64> {
     let floor = baselines.always_human.mean.max(baselines.always_autopilot.mean);
+    let headroom = baselines.oracle_headroom();
     let span = baselines.oracle.mean - floor;
-    (span > 1e-9 && span > baselines.oracle.ci95).then(|| (value - floor) / span)
+    (span > 1e-9 && headroom.mean - headroom.ci95 > 0.0).then(|| (value - floor) / span)
 }
 
 pub fn subject_result(session: &SessionResult, baselines: &ProfileBaselines) -> SubjectResult {
@@ -58,6 +62,7 @@ pub fn subject_result(session: &SessionResult, baselines: &ProfileBaselines) -> 
         always_human: baselines.always_human.clone(),
         always_autopilot: baselines.always_autopilot.clone(),
         random: baselines.random.clone(),
+        oracle_headroom: baselines.oracle_headroom(),
         normalised_score: normalised_stage_scores.last().copied().flatten(),
         normalised_stage_scores,
         training_rewards: session.training_rewards.clone(),

@@ -61,19 +61,7 @@ pub fn run_stations(
                     let result = run_session(study, subject, &autopilot, &mut link);
                     if let Err(e) = &result {
                         use crate::station::session::StationLink as _;
-                        let mut status = crate::protocol::StationStatusBody {
-                            state: "failed".into(),
-                            agent: subject.agent.clone(),
-                            trial: 0,
-                            decision_index: 0,
-                            policy_version: 0,
-                            stale_emotion: false,
-                            stale_steps_total: 0,
-                            lockstep_timeouts: 0,
-                            rejected_total: 0,
-                            stage_means: None,
-                            error: None,
-                        };
+                        let mut status = crate::protocol::StationStatusBody::new("failed", &subject.agent);
                         status.error = Some(e.to_string());
                         let _ = link.publish_status(status);
                     }

@@ -139,6 +139,9 @@ pub struct ProfileBaselines {
     pub always_human: Estimate,
     pub always_autopilot: Estimate,
     pub random: Estimate,
+    /// Every trial's reward per strategy, in trial order (for paired comparisons).
+    #[serde(skip)]
+    pub per_trial: Vec<(Strategy, Vec<f64>)>,
 }
 
 /// Every strategy's reward per 1000-step trial for `profile`.
@@ -148,20 +151,45 @@ pub fn profile_baselines(
     settings: &TrialSettings,
     separability_auc: f64,
 ) -> Result<ProfileBaselines, BaselineError> {
-    let per = |strategy| -> Result<Estimate, BaselineError> {
-        let rewards: Vec<f64> = (0..settings.trials)
-            .map(|i| run_trial(profile, autopilot, strategy, settings, i))
-            .collect::<Result<_, _>>()?;
-        Ok(estimate(&rewards))
-    };
+    let per_trial: Vec<(Strategy, Vec<f64>)> = Strategy::ALL
+        .iter()
+        .map(|&strategy| {
+            let rewards = (0..settings.trials)
+                .map(|i| run_trial(profile, autopilot, strategy, settings, i))
+                .collect::<Result<Vec<f64>, _>>()?;
+            Ok((strategy, rewards))
+        })
+        .collect::<Result<_, BaselineError>>()?;
+    let of =
+        |strategy| per_trial.iter().find(|(s, _)| *s == strategy).map_or_else(|| estimate(&[]), |(_, r)| estimate(r));
     Ok(ProfileBaselines {
         name: profile.name.clone(),
         separability_auc,
-        oracle: per(Strategy::Oracle)?,
-        always_human: per(Strategy::AlwaysHuman)?,
-        always_autopilot: per(Strategy::AlwaysAutopilot)?,
-        random: per(Strategy::Random)?,
+        oracle: of(Strategy::Oracle),
+        always_human: of(Strategy::AlwaysHuman),
+        always_autopilot: of(Strategy::AlwaysAutopilot),
+        random: of(Strategy::Random),
+        per_trial,
     })
+}
+
+impl ProfileBaselines {
+    pub fn trials(&self, strategy: Strategy) -> &[f64] {
+        self.per_trial.iter().find(|(s, _)| *s == strategy).map_or(&[], |(_, r)| r.as_slice())
+    }
+
+    /// The oracle's headroom over the better floor, trial by trial (a paired estimate: the
+    /// trials' own luck cancels).
+    pub fn oracle_headroom(&self) -> Estimate {
+        let floor = if self.always_human.mean >= self.always_autopilot.mean {
+            Strategy::AlwaysHuman
+        } else {
+            Strategy::AlwaysAutopilot
+        };
+        let diffs: Vec<f64> =
+            self.trials(Strategy::Oracle).iter().zip(self.trials(floor)).map(|(o, f)| o - f).collect();
+        estimate(&diffs)
+    }
 }
 
 #[cfg(test)]
