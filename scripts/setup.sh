@@ -15,7 +15,9 @@ cuda=${BLENDLAB_CUDA:-0}
 # LIBTORCH path torch-sys checks no version, so this pin is what keeps them in step.
 torch_version=2.13.0
 cpu_wheels=(torch==$torch_version nvidia-cuda-runtime==13.0.96 nvidia-cuda-cupti==13.0.85)
-debian_packages=(pkg-config clang libclang-dev libopencv-dev opencv-data)
+# prometheus: its server and promtool for the telemetry test (Debian does not start the service
+# in a container; on a systemd machine it listens on :9090, stop it with `systemctl disable --now prometheus`).
+debian_packages=(pkg-config clang libclang-dev libopencv-dev opencv-data prometheus)
 
 did_something=0
 step() { # step NAME COMMAND...: run one step, report its duration

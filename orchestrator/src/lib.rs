@@ -12,3 +12,4 @@ pub mod selfcheck;
 pub mod station;
 pub mod study;
 pub mod subjects;
+pub mod telemetry;
