@@ -56,7 +56,7 @@ fn learner_thread(endpoint: &str, study: &Study) -> std::thread::JoinHandle<Lear
     let session = client(endpoint);
     let study = study.clone();
     std::thread::spawn(move || {
-        let options = LearnerOptions { checkpoint_dir: None, until_done: true };
+        let options = LearnerOptions { checkpoint_dir: None, until_done: true, metrics: None };
         let report = run_learner(&session, &study, &options, Arc::new(AtomicBool::new(false))).expect("learner");
         let _ = session.close().wait();
         report
@@ -305,7 +305,7 @@ fn a_face_that_stays_away_hands_the_lander_to_the_autopilot_and_is_flagged() {
     text.push_str("\n[[subjects]]\nid = \"away\"\nprofile = \"turned-away\"\n");
     let study = Study::parse(&text, "stale.toml", Some(dir.path())).expect("study");
     let (results, _) =
-        blendlab_orchestrator::study::run::run_in_process(&study, None, &|_| {}).expect("the study runs");
+        blendlab_orchestrator::study::run::run_in_process(&study, None, None, &|_| {}).expect("the study runs");
     let by = |id: &str| results.subjects.iter().find(|s| s.subject == id).expect("subject").stale_steps;
     assert_eq!(by("p00"), 0, "an expressive face in view is never stale");
     assert!(by("away") > 100, "a face missing 95% of samples goes stale: {}", by("away"));

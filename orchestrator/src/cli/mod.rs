@@ -33,3 +33,21 @@ pub fn progress_bar(enabled: bool, len: u64, message: &str) -> indicatif::Progre
         .progress_chars("=> ");
     indicatif::ProgressBar::new(len).with_style(style).with_message(message.to_string())
 }
+
+/// Starts the process's `/metrics` endpoint when `--metrics ADDR` was given; keep the server
+/// alive for as long as the process should be scraped.
+pub fn serve_metrics(
+    addr: Option<std::net::SocketAddr>,
+    quiet: bool,
+) -> anyhow::Result<(
+    Option<std::sync::Arc<blendlab_orchestrator::telemetry::Metrics>>,
+    Option<blendlab_orchestrator::telemetry::MetricsServer>,
+)> {
+    let Some(addr) = addr else { return Ok((None, None)) };
+    let metrics = std::sync::Arc::new(blendlab_orchestrator::telemetry::Metrics::new()?);
+    let server = blendlab_orchestrator::telemetry::MetricsServer::start(addr, metrics.clone())?;
+    if !quiet {
+        eprintln!("metrics on http://{}/metrics", server.addr());
+    }
+    Ok((Some(metrics), Some(server)))
+}

@@ -13,7 +13,7 @@ use clap::Args;
 use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
 use blendlab_orchestrator::net;
 use blendlab_orchestrator::study::Study;
-use blendlab_orchestrator::study::run::run_stations;
+use blendlab_orchestrator::study::run::run_stations_with_metrics;
 
 #[derive(Debug, Args)]
 pub struct RouterArgs {
@@ -40,6 +40,9 @@ pub struct LearnerArgs {
     /// Overrides the study's `learner.device` (`cpu`, `cuda`, `cuda:N`).
     #[arg(long)]
     device: Option<String>,
+    /// Serve Prometheus metrics on this address (e.g. 127.0.0.1:9464; port 0 picks one).
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<std::net::SocketAddr>,
     #[arg(long)]
     json: bool,
 }
@@ -54,6 +57,9 @@ pub struct StationArgs {
     /// station id.
     #[arg(long, value_delimiter = ',')]
     subjects: Vec<String>,
+    /// Serve Prometheus metrics on this address (e.g. 127.0.0.1:9465; port 0 picks one).
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<std::net::SocketAddr>,
     #[arg(long)]
     json: bool,
 }
@@ -104,7 +110,8 @@ pub async fn learner(args: LearnerArgs) -> anyhow::Result<ExitCode> {
     }
     let stop = Arc::new(AtomicBool::new(false));
     stop_on_signal(stop.clone());
-    let options = LearnerOptions { checkpoint_dir: args.checkpoint_dir.clone(), until_done: args.until_done };
+    let (metrics, _server) = super::serve_metrics(args.metrics, args.json)?;
+    let options = LearnerOptions { checkpoint_dir: args.checkpoint_dir.clone(), until_done: args.until_done, metrics };
     let json = args.json;
     let report = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
         tch::set_num_threads(study.file.learner.torch_threads);
@@ -149,9 +156,10 @@ pub async fn station(args: StationArgs) -> anyhow::Result<ExitCode> {
         chosen
     };
     let json = args.json;
+    let (metrics, _server) = super::serve_metrics(args.metrics, args.json)?;
     let results = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
         let session = client(&args.connect)?;
-        let results = run_stations(&session, &study, &subjects, &|r| {
+        let results = run_stations_with_metrics(&session, &study, &subjects, metrics, &|r| {
             if !json {
                 eprintln!("station {}: session of {} done, stage means {:?}", r.station, r.subject, r.stage_means);
             }

@@ -48,6 +48,9 @@ pub struct PerceiveArgs {
     json: bool,
     #[command(flatten)]
     publish: PublishArgs,
+    /// Serve Prometheus metrics (frames, faces, latency, samples published) on this address.
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<std::net::SocketAddr>,
 }
 
 /// Publishing samples on a station's emotion key, for a station whose study reads
@@ -162,15 +165,28 @@ pub fn run_perceive(args: PerceiveArgs) -> anyhow::Result<ExitCode> {
     };
     let mut source = open_source(&spec, camera)?;
     let mut publishing = publisher(&args.publish)?;
+    let (metrics, _server) = super::serve_metrics(args.metrics, args.json)?;
     let json = args.json;
     let stdout = std::io::stdout();
     let mut write_error = None;
     let mut publish_error = None;
     let summary = run(source.as_mut(), &mut perceiver, RetrySettings::default(), args.frames, |event| {
-        if let (Some((_, publisher)), PerceptionEvent::Sample(sample)) = (publishing.as_mut(), &event)
-            && let Err(e) = publisher.publish(sample.probs.map(|p| p.0), &sample.model_id, sample.captured_at_s)
-        {
-            publish_error.get_or_insert(e);
+        if let (Some(m), PerceptionEvent::Sample(sample)) = (&metrics, &event) {
+            m.perception.frames.inc();
+            m.perception.faces.inc_by(u64::from(sample.face.is_some()));
+            m.perception.latency_seconds.observe(sample.latency_ms / 1e3);
+        }
+        if let (Some((_, publisher)), PerceptionEvent::Sample(sample)) = (publishing.as_mut(), &event) {
+            match publisher.publish(sample.probs.map(|p| p.0), &sample.model_id, sample.captured_at_s) {
+                Ok(()) => {
+                    if let Some(m) = &metrics {
+                        m.perception.samples_published.inc();
+                    }
+                }
+                Err(e) => {
+                    publish_error.get_or_insert(e);
+                }
+            }
         }
         let line = match &event {
             PerceptionEvent::Sample(sample) if json => serde_json::to_string(sample).unwrap_or_default(),

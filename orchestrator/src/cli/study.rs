@@ -59,6 +59,9 @@ pub struct OutputArgs {
     /// One JSON object on stdout, nothing else.
     #[arg(long)]
     json: bool,
+    /// Serve Prometheus metrics of the learner and every station on this address while it runs.
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<std::net::SocketAddr>,
 }
 
 #[derive(Debug, Args)]
@@ -151,7 +154,8 @@ fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
             .with_context(|| format!("clearing the checkpoints of an earlier run in {}", checkpoints.display()))?;
     }
     let bar = progress_bar(!output.json, study.subjects.len() as u64, "sessions");
-    let (mut results, _learner) = run_in_process(study, Some(checkpoints), &|session| {
+    let (metrics, _server) = super::serve_metrics(output.metrics, output.json)?;
+    let (mut results, _learner) = run_in_process(study, Some(checkpoints), metrics, &|session| {
         bar.inc(1);
         bar.set_message(format!("{} done", session.subject));
     })?;

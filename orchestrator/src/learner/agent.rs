@@ -138,6 +138,10 @@ impl AgentLearner {
         &self.name
     }
 
+    pub fn gradient_steps(&self) -> u64 {
+        self.sac.gradient_steps()
+    }
+
     /// Every training trial's offline phase is done: the agent has learnt all it will.
     pub fn finished(&self) -> bool {
         self.progress.offline_done >= self.settings.training_trials

@@ -16,6 +16,7 @@ use zenoh::qos::CongestionControl;
 use super::agent::{AgentError, AgentLearner, AgentSettings};
 use crate::latency::{LatencyStats, summarise};
 use crate::station::link::unix_now_s;
+use crate::telemetry::Metrics;
 
 const MAX_LATENCY_SAMPLES: usize = 1_000_000;
 use crate::protocol::{
@@ -33,13 +34,14 @@ pub enum LearnerError {
     Device(String),
 }
 
-#[derive(Debug, Clone, Default)]
+#[derive(Clone, Default)]
 pub struct LearnerOptions {
     /// Agents are checkpointed here after every offline phase and at the end, and restored
     /// from here at start.
     pub checkpoint_dir: Option<PathBuf>,
     /// Return once every agent has finished and every contributing station reported its end.
     pub until_done: bool,
+    pub metrics: Option<Arc<Metrics>>,
 }
 
 /// Counts of everything the learner was offered.
@@ -73,9 +75,20 @@ pub fn parse_device(name: &str) -> Result<tch::Device, LearnerError> {
     }
 }
 
+impl std::fmt::Debug for LearnerOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LearnerOptions")
+            .field("checkpoint_dir", &self.checkpoint_dir)
+            .field("until_done", &self.until_done)
+            .field("metrics", &self.metrics.is_some())
+            .finish()
+    }
+}
+
 /// Shared between the dispatcher and the workers.
 #[derive(Debug, Default)]
 struct Shared {
+    metrics: Option<Arc<Metrics>>,
     counts: Mutex<LearnerCounts>,
     frames: Mutex<HashMap<String, Vec<u8>>>,
     finished: Mutex<BTreeSet<String>>,
@@ -84,6 +97,9 @@ struct Shared {
 
 impl Shared {
     fn reject(&self, reason: &str, key: &str, detail: &str) {
+        if let Some(m) = &self.metrics {
+            m.learner.messages_rejected.with_label_values(&[reason]).inc();
+        }
         let Ok(mut counts) = self.counts.lock() else { return };
         let n = counts.rejected.entry(reason.into()).or_default();
         *n += 1;
@@ -130,6 +146,11 @@ impl Worker {
         if let Ok(mut frames) = self.shared.frames.lock() {
             frames.insert(name.clone(), frame);
         }
+        if let Some(m) = &self.shared.metrics {
+            let status = self.agent.status(BTreeMap::new());
+            m.learner.policy_version.with_label_values(&[name.as_str()]).set(status.policy_version as i64);
+            m.learner.replay_transitions.with_label_values(&[name.as_str()]).set(status.replay_size as i64);
+        }
         let status = self.agent.status(self.shared.rejected());
         let key = self.keys.learner_status(&name).map_err(|e| LearnerError::Zenoh(e.to_string()))?;
         let _ = self.session.put(&key, serde_json::to_vec(&status).unwrap_or_default()).wait();
@@ -139,6 +160,22 @@ impl Worker {
             finished.insert(name);
         }
         Ok(())
+    }
+
+    /// Gradient steps taken since `before`, and their mean duration, into the metrics.
+    fn count_updates(&self, before: u64, started: std::time::Instant) {
+        let Some(m) = &self.shared.metrics else { return };
+        let steps = self.agent.gradient_steps().saturating_sub(before);
+        if steps == 0 {
+            return;
+        }
+        let name = [self.agent.name()];
+        m.learner.updates.with_label_values(&name).inc_by(steps);
+        let per_step = started.elapsed().as_secs_f64() / steps as f64;
+        let histogram = m.learner.update_duration_seconds.with_label_values(&name);
+        for _ in 0..steps {
+            histogram.observe(per_step);
+        }
     }
 
     fn checkpoint(&self) -> Result<(), LearnerError> {
@@ -166,18 +203,33 @@ impl Worker {
                         continue;
                     }
                     let duplicates = self.agent.duplicates;
+                    let steps_before = self.agent.gradient_steps();
+                    let started = std::time::Instant::now();
                     let changed =
                         self.agent.offer(&station, &subject, &envelope.session, envelope.seq, envelope.body)?;
+                    self.count_updates(steps_before, started);
+                    let duplicate = self.agent.duplicates > duplicates;
                     if let Ok(mut counts) = self.shared.counts.lock() {
-                        if self.agent.duplicates > duplicates {
+                        if duplicate {
                             counts.duplicates += 1;
                         } else {
                             counts.accepted += 1;
                         }
                     }
+                    if let Some(m) = &self.shared.metrics {
+                        let family =
+                            if duplicate { &m.learner.transitions_duplicated } else { &m.learner.transitions_accepted };
+                        family.with_label_values(&[self.agent.name()]).inc();
+                    }
                     if changed {
                         let now_done = self.agent.status(BTreeMap::new()).offline_done_trials;
                         if now_done > offline_done {
+                            if let Some(m) = &self.shared.metrics {
+                                m.learner
+                                    .offline_phases
+                                    .with_label_values(&[self.agent.name()])
+                                    .inc_by(u64::from(now_done - offline_done));
+                            }
                             offline_done = now_done;
                             self.checkpoint()?;
                         }
@@ -185,7 +237,9 @@ impl Worker {
                     }
                 }
                 Work::Extra(steps) => {
+                    let (steps_before, started) = (self.agent.gradient_steps(), std::time::Instant::now());
                     self.agent.extra_updates(steps)?;
+                    self.count_updates(steps_before, started);
                     self.agent.bump_version();
                     self.publish()?;
                 }
@@ -211,7 +265,7 @@ pub fn run_learner(
     };
     let keys = StudyKeys::new(study.id()).map_err(|e| LearnerError::Zenoh(e.to_string()))?;
     let device = parse_device(&study.file.learner.device)?;
-    let shared = Arc::new(Shared::default());
+    let shared = Arc::new(Shared { metrics: options.metrics.clone(), ..Shared::default() });
     let (inbound_tx, inbound) = sync_channel::<Inbound>(1 << 16);
     let subscribe = |key: String, wrap: fn(String, Vec<u8>) -> Inbound| {
         let tx = inbound_tx.clone();
@@ -306,6 +360,9 @@ pub fn run_learner(
             Inbound::Transition(key, bytes) => {
                 if let Ok(mut counts) = shared.counts.lock() {
                     counts.received += 1;
+                }
+                if let Some(m) = &shared.metrics {
+                    m.learner.transitions_received.inc();
                 }
                 match protocol::decode::<TransitionBody>(&study_id, &bytes, limits::TRANSITION) {
                     Err(e) => shared.reject(e.reason(), &key, &e.to_string()),

@@ -18,6 +18,7 @@ use crate::protocol::{
     TransitionBody,
 };
 use crate::study::{EmotionSource, ResolvedSubject, Study};
+use crate::telemetry::Metrics;
 
 type Frame = (PolicyHeader, Vec<u8>);
 
@@ -60,6 +61,10 @@ pub struct ZenohStationLink {
     slot: Arc<PolicySlot>,
     rejected: Arc<AtomicU64>,
     emotion_slot: Option<EmotionSlot>,
+    metrics: Option<Arc<Metrics>>,
+    /// What the metrics last saw of the status (state, timeouts, rejections).
+    last_status: (String, u64, u64),
+    last_external_seq: Option<u64>,
     _policy_subscriber: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::liveliness::LivelinessToken,
 }
@@ -76,6 +81,7 @@ impl ZenohStationLink {
         study: &Study,
         subject: &ResolvedSubject,
         session_id: &str,
+        metrics: Option<Arc<Metrics>>,
     ) -> Result<Self, StationError> {
         let station = subject.station.clone();
         let fail = |m: String| StationError::Link { station: station.clone(), message: m };
@@ -128,6 +134,9 @@ impl ZenohStationLink {
             slot,
             rejected,
             emotion_slot,
+            metrics,
+            last_status: (String::new(), 0, 0),
+            last_external_seq: None,
             _policy_subscriber: subscriber,
             _alive: alive,
         })
@@ -206,6 +215,10 @@ impl StationLink for ZenohStationLink {
         if self.emotion_slot.is_some() {
             return Ok(());
         }
+        if let Some(m) = &self.metrics {
+            let with_face = samples.iter().filter(|s| s.probs.is_some()).count() as u64;
+            m.station.emotion_samples.with_label_values(&[self.station.as_str()]).inc_by(with_face);
+        }
         for sample in samples {
             let probs = sample
                 .probs
@@ -217,11 +230,40 @@ impl StationLink for ZenohStationLink {
     }
 
     fn publish_decision(&mut self, body: DecisionBody) -> Result<(), StationError> {
+        if let Some(m) = &self.metrics {
+            m.station.decisions.with_label_values(&[self.station.as_str(), body.controller.as_str()]).inc();
+        }
         self.put(Stream::Decision, body, true)
     }
 
     fn publish_transition(&mut self, body: TransitionBody) -> Result<(), StationError> {
-        self.put(Stream::Transition, body, true)
+        self.put(Stream::Transition, body, true)?;
+        if let Some(m) = &self.metrics {
+            m.station.transitions_sent.with_label_values(&[self.station.as_str()]).inc();
+        }
+        Ok(())
+    }
+
+    fn stepped(&mut self, disturbed: bool, emotion_age_s: f64, stale: bool) {
+        let Some(m) = &self.metrics else { return };
+        let st = [self.station.as_str()];
+        m.station.env_steps.with_label_values(&st).inc();
+        m.station.disturbed.with_label_values(&st).set(i64::from(disturbed));
+        m.station.emotion_age_seconds.with_label_values(&st).set(emotion_age_s.min(1e9));
+        if stale {
+            m.station.stale_steps.with_label_values(&st).inc();
+        }
+        if let Some(slot) = &self.emotion_slot {
+            let seq = slot.newest().map(|s| s.seq);
+            if seq.is_some() && seq != self.last_external_seq {
+                let new = match (seq, self.last_external_seq) {
+                    (Some(now), Some(before)) => now.saturating_sub(before),
+                    _ => 1,
+                };
+                m.station.emotion_samples.with_label_values(&st).inc_by(new);
+                self.last_external_seq = seq;
+            }
+        }
     }
 
     fn publish_state(&mut self, body: GameStateBody) -> Result<(), StationError> {
@@ -239,6 +281,23 @@ impl StationLink for ZenohStationLink {
 
     fn publish_status(&mut self, mut body: StationStatusBody) -> Result<(), StationError> {
         body.rejected_total = self.rejected();
+        if let Some(m) = &self.metrics {
+            let st = [self.station.as_str()];
+            let (state, timeouts, rejected) = &self.last_status;
+            if *state != body.state {
+                if !state.is_empty() {
+                    m.station.sessions.with_label_values(&[state.as_str()]).dec();
+                }
+                m.station.sessions.with_label_values(&[body.state.as_str()]).inc();
+            }
+            m.station.lockstep_timeouts.with_label_values(&st).inc_by(body.lockstep_timeouts.saturating_sub(*timeouts));
+            m.station.rejected.with_label_values(&st).inc_by(body.rejected_total.saturating_sub(*rejected));
+            m.station.policy_version.with_label_values(&st).set(body.policy_version as i64);
+            let newest = self.slot.newest.lock().ok().and_then(|n| n.as_ref().map(|(h, _)| h.policy_version));
+            let lag = newest.map_or(0, |n| n.saturating_sub(body.policy_version));
+            m.station.policy_version_lag.with_label_values(&st).set(lag as i64);
+            self.last_status = (body.state.clone(), body.lockstep_timeouts, body.rejected_total);
+        }
         self.put(Stream::Status, body, true)
     }
 

@@ -51,6 +51,8 @@ pub trait StationLink {
     /// The newest sample from the station's emotion key and its age in seconds; `None` until
     /// one arrived (or where the study's faces are synthetic).
     fn external_emotion(&self) -> Option<([f32; 7], f64)>;
+    /// Called after every game step (for the station's metrics).
+    fn stepped(&mut self, disturbed: bool, emotion_age_s: f64, stale: bool);
     /// The newest policy frame received whose header satisfies `want`, waiting up to `timeout`;
     /// `None` when none did in time.
     fn await_policy(
@@ -208,6 +210,7 @@ impl<L: StationLink> Session<'_, L> {
                 self.decision_ms.push(at.elapsed().as_secs_f64() * 1e3);
             }
             let step = trial.step(autopilot, self.autopilot).map_err(|e| self.err(e))?;
+            self.link.stepped(trial.disturbed(), self.emotion(trial).1, stale);
             if let Some(decision) = self.unpublished_decision.take() {
                 self.link.publish_decision(decision)?;
             }

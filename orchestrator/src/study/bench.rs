@@ -95,7 +95,7 @@ pub fn run(samples: usize, decisions: u32, hidden: &[i64]) -> Result<LoopBench, 
     }
 
     let stop = Arc::new(AtomicBool::new(false));
-    let options = LearnerOptions { checkpoint_dir: None, until_done: true };
+    let options = LearnerOptions { checkpoint_dir: None, until_done: true, metrics: None };
     let (sessions, report) = std::thread::scope(|scope| {
         let learner = scope.spawn(|| run_learner(&learner_session, &study, &options, stop.clone()));
         let sessions = run_stations(&station, &study, &study.subjects, &|_| {});

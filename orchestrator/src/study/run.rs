@@ -18,6 +18,7 @@ use crate::net;
 use crate::station::link::ZenohStationLink;
 use crate::station::session::{SessionResult, run_session};
 use crate::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
+use crate::telemetry::Metrics;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -49,15 +50,27 @@ pub fn run_stations(
     subjects: &[ResolvedSubject],
     progress: &(dyn Fn(&SessionResult) + Sync),
 ) -> Result<Vec<SessionResult>, RunError> {
+    run_stations_with_metrics(session, study, subjects, None, progress)
+}
+
+/// [`run_stations`], counting into `metrics`.
+pub fn run_stations_with_metrics(
+    session: &zenoh::Session,
+    study: &Study,
+    subjects: &[ResolvedSubject],
+    metrics: Option<Arc<Metrics>>,
+    progress: &(dyn Fn(&SessionResult) + Sync),
+) -> Result<Vec<SessionResult>, RunError> {
     std::thread::scope(|scope| {
         let handles: Vec<_> = subjects
             .iter()
             .map(|subject| {
+                let metrics = metrics.clone();
                 scope.spawn(move || -> Result<SessionResult, RunError> {
                     tch::set_num_threads(study.file.learner.torch_threads);
                     let autopilot = builtin_policy(tch::Device::Cpu)
                         .map_err(|e| RunError::Thread(format!("loading the autopilot: {e}")))?;
-                    let mut link = ZenohStationLink::open(session, study, subject, &session_id(subject))?;
+                    let mut link = ZenohStationLink::open(session, study, subject, &session_id(subject), metrics)?;
                     let result = run_session(study, subject, &autopilot, &mut link);
                     if let Err(e) = &result {
                         use crate::station::session::StationLink as _;
@@ -110,6 +123,7 @@ pub fn study_baselines(study: &Study) -> Result<Vec<ProfileBaselines>, RunError>
 pub fn run_in_process(
     study: &Study,
     checkpoint_dir: Option<PathBuf>,
+    metrics: Option<Arc<Metrics>>,
     progress: &(dyn Fn(&SessionResult) + Sync),
 ) -> Result<(StudyResults, LearnerReport), RunError> {
     let started = Instant::now();
@@ -117,11 +131,11 @@ pub fn run_in_process(
     let session = zenoh::Wait::wait(zenoh::open(net::local_config()?))
         .map_err(net::zenoh_err("opening the study's in-process Zenoh session"))?;
     let stop = Arc::new(AtomicBool::new(false));
-    let options = LearnerOptions { checkpoint_dir, until_done: true };
+    let options = LearnerOptions { checkpoint_dir, until_done: true, metrics: metrics.clone() };
     let (sessions, learner, baselines) = std::thread::scope(|scope| {
         let learner = scope.spawn(|| run_learner(&session, study, &options, stop.clone()));
         let baselines = scope.spawn(|| study_baselines(study));
-        let sessions = run_stations(&session, study, &study.subjects, progress);
+        let sessions = run_stations_with_metrics(&session, study, &study.subjects, metrics, progress);
         if sessions.is_err() {
             stop.store(true, std::sync::atomic::Ordering::Relaxed);
         }

@@ -99,7 +99,12 @@ impl Metrics {
                 r.register(Box::new(m.clone()))?;
                 m
             },
-            stale_steps: counter_vec(&r, "stale_emotion_steps_total", "Steps the autopilot flew for stale emotion", st)?,
+            stale_steps: counter_vec(
+                &r,
+                "stale_emotion_steps_total",
+                "Steps the autopilot flew for stale emotion",
+                st,
+            )?,
             transitions_sent: counter_vec(&r, "transitions_sent_total", "Transitions published to the learner", st)?,
             policy_version: gauge_vec(&r, "station_policy_version", "Policy version the station flies", st)?,
             policy_version_lag: gauge_vec(
