@@ -19,3 +19,5 @@ pub const BENCH_FACE_IMAGE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../.fix
 pub const PERCEIVE_BENCH_FRAMES: usize = 300;
 /// Where `scripts/setup.sh` puts the SSD face detector's two files.
 pub const MODELS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../.fixtures/models");
+/// The Rerun CLI of the rerun crate's version; `scripts/setup.sh` takes it out of the rerun-sdk wheel.
+pub const RERUN_CLI: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../.fixtures/tools/rerun");

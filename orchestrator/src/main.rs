@@ -49,6 +49,10 @@ enum Command {
     Learner(cli::parts::LearnerArgs),
     /// Simulated stations of a study (some or all of its subjects), as their own process.
     Station(cli::parts::StationArgs),
+    /// This machine's clock offset to a study's reference clock, as its stations measure it.
+    Clock(cli::clock::ClockArgs),
+    /// Record a running study's signals in Rerun (an .rrd, and a live viewer), or write its blueprint.
+    Viz(cli::viz::VizArgs),
 }
 
 #[tokio::main]
@@ -68,6 +72,8 @@ async fn main() -> ExitCode {
         Command::Router(args) => cli::parts::router(args).await,
         Command::Learner(args) => cli::parts::learner(args).await,
         Command::Station(args) => cli::parts::station(args).await,
+        Command::Viz(args) => cli::viz::run(args).await,
+        Command::Clock(args) => tokio::task::block_in_place(|| cli::clock::run(args)),
     };
     match result {
         Ok(code) => code,

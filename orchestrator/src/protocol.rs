@@ -167,6 +167,14 @@ impl StudyKeys {
     pub fn all_transitions(&self) -> String {
         format!("{ROOT}/{}/station/*/transition", self.study)
     }
+    /// Queryable of the study's reference clock (clock alignment, see `crate::clock`).
+    pub fn clock(&self) -> String {
+        format!("{ROOT}/{}/clock", self.study)
+    }
+    /// A station's clock offset to the reference, as it measures it.
+    pub fn station_clock(&self, station: &str) -> Result<String, WireError> {
+        self.station(station, "clock")
+    }
     /// Every agent's register queryable, for the learner that hosts them.
     pub fn all_registers(&self) -> String {
         format!("{ROOT}/{}/learner/*/register", self.study)
@@ -282,6 +290,12 @@ pub struct StationStatusBody {
     pub stage_means: Option<Vec<f64>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
+    /// Add to the station's clock to get the study's reference clock (its `t_unix_s` already
+    /// has it added); good to half of `clock_round_trip_s`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_offset_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_round_trip_s: Option<f64>,
 }
 
 impl StationStatusBody {
@@ -299,6 +313,8 @@ impl StationStatusBody {
             rejected_total: 0,
             stage_means: None,
             error: None,
+            clock_offset_s: None,
+            clock_round_trip_s: None,
         }
     }
 }

@@ -3,12 +3,14 @@
 pub mod agents;
 pub mod autopilot;
 pub mod checks;
+pub mod clock;
 pub mod lander;
 pub mod parts;
 pub mod perceive;
 pub mod pyvenv;
 pub mod study;
 pub mod subjects;
+pub mod viz;
 
 use std::io::IsTerminal as _;
 use std::time::Duration;

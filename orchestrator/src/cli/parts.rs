@@ -65,7 +65,7 @@ pub struct StationArgs {
 }
 
 /// Sets `stop` on SIGINT or SIGTERM.
-fn stop_on_signal(stop: Arc<AtomicBool>) {
+pub fn stop_on_signal(stop: Arc<AtomicBool>) {
     tokio::spawn(async move {
         let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
             Ok(s) => s,

@@ -8,7 +8,7 @@ use clap::{Args, Subcommand};
 
 use blendlab_orchestrator::study::Study;
 use blendlab_orchestrator::study::results::StudyResults;
-use blendlab_orchestrator::study::run::{run_in_process, write_results};
+use blendlab_orchestrator::study::run::{InProcessOptions, run_in_process, write_results};
 
 use super::progress_bar;
 
@@ -62,6 +62,12 @@ pub struct OutputArgs {
     /// Serve Prometheus metrics of the learner and every station on this address while it runs.
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
+    /// Record every signal in Rerun: `<out>/<study id>.rrd`, with a blueprint by subject.
+    #[arg(long)]
+    viz: bool,
+    /// With --viz, stream to this live viewer too (e.g. rerun+http://127.0.0.1:9876/proxy).
+    #[arg(long, value_name = "URL", requires = "viz")]
+    viz_viewer: Option<String>,
 }
 
 #[derive(Debug, Args)]
@@ -155,7 +161,16 @@ fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
     }
     let bar = progress_bar(!output.json, study.subjects.len() as u64, "sessions");
     let (metrics, _server) = super::serve_metrics(output.metrics, output.json)?;
-    let (mut results, _learner) = run_in_process(study, Some(checkpoints), metrics, &|session| {
+    let viz_rrd = output.viz.then(|| out.join(format!("{}.rrd", study.id())));
+    if let Some(rrd) = &viz_rrd {
+        std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+        if !output.json {
+            eprintln!("recording every signal into {}", rrd.display());
+        }
+    }
+    let options =
+        InProcessOptions { checkpoint_dir: Some(checkpoints), metrics, viz_rrd, viz_viewer: output.viz_viewer.clone() };
+    let (mut results, _learner) = run_in_process(study, &options, &|session| {
         bar.inc(1);
         bar.set_message(format!("{} done", session.subject));
     })?;

@@ -306,6 +306,9 @@ pub fn run_learner(
         .wait()
         .map_err(zerr("liveliness"))?;
 
+    // The study's reference clock, until an orchestrator process serves it.
+    let _clock = crate::clock::serve(session, study.id()).map_err(zerr("declaring the clock queryable"))?;
+
     let mut inboxes: HashMap<String, SyncSender<Work>> = HashMap::new();
     let mut handles = Vec::new();
     for name in study.agents() {

@@ -13,6 +13,7 @@ use zenoh::qos::CongestionControl;
 
 use super::emotion_slot::EmotionSlot;
 use super::session::{StationError, StationLink};
+use crate::clock::{ClockOffset, ClockSync};
 use crate::protocol::{
     self, DecisionBody, EmotionBody, Envelope, GameStateBody, PolicyHeader, StationStatusBody, StudyKeys,
     TransitionBody,
@@ -65,6 +66,8 @@ pub struct ZenohStationLink {
     /// What the metrics last saw of the status (state, timeouts, rejections).
     last_status: (String, u64, u64),
     last_external_seq: Option<u64>,
+    clock: ClockSync,
+    published_offset: Option<ClockOffset>,
     _policy_subscriber: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::liveliness::LivelinessToken,
 }
@@ -137,6 +140,12 @@ impl ZenohStationLink {
             metrics,
             last_status: (String::new(), 0, 0),
             last_external_seq: None,
+            clock: ClockSync::start(
+                session,
+                study.id(),
+                Duration::from_secs_f64(study.file.station.clock_sync_period_s),
+            ),
+            published_offset: None,
             _policy_subscriber: subscriber,
             _alive: alive,
         })
@@ -151,7 +160,7 @@ impl ZenohStationLink {
             subject: self.subject.clone(),
             station: self.station.clone(),
             seq: *seq,
-            t_unix_s: unix_now_s(),
+            t_unix_s: self.clock.now_unix_s(),
             body,
         };
         *seq += 1;
@@ -281,6 +290,15 @@ impl StationLink for ZenohStationLink {
 
     fn publish_status(&mut self, mut body: StationStatusBody) -> Result<(), StationError> {
         body.rejected_total = self.rejected();
+        let offset = self.clock.offset();
+        body.clock_offset_s = offset.map(|o| o.offset_s);
+        body.clock_round_trip_s = offset.map(|o| o.round_trip_s);
+        if offset.is_some() && offset != self.published_offset {
+            self.published_offset = offset;
+            let key = self.keys.station_clock(&self.station).map_err(|e| self.fail(e.to_string()))?;
+            let bytes = serde_json::to_vec(&offset).unwrap_or_default();
+            let _ = self.session.put(&key, bytes).wait();
+        }
         if let Some(m) = &self.metrics {
             let st = [self.station.as_str()];
             let (state, timeouts, rejected) = &self.last_status;

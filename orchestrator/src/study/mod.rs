@@ -13,7 +13,7 @@
 //!              # disturbance = "fog" | "blur" | "wind"
 //! [station]    # pace = "simulated" | "real_time", face_rate_hz, stale_emotion_s,
 //!              # lockstep_timeout_s, register_timeout_s, game_state_period_steps,
-//!              # emotion_source = "synthetic" | "external"
+//!              # emotion_source = "synthetic" | "external", clock_sync_period_s
 //! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
 //!              # reward_scale, learning_starts_transitions, seed, torch_threads, device
 //! [[subjects]] # id, profile, agent (default: the subject's own), station (default: st-<id>), seed
@@ -133,6 +133,8 @@ pub struct StationSection {
     /// `synthetic`: the subject's synthetic face inside the station; `external`: the newest
     /// sample on the station's emotion key (a `blendlab perceive --publish` process).
     pub emotion_source: EmotionSource,
+    /// How often a station re-measures its clock offset to the study's reference clock.
+    pub clock_sync_period_s: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -152,6 +154,7 @@ impl Default for StationSection {
             register_timeout_s: 20.0,
             game_state_period_steps: 5,
             emotion_source: EmotionSource::Synthetic,
+            clock_sync_period_s: 5.0,
         }
     }
 }
@@ -407,6 +410,7 @@ fn check_numbers(file: &StudyFile) -> Result<(), (&'static str, String)> {
         ("stale_emotion_s", file.station.stale_emotion_s),
         ("lockstep_timeout_s", file.station.lockstep_timeout_s),
         ("register_timeout_s", file.station.register_timeout_s),
+        ("clock_sync_period_s", file.station.clock_sync_period_s),
         ("learning_rate", file.learner.learning_rate),
         ("reward_scale", file.learner.reward_scale),
     ];

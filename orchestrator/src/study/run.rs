@@ -19,6 +19,7 @@ use crate::station::link::ZenohStationLink;
 use crate::station::session::{SessionResult, run_session};
 use crate::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
 use crate::telemetry::Metrics;
+use crate::telemetry::viz::VizBridge;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -120,16 +121,44 @@ pub fn study_baselines(study: &Study) -> Result<Vec<ProfileBaselines>, RunError>
 
 /// The whole study in this process: the learner and every station on one in-process Zenoh
 /// session, the baselines computed beside them.
+/// What an in-process run writes and serves besides its results.
+#[derive(Clone, Default)]
+pub struct InProcessOptions {
+    pub checkpoint_dir: Option<PathBuf>,
+    pub metrics: Option<Arc<Metrics>>,
+    /// Record every signal into this `.rrd` (the Rerun bridge).
+    pub viz_rrd: Option<PathBuf>,
+    /// ... and stream it to this viewer too (`rerun+http://127.0.0.1:9876/proxy`).
+    pub viz_viewer: Option<String>,
+}
+
+impl std::fmt::Debug for InProcessOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("InProcessOptions")
+            .field("checkpoint_dir", &self.checkpoint_dir)
+            .field("viz_rrd", &self.viz_rrd)
+            .field("viz_viewer", &self.viz_viewer)
+            .finish_non_exhaustive()
+    }
+}
+
 pub fn run_in_process(
     study: &Study,
-    checkpoint_dir: Option<PathBuf>,
-    metrics: Option<Arc<Metrics>>,
+    options: &InProcessOptions,
     progress: &(dyn Fn(&SessionResult) + Sync),
 ) -> Result<(StudyResults, LearnerReport), RunError> {
     let started = Instant::now();
     tch::set_num_threads(study.file.learner.torch_threads);
     let session = zenoh::Wait::wait(zenoh::open(net::local_config()?))
         .map_err(net::zenoh_err("opening the study's in-process Zenoh session"))?;
+    let viz = match &options.viz_rrd {
+        Some(rrd) => Some(
+            VizBridge::start(&session, study, rrd, options.viz_viewer.as_deref())
+                .map_err(|e| RunError::Output { path: rrd.display().to_string(), message: e.to_string() })?,
+        ),
+        None => None,
+    };
+    let (checkpoint_dir, metrics) = (options.checkpoint_dir.clone(), options.metrics.clone());
     let stop = Arc::new(AtomicBool::new(false));
     let options = LearnerOptions { checkpoint_dir, until_done: true, metrics: metrics.clone() };
     let (sessions, learner, baselines) = std::thread::scope(|scope| {
@@ -143,6 +172,9 @@ pub fn run_in_process(
         let baselines = baselines.join().map_err(|_| RunError::Thread("the baselines thread panicked".into()));
         (sessions, learner, baselines)
     });
+    if let Some(viz) = viz {
+        viz.finish();
+    }
     let sessions = sessions?;
     let learner = learner??;
     let baselines = baselines??;

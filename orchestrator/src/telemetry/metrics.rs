@@ -173,3 +173,90 @@ impl Metrics {
         prometheus::TextEncoder::new().encode_to_string(&self.registry.gather()).unwrap_or_default()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A registry with one series of every family (vectors appear only once labelled).
+    fn touched() -> Metrics {
+        let m = Metrics::new().expect("metrics");
+        let st = &m.station;
+        for c in [
+            &st.env_steps,
+            &st.emotion_samples,
+            &st.stale_steps,
+            &st.transitions_sent,
+            &st.lockstep_timeouts,
+            &st.rejected,
+        ] {
+            c.with_label_values(&["s"]).inc();
+        }
+        for g in [&st.disturbed, &st.policy_version, &st.policy_version_lag] {
+            g.with_label_values(&["s"]).set(1);
+        }
+        st.emotion_age_seconds.with_label_values(&["s"]).set(0.5);
+        st.decisions.with_label_values(&["s", "human"]).inc();
+        st.sessions.with_label_values(&["training"]).inc();
+        let l = &m.learner;
+        for c in [&l.transitions_accepted, &l.transitions_duplicated, &l.updates, &l.offline_phases] {
+            c.with_label_values(&["a"]).inc();
+        }
+        l.messages_rejected.with_label_values(&["schema"]).inc();
+        l.update_duration_seconds.with_label_values(&["a"]).observe(0.001);
+        l.policy_version.with_label_values(&["a"]).set(1);
+        l.replay_transitions.with_label_values(&["a"]).set(1);
+        m
+    }
+
+    /// Every family name, with the suffixes a histogram adds.
+    fn exported_names() -> Vec<String> {
+        let metrics = touched();
+        let mut names = Vec::new();
+        for family in metrics.registry.gather() {
+            let name = family.name().to_string();
+            if family.get_field_type() == prometheus::proto::MetricType::HISTOGRAM {
+                for suffix in ["_bucket", "_sum", "_count"] {
+                    names.push(format!("{name}{suffix}"));
+                }
+            }
+            names.push(name);
+        }
+        names
+    }
+
+    #[test]
+    fn every_metric_the_grafana_dashboard_queries_is_exported() {
+        let dashboard = include_str!("../../../dashboards/grafana/blendlab-study.json");
+        let json: serde_json::Value = serde_json::from_str(dashboard).expect("the dashboard is JSON");
+        let exported = exported_names();
+        let mut queried = 0;
+        for panel in json["panels"].as_array().expect("panels") {
+            for target in panel["targets"].as_array().expect("targets") {
+                let expr = target["expr"].as_str().expect("expr");
+                for word in expr.split(|c: char| !(c.is_ascii_alphanumeric() || c == '_')) {
+                    if word.starts_with("blendlab_") {
+                        queried += 1;
+                        assert!(
+                            exported.iter().any(|n| n == word),
+                            "`{word}` (panel {}) is not exported",
+                            panel["title"]
+                        );
+                    }
+                }
+            }
+        }
+        assert!(queried > 20, "{queried}");
+    }
+
+    #[test]
+    fn names_follow_prometheus_conventions() {
+        let metrics = touched();
+        for family in metrics.registry.gather() {
+            let name = family.name();
+            assert!(name.starts_with("blendlab_"), "{name}");
+            let counter = family.get_field_type() == prometheus::proto::MetricType::COUNTER;
+            assert_eq!(counter, name.ends_with("_total"), "{name}: counters, and only counters, end in _total");
+        }
+    }
+}

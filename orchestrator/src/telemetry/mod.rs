@@ -3,6 +3,7 @@
 
 pub mod metrics;
 pub mod serve;
+pub mod viz;
 
 pub use metrics::Metrics;
 pub use serve::MetricsServer;
