@@ -56,7 +56,7 @@ pub fn serve(session: &zenoh::Session, study: &str) -> Result<zenoh::query::Quer
             let t1 = unix_now_s();
             let request = query
                 .payload()
-                .filter(|p| p.len() <= limits::COMMAND)
+                .filter(|p| p.len() <= limits::CLOCK)
                 .and_then(|p| serde_json::from_slice::<ClockRequest>(&p.to_bytes()).ok());
             let Some(request) = request else {
                 let _ = query.reply_err("expected a ClockRequest").wait();

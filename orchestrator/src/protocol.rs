@@ -50,6 +50,7 @@ pub mod limits {
     pub const TRANSITION: usize = 4 * 1024;
     pub const STATUS: usize = 8 * 1024;
     pub const COMMAND: usize = 8 * 1024;
+    pub const CLOCK: usize = 1024;
     /// A [256, 256] 7 -> 1 actor is about 270 KB; a margin for wider networks.
     pub const POLICY: usize = 4 * 1024 * 1024;
 }
