@@ -48,8 +48,20 @@ pub struct SnapshotHeader {
     pub tensors: Vec<TensorEntry>,
 }
 
-/// Refuses a snapshot whose network is not `obs_dim -> act_dim`.
+/// Widest hidden layer and deepest network a snapshot may describe: a header from the network is
+/// checked before any tensor is allocated for it.
+pub const MAX_HIDDEN_UNITS: i64 = 4096;
+pub const MAX_HIDDEN_LAYERS: usize = 8;
+
+/// Refuses a snapshot whose network is not `obs_dim -> act_dim`, or whose hidden layers could
+/// not be built (libtorch panics on a zero-width layer; a huge one would exhaust memory).
 pub fn check_dimensions(header: &SnapshotHeader, obs_dim: usize, act_dim: usize) -> Result<(), SnapshotError> {
+    if header.hidden.len() > MAX_HIDDEN_LAYERS || header.hidden.iter().any(|h| !(1..=MAX_HIDDEN_UNITS).contains(h)) {
+        return Err(SnapshotError::Malformed(format!(
+            "hidden layers {:?}: at most {MAX_HIDDEN_LAYERS} layers of 1-{MAX_HIDDEN_UNITS} units",
+            header.hidden
+        )));
+    }
     if (header.obs_dim, header.act_dim) != (obs_dim, act_dim) {
         return Err(SnapshotError::Dimensions {
             got_obs: header.obs_dim,
@@ -259,6 +271,12 @@ mod tests {
         assert!(err.to_string().contains("7->1 network, a 3->1"), "{err}");
         let err = Policy::from_snapshot(&bytes[..bytes.len() - 3], 7, 1, Device::Cpu).expect_err("truncated");
         assert!(err.to_string().contains("data ends inside"), "{err}");
+        // Found by the wire fuzzer: a zero-width layer used to panic inside libtorch.
+        let mut zero_width = bytes.clone();
+        let at = zero_width.windows(12).position(|w| w == b"\"hidden\":[8]").expect("the header names its layers");
+        zero_width[at + 10] = b'0';
+        let err = Policy::from_snapshot(&zero_width, 7, 1, Device::Cpu).expect_err("zero width");
+        assert!(err.to_string().contains("hidden layers [0]"), "{err}");
         let err = Policy::from_snapshot(b"JUNKJUNK", 7, 1, Device::Cpu).expect_err("magic");
         assert!(err.to_string().contains("BLPS"), "{err}");
         let mut longer = bytes.clone();
