@@ -88,7 +88,7 @@ fn when_perception_stops_the_autopilot_takes_over_at_the_stale_limit() {
     eprintln!("stale flag {:.1} ms after the last sample (limit {STALE_S} s, a step is 20 ms)", after * 1e3);
     // Delivery of the last sample takes about a millisecond; then the first step past the
     // limit raises the flag.
-    assert!(after >= STALE_S - 0.005 && after <= STALE_S + 0.1, "{after} s");
+    assert!((STALE_S - 0.005..=STALE_S + 0.1).contains(&after), "{after} s");
     assert!(results[0].stale_steps > 0);
     let stale_metric = metrics.station.stale_steps.with_label_values(&["st-p"]).get();
     assert_eq!(stale_metric, results[0].stale_steps, "the metric counts what the session counted");
