@@ -51,6 +51,7 @@ pub mod limits {
     pub const STATUS: usize = 8 * 1024;
     pub const COMMAND: usize = 8 * 1024;
     pub const CLOCK: usize = 1024;
+    pub const ACK: usize = 1024;
     /// A [256, 256] 7 -> 1 actor is about 270 KB; a margin for wider networks.
     pub const POLICY: usize = 4 * 1024 * 1024;
 }
@@ -171,6 +172,10 @@ impl StudyKeys {
     /// Queryable of the study's reference clock (clock alignment, see `crate::clock`).
     pub fn clock(&self) -> String {
         format!("{ROOT}/{}/clock", self.study)
+    }
+    /// The learner's acknowledgements of a station's transitions.
+    pub fn ack(&self, station: &str) -> Result<String, WireError> {
+        self.station(station, "ack")
     }
     /// A station's clock offset to the reference, as it measures it.
     pub fn station_clock(&self, station: &str) -> Result<String, WireError> {
@@ -404,6 +409,29 @@ pub struct PolicyHeader {
     /// with the clock offset of the telemetry issue).
     #[serde(default)]
     pub published_unix_s: f64,
+    /// When the publishing learner process started (ms since the epoch): a restarted learner
+    /// resumes from a checkpoint with lower versions, and its frames still supersede.
+    #[serde(default)]
+    pub learner_started_unix_ms: u64,
+}
+
+impl PolicyHeader {
+    /// Orders frames: a later learner process first, then a later version.
+    pub fn recency(&self) -> (u64, u64) {
+        (self.learner_started_unix_ms, self.policy_version)
+    }
+}
+
+/// The learner's acknowledgement of a station's transitions: every sequence number up to
+/// `acked_through` of `session` is durably taken (checkpointed, when the learner checkpoints),
+/// so the station may forget them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AckBody {
+    pub protocol_version: u32,
+    pub study: String,
+    pub station: String,
+    pub session: String,
+    pub acked_through: u64,
 }
 
 pub fn encode_policy(header: &PolicyHeader, snapshot: &[u8]) -> Vec<u8> {
@@ -465,6 +493,26 @@ impl SeqTracker {
 
     pub fn from_entries(entries: Vec<(String, String, Vec<u64>)>) -> Self {
         Self { seen: entries.into_iter().map(|(st, se, nums)| ((st, se), nums.into_iter().collect())).collect() }
+    }
+
+    /// The highest `n` such that every sequence number `0..=n` of the stream was accepted.
+    pub fn contiguous_through(&self, station: &str, session: &str) -> Option<u64> {
+        let seen = self.seen.get(&(station.into(), session.into()))?;
+        let mut expect = 0;
+        for &n in seen {
+            if n != expect {
+                break;
+            }
+            expect += 1;
+        }
+        expect.checked_sub(1)
+    }
+
+    /// Every (station, session) stream seen.
+    pub fn streams(&self) -> Vec<(String, String)> {
+        let mut out: Vec<_> = self.seen.keys().cloned().collect();
+        out.sort();
+        out
     }
 
     /// Accepted messages over all streams.
@@ -555,6 +603,7 @@ mod tests {
             transitions_ingested: 41,
             gradient_steps: 820,
             published_unix_s: 1.0,
+            learner_started_unix_ms: 2,
         };
         let frame = encode_policy(&header, snapshot);
         let (h, s) = decode_policy("fog", &frame).expect("decode");

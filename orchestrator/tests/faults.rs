@@ -96,3 +96,104 @@ fn when_perception_stops_the_autopilot_takes_over_at_the_stale_limit() {
         let _ = s.close().wait();
     }
 }
+
+struct Reaped(std::process::Child);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn blendlab(args: &[&str], stdout: bool) -> Reaped {
+    Reaped(
+        std::process::Command::new(env!("CARGO_BIN_EXE_blendlab"))
+            .args(args)
+            .stdout(if stdout { std::process::Stdio::piped() } else { std::process::Stdio::null() })
+            .stderr(std::process::Stdio::inherit())
+            .spawn()
+            .expect("spawn blendlab"),
+    )
+}
+
+fn stdout_of(mut child: Reaped, limit: Duration) -> String {
+    use std::io::Read as _;
+    let started = Instant::now();
+    loop {
+        if let Some(status) = child.0.try_wait().expect("wait") {
+            assert!(status.success(), "exited with {status}");
+            let mut out = String::new();
+            child.0.stdout.take().expect("stdout").read_to_string(&mut out).expect("read");
+            return out;
+        }
+        assert!(started.elapsed() < limit, "still running after {limit:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn a_learner_killed_mid_trial_and_restarted_loses_and_doubles_nothing() {
+    const DECISIONS: u64 = 16;
+    let dir = tempfile::tempdir().expect("tempdir");
+    // Two real-time stations (16 s of play each) in async timing; the learner checkpoints twice
+    // a second and acknowledges only what it has checkpointed.
+    let text = format!(
+        "[study]\nid = \"crash\"\ntiming = \"async\"\n[protocol]\ntraining_trials = 1\ndecisions_per_trial = {DECISIONS}\n\
+         offline_gradient_steps = 5\nevaluation_trials = 1\nevaluation_trial_steps = 50\nsteps_per_s = 50.0\n\
+         [station]\npace = \"real_time\"\nresend_after_s = 1.0\nfinal_ack_timeout_s = 30.0\nlockstep_timeout_s = 30.0\n\
+         [learner]\nhidden = [8]\nbatch_size = 4\nlearning_starts_transitions = 4\ncheckpoint_period_s = 0.5\n\
+         [[subjects]]\nid = \"p0\"\nprofile = \"expressive\"\n[[subjects]]\nid = \"p1\"\nprofile = \"stoic\"\n"
+    );
+    let file = dir.path().join("study.toml");
+    std::fs::write(&file, text).expect("write");
+    let (file, checkpoints) = (file.to_str().expect("utf8").to_string(), dir.path().join("ckpt"));
+    let checkpoints = checkpoints.to_str().expect("utf8").to_string();
+    let endpoint = net::tcp_endpoint(net::free_local_port().expect("port"));
+    let learner_args = [
+        "learner",
+        "--study",
+        &file,
+        "--connect",
+        &endpoint,
+        "--checkpoint-dir",
+        &checkpoints,
+        "--until-done",
+        "--json",
+    ];
+
+    let _router = blendlab(&["router", "--listen", &endpoint], false);
+    let first = blendlab(&learner_args, false);
+    let station = blendlab(&["station", "--study", &file, "--connect", &endpoint, "--json"], true);
+    std::thread::sleep(Duration::from_secs(6));
+    drop(first); // SIGKILL, mid-trial
+    let killed_at = Instant::now();
+    std::thread::sleep(Duration::from_secs(3));
+    let second = blendlab(&learner_args, true);
+    let sessions: Vec<blendlab_orchestrator::station::session::SessionResult> =
+        serde_json::from_str(&stdout_of(station, Duration::from_secs(120))).expect("station --json");
+    let report: serde_json::Value =
+        serde_json::from_str(&stdout_of(second, Duration::from_secs(60))).expect("learner --json");
+    let sent: u64 = sessions.iter().map(|s| s.decisions).sum();
+    let resent: u64 = sessions.iter().map(|s| s.resent_transitions).sum();
+    eprintln!(
+        "learner SIGKILLed 6 s in, down {:.1} s; stations sent {sent} transitions, resent {resent}; the restarted \
+         learner received {}, accepted {}, dropped {} duplicates; ingested per agent: {:?}",
+        killed_at.elapsed().as_secs_f64().min(3.0),
+        report["counts"]["received"],
+        report["counts"]["accepted"],
+        report["counts"]["duplicates"],
+        report["agents"].as_array().map(|a| a.iter().map(|x| x["transitions_ingested"].clone()).collect::<Vec<_>>())
+    );
+    assert_eq!(sessions.len(), 2);
+    for s in &sessions {
+        assert_eq!(s.decisions, DECISIONS, "{}: the station kept flying", s.subject);
+        assert_eq!(s.unacknowledged_transitions, 0, "{}: everything was acknowledged in the end", s.subject);
+        assert_eq!(s.stage_means.len(), 1, "{}: evaluated after the offline phase", s.subject);
+    }
+    for agent in report["agents"].as_array().expect("agents") {
+        assert_eq!(agent["transitions_ingested"], DECISIONS, "each transition ingested exactly once: {agent}");
+        assert_eq!(agent["replay_size"], DECISIONS, "{agent}");
+        assert_eq!(agent["offline_done_trials"], 1, "{agent}");
+    }
+}

@@ -189,6 +189,16 @@ fn no_input_makes_a_decoder_panic() {
     tried += fuzz("control", &control, 7, |b| {
         serde_json::from_slice::<ControlBody>(b).map(|_| ()).map_err(|e| e.to_string())
     });
+    let ack = json(&protocol::AckBody {
+        protocol_version: 1,
+        study: "fuzz".into(),
+        station: "st-p01".into(),
+        session: "s-1".into(),
+        acked_through: 9,
+    });
+    tried += fuzz("ack", &ack, 12, |b| {
+        serde_json::from_slice::<protocol::AckBody>(b).map(|_| ()).map_err(|e| e.to_string())
+    });
     let clock = json(&ClockRequest { protocol_version: 1, t0_unix_s: 1.0 });
     tried +=
         fuzz("clock", &clock, 8, |b| serde_json::from_slice::<ClockRequest>(b).map(|_| ()).map_err(|e| e.to_string()));
@@ -208,6 +218,7 @@ fn no_input_makes_a_decoder_panic() {
         transitions_ingested: 0,
         gradient_steps: 0,
         published_unix_s: 0.0,
+        learner_started_unix_ms: 1,
     };
     let frame = protocol::encode_policy(&header, &snapshot);
     tried += fuzz("policy frame", &frame, 9, |b| {

@@ -116,6 +116,11 @@ pub struct AgentLearner {
     seen: protocol::SeqTracker,
     last_losses: Option<SacLosses>,
     pub duplicates: u64,
+    started_unix_ms: u64,
+}
+
+fn now_unix_ms() -> u64 {
+    (crate::station::link::unix_now_s() * 1e3) as u64
 }
 
 impl AgentLearner {
@@ -131,7 +136,20 @@ impl AgentLearner {
             seen: protocol::SeqTracker::default(),
             last_losses: None,
             duplicates: 0,
+            started_unix_ms: now_unix_ms(),
         })
+    }
+
+    /// Every stream's contiguously accepted sequence numbers: what may be acknowledged.
+    pub fn acknowledgeable(&self) -> Vec<(String, String, u64)> {
+        self.seen
+            .streams()
+            .into_iter()
+            .filter_map(|(station, session)| {
+                let through = self.seen.contiguous_through(&station, &session)?;
+                Some((station, session, through))
+            })
+            .collect()
     }
 
     pub fn name(&self) -> &str {
@@ -300,6 +318,7 @@ impl AgentLearner {
             transitions_ingested: self.progress.ingested,
             gradient_steps: self.sac.gradient_steps(),
             published_unix_s: crate::station::link::unix_now_s(),
+            learner_started_unix_ms: self.started_unix_ms,
         }
     }
 
@@ -361,7 +380,17 @@ impl AgentLearner {
         let mut progress: Progress = serde_json::from_str(&text).map_err(|e| fail(e.to_string()))?;
         let pending = std::mem::take(&mut progress.pending).into_iter().collect();
         let seen = protocol::SeqTracker::from_entries(std::mem::take(&mut progress.seen));
-        Ok(Some(Self { name: name.into(), settings, sac, progress, pending, seen, last_losses: None, duplicates: 0 }))
+        Ok(Some(Self {
+            name: name.into(),
+            settings,
+            sac,
+            progress,
+            pending,
+            seen,
+            last_losses: None,
+            duplicates: 0,
+            started_unix_ms: now_unix_ms(),
+        }))
     }
 }
 

@@ -20,7 +20,8 @@ use crate::telemetry::Metrics;
 
 const MAX_LATENCY_SAMPLES: usize = 1_000_000;
 use crate::protocol::{
-    self, ControlBody, Envelope, LearnerStatusBody, StationStatusBody, StudyKeys, TransitionBody, WireError, limits,
+    self, AckBody, ControlBody, Envelope, LearnerStatusBody, StationStatusBody, StudyKeys, TransitionBody, WireError,
+    limits,
 };
 use crate::study::Study;
 
@@ -131,6 +132,12 @@ struct Worker {
     keys: StudyKeys,
     shared: Arc<Shared>,
     checkpoint_dir: Option<PathBuf>,
+    checkpoint_period: Duration,
+    /// Changed since the last checkpoint.
+    dirty: bool,
+    last_checkpoint: std::time::Instant,
+    /// What each (station, session) stream was last acknowledged through.
+    acked: HashMap<(String, String), u64>,
 }
 
 impl Worker {
@@ -178,9 +185,49 @@ impl Worker {
         }
     }
 
-    fn checkpoint(&self) -> Result<(), LearnerError> {
+    /// Saves the agent (with a checkpoint directory) and acknowledges what the save holds.
+    fn checkpoint(&mut self) -> Result<(), LearnerError> {
         if let Some(dir) = &self.checkpoint_dir {
             self.agent.save(&dir.join(self.agent.name()))?;
+        }
+        self.dirty = false;
+        self.last_checkpoint = std::time::Instant::now();
+        self.acknowledge();
+        Ok(())
+    }
+
+    /// Tells every station how far its transitions are taken; only what changed.
+    fn acknowledge(&mut self) {
+        for (station, session, through) in self.agent.acknowledgeable() {
+            let stream = (station.clone(), session.clone());
+            if self.acked.get(&stream) == Some(&through) {
+                continue;
+            }
+            let Ok(key) = self.keys.ack(&station) else { continue };
+            let ack = AckBody {
+                protocol_version: protocol::PROTOCOL_VERSION,
+                study: self.keys.study().into(),
+                station,
+                session,
+                acked_through: through,
+            };
+            if self.session.put(&key, serde_json::to_vec(&ack).unwrap_or_default()).wait().is_ok() {
+                self.acked.insert(stream, through);
+            }
+        }
+    }
+
+    /// Without a checkpoint directory a transition is as durable as it will get once taken;
+    /// with one, only once checkpointed, at most `checkpoint_period` later.
+    fn settle(&mut self) -> Result<(), LearnerError> {
+        if !self.dirty {
+            return Ok(());
+        }
+        if self.checkpoint_dir.is_none() {
+            self.dirty = false;
+            self.acknowledge();
+        } else if self.last_checkpoint.elapsed() >= self.checkpoint_period {
+            self.checkpoint()?;
         }
         Ok(())
     }
@@ -188,7 +235,13 @@ impl Worker {
     fn run(mut self, inbox: Receiver<Work>) -> Result<LearnerStatusBody, LearnerError> {
         self.publish()?;
         let mut offline_done = self.agent.status(BTreeMap::new()).offline_done_trials;
-        while let Ok(work) = inbox.recv() {
+        loop {
+            self.settle()?;
+            let work = match inbox.recv_timeout(Duration::from_millis(100)) {
+                Ok(work) => work,
+                Err(RecvTimeoutError::Timeout) => continue,
+                Err(RecvTimeoutError::Disconnected) => break,
+            };
             match work {
                 Work::Transition(envelope) => {
                     let envelope = *envelope;
@@ -209,6 +262,11 @@ impl Worker {
                         self.agent.offer(&station, &subject, &envelope.session, envelope.seq, envelope.body)?;
                     self.count_updates(steps_before, started);
                     let duplicate = self.agent.duplicates > duplicates;
+                    self.dirty = true;
+                    if duplicate {
+                        // A repeat means the station has not heard our acknowledgement.
+                        self.acked.remove(&(station.clone(), envelope.session.clone()));
+                    }
                     if let Ok(mut counts) = self.shared.counts.lock() {
                         if duplicate {
                             counts.duplicates += 1;
@@ -333,6 +391,10 @@ pub fn run_learner(
             keys: keys.clone(),
             shared: shared.clone(),
             checkpoint_dir: options.checkpoint_dir.clone(),
+            checkpoint_period: Duration::from_secs_f64(study.file.learner.checkpoint_period_s),
+            dirty: false,
+            last_checkpoint: std::time::Instant::now(),
+            acked: HashMap::new(),
         };
         let (tx, rx) = sync_channel(1 << 14);
         inboxes.insert(name.clone(), tx);

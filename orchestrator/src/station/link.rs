@@ -33,7 +33,7 @@ impl PolicySlot {
     /// Keeps `frame` if it is newer than what the slot holds.
     fn offer(&self, frame: Frame) {
         let Ok(mut newest) = self.newest.lock() else { return };
-        if newest.as_ref().is_none_or(|(h, _)| frame.0.policy_version > h.policy_version) {
+        if newest.as_ref().is_none_or(|(h, _)| frame.0.recency() > h.recency()) {
             *newest = Some(frame);
             self.arrived.notify_all();
         }
@@ -68,6 +68,10 @@ pub struct ZenohStationLink {
     last_external_seq: Option<u64>,
     clock: ClockSync,
     published_offset: Option<ClockOffset>,
+    outbox: Arc<Outbox>,
+    resend_after: Duration,
+    last_resend_check: Instant,
+    _ack_subscriber: zenoh::pubsub::Subscriber<()>,
     _policy_subscriber: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::liveliness::LivelinessToken,
 }
@@ -121,6 +125,27 @@ impl ZenohStationLink {
         } else {
             None
         };
+        let outbox = Arc::new(Outbox::default());
+        let ack_key = keys.ack(&station).map_err(|e| fail(e.to_string()))?;
+        let ack_subscriber = {
+            let (outbox, study_id, session_id) = (outbox.clone(), study.id().to_string(), session_id.to_string());
+            session
+                .declare_subscriber(&ack_key)
+                .callback(move |sample| {
+                    let bytes = sample.payload().to_bytes();
+                    if bytes.len() > protocol::limits::ACK {
+                        return;
+                    }
+                    if let Ok(ack) = serde_json::from_slice::<protocol::AckBody>(&bytes)
+                        && ack.study == study_id
+                        && ack.session == session_id
+                    {
+                        outbox.acknowledge(ack.acked_through);
+                    }
+                })
+                .wait()
+                .map_err(|e| fail(format!("subscribing to {ack_key}: {e}")))?
+        };
         let alive_key = keys.alive("station", &station).map_err(|e| fail(e.to_string()))?;
         let alive =
             session.liveliness().declare_token(&alive_key).wait().map_err(|e| fail(format!("liveliness: {e}")))?;
@@ -146,6 +171,10 @@ impl ZenohStationLink {
                 Duration::from_secs_f64(study.file.station.clock_sync_period_s),
             ),
             published_offset: None,
+            outbox,
+            resend_after: Duration::from_secs_f64(study.file.station.resend_after_s),
+            last_resend_check: Instant::now(),
+            _ack_subscriber: ack_subscriber,
             _policy_subscriber: subscriber,
             _alive: alive,
         })
@@ -168,6 +197,16 @@ impl ZenohStationLink {
     }
 
     fn put<T: Serialize>(&mut self, stream: Stream, body: T, reliable: bool) -> Result<(), StationError> {
+        self.put_returning(stream, body, reliable).map(|_| ())
+    }
+
+    /// Publishes and returns (sequence number, key, payload), for the outbox.
+    fn put_returning<T: Serialize>(
+        &mut self,
+        stream: Stream,
+        body: T,
+        reliable: bool,
+    ) -> Result<(u64, String, Vec<u8>), StationError> {
         let key = match stream {
             Stream::Emotion => self.keys.emotion(&self.station),
             Stream::Decision => self.keys.decision(&self.station),
@@ -177,14 +216,28 @@ impl ZenohStationLink {
         }
         .map_err(|e| self.fail(e.to_string()))?;
         let envelope = self.envelope(stream, body);
+        let seq = envelope.seq;
         let bytes = serde_json::to_vec(&envelope).map_err(|e| self.fail(e.to_string()))?;
         // Transitions and status must arrive; viewers' streams may drop under congestion.
         let congestion = if reliable { CongestionControl::Block } else { CongestionControl::Drop };
         self.session
-            .put(&key, bytes)
+            .put(&key, bytes.clone())
             .congestion_control(congestion)
             .wait()
-            .map_err(|e| self.fail(format!("put on {key}: {e}")))
+            .map_err(|e| self.fail(format!("put on {key}: {e}")))?;
+        Ok((seq, key, bytes))
+    }
+
+    /// Sends again what the learner has not acknowledged within `resend_after`.
+    fn resend_overdue(&mut self) -> Result<(), StationError> {
+        for (key, bytes) in self.outbox.overdue(self.resend_after) {
+            self.session
+                .put(&key, bytes)
+                .congestion_control(CongestionControl::Block)
+                .wait()
+                .map_err(|e| self.fail(format!("resending on {key}: {e}")))?;
+        }
+        Ok(())
     }
 
     fn fail(&self, message: String) -> StationError {
@@ -218,7 +271,76 @@ pub fn unix_now_s() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
 }
 
+/// Transitions published but not yet acknowledged, by sequence number (bounded by
+/// [`MAX_UNACKED`]; in memory: it outlives a learner's crash or a partition, not the station's).
+#[derive(Debug, Default)]
+struct Outbox {
+    held: Mutex<std::collections::BTreeMap<u64, Unacked>>,
+    resent: AtomicU64,
+}
+
+#[derive(Debug)]
+struct Unacked {
+    key: String,
+    bytes: Vec<u8>,
+    sent: Instant,
+}
+
+/// A whole paper session is 360 transitions; this is hours of a learner being away.
+const MAX_UNACKED: usize = 100_000;
+
+impl Outbox {
+    fn hold(&self, seq: u64, key: String, bytes: Vec<u8>) {
+        if let Ok(mut held) = self.held.lock() {
+            held.insert(seq, Unacked { key, bytes, sent: Instant::now() });
+        }
+    }
+
+    fn acknowledge(&self, through: u64) {
+        if let Ok(mut held) = self.held.lock() {
+            *held = held.split_off(&(through + 1));
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.held.lock().map_or(0, |h| h.len())
+    }
+
+    /// The overdue ones, marked as sent now.
+    fn overdue(&self, after: Duration) -> Vec<(String, Vec<u8>)> {
+        let Ok(mut held) = self.held.lock() else { return Vec::new() };
+        let now = Instant::now();
+        let due: Vec<(String, Vec<u8>)> = held
+            .values_mut()
+            .filter(|u| now.duration_since(u.sent) >= after)
+            .map(|u| {
+                u.sent = now;
+                (u.key.clone(), u.bytes.clone())
+            })
+            .collect();
+        self.resent.fetch_add(due.len() as u64, Ordering::Relaxed);
+        due
+    }
+}
+
 impl StationLink for ZenohStationLink {
+    fn unacknowledged(&self) -> u64 {
+        self.outbox.len() as u64
+    }
+
+    fn resent(&self) -> u64 {
+        self.outbox.resent.load(Ordering::Relaxed)
+    }
+
+    fn settle(&mut self, timeout: Duration) -> Result<u64, StationError> {
+        let deadline = Instant::now() + timeout;
+        while self.outbox.len() > 0 && Instant::now() < deadline {
+            self.resend_overdue()?;
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        Ok(self.outbox.len() as u64)
+    }
+
     fn publish_emotion(&mut self, samples: &[FaceSample]) -> Result<(), StationError> {
         // With a perception process on the emotion key, the synthetic face only drives the game.
         if self.emotion_slot.is_some() {
@@ -246,7 +368,13 @@ impl StationLink for ZenohStationLink {
     }
 
     fn publish_transition(&mut self, body: TransitionBody) -> Result<(), StationError> {
-        self.put(Stream::Transition, body, true)?;
+        if self.outbox.len() >= MAX_UNACKED {
+            return Err(self.fail(format!(
+                "{MAX_UNACKED} transitions unacknowledged: the learner has been unreachable too long to hold more"
+            )));
+        }
+        let (seq, key, bytes) = self.put_returning(Stream::Transition, body, true)?;
+        self.outbox.hold(seq, key, bytes);
         if let Some(m) = &self.metrics {
             m.station.transitions_sent.with_label_values(&[self.station.as_str()]).inc();
         }
@@ -254,6 +382,12 @@ impl StationLink for ZenohStationLink {
     }
 
     fn stepped(&mut self, disturbed: bool, emotion_age_s: f64, stale: bool) {
+        if self.last_resend_check.elapsed() >= Duration::from_millis(250) {
+            self.last_resend_check = Instant::now();
+            if let Err(e) = self.resend_overdue() {
+                eprintln!("{e}");
+            }
+        }
         let Some(m) = &self.metrics else { return };
         let st = [self.station.as_str()];
         m.station.env_steps.with_label_values(&st).inc();

@@ -51,8 +51,15 @@ pub trait StationLink {
     /// The newest sample from the station's emotion key and its age in seconds; `None` until
     /// one arrived (or where the study's faces are synthetic).
     fn external_emotion(&self) -> Option<([f32; 7], f64)>;
-    /// Called after every game step (for the station's metrics).
+    /// Called after every game step (the station's metrics, resending what is overdue).
     fn stepped(&mut self, disturbed: bool, emotion_age_s: f64, stale: bool);
+    /// Transitions published and not yet acknowledged by the learner.
+    fn unacknowledged(&self) -> u64;
+    /// Transitions sent again for want of an acknowledgement, so far.
+    fn resent(&self) -> u64;
+    /// Waits up to `timeout` for the learner to acknowledge everything, resending what is
+    /// overdue; returns what is still unacknowledged.
+    fn settle(&mut self, timeout: Duration) -> Result<u64, StationError>;
     /// The newest policy frame received whose header satisfies `want`, waiting up to `timeout`;
     /// `None` when none did in time.
     fn await_policy(
@@ -84,6 +91,11 @@ pub struct SessionResult {
     pub evaluation_policy_versions: Vec<u64>,
     /// Incoming messages the station refused (see its log for each reason).
     pub rejected_messages: u64,
+    /// Transitions the learner never acknowledged, however long the station waited at the end
+    /// (0 unless the learner was gone for good).
+    pub unacknowledged_transitions: u64,
+    /// Transitions sent again because no acknowledgement came in time.
+    pub resent_transitions: u64,
     /// From the policy's output to the game taking it (the stale check in between; the
     /// decision message goes out after the step).
     pub decision_to_applied_ms: LatencyStats,
@@ -339,6 +351,8 @@ pub fn run_session<L: StationLink>(
         lockstep_timeouts: 0,
         evaluation_policy_versions: Vec::new(),
         rejected_messages: 0,
+        unacknowledged_transitions: 0,
+        resent_transitions: 0,
         decision_to_applied_ms: LatencyStats::default(),
         policy_adoption_ms: LatencyStats::default(),
     };
@@ -403,6 +417,15 @@ pub fn run_session<L: StationLink>(
         result.stage_trial_rewards.push(rewards);
         result.evaluation_policy_versions.push(s.held.header.policy_version);
     }
+    let final_wait = Duration::from_secs_f64(study.file.station.final_ack_timeout_s);
+    result.unacknowledged_transitions = s.link.settle(final_wait)?;
+    if result.unacknowledged_transitions > 0 {
+        eprintln!(
+            "station {}: {} transitions still unacknowledged after {final_wait:?}",
+            subject.station, result.unacknowledged_transitions
+        );
+    }
+    result.resent_transitions = s.link.resent();
     result.stale_steps = s.status.stale_steps_total;
     result.lockstep_timeouts = s.status.lockstep_timeouts;
     result.rejected_messages = s.link.rejected();

@@ -13,9 +13,11 @@
 //!              # disturbance = "fog" | "blur" | "wind"
 //! [station]    # pace = "simulated" | "real_time", face_rate_hz, stale_emotion_s,
 //!              # lockstep_timeout_s, register_timeout_s, game_state_period_steps,
-//!              # emotion_source = "synthetic" | "external", clock_sync_period_s
+//!              # emotion_source = "synthetic" | "external", clock_sync_period_s,
+//!              # resend_after_s, final_ack_timeout_s
 //! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
-//!              # reward_scale, learning_starts_transitions, seed, torch_threads, device
+//!              # reward_scale, learning_starts_transitions, seed, torch_threads, device,
+//!              # checkpoint_period_s
 //! [[subjects]] # id, profile, agent (default: the subject's own), station (default: st-<id>), seed
 //! ```
 
@@ -135,6 +137,11 @@ pub struct StationSection {
     pub emotion_source: EmotionSource,
     /// How often a station re-measures its clock offset to the study's reference clock.
     pub clock_sync_period_s: f64,
+    /// A transition not acknowledged by the learner this long after its publication is sent
+    /// again (the learner drops repeats); longer than the learner's `checkpoint_period_s`.
+    pub resend_after_s: f64,
+    /// At the end of a session, how long a station waits for its last acknowledgements.
+    pub final_ack_timeout_s: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -155,6 +162,8 @@ impl Default for StationSection {
             game_state_period_steps: 5,
             emotion_source: EmotionSource::Synthetic,
             clock_sync_period_s: 5.0,
+            resend_after_s: 5.0,
+            final_ack_timeout_s: 60.0,
         }
     }
 }
@@ -178,6 +187,10 @@ pub struct LearnerSection {
     pub torch_threads: i32,
     /// `cpu` or `cuda` / `cuda:N`.
     pub device: String,
+    /// With a checkpoint directory, agents are checkpointed this often (when changed) and only
+    /// checkpointed transitions are acknowledged, so a killed learner loses nothing a station
+    /// still holds.
+    pub checkpoint_period_s: f64,
 }
 
 impl Default for LearnerSection {
@@ -196,6 +209,7 @@ impl Default for LearnerSection {
             seed: 1,
             torch_threads: 1,
             device: "cpu".into(),
+            checkpoint_period_s: 2.0,
         }
     }
 }
@@ -411,6 +425,9 @@ fn check_numbers(file: &StudyFile) -> Result<(), (&'static str, String)> {
         ("lockstep_timeout_s", file.station.lockstep_timeout_s),
         ("register_timeout_s", file.station.register_timeout_s),
         ("clock_sync_period_s", file.station.clock_sync_period_s),
+        ("resend_after_s", file.station.resend_after_s),
+        ("final_ack_timeout_s", file.station.final_ack_timeout_s),
+        ("checkpoint_period_s", file.learner.checkpoint_period_s),
         ("learning_rate", file.learner.learning_rate),
         ("reward_scale", file.learner.reward_scale),
     ];
