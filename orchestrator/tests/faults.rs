@@ -197,3 +197,129 @@ fn a_learner_killed_mid_trial_and_restarted_loses_and_doubles_nothing() {
         assert_eq!(agent["offline_done_trials"], 1, "{agent}");
     }
 }
+
+/// A TCP proxy on 127.0.0.1 between a station and the router that can cut the station off:
+/// while partitioned it closes every connection and every new one at once.
+struct Proxy {
+    port: u16,
+    partitioned: Arc<AtomicBool>,
+}
+
+impl Proxy {
+    fn start(upstream: u16) -> Self {
+        use std::net::{Shutdown, TcpListener, TcpStream};
+        let listener = TcpListener::bind("127.0.0.1:0").expect("bind");
+        let port = listener.local_addr().expect("addr").port();
+        let partitioned = Arc::new(AtomicBool::new(false));
+        let live: Arc<Mutex<Vec<TcpStream>>> = Arc::default();
+        {
+            let (partitioned, live) = (partitioned.clone(), live.clone());
+            std::thread::spawn(move || {
+                // Cuts the live connections as soon as the partition starts.
+                loop {
+                    if partitioned.load(std::sync::atomic::Ordering::Relaxed)
+                        && let Ok(mut live) = live.lock()
+                    {
+                        for s in live.drain(..) {
+                            let _ = s.shutdown(Shutdown::Both);
+                        }
+                    }
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+            });
+        }
+        let cut = partitioned.clone();
+        std::thread::spawn(move || {
+            for client in listener.incoming().flatten() {
+                if cut.load(std::sync::atomic::Ordering::Relaxed) {
+                    let _ = client.shutdown(Shutdown::Both);
+                    continue;
+                }
+                let Ok(server) = TcpStream::connect(("127.0.0.1", upstream)) else { continue };
+                let pipe = |mut from: TcpStream, mut to: TcpStream| {
+                    std::thread::spawn(move || {
+                        let _ = std::io::copy(&mut from, &mut to);
+                        let _ = to.shutdown(Shutdown::Both);
+                    });
+                };
+                if let (Ok(c2), Ok(s2)) = (client.try_clone(), server.try_clone())
+                    && let Ok(mut live) = live.lock()
+                {
+                    live.push(c2);
+                    live.push(s2);
+                }
+                pipe(client.try_clone().expect("clone"), server.try_clone().expect("clone"));
+                pipe(server, client);
+            }
+        });
+        Self { port, partitioned }
+    }
+
+    fn partition(&self, on: bool) {
+        self.partitioned.store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+#[test]
+fn a_station_cut_off_from_the_router_for_30_s_flies_on_and_loses_nothing() {
+    const DECISIONS: u64 = 45;
+    let text = format!(
+        "[study]\nid = \"cut\"\ntiming = \"async\"\n[protocol]\ntraining_trials = 1\ndecisions_per_trial = {DECISIONS}\n\
+         offline_gradient_steps = 5\nevaluation_trials = 1\nevaluation_trial_steps = 50\nsteps_per_s = 50.0\n\
+         [station]\npace = \"real_time\"\nresend_after_s = 1.0\nfinal_ack_timeout_s = 60.0\n\
+         [learner]\nhidden = [8]\nbatch_size = 4\nlearning_starts_transitions = 4\n\
+         [[subjects]]\nid = \"p\"\nprofile = \"smiler\"\n"
+    );
+    let study = Study::parse(&text, "cut.toml", None).expect("study");
+    let port = net::free_local_port().expect("port");
+    let endpoint = net::tcp_endpoint(port);
+    let router = zenoh::open(net::router_config(std::slice::from_ref(&endpoint)).expect("cfg")).wait().expect("router");
+    let proxy = Proxy::start(port);
+    let client = |ep: &str| {
+        zenoh::open(net::client_config(&[ep.to_string()], Duration::from_secs(5)).expect("cfg")).wait().expect("client")
+    };
+    let learner_session = client(&endpoint);
+    let station_session = client(&net::tcp_endpoint(proxy.port));
+    let learner = {
+        let study = study.clone();
+        std::thread::spawn(move || {
+            let options = LearnerOptions { checkpoint_dir: None, until_done: true, metrics: None };
+            run_learner(&learner_session, &study, &options, Arc::new(AtomicBool::new(false))).expect("learner")
+        })
+    };
+    let partition = std::thread::spawn({
+        let partitioned = proxy.partitioned.clone();
+        move || {
+            std::thread::sleep(Duration::from_secs(5));
+            partitioned.store(true, std::sync::atomic::Ordering::Relaxed);
+            std::thread::sleep(Duration::from_secs(30));
+            partitioned.store(false, std::sync::atomic::Ordering::Relaxed);
+        }
+    });
+    let started = Instant::now();
+    let results = blendlab_orchestrator::study::run::run_stations(&station_session, &study, &study.subjects, &|_| {})
+        .expect("the station finishes its session");
+    partition.join().expect("partition");
+    proxy.partition(false);
+    let report = learner.join().expect("learner");
+    let r = &results[0];
+    eprintln!(
+        "partitioned 30 s of a {:.0} s session: {} transitions sent, {} resent, {} unacknowledged at the end; \
+         the learner received {}, accepted {}, dropped {} duplicates",
+        started.elapsed().as_secs_f64(),
+        r.decisions,
+        r.resent_transitions,
+        r.unacknowledged_transitions,
+        report.counts.received,
+        report.counts.accepted,
+        report.counts.duplicates
+    );
+    assert_eq!(r.decisions, DECISIONS, "the station flew on through the partition");
+    assert!(r.resent_transitions > 0, "what was sent into the partition was sent again");
+    assert_eq!(r.unacknowledged_transitions, 0);
+    assert_eq!(report.agents[0].transitions_ingested, DECISIONS, "every transition exactly once");
+    assert_eq!(report.counts.accepted, DECISIONS);
+    for s in [station_session, router] {
+        let _ = s.close().wait();
+    }
+}
