@@ -8,6 +8,7 @@ pub mod doctor;
 pub mod latency;
 pub mod learner;
 pub mod net;
+pub mod net_security;
 pub mod protocol;
 pub mod selfcheck;
 pub mod station;

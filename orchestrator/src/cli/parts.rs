@@ -12,6 +12,7 @@ use clap::Args;
 
 use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
 use blendlab_orchestrator::net;
+use blendlab_orchestrator::net_security::Credentials;
 use blendlab_orchestrator::study::Study;
 use blendlab_orchestrator::study::run::run_stations_with_metrics;
 
@@ -20,6 +21,9 @@ pub struct RouterArgs {
     /// Endpoints to listen on; bind to 127.0.0.1 unless the study spans machines.
     #[arg(long, value_name = "ENDPOINT", default_value = blendlab_orchestrator::defaults::ROUTER_ENDPOINT)]
     listen: Vec<String>,
+    /// Secure the router with this study's [deployment] settings (TLS, users, access control).
+    #[arg(long, value_name = "FILE")]
+    study: Option<PathBuf>,
     #[arg(long)]
     json: bool,
 }
@@ -37,6 +41,9 @@ pub struct LearnerArgs {
     /// Exit once training is over and every station of the study has finished.
     #[arg(long)]
     until_done: bool,
+    /// `user:password` for a study whose [deployment] requires authentication.
+    #[arg(long, value_name = "FILE")]
+    credentials: Option<PathBuf>,
     /// Overrides the study's `learner.device` (`cpu`, `cuda`, `cuda:N`).
     #[arg(long)]
     device: Option<String>,
@@ -57,6 +64,9 @@ pub struct StationArgs {
     /// station id.
     #[arg(long, value_delimiter = ',')]
     subjects: Vec<String>,
+    /// `user:password` for a study whose [deployment] requires authentication.
+    #[arg(long, value_name = "FILE")]
+    credentials: Option<PathBuf>,
     /// Serve Prometheus metrics on this address (e.g. 127.0.0.1:9465; port 0 picks one).
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
@@ -79,14 +89,26 @@ pub fn stop_on_signal(stop: Arc<AtomicBool>) {
     });
 }
 
-fn client(connect: &[String]) -> anyhow::Result<zenoh::Session> {
-    let config = net::client_config(connect, Duration::from_secs(10))?;
+/// A client of the study's router, secured as the study's [deployment] says.
+pub fn client(
+    connect: &[String],
+    study: &Study,
+    credentials: Option<&std::path::Path>,
+) -> anyhow::Result<zenoh::Session> {
+    let mut config = net::client_config(connect, Duration::from_secs(10))?;
+    let credentials = credentials.map(Credentials::from_file).transpose()?;
+    study.file.deployment.secure_client(&mut config, credentials.as_ref())?;
     zenoh::Wait::wait(zenoh::open(config))
         .map_err(|e| anyhow::anyhow!("no router answered at {}: {e}", connect.join(", ")))
 }
 
 pub async fn router(args: RouterArgs) -> anyhow::Result<ExitCode> {
-    let session = zenoh::open(net::router_config(&args.listen)?)
+    let mut config = net::router_config(&args.listen)?;
+    if let Some(path) = &args.study {
+        let study = Study::load(path)?;
+        study.file.deployment.secure_router(&mut config, study.id())?;
+    }
+    let session = zenoh::open(config)
         .await
         .map_err(|e| anyhow::anyhow!("opening a router on {}: {e}", args.listen.join(", ")))?;
     if args.json {
@@ -115,7 +137,7 @@ pub async fn learner(args: LearnerArgs) -> anyhow::Result<ExitCode> {
     let json = args.json;
     let report = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
         tch::set_num_threads(study.file.learner.torch_threads);
-        let session = client(&args.connect)?;
+        let session = client(&args.connect, &study, args.credentials.as_deref())?;
         if !json {
             eprintln!(
                 "learner for study {}: {} agents, on {}",
@@ -158,7 +180,7 @@ pub async fn station(args: StationArgs) -> anyhow::Result<ExitCode> {
     let json = args.json;
     let (metrics, _server) = super::serve_metrics(args.metrics, args.json)?;
     let results = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
-        let session = client(&args.connect)?;
+        let session = client(&args.connect, &study, args.credentials.as_deref())?;
         let results = run_stations_with_metrics(&session, &study, &subjects, metrics, &|r| {
             if !json {
                 eprintln!("station {}: session of {} done, stage means {:?}", r.station, r.subject, r.stage_means);

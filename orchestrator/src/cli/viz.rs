@@ -10,7 +10,6 @@ use std::time::{Duration, Instant};
 use anyhow::Context as _;
 use clap::Args;
 
-use blendlab_orchestrator::net;
 use blendlab_orchestrator::study::Study;
 use blendlab_orchestrator::telemetry::viz::{VizBridge, save_blueprint};
 
@@ -33,6 +32,9 @@ pub struct VizArgs {
     /// Stop after this long (default: at Ctrl-C or SIGTERM).
     #[arg(long)]
     seconds: Option<f64>,
+    /// `user:password` for a study whose [deployment] requires authentication (a viewer user).
+    #[arg(long, value_name = "FILE")]
+    credentials: Option<PathBuf>,
 }
 
 pub async fn run(args: VizArgs) -> anyhow::Result<ExitCode> {
@@ -47,9 +49,7 @@ pub async fn run(args: VizArgs) -> anyhow::Result<ExitCode> {
     let stop = Arc::new(AtomicBool::new(false));
     super::parts::stop_on_signal(stop.clone());
     tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
-        let config = net::client_config(&args.connect, Duration::from_secs(10))?;
-        let session = zenoh::Wait::wait(zenoh::open(config))
-            .map_err(|e| anyhow::anyhow!("no router answered at {}: {e}", args.connect.join(", ")))?;
+        let session = super::parts::client(&args.connect, &study, args.credentials.as_deref())?;
         let bridge = VizBridge::start(&session, &study, &out, args.viewer.as_deref())?;
         eprintln!("recording study {} into {}; Ctrl-C or SIGTERM stops", study.id(), out.display());
         let started = Instant::now();

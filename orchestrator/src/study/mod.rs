@@ -18,6 +18,8 @@
 //! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
 //!              # reward_scale, learning_starts_transitions, seed, torch_threads, device,
 //!              # checkpoint_period_s
+//! [deployment] # tls_root_ca_file, tls_router_certificate_file, tls_router_private_key_file,
+//!              # credentials_file, station_users, learner_users, viewer_users (see net_security)
 //! [[subjects]] # id, profile, agent (default: the subject's own), station (default: st-<id>), seed
 //! ```
 
@@ -243,7 +245,15 @@ pub struct StudyFile {
     /// study file.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub profiles_file: Option<PathBuf>,
+    /// TLS, authentication and access control of the study's network (paths relative to the
+    /// study file); absent: plain TCP, no authentication (one machine, or a trusted network).
+    #[serde(default, skip_serializing_if = "is_default_deployment")]
+    pub deployment: crate::net_security::DeploymentSection,
     pub subjects: Vec<SubjectEntry>,
+}
+
+fn is_default_deployment(d: &crate::net_security::DeploymentSection) -> bool {
+    *d == crate::net_security::DeploymentSection::default()
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -335,7 +345,23 @@ impl Study {
             line: span.map_or(1, |s| line_of(text, s.start)),
             reason,
         };
-        let file: StudyFile = toml::from_str(text).map_err(|e| at(e.span(), e.message().to_string()))?;
+        let mut file: StudyFile = toml::from_str(text).map_err(|e| at(e.span(), e.message().to_string()))?;
+        if let Some(dir) = base_dir {
+            let d = &mut file.deployment;
+            for path in [
+                &mut d.tls_root_ca_file,
+                &mut d.tls_router_certificate_file,
+                &mut d.tls_router_private_key_file,
+                &mut d.credentials_file,
+            ]
+            .into_iter()
+            .flatten()
+            {
+                if path.is_relative() {
+                    *path = dir.join(&*path);
+                }
+            }
+        }
         // Where a field sits, for the checks below that serde cannot do.
         let line_for = |needle: &str, nth: usize| -> Option<std::ops::Range<usize>> {
             text.match_indices(needle).nth(nth).map(|(i, _)| i..i)
@@ -462,6 +488,16 @@ mod tests {
         let again = Study::parse(&study.resolved_toml(), "resolved", None).expect("resolved file parses");
         assert_eq!(again.file, study.file);
         assert_eq!(again.subjects, study.subjects);
+    }
+
+    #[test]
+    fn the_shipped_secure_example_resolves_its_files_beside_it() {
+        let dir = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../studies"));
+        let study = Study::load(&dir.join("secure-example.toml")).expect("secure example");
+        let d = &study.file.deployment;
+        assert_eq!(d.tls_root_ca_file.as_deref(), Some(dir.join("secure/ca.pem").as_path()));
+        assert_eq!(d.viewer_users, vec!["viewer".to_string()]);
+        assert!(d.uses_tls());
     }
 
     fn error(text: &str) -> String {

@@ -1,0 +1,157 @@
+//! TLS, user/password authentication and access control for a study's Zenoh network, from the
+//! study file's `[deployment]` settings (`studies/secure-example.toml` is a shipped example).
+//!
+//! Roles are by user name: `stations` may publish a station's streams and read their policies;
+//! `learners` may read transitions and publish policies; `viewers` may watch everything except
+//! emotion streams (faces are personal data) and may publish nothing. Every other user is
+//! refused by the router's authentication; a client without credentials cannot even connect.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::net::NetError;
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DeploymentSection {
+    /// PEM files; with them every endpoint is `tls/HOST:PORT`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tls_root_ca_file: Option<PathBuf>,
+    /// The router's certificate and key (only the router needs them).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tls_router_certificate_file: Option<PathBuf>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tls_router_private_key_file: Option<PathBuf>,
+    /// The router's `user:password` lines (Zenoh's dictionary file); never published.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub credentials_file: Option<PathBuf>,
+    /// User names per role (see the module docs); with any of them set, the router enforces
+    /// access control.
+    pub station_users: Vec<String>,
+    pub learner_users: Vec<String>,
+    pub viewer_users: Vec<String>,
+}
+
+/// A client's credentials, read from a file of one `user:password` line.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Credentials {
+    pub user: String,
+    password: String,
+}
+
+impl std::fmt::Debug for Credentials {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Credentials").field("user", &self.user).finish_non_exhaustive()
+    }
+}
+
+impl Credentials {
+    pub fn new(user: &str, password: &str) -> Self {
+        Self { user: user.into(), password: password.into() }
+    }
+
+    pub fn from_file(path: &Path) -> Result<Self, NetError> {
+        let bad = |message: String| NetError::Config { key: path.display().to_string(), message };
+        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+        let line = text.lines().find(|l| !l.trim().is_empty()).ok_or_else(|| bad("empty".into()))?;
+        let (user, password) =
+            line.trim().split_once(':').ok_or_else(|| bad("expected one `user:password` line".into()))?;
+        Ok(Self::new(user, password))
+    }
+}
+
+/// rustls needs one process-wide crypto provider before any TLS; the dependency tree has two.
+pub fn install_crypto_provider() {
+    let _ = rustls::crypto::aws_lc_rs::default_provider().install_default();
+}
+
+fn set(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<(), NetError> {
+    config.insert_json5(key, json5).map_err(|e| NetError::Config { key: key.to_string(), message: e.to_string() })
+}
+
+fn path_json(path: &Path) -> String {
+    serde_json::to_string(&path.display().to_string()).unwrap_or_default()
+}
+
+impl DeploymentSection {
+    pub fn uses_tls(&self) -> bool {
+        self.tls_root_ca_file.is_some()
+    }
+
+    fn tls(&self, config: &mut zenoh::Config, router: bool) -> Result<(), NetError> {
+        let Some(ca) = &self.tls_root_ca_file else { return Ok(()) };
+        install_crypto_provider();
+        set(config, "transport/link/tls/root_ca_certificate", &path_json(ca))?;
+        if router {
+            let (Some(cert), Some(key)) = (&self.tls_router_certificate_file, &self.tls_router_private_key_file) else {
+                return Err(NetError::Config {
+                    key: "deployment".into(),
+                    message: "a TLS router needs tls_router_certificate_file and tls_router_private_key_file".into(),
+                });
+            };
+            set(config, "transport/link/tls/listen_certificate", &path_json(cert))?;
+            set(config, "transport/link/tls/listen_private_key", &path_json(key))?;
+        }
+        Ok(())
+    }
+
+    /// Secures a router configuration (from `net::router_config`) for `study`.
+    pub fn secure_router(&self, config: &mut zenoh::Config, study: &str) -> Result<(), NetError> {
+        self.tls(config, true)?;
+        if let Some(dictionary) = &self.credentials_file {
+            set(config, "transport/auth/usrpwd/dictionary_file", &path_json(dictionary))?;
+        }
+        if self.station_users.is_empty() && self.learner_users.is_empty() && self.viewer_users.is_empty() {
+            return Ok(());
+        }
+        let root = format!("{}/{study}", crate::protocol::ROOT);
+        let users = |u: &[String]| serde_json::to_string(u).unwrap_or_default();
+        let all: Vec<String> =
+            self.station_users.iter().chain(&self.learner_users).chain(&self.viewer_users).cloned().collect();
+        // Default deny; each role gets what its process does and nothing else.
+        let acl = format!(
+            r#"{{
+  enabled: true,
+  default_permission: "deny",
+  rules: [
+    {{ id: "watch", permission: "allow", flows: ["ingress", "egress"],
+       messages: ["declare_subscriber", "put", "delete", "query", "reply", "declare_liveliness_subscriber", "liveliness_query", "liveliness_token"],
+       key_exprs: ["{root}/station/*/state", "{root}/station/*/decision", "{root}/station/*/status", "{root}/station/*/clock",
+                   "{root}/learner/*/status", "{root}/alive/**", "{root}/clock"] }},
+    {{ id: "station", permission: "allow", flows: ["ingress", "egress"],
+       messages: ["put", "declare_subscriber", "query", "reply", "liveliness_token"],
+       key_exprs: ["{root}/station/**", "{root}/learner/*/policy", "{root}/learner/*/register", "{root}/clock", "{root}/alive/station/*"] }},
+    {{ id: "learner", permission: "allow", flows: ["ingress", "egress"],
+       messages: ["put", "declare_subscriber", "declare_queryable", "query", "reply", "liveliness_token"],
+       key_exprs: ["{root}/station/*/transition", "{root}/station/*/status", "{root}/station/*/ack", "{root}/learner/**",
+                   "{root}/control/learner", "{root}/clock", "{root}/alive/learner/*"] }},
+  ],
+  subjects: [
+    {{ id: "stations", usernames: {stations} }},
+    {{ id: "learners", usernames: {learners} }},
+    {{ id: "everyone", usernames: {all} }},
+  ],
+  policies: [
+    {{ rules: ["station"], subjects: ["stations"] }},
+    {{ rules: ["learner"], subjects: ["learners"] }},
+    {{ rules: ["watch"], subjects: ["everyone"] }},
+  ],
+}}"#,
+            stations = users(&self.station_users),
+            learners = users(&self.learner_users),
+            all = users(&all),
+        );
+        set(config, "access_control", &acl)
+    }
+
+    /// Secures a client configuration (from `net::client_config`) with `credentials`.
+    pub fn secure_client(&self, config: &mut zenoh::Config, credentials: Option<&Credentials>) -> Result<(), NetError> {
+        self.tls(config, false)?;
+        if let Some(c) = credentials {
+            set(config, "transport/auth/usrpwd/user", &serde_json::to_string(&c.user).unwrap_or_default())?;
+            set(config, "transport/auth/usrpwd/password", &serde_json::to_string(&c.password).unwrap_or_default())?;
+        }
+        Ok(())
+    }
+}

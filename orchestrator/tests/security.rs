@@ -1,0 +1,215 @@
+//! A study network with TLS, user/password authentication and access control: a client without
+//! credentials cannot join; a viewer cannot publish transitions or commands nor read emotion
+//! streams, while stations and the learner exchange what they must. Certificates are made here
+//! with openssl; everything listens on 127.0.0.1.
+
+use std::path::Path;
+use std::process::Command;
+use std::sync::mpsc::{Receiver, channel};
+use std::time::Duration;
+
+use blendlab_orchestrator::net;
+use blendlab_orchestrator::net_security::{Credentials, DeploymentSection};
+use blendlab_orchestrator::protocol::StudyKeys;
+use zenoh::Wait as _;
+
+fn openssl(dir: &Path, args: &[&str]) {
+    let out = Command::new("openssl").args(args).current_dir(dir).output().expect("openssl");
+    assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+fn certificates(dir: &Path) {
+    openssl(
+        dir,
+        &[
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            "ca.key",
+            "-out",
+            "ca.pem",
+            "-days",
+            "2",
+            "-subj",
+            "/CN=blendlab test CA",
+        ],
+    );
+    openssl(
+        dir,
+        &[
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            "router.key",
+            "-out",
+            "router.csr",
+            "-subj",
+            "/CN=localhost",
+        ],
+    );
+    std::fs::write(dir.join("san.ext"), "subjectAltName=DNS:localhost,IP:127.0.0.1\n").expect("ext");
+    openssl(
+        dir,
+        &[
+            "x509",
+            "-req",
+            "-in",
+            "router.csr",
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-out",
+            "router.pem",
+            "-days",
+            "2",
+            "-extfile",
+            "san.ext",
+        ],
+    );
+}
+
+fn listen(session: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>, Receiver<Vec<u8>>) {
+    let (tx, rx) = channel();
+    let sub = session
+        .declare_subscriber(key)
+        .callback(move |s| {
+            let _ = tx.send(s.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .expect("subscribe");
+    (sub, rx)
+}
+
+#[test]
+fn only_credentialed_roles_get_in_and_each_only_where_it_belongs() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    certificates(dir.path());
+    std::fs::write(dir.path().join("users.txt"), "station:st-s3cret\nlearner:le-s3cret\nviewer:vi-s3cret\n")
+        .expect("users");
+    let deployment = DeploymentSection {
+        tls_root_ca_file: Some(dir.path().join("ca.pem")),
+        tls_router_certificate_file: Some(dir.path().join("router.pem")),
+        tls_router_private_key_file: Some(dir.path().join("router.key")),
+        credentials_file: Some(dir.path().join("users.txt")),
+        station_users: vec!["station".into()],
+        learner_users: vec!["learner".into()],
+        viewer_users: vec!["viewer".into()],
+    };
+    let endpoint = format!("tls/127.0.0.1:{}", net::free_local_port().expect("port"));
+    let mut config = net::router_config(std::slice::from_ref(&endpoint)).expect("config");
+    deployment.secure_router(&mut config, "sec").expect("secure router");
+    let router = zenoh::open(config).wait().expect("a TLS router with authentication and access control");
+
+    let join = |credentials: Option<Credentials>| {
+        let mut config = net::client_config(std::slice::from_ref(&endpoint), Duration::from_secs(3)).expect("config");
+        deployment.secure_client(&mut config, credentials.as_ref()).expect("secure client");
+        zenoh::open(config).wait()
+    };
+    assert!(join(None).is_err(), "a client without credentials joined");
+    assert!(join(Some(Credentials::new("viewer", "guess"))).is_err(), "a wrong password joined");
+    let station = join(Some(Credentials::new("station", "st-s3cret"))).expect("the station joins");
+    let learner = join(Some(Credentials::new("learner", "le-s3cret"))).expect("the learner joins");
+    let viewer = join(Some(Credentials::new("viewer", "vi-s3cret"))).expect("the viewer joins");
+
+    let keys = StudyKeys::new("sec").expect("keys");
+    let (transition, control, emotion, status) = (
+        keys.transition("st-a").expect("key"),
+        keys.control("learner").expect("key"),
+        keys.emotion("st-a").expect("key"),
+        keys.station_status("st-a").expect("key"),
+    );
+    let (_t, transitions) = listen(&learner, &transition);
+    let (_c, commands) = listen(&learner, &control);
+    let (_e, viewer_emotions) = listen(&viewer, &emotion);
+    let (_s, viewer_statuses) = listen(&viewer, &status);
+    std::thread::sleep(Duration::from_millis(500));
+
+    viewer.put(&transition, b"forged".to_vec()).wait().expect("the put itself is local");
+    viewer.put(&control, b"{\"command\":\"shutdown\"}".to_vec()).wait().expect("put");
+    station.put(&emotion, b"face".to_vec()).wait().expect("put");
+    station.put(&status, b"state".to_vec()).wait().expect("put");
+    station.put(&transition, b"real".to_vec()).wait().expect("put");
+
+    let wait = Duration::from_secs(2);
+    assert_eq!(transitions.recv_timeout(wait).expect("the station's transition reaches the learner"), b"real");
+    assert!(
+        transitions.recv_timeout(Duration::from_millis(300)).is_err(),
+        "the viewer's forged transition got through"
+    );
+    assert!(commands.recv_timeout(Duration::from_millis(300)).is_err(), "the viewer's command got through");
+    assert_eq!(viewer_statuses.recv_timeout(wait).expect("the viewer watches statuses"), b"state");
+    assert!(viewer_emotions.recv_timeout(Duration::from_millis(300)).is_err(), "the viewer read an emotion stream");
+    for s in [viewer, learner, station, router] {
+        let _ = s.close().wait();
+    }
+}
+
+#[test]
+fn nothing_a_station_publishes_carries_an_image() {
+    use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
+    use blendlab_orchestrator::study::Study;
+    use std::sync::atomic::AtomicBool;
+    use std::sync::{Arc, Mutex};
+
+    let text = "[study]\nid = \"private\"\n[protocol]\ntraining_trials = 1\ndecisions_per_trial = 6\n\
+                offline_gradient_steps = 2\nevaluation_trials = 1\nevaluation_trial_steps = 100\n\
+                [station]\ngame_state_period_steps = 1\n[learner]\nhidden = [8]\nbatch_size = 4\n\
+                learning_starts_transitions = 2\n[[subjects]]\nid = \"p\"\nprofile = \"expressive\"\n";
+    let study = Study::parse(text, "private.toml", None).expect("study");
+    let endpoint = net::tcp_endpoint(net::free_local_port().expect("port"));
+    let router = zenoh::open(net::router_config(std::slice::from_ref(&endpoint)).expect("cfg")).wait().expect("router");
+    let client = || {
+        zenoh::open(net::client_config(std::slice::from_ref(&endpoint), Duration::from_secs(5)).expect("cfg"))
+            .wait()
+            .expect("client")
+    };
+    let (observer, learner_session, station_session) = (client(), client(), client());
+    let seen: Arc<Mutex<Vec<(String, Vec<u8>)>>> = Arc::default();
+    let sink = seen.clone();
+    let _all = observer
+        .declare_subscriber(StudyKeys::new("private").expect("keys").everything())
+        .callback(move |s| {
+            if let Ok(mut seen) = sink.lock() {
+                seen.push((s.key_expr().to_string(), s.payload().to_bytes().into_owned()));
+            }
+        })
+        .wait()
+        .expect("subscribe");
+    std::thread::sleep(Duration::from_millis(300));
+    let learner = {
+        let study = study.clone();
+        std::thread::spawn(move || {
+            let options = LearnerOptions { checkpoint_dir: None, until_done: true, metrics: None };
+            run_learner(&learner_session, &study, &options, Arc::new(AtomicBool::new(false))).expect("learner")
+        })
+    };
+    blendlab_orchestrator::study::run::run_stations(&station_session, &study, &study.subjects, &|_| {})
+        .expect("stations");
+    learner.join().expect("learner");
+    std::thread::sleep(Duration::from_millis(300));
+    let seen = seen.lock().expect("seen").clone();
+    let from_station: Vec<_> = seen.iter().filter(|(k, _)| k.contains("/station/")).collect();
+    assert!(from_station.len() > 100, "the observer saw the station's streams: {}", from_station.len());
+    for (key, payload) in from_station {
+        assert!(payload.len() <= 8 * 1024, "{key}: {} bytes", payload.len());
+        let value: serde_json::Value = serde_json::from_slice(payload).unwrap_or_else(|_| panic!("{key}: not JSON"));
+        let object = value.as_object().unwrap_or_else(|| panic!("{key}: not an object"));
+        for field in object.keys() {
+            let f = field.to_lowercase();
+            assert!(
+                !["frame", "image", "crop", "pixels", "jpeg", "png"].iter().any(|w| f.contains(w)),
+                "{key}: field `{field}`"
+            );
+        }
+    }
+    for s in [observer, station_session, router] {
+        let _ = s.close().wait();
+    }
+}
