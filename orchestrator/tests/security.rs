@@ -171,7 +171,8 @@ fn nothing_a_station_publishes_carries_an_image() {
             .expect("client")
     };
     let (observer, learner_session, station_session) = (client(), client(), client());
-    let seen: Arc<Mutex<Vec<(String, Vec<u8>)>>> = Arc::default();
+    type Published = Arc<Mutex<Vec<(String, Vec<u8>)>>>;
+    let seen: Published = Arc::default();
     let sink = seen.clone();
     let _all = observer
         .declare_subscriber(StudyKeys::new("private").expect("keys").everything())
