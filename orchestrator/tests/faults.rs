@@ -15,6 +15,9 @@ use blendlab_orchestrator::study::run::run_stations_with_metrics;
 use blendlab_orchestrator::telemetry::Metrics;
 use zenoh::Wait as _;
 
+mod common;
+use common::{blendlab, finish};
+
 const STALE_S: f64 = 0.5;
 const STEPS_PER_S: f64 = 50.0;
 
@@ -28,13 +31,8 @@ fn when_perception_stops_the_autopilot_takes_over_at_the_stale_limit() {
          [[subjects]]\nid = \"p\"\nprofile = \"expressive\"\n"
     );
     let study = Study::parse(&text, "blind.toml", None).expect("study");
-    let endpoint = net::tcp_endpoint(net::free_local_port().expect("port"));
-    let router = zenoh::open(net::router_config(std::slice::from_ref(&endpoint)).expect("cfg")).wait().expect("router");
-    let client = || {
-        zenoh::open(net::client_config(std::slice::from_ref(&endpoint), Duration::from_secs(5)).expect("cfg"))
-            .wait()
-            .expect("client")
-    };
+    let (router, endpoint) = common::router();
+    let client = || common::client(&endpoint);
     let (learner_session, station_session, camera_session, observer) = (client(), client(), client(), client());
 
     let statuses: Arc<Mutex<Vec<(f64, bool)>>> = Arc::default();
@@ -97,41 +95,6 @@ fn when_perception_stops_the_autopilot_takes_over_at_the_stale_limit() {
     }
 }
 
-struct Reaped(std::process::Child);
-
-impl Drop for Reaped {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn blendlab(args: &[&str], stdout: bool) -> Reaped {
-    Reaped(
-        std::process::Command::new(env!("CARGO_BIN_EXE_blendlab"))
-            .args(args)
-            .stdout(if stdout { std::process::Stdio::piped() } else { std::process::Stdio::null() })
-            .stderr(std::process::Stdio::inherit())
-            .spawn()
-            .expect("spawn blendlab"),
-    )
-}
-
-fn stdout_of(mut child: Reaped, limit: Duration) -> String {
-    use std::io::Read as _;
-    let started = Instant::now();
-    loop {
-        if let Some(status) = child.0.try_wait().expect("wait") {
-            assert!(status.success(), "exited with {status}");
-            let mut out = String::new();
-            child.0.stdout.take().expect("stdout").read_to_string(&mut out).expect("read");
-            return out;
-        }
-        assert!(started.elapsed() < limit, "still running after {limit:?}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
 #[test]
 fn a_learner_killed_mid_trial_and_restarted_loses_and_doubles_nothing() {
     const DECISIONS: u64 = 16;
@@ -171,9 +134,9 @@ fn a_learner_killed_mid_trial_and_restarted_loses_and_doubles_nothing() {
     std::thread::sleep(Duration::from_secs(3));
     let second = blendlab(&learner_args, true);
     let sessions: Vec<blendlab_orchestrator::station::session::SessionResult> =
-        serde_json::from_str(&stdout_of(station, Duration::from_secs(120))).expect("station --json");
+        serde_json::from_str(&finish(station, Duration::from_secs(120))).expect("station --json");
     let report: serde_json::Value =
-        serde_json::from_str(&stdout_of(second, Duration::from_secs(60))).expect("learner --json");
+        serde_json::from_str(&finish(second, Duration::from_secs(60))).expect("learner --json");
     let sent: u64 = sessions.iter().map(|s| s.decisions).sum();
     let resent: u64 = sessions.iter().map(|s| s.resent_transitions).sum();
     eprintln!(

@@ -13,6 +13,8 @@ use blendlab_orchestrator::net_security::{Credentials, DeploymentSection};
 use blendlab_orchestrator::protocol::StudyKeys;
 use zenoh::Wait as _;
 
+mod common;
+
 fn openssl(dir: &Path, args: &[&str]) {
     let out = Command::new("openssl").args(args).current_dir(dir).output().expect("openssl");
     assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
@@ -163,13 +165,8 @@ fn nothing_a_station_publishes_carries_an_image() {
                 [station]\ngame_state_period_steps = 1\n[learner]\nhidden = [8]\nbatch_size = 4\n\
                 learning_starts_transitions = 2\n[[subjects]]\nid = \"p\"\nprofile = \"expressive\"\n";
     let study = Study::parse(text, "private.toml", None).expect("study");
-    let endpoint = net::tcp_endpoint(net::free_local_port().expect("port"));
-    let router = zenoh::open(net::router_config(std::slice::from_ref(&endpoint)).expect("cfg")).wait().expect("router");
-    let client = || {
-        zenoh::open(net::client_config(std::slice::from_ref(&endpoint), Duration::from_secs(5)).expect("cfg"))
-            .wait()
-            .expect("client")
-    };
+    let (router, endpoint) = common::router();
+    let client = || common::client(&endpoint);
     let (observer, learner_session, station_session) = (client(), client(), client());
     type Published = Arc<Mutex<Vec<(String, Vec<u8>)>>>;
     let seen: Published = Arc::default();

@@ -1,18 +1,18 @@
 //! The study loop over real Zenoh sessions on 127.0.0.1: one process against several, 32 async
 //! stations against one learner, and hostile input on every key the processes listen to.
 
-use std::io::Read as _;
-use std::process::{Child, Command, Stdio};
+mod common;
+
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use blendlab_orchestrator::learner::service::{LearnerOptions, LearnerReport, run_learner};
 use blendlab_orchestrator::net;
 use blendlab_orchestrator::protocol::{self, StudyKeys};
 use blendlab_orchestrator::station::session::SessionResult;
 use blendlab_orchestrator::study::Study;
 use blendlab_orchestrator::study::run::run_stations;
+use common::{blendlab, client, finish, learner_thread, router};
 use zenoh::Wait as _;
 
 const PROFILES: [&str; 6] = ["expressive", "smiler", "noisy-detections", "confused-fearful", "subtle", "stoic"];
@@ -35,72 +35,6 @@ fn study_text(id: &str, timing: &str, subjects: usize, pools: Option<usize>, dec
     text
 }
 
-fn router() -> (zenoh::Session, String) {
-    for _ in 0..5 {
-        let endpoint = net::tcp_endpoint(net::free_local_port().expect("port"));
-        let config = net::router_config(std::slice::from_ref(&endpoint)).expect("config");
-        if let Ok(session) = zenoh::open(config).wait() {
-            return (session, endpoint);
-        }
-    }
-    panic!("no router could bind 127.0.0.1");
-}
-
-fn client(endpoint: &str) -> zenoh::Session {
-    zenoh::open(net::client_config(&[endpoint.to_string()], Duration::from_secs(5)).expect("config"))
-        .wait()
-        .expect("client")
-}
-
-fn learner_thread(endpoint: &str, study: &Study) -> std::thread::JoinHandle<LearnerReport> {
-    let session = client(endpoint);
-    let study = study.clone();
-    std::thread::spawn(move || {
-        let options = LearnerOptions { checkpoint_dir: None, until_done: true, metrics: None };
-        let report = run_learner(&session, &study, &options, Arc::new(AtomicBool::new(false))).expect("learner");
-        let _ = session.close().wait();
-        report
-    })
-}
-
-/// Kills the child when the test ends, however it ends.
-struct Reaped(Child);
-
-impl Drop for Reaped {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn spawn(args: &[&str]) -> Reaped {
-    Reaped(
-        Command::new(env!("CARGO_BIN_EXE_blendlab"))
-            .args(args)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn blendlab"),
-    )
-}
-
-/// Waits for the child to exit (at most `limit`) and returns its stdout.
-fn finish(mut child: Reaped, limit: Duration) -> String {
-    let started = Instant::now();
-    loop {
-        if let Some(status) = child.0.try_wait().expect("wait") {
-            let mut out = String::new();
-            if let Some(mut stdout) = child.0.stdout.take() {
-                stdout.read_to_string(&mut out).expect("stdout");
-            }
-            assert!(status.success(), "blendlab exited with {status}");
-            return out;
-        }
-        assert!(started.elapsed() < limit, "blendlab still running after {limit:?}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 #[test]
 fn a_lockstep_study_gives_the_same_numbers_in_one_process_and_in_four() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -114,13 +48,13 @@ fn a_lockstep_study_gives_the_same_numbers_in_one_process_and_in_four() {
     let out = dir.path().join("one");
 
     let one = finish(
-        spawn(&["study", "run", file, "--json", "--out", out.to_str().expect("utf8")]),
+        blendlab(&["study", "run", file, "--json", "--out", out.to_str().expect("utf8")], true),
         Duration::from_secs(300),
     );
     let one: serde_json::Value = serde_json::from_str(&one).expect("study run --json");
     // Again into the same directory: a fresh run, not a resumption of the last one's agents.
     let again = finish(
-        spawn(&["study", "run", file, "--json", "--out", out.to_str().expect("utf8")]),
+        blendlab(&["study", "run", file, "--json", "--out", out.to_str().expect("utf8")], true),
         Duration::from_secs(300),
     );
     let again: serde_json::Value = serde_json::from_str(&again).expect("study run --json");
@@ -128,10 +62,10 @@ fn a_lockstep_study_gives_the_same_numbers_in_one_process_and_in_four() {
 
     let port = net::free_local_port().expect("port");
     let endpoint = net::tcp_endpoint(port);
-    let _router = spawn(&["router", "--listen", &endpoint]);
-    let learner = spawn(&["learner", "--study", file, "--connect", &endpoint, "--until-done", "--json"]);
-    let a = spawn(&["station", "--study", file, "--connect", &endpoint, "--subjects", "p00,p02", "--json"]);
-    let b = spawn(&["station", "--study", file, "--connect", &endpoint, "--subjects", "p01", "--json"]);
+    let _router = blendlab(&["router", "--listen", &endpoint], true);
+    let learner = blendlab(&["learner", "--study", file, "--connect", &endpoint, "--until-done", "--json"], true);
+    let a = blendlab(&["station", "--study", file, "--connect", &endpoint, "--subjects", "p00,p02", "--json"], true);
+    let b = blendlab(&["station", "--study", file, "--connect", &endpoint, "--subjects", "p01", "--json"], true);
     let mut sessions: Vec<SessionResult> = serde_json::from_str(&finish(a, Duration::from_secs(300))).expect("a");
     sessions.extend(serde_json::from_str::<Vec<SessionResult>>(&finish(b, Duration::from_secs(300))).expect("b"));
     let report: serde_json::Value =
@@ -320,21 +254,24 @@ fn a_perception_process_feeds_the_stations_newest_sample_slot() {
     let slot =
         blendlab_orchestrator::station::emotion_slot::EmotionSlot::subscribe(&station, "cam", &key).expect("slot");
     let source = format!("images:{faces}");
-    let perceive = spawn(&[
-        "perceive",
-        "--source",
-        &source,
-        "--publish",
-        "--study",
-        "cam",
-        "--station",
-        "st-a",
-        "--subject",
-        "p01",
-        "--connect",
-        &endpoint,
-        "--json",
-    ]);
+    let perceive = blendlab(
+        &[
+            "perceive",
+            "--source",
+            &source,
+            "--publish",
+            "--study",
+            "cam",
+            "--station",
+            "st-a",
+            "--subject",
+            "p01",
+            "--connect",
+            &endpoint,
+            "--json",
+        ],
+        true,
+    );
     let out = finish(perceive, Duration::from_secs(120));
     let faces_seen = out.lines().filter(|l| l.contains("\"probs\":{")).count();
     assert!(faces_seen >= 2, "the fixtures have faces: {out}");

@@ -4,30 +4,13 @@
 
 use std::io::{Read as _, Write as _};
 use std::net::TcpStream;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use blendlab_orchestrator::net;
 
-struct Reaped(Child);
-
-impl Drop for Reaped {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn blendlab(args: &[&str]) -> Reaped {
-    Reaped(
-        Command::new(env!("CARGO_BIN_EXE_blendlab"))
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn blendlab"),
-    )
-}
+mod common;
+use common::{Reaped, blendlab};
 
 /// `None` until something answers on `addr`.
 fn http_get(addr: &str, path: &str) -> Option<(u16, String)> {
@@ -105,9 +88,10 @@ fn prometheus_scrapes_a_running_station_and_learner() {
     let (learner_addr, station_addr, prometheus_addr) =
         (format!("127.0.0.1:{}", port()), format!("127.0.0.1:{}", port()), format!("127.0.0.1:{}", port()));
 
-    let _router = blendlab(&["router", "--listen", &endpoint]);
-    let _learner = blendlab(&["learner", "--study", file, "--connect", &endpoint, "--metrics", &learner_addr]);
-    let mut station = blendlab(&["station", "--study", file, "--connect", &endpoint, "--metrics", &station_addr]);
+    let _router = blendlab(&["router", "--listen", &endpoint], false);
+    let _learner = blendlab(&["learner", "--study", file, "--connect", &endpoint, "--metrics", &learner_addr], false);
+    let mut station =
+        blendlab(&["station", "--study", file, "--connect", &endpoint, "--metrics", &station_addr], false);
 
     // The shipped scrape configuration, pointed at this test's ports.
     let shipped =
