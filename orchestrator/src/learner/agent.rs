@@ -156,6 +156,10 @@ impl AgentLearner {
         &self.name
     }
 
+    pub fn offline_done_trials(&self) -> u32 {
+        self.progress.offline_done
+    }
+
     pub fn gradient_steps(&self) -> u64 {
         self.sac.gradient_steps()
     }

@@ -153,12 +153,11 @@ impl Worker {
         if let Ok(mut frames) = self.shared.frames.lock() {
             frames.insert(name.clone(), frame);
         }
+        let status = self.agent.status(self.shared.rejected());
         if let Some(m) = &self.shared.metrics {
-            let status = self.agent.status(BTreeMap::new());
             m.learner.policy_version.with_label_values(&[name.as_str()]).set(status.policy_version as i64);
             m.learner.replay_transitions.with_label_values(&[name.as_str()]).set(status.replay_size as i64);
         }
-        let status = self.agent.status(self.shared.rejected());
         let key = self.keys.learner_status(&name).map_err(|e| LearnerError::Zenoh(e.to_string()))?;
         let _ = self.session.put(&key, serde_json::to_vec(&status).unwrap_or_default()).wait();
         if self.agent.finished()
@@ -234,7 +233,7 @@ impl Worker {
 
     fn run(mut self, inbox: Receiver<Work>) -> Result<LearnerStatusBody, LearnerError> {
         self.publish()?;
-        let mut offline_done = self.agent.status(BTreeMap::new()).offline_done_trials;
+        let mut offline_done = self.agent.offline_done_trials();
         loop {
             self.settle()?;
             let work = match inbox.recv_timeout(Duration::from_millis(100)) {
@@ -280,7 +279,7 @@ impl Worker {
                         family.with_label_values(&[self.agent.name()]).inc();
                     }
                     if changed {
-                        let now_done = self.agent.status(BTreeMap::new()).offline_done_trials;
+                        let now_done = self.agent.offline_done_trials();
                         if now_done > offline_done {
                             if let Some(m) = &self.shared.metrics {
                                 m.learner
