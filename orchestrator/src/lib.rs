@@ -10,6 +10,8 @@ pub mod learner;
 pub mod net;
 pub mod net_security;
 pub mod protocol;
+pub mod report;
+pub mod scheduler;
 pub mod selfcheck;
 pub mod station;
 pub mod study;

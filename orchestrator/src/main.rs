@@ -51,6 +51,14 @@ enum Command {
     Station(cli::parts::StationArgs),
     /// This machine's clock offset to a study's reference clock, as its stations measure it.
     Clock(cli::clock::ClockArgs),
+    /// Schedule a study's sessions on the station workers of its router; resumable.
+    Orchestrator(cli::orchestrate::OrchestratorArgs),
+    /// Evaluation jobs on a study directory's recordings.
+    #[command(subcommand)]
+    Eval(cli::orchestrate::EvalCommand),
+    /// Replays of recorded sessions.
+    #[command(subcommand)]
+    Replay(cli::orchestrate::ReplayCommand),
     /// Record a running study's signals in Rerun (an .rrd, and a live viewer), or write its blueprint.
     Viz(cli::viz::VizArgs),
 }
@@ -73,6 +81,9 @@ async fn main() -> ExitCode {
         Command::Learner(args) => cli::parts::learner(args).await,
         Command::Station(args) => cli::parts::station(args).await,
         Command::Viz(args) => cli::viz::run(args).await,
+        Command::Orchestrator(args) => cli::orchestrate::orchestrator(args).await,
+        Command::Replay(command) => tokio::task::block_in_place(|| cli::orchestrate::replay(command)),
+        Command::Eval(command) => tokio::task::block_in_place(|| cli::orchestrate::eval(command)),
         Command::Clock(args) => tokio::task::block_in_place(|| cli::clock::run(args)),
     };
     match result {

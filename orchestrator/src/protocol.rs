@@ -52,6 +52,8 @@ pub mod limits {
     pub const COMMAND: usize = 8 * 1024;
     pub const CLOCK: usize = 1024;
     pub const ACK: usize = 1024;
+    /// A worker's state: a finished session's result with every evaluation trial's reward.
+    pub const WORKER_STATE: usize = 256 * 1024;
     /// A [256, 256] 7 -> 1 actor is about 270 KB; a margin for wider networks.
     pub const POLICY: usize = 4 * 1024 * 1024;
 }
@@ -188,6 +190,18 @@ impl StudyKeys {
     /// Every station's status, for learners and orchestrators.
     pub fn all_station_status(&self) -> String {
         format!("{ROOT}/{}/station/*/status", self.study)
+    }
+    /// Queryable of a station worker (`blendlab station --worker`): the orchestrator's
+    /// [`WorkerCommand`]s, answered with a [`WorkerState`].
+    pub fn worker_command(&self, worker: &str) -> Result<String, WireError> {
+        if !valid_id(worker) {
+            return Err(WireError::BadId(worker.into()));
+        }
+        Ok(format!("{ROOT}/{}/worker/{worker}/command", self.study))
+    }
+    /// Every station worker's liveliness token (the orchestrator's discovery).
+    pub fn all_workers_alive(&self) -> String {
+        format!("{ROOT}/{}/alive/worker/*", self.study)
     }
     /// Every key of the study (recorders, viewers).
     pub fn everything(&self) -> String {
@@ -344,6 +358,34 @@ pub struct LearnerStatusBody {
     pub duplicates_total: u64,
     /// Rejected messages by reason (`WireError::reason` and the learner's own checks).
     pub rejected: std::collections::BTreeMap<String, u64>,
+    /// Training trials interrupted and re-run: their transitions stay in the replay, tagged.
+    #[serde(default)]
+    pub partial_trials: Vec<PartialTrial>,
+}
+
+/// A training trial that was interrupted (its station lost) and re-run in another session:
+/// the transitions the agent took from it are real experience and stay in the replay, but
+/// they are not the trial the results count.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PartialTrial {
+    pub subject: String,
+    pub session: String,
+    pub trial: u32,
+    pub transitions: u64,
+}
+
+/// The payload of a get on a register key: which session of which subject asks, and the
+/// training trial it starts at (a re-run of an interrupted session starts at its interrupted
+/// trial). Without a payload the learner just replies with the current policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RegisterBody {
+    pub protocol_version: u32,
+    pub study: String,
+    /// Only this station may send the session's transitions.
+    pub station: String,
+    pub subject: String,
+    pub session: String,
+    pub first_trial: u32,
 }
 
 /// A command on a control key. Learners take `offline_update`, `checkpoint` and `shutdown`.
@@ -420,6 +462,41 @@ impl PolicyHeader {
     pub fn recency(&self) -> (u64, u64) {
         (self.learner_started_unix_ms, self.policy_version)
     }
+}
+
+/// What the orchestrator asks a station worker (the payload of a get on its command key).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "command", rename_all = "snake_case")]
+pub enum WorkerCommand {
+    /// Report what you are doing.
+    State,
+    /// Run `session` of `subject` from training stage `first_stage`. Repeating the assignment
+    /// the worker already runs is harmless; a different one while busy is refused.
+    Assign { session: String, subject: String, first_stage: u32 },
+    /// The orchestrator has recorded `session`'s end: forget it and be free.
+    Release { session: String },
+}
+
+/// A station worker's answer to every command.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkerState {
+    pub protocol_version: u32,
+    pub study: String,
+    pub worker: String,
+    /// `idle`, `running`, `done` or `failed`.
+    pub state: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub session: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subject: Option<String>,
+    /// Stages the session has finished so far (training trial and evaluation block).
+    #[serde(default)]
+    pub stages: Vec<crate::station::session::StageRecord>,
+    /// On `done`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub result: Option<Box<crate::station::session::SessionResult>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
 }
 
 /// The learner's acknowledgement of a station's transitions: every sequence number up to

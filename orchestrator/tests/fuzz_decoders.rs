@@ -181,6 +181,12 @@ fn no_input_makes_a_decoder_panic() {
         entropy: None,
         duplicates_total: 0,
         rejected: Default::default(),
+        partial_trials: vec![protocol::PartialTrial {
+            subject: "p01".into(),
+            session: "p01-a1".into(),
+            trial: 1,
+            transitions: 3,
+        }],
     });
     tried += fuzz("learner status", &learner, 6, |b| {
         serde_json::from_slice::<LearnerStatusBody>(b).map(|_| ()).map_err(|e| e.to_string())
@@ -198,6 +204,41 @@ fn no_input_makes_a_decoder_panic() {
     });
     tried += fuzz("ack", &ack, 12, |b| {
         serde_json::from_slice::<protocol::AckBody>(b).map(|_| ()).map_err(|e| e.to_string())
+    });
+    let register = json(&protocol::RegisterBody {
+        protocol_version: 1,
+        study: "fuzz".into(),
+        station: "w1".into(),
+        subject: "p01".into(),
+        session: "p01-a2".into(),
+        first_trial: 1,
+    });
+    tried += fuzz("register", &register, 13, |b| {
+        serde_json::from_slice::<protocol::RegisterBody>(b).map(|_| ()).map_err(|e| e.to_string())
+    });
+    let command =
+        json(&protocol::WorkerCommand::Assign { session: "p01-a1".into(), subject: "p01".into(), first_stage: 0 });
+    tried += fuzz("worker command", &command, 14, |b| {
+        serde_json::from_slice::<protocol::WorkerCommand>(b).map(|_| ()).map_err(|e| e.to_string())
+    });
+    let worker = json(&protocol::WorkerState {
+        protocol_version: 1,
+        study: "fuzz".into(),
+        worker: "w1".into(),
+        state: "running".into(),
+        session: Some("p01-a1".into()),
+        subject: Some("p01".into()),
+        stages: vec![blendlab_orchestrator::station::session::StageRecord {
+            stage: 0,
+            training_reward: Some(-3.0),
+            evaluation_rewards: vec![1.0, 2.0],
+            policy_version: 4,
+        }],
+        result: None,
+        error: None,
+    });
+    tried += fuzz("worker state", &worker, 15, |b| {
+        serde_json::from_slice::<protocol::WorkerState>(b).map(|_| ()).map_err(|e| e.to_string())
     });
     let clock = json(&ClockRequest { protocol_version: 1, t0_unix_s: 1.0 });
     tried +=
@@ -231,6 +272,11 @@ fn no_input_makes_a_decoder_panic() {
 
     // Study files come from users: the paper's, mutated.
     tried += fuzz("study file", PAPER_STUDY.as_bytes(), 11, |b| {
+        let text = String::from_utf8_lossy(b);
+        Study::parse(&text, "fuzz.toml", None).map(|_| ()).map_err(|e| e.to_string())
+    });
+    let six = include_str!("../../studies/six-subjects.toml");
+    tried += fuzz("orchestrated study file", six.as_bytes(), 16, |b| {
         let text = String::from_utf8_lossy(b);
         Study::parse(&text, "fuzz.toml", None).map(|_| ()).map_err(|e| e.to_string())
     });

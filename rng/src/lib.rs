@@ -60,6 +60,14 @@ impl Rng {
         low + ((u128::from(self.next_u64()) * u128::from(span)) >> 64) as i64
     }
 
+    /// Fisher-Yates, from the last element down (the same order on every platform).
+    pub fn shuffle<T>(&mut self, items: &mut [T]) {
+        for i in (1..items.len()).rev() {
+            let j = (self.next_u64() % (i as u64 + 1)) as usize;
+            items.swap(i, j);
+        }
+    }
+
     pub fn bernoulli(&mut self, p: f64) -> bool {
         self.unit() < p
     }
@@ -97,5 +105,17 @@ mod tests {
         }
         let mean = (0..10_000).map(|_| r.uniform(-1.0, 1.0)).sum::<f64>() / 10_000.0;
         assert!(mean.abs() < 0.03, "{mean}");
+    }
+
+    #[test]
+    fn a_shuffle_is_a_permutation_fixed_by_the_seed() {
+        let mut a: Vec<u32> = (0..20).collect();
+        let mut b = a.clone();
+        Rng::new(5).shuffle(&mut a);
+        Rng::new(5).shuffle(&mut b);
+        assert_eq!(a, b);
+        assert_ne!(a, (0..20).collect::<Vec<_>>());
+        a.sort_unstable();
+        assert_eq!(a, (0..20).collect::<Vec<_>>());
     }
 }

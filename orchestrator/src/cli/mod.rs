@@ -5,6 +5,7 @@ pub mod autopilot;
 pub mod checks;
 pub mod clock;
 pub mod lander;
+pub mod orchestrate;
 pub mod parts;
 pub mod perceive;
 pub mod pyvenv;

@@ -62,8 +62,12 @@ pub struct StationArgs {
     connect: Vec<String>,
     /// Subject ids of the study to run here, comma-separated (default: all), each at its own
     /// station id.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', conflicts_with = "worker")]
     subjects: Vec<String>,
+    /// Be a station worker with this id: run whatever sessions the orchestrator assigns, one
+    /// at a time, until stopped.
+    #[arg(long, value_name = "ID")]
+    worker: Option<String>,
     /// `user:password` for a study whose [deployment] requires authentication.
     #[arg(long, value_name = "FILE")]
     credentials: Option<PathBuf>,
@@ -165,6 +169,26 @@ pub async fn learner(args: LearnerArgs) -> anyhow::Result<ExitCode> {
 
 pub async fn station(args: StationArgs) -> anyhow::Result<ExitCode> {
     let study = Study::load(&args.study)?;
+    if let Some(worker) = args.worker.clone() {
+        let stop = Arc::new(AtomicBool::new(false));
+        stop_on_signal(stop.clone());
+        let (metrics, _server) = super::serve_metrics(args.metrics, args.json)?;
+        let json = args.json;
+        tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
+            tch::set_num_threads(study.file.learner.torch_threads);
+            let session = client(&args.connect, &study, args.credentials.as_deref())?;
+            blendlab_orchestrator::station::worker::run_worker(&session, &study, &worker, metrics, stop, &|line| {
+                if !json {
+                    eprintln!("{line}");
+                }
+            })?;
+            let _ = zenoh::Wait::wait(session.close());
+            Ok(())
+        })
+        .await
+        .context("the worker's thread")??;
+        return Ok(ExitCode::SUCCESS);
+    }
     let subjects = if args.subjects.is_empty() {
         study.subjects.clone()
     } else {

@@ -20,6 +20,8 @@ pub enum StudyCommand {
     Check(StudyCheckArgs),
     /// Latencies of the study loop over a Zenoh router on 127.0.0.1 (p50, p99 against targets).
     Bench(StudyBenchArgs),
+    /// Progress of an orchestrated study: which subject, stage and station; what is left.
+    Status(super::orchestrate::StatusArgs),
 }
 
 #[derive(Debug, Args)]
@@ -108,6 +110,7 @@ pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        StudyCommand::Status(args) => super::orchestrate::status(args),
         StudyCommand::Check(args) => {
             let study = Study::load(&args.file)?;
             print!("{}", study.resolved_toml());

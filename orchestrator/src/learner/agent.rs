@@ -14,6 +14,7 @@ use blendlab_agents::sac::{Sac, SacConfig, SacError, SacLosses};
 use serde::{Deserialize, Serialize};
 use tch::Device;
 
+pub use crate::protocol::PartialTrial;
 use crate::protocol::{self, LearnerStatusBody, PolicyHeader, TransitionBody};
 use crate::study::{Study, Timing};
 
@@ -38,6 +39,8 @@ pub enum Refusal {
     NotAContributor { agent: String, subject: String, station: String },
     #[error("transition: {0}")]
     BadTransition(String),
+    #[error("session `{session}` of subject `{subject}` at station `{station}` never registered with agent `{agent}`")]
+    UnregisteredSession { agent: String, subject: String, station: String, session: String },
 }
 
 impl Refusal {
@@ -46,6 +49,7 @@ impl Refusal {
             Self::UnknownAgent(_) => "unknown_agent",
             Self::NotAContributor { .. } => "not_a_contributor",
             Self::BadTransition(_) => "bad_transition",
+            Self::UnregisteredSession { .. } => "unregistered_session",
         }
     }
 }
@@ -58,8 +62,8 @@ pub struct AgentSettings {
     pub decisions_per_trial: u64,
     pub training_trials: u32,
     pub offline_gradient_steps: u32,
-    /// (station, subject) of every contributor.
-    pub contributors: BTreeSet<(String, String)>,
+    /// Subject ids of every contributor (any station may fly a subject's session).
+    pub contributors: BTreeSet<String>,
 }
 
 impl AgentSettings {
@@ -85,7 +89,7 @@ impl AgentSettings {
             decisions_per_trial: u64::from(p.decisions_per_trial),
             training_trials: p.training_trials,
             offline_gradient_steps: p.offline_gradient_steps,
-            contributors: study.contributors(agent).iter().map(|s| (s.station.clone(), s.id.clone())).collect(),
+            contributors: study.contributors(agent).iter().map(|s| s.id.clone()).collect(),
         }
     }
 }
@@ -100,10 +104,40 @@ struct Progress {
     ingested: u64,
     /// Async: contributors whose trial `t` ended.
     trial_ends: BTreeMap<u32, BTreeSet<String>>,
-    /// Lockstep: transitions waiting for their round, keyed (decision, station, subject).
+    /// Lockstep: transitions waiting for their round, keyed (decision, subject, station).
     pending: Vec<((u64, String, String), TransitionBody)>,
     /// Exactly-once: every (station, session) stream's accepted sequence numbers.
     seen: Vec<(String, String, Vec<u64>)>,
+    /// The session each contributor is flying now; a re-run supersedes the interrupted one.
+    #[serde(default)]
+    current_session: BTreeMap<String, String>,
+    /// Every session that registered: (subject, station). Only they may send transitions.
+    #[serde(default)]
+    sessions: BTreeMap<String, (String, String)>,
+    /// Transitions ingested per (subject, session, trial), to tag an interrupted trial's.
+    #[serde(default)]
+    trial_counts: Vec<((String, String, u32), u64)>,
+    /// Interrupted trials: their transitions stay in the replay, tagged here.
+    #[serde(default)]
+    partial: Vec<PartialTrial>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ResumeError {
+    #[error("agent `{agent}` has the offline phases of {done} training trials; cannot resume at trial {asked}")]
+    Ahead { agent: String, done: u32, asked: u32 },
+    #[error("subject `{subject}` does not feed agent `{agent}`")]
+    NotAContributor { agent: String, subject: String },
+    #[error("session `{session}` is registered by another subject or station")]
+    SessionTaken { session: String },
+    #[error("{0}")]
+    Agent(String),
+}
+
+impl From<AgentError> for ResumeError {
+    fn from(e: AgentError) -> Self {
+        Self::Agent(e.to_string())
+    }
 }
 
 #[derive(Debug)]
@@ -114,6 +148,7 @@ pub struct AgentLearner {
     progress: Progress,
     pending: BTreeMap<(u64, String, String), TransitionBody>,
     seen: protocol::SeqTracker,
+    trial_counts: BTreeMap<(String, String, u32), u64>,
     last_losses: Option<SacLosses>,
     pub duplicates: u64,
     started_unix_ms: u64,
@@ -134,6 +169,7 @@ impl AgentLearner {
             progress: Progress::default(),
             pending: BTreeMap::new(),
             seen: protocol::SeqTracker::default(),
+            trial_counts: BTreeMap::new(),
             last_losses: None,
             duplicates: 0,
             started_unix_ms: now_unix_ms(),
@@ -183,17 +219,25 @@ impl AgentLearner {
             self.duplicates += 1;
             return Ok(false);
         }
+        let trial = (body.decision_index / self.settings.decisions_per_trial) as u32;
+        if self.progress.current_session.get(subject).is_some_and(|current| current != session) {
+            // Still in flight from a session that was superseded by its re-run: real
+            // experience, so it is learnt from, but tagged, and it moves no round.
+            self.ingest(&body, subject, session)?;
+            self.tag_partial(subject, session, trial, 1);
+            self.progress.version += 1;
+            return Ok(true);
+        }
         match self.settings.timing {
             Timing::Lockstep => {
                 if body.decision_index >= self.progress.next_round {
-                    self.pending.insert((body.decision_index, station.into(), subject.into()), body);
+                    self.pending.insert((body.decision_index, subject.into(), station.into()), body);
                 }
                 self.drain_rounds()
             }
             Timing::Async => {
-                let trial = (body.decision_index / self.settings.decisions_per_trial) as u32;
                 let ended = body.truncated;
-                self.ingest(&body)?;
+                self.ingest(&body, subject, session)?;
                 if ended {
                     let ends = self.progress.trial_ends.entry(trial).or_default();
                     ends.insert(subject.into());
@@ -207,9 +251,10 @@ impl AgentLearner {
         }
     }
 
-    /// Refusals that do not depend on the agent's state.
-    pub fn check(&self, station: &str, subject: &str, body: &TransitionBody) -> Result<(), Refusal> {
-        if !self.settings.contributors.contains(&(station.to_string(), subject.to_string())) {
+    /// What is refused before the agent takes a transition: a subject that does not feed it, a
+    /// session that never registered (from this station, for this subject), bad values.
+    pub fn check(&self, station: &str, subject: &str, session: &str, body: &TransitionBody) -> Result<(), Refusal> {
+        if !self.settings.contributors.contains(subject) {
             return Err(Refusal::NotAContributor {
                 agent: self.name.clone(),
                 subject: subject.into(),
@@ -238,6 +283,14 @@ impl AgentLearner {
         if body.decision_index >= total {
             return bad(format!("decision index {} beyond the study's {total}", body.decision_index));
         }
+        if self.progress.sessions.get(session) != Some(&(subject.to_string(), station.to_string())) {
+            return Err(Refusal::UnregisteredSession {
+                agent: self.name.clone(),
+                subject: subject.into(),
+                station: station.into(),
+                session: session.into(),
+            });
+        }
         Ok(())
     }
 
@@ -255,7 +308,8 @@ impl AgentLearner {
             }
             for key in ready {
                 if let Some(body) = self.pending.remove(&key) {
-                    self.ingest(&body)?;
+                    let session = self.progress.current_session.get(&key.1).cloned().unwrap_or_default();
+                    self.ingest(&body, &key.1, &session)?;
                 }
             }
             if (round + 1).is_multiple_of(self.settings.decisions_per_trial) {
@@ -268,7 +322,9 @@ impl AgentLearner {
         }
     }
 
-    fn ingest(&mut self, body: &TransitionBody) -> Result<(), AgentError> {
+    fn ingest(&mut self, body: &TransitionBody, subject: &str, session: &str) -> Result<(), AgentError> {
+        let trial = (body.decision_index / self.settings.decisions_per_trial) as u32;
+        *self.trial_counts.entry((subject.into(), session.into(), trial)).or_default() += 1;
         let transition = Transition {
             obs: &body.obs,
             action: &body.action,
@@ -290,6 +346,86 @@ impl AgentLearner {
         self.extra_updates(self.settings.offline_gradient_steps)?;
         self.progress.offline_done += 1;
         Ok(())
+    }
+
+    fn tag_partial(&mut self, subject: &str, session: &str, trial: u32, transitions: u64) {
+        match self
+            .progress
+            .partial
+            .iter_mut()
+            .find(|p| p.subject == subject && p.session == session && p.trial == trial)
+        {
+            Some(p) => p.transitions += transitions,
+            None => self.progress.partial.push(PartialTrial {
+                subject: subject.into(),
+                session: session.into(),
+                trial,
+                transitions,
+            }),
+        }
+    }
+
+    /// Interrupted trials whose transitions stay in the replay, tagged.
+    pub fn partial_trials(&self) -> &[PartialTrial] {
+        &self.progress.partial
+    }
+
+    /// Transitions ingested from `subject`'s session `session` in training trial `trial`.
+    pub fn ingested_from(&self, subject: &str, session: &str, trial: u32) -> u64 {
+        self.trial_counts.get(&(subject.to_string(), session.to_string(), trial)).copied().unwrap_or(0)
+    }
+
+    /// `subject` goes on in session `session` from training trial `first_trial` (a station
+    /// registering). A new session supersedes the subject's previous one: what the agent took
+    /// from the interrupted trial stays in the replay, tagged as partial, and the lockstep
+    /// rounds rewind to the trial's start so that the re-run is learnt as a whole trial.
+    /// Returns whether anything changed (a policy to publish). Repeating it is harmless.
+    pub fn resume(
+        &mut self,
+        station: &str,
+        subject: &str,
+        session: &str,
+        first_trial: u32,
+    ) -> Result<bool, ResumeError> {
+        if !self.settings.contributors.contains(subject) {
+            return Err(ResumeError::NotAContributor { agent: self.name.clone(), subject: subject.into() });
+        }
+        match self.progress.sessions.get(session) {
+            Some(known) if known != &(subject.to_string(), station.to_string()) => {
+                return Err(ResumeError::SessionTaken { session: session.into() });
+            }
+            Some(_) => {}
+            None => {
+                self.progress.sessions.insert(session.into(), (subject.into(), station.into()));
+            }
+        }
+        let done = self.progress.offline_done;
+        if first_trial > done {
+            return Err(ResumeError::Ahead { agent: self.name.clone(), done, asked: first_trial });
+        }
+        let previous = self.progress.current_session.insert(subject.into(), session.into());
+        let Some(previous) = previous.filter(|p| p != session) else { return Ok(false) };
+        // Offline phases are done for trials before `done`; the interrupted one is `done`.
+        let taken = self.ingested_from(subject, &previous, done);
+        let waiting: Vec<_> = self.pending.keys().filter(|k| k.1 == subject).cloned().collect();
+        for key in &waiting {
+            if let Some(body) = self.pending.remove(key) {
+                self.ingest(&body, subject, &previous)?;
+            }
+        }
+        let tagged = taken + waiting.len() as u64;
+        if tagged > 0 {
+            self.tag_partial(subject, &previous, done, tagged);
+        }
+        if self.settings.timing == Timing::Lockstep && self.settings.contributors.len() == 1 {
+            let start = u64::from(done) * self.settings.decisions_per_trial;
+            if self.progress.next_round > start {
+                self.progress.next_round = start;
+                self.progress.ingested_through = start.checked_sub(1);
+            }
+        }
+        self.progress.version += 1;
+        Ok(true)
     }
 
     /// Gradient steps on the replay (an `offline_update` command); counts as a new version.
@@ -346,6 +482,7 @@ impl AgentLearner {
             entropy: None,
             duplicates_total: self.duplicates,
             rejected,
+            partial_trials: self.progress.partial.clone(),
         }
     }
 
@@ -360,6 +497,7 @@ impl AgentLearner {
         let mut progress = self.progress.clone();
         progress.pending = self.pending.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         progress.seen = self.seen.entries();
+        progress.trial_counts = self.trial_counts.iter().map(|(k, v)| (k.clone(), *v)).collect();
         let text = serde_json::to_string(&progress).map_err(|e| fail(e.to_string()))?;
         let tmp = dir.join("learner.json.tmp");
         std::fs::write(&tmp, text).map_err(|e| fail(e.to_string()))?;
@@ -384,6 +522,7 @@ impl AgentLearner {
         let mut progress: Progress = serde_json::from_str(&text).map_err(|e| fail(e.to_string()))?;
         let pending = std::mem::take(&mut progress.pending).into_iter().collect();
         let seen = protocol::SeqTracker::from_entries(std::mem::take(&mut progress.seen));
+        let trial_counts = std::mem::take(&mut progress.trial_counts).into_iter().collect();
         Ok(Some(Self {
             name: name.into(),
             settings,
@@ -391,6 +530,7 @@ impl AgentLearner {
             progress,
             pending,
             seen,
+            trial_counts,
             last_losses: None,
             duplicates: 0,
             started_unix_ms: now_unix_ms(),
@@ -432,9 +572,10 @@ mod tests {
     }
 
     fn offer(agent: &mut AgentLearner, decision: u64, subject: &str) -> bool {
-        let station = format!("st-{subject}");
-        agent.check(&station, subject, &body(decision, subject)).expect("valid");
-        agent.offer(&station, subject, "s", decision, body(decision, subject)).expect("offer")
+        let (station, session) = (format!("st-{subject}"), format!("{subject}-1"));
+        agent.resume(&station, subject, &session, 0).expect("registered");
+        agent.check(&station, subject, &session, &body(decision, subject)).expect("valid");
+        agent.offer(&station, subject, &session, decision, body(decision, subject)).expect("offer")
     }
 
     #[test]
@@ -502,10 +643,17 @@ mod tests {
     fn transitions_from_outside_the_agent_are_refused_with_a_reason() {
         let study = study("async");
         let agent = agent(&study);
+        let mut agent = agent;
+        agent.resume("st-a", "a", "a-1", 0).expect("register a");
+        agent.resume("st-other", "b", "b-1", 0).expect("register b");
+        assert!(agent.resume("st-x", "a", "b-1", 0).is_err(), "a session is bound to its subject and station");
         let reason = |station: &str, subject: &str, b: TransitionBody| {
-            agent.check(station, subject, &b).expect_err("refused").reason()
+            let session = format!("{subject}-1");
+            agent.check(station, subject, &session, &b).expect_err("refused").reason()
         };
-        assert_eq!(reason("st-a", "b", body(0, "b")), "not_a_contributor");
+        assert_eq!(reason("st-a", "zz", body(0, "b")), "not_a_contributor");
+        assert!(agent.check("st-other", "b", "b-1", &body(0, "b")).is_ok(), "any station may fly a contributor");
+        assert_eq!(reason("st-a", "b", body(0, "b")), "unregistered_session", "b's session is st-other's");
         let mut long = body(0, "a");
         long.obs.push(0.0);
         assert_eq!(reason("st-a", "a", long), "bad_transition");
@@ -513,5 +661,48 @@ mod tests {
         nan.reward = f32::NAN;
         assert_eq!(reason("st-a", "a", nan), "bad_transition");
         assert_eq!(reason("st-a", "a", body(10, "a")), "bad_transition");
+    }
+
+    #[test]
+    fn a_re_run_trial_is_learnt_whole_and_the_interrupted_one_is_kept_but_tagged() {
+        let text = "[study]\nid = \"t\"\n[protocol]\ntraining_trials = 2\ndecisions_per_trial = 5\n\
+                    offline_gradient_steps = 3\n[learner]\nhidden = [8]\nbatch_size = 4\n\
+                    learning_starts_transitions = 3\ngradient_steps_per_transition = 1\n\
+                    [[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n";
+        let study = Study::parse(text, "t.toml", None).expect("study");
+        let mut agent = AgentLearner::new("a", AgentSettings::from_study(&study, "a"), Device::Cpu).expect("agent");
+        let send = |agent: &mut AgentLearner, session: &str, seq: u64, decision: u64| {
+            let mut b = body(decision, "a");
+            b.agent = "a".into();
+            b.truncated = decision % 5 == 4;
+            agent.check("st-x", "a", session, &b).expect("valid");
+            agent.offer("st-x", "a", session, seq, b).expect("offer")
+        };
+        assert!(!agent.resume("st-x", "a", "a-1", 0).expect("first registration"), "nothing to rewind");
+        for d in 0..7 {
+            send(&mut agent, "a-1", d, d);
+        }
+        assert_eq!((agent.offline_done_trials(), agent.header("t", 0).ingested_through), (1, Some(6)));
+        assert_eq!(
+            agent.resume("st-x", "a", "a-2", 2).expect_err("ahead").to_string(),
+            "agent `a` has the offline phases of 1 training trials; cannot resume at trial 2"
+        );
+        assert!(agent.resume("st-x", "a", "a-2", 1).expect("re-run of trial 1"));
+        assert!(!agent.resume("st-x", "a", "a-2", 1).expect("again"), "idempotent");
+        assert_eq!(agent.header("t", 0).ingested_through, Some(4), "rounds rewound to the trial's start");
+        assert_eq!(
+            agent.partial_trials(),
+            &[PartialTrial { subject: "a".into(), session: "a-1".into(), trial: 1, transitions: 2 }]
+        );
+        // A straggler of the old session is learnt from and tagged, and moves no round.
+        send(&mut agent, "a-1", 7, 7);
+        assert_eq!(agent.partial_trials()[0].transitions, 3);
+        assert_eq!(agent.header("t", 0).ingested_through, Some(4));
+        for (seq, d) in (5..10).enumerate() {
+            send(&mut agent, "a-2", seq as u64, d);
+        }
+        assert!(agent.finished());
+        assert_eq!(agent.ingested_from("a", "a-2", 1), 5, "the re-run is one whole trial");
+        assert_eq!(agent.header("t", 0).transitions_ingested, 5 + 3 + 5);
     }
 }

@@ -20,8 +20,8 @@ use crate::telemetry::Metrics;
 
 const MAX_LATENCY_SAMPLES: usize = 1_000_000;
 use crate::protocol::{
-    self, AckBody, ControlBody, Envelope, LearnerStatusBody, StationStatusBody, StudyKeys, TransitionBody, WireError,
-    limits,
+    self, AckBody, ControlBody, Envelope, LearnerStatusBody, RegisterBody, StationStatusBody, StudyKeys,
+    TransitionBody, WireError, limits,
 };
 use crate::study::Study;
 
@@ -122,6 +122,8 @@ enum Inbound {
 
 enum Work {
     Transition(Box<Envelope<TransitionBody>>),
+    /// A station's registration with a session and starting trial; replied from the worker.
+    Resume(Box<(RegisterBody, zenoh::query::Query)>),
     Extra(u32),
     Checkpoint,
 }
@@ -250,7 +252,7 @@ impl Worker {
                         samples.push((unix_now_s() - envelope.t_unix_s) * 1e3);
                     }
                     let (station, subject) = (envelope.station.clone(), envelope.subject.clone());
-                    if let Err(refusal) = self.agent.check(&station, &subject, &envelope.body) {
+                    if let Err(refusal) = self.agent.check(&station, &subject, &envelope.session, &envelope.body) {
                         self.shared.reject(refusal.reason(), &station, &refusal.to_string());
                         continue;
                     }
@@ -301,6 +303,28 @@ impl Worker {
                     self.publish()?;
                 }
                 Work::Checkpoint => self.checkpoint()?,
+                Work::Resume(resume) => {
+                    let (register, query) = *resume;
+                    match self.agent.resume(
+                        &register.station,
+                        &register.subject,
+                        &register.session,
+                        register.first_trial,
+                    ) {
+                        Ok(changed) => {
+                            if changed {
+                                self.dirty = true;
+                                self.publish()?;
+                            }
+                            let frame = self.agent.policy_frame(self.keys.study());
+                            let _ = query.reply(query.key_expr().clone(), frame).wait();
+                        }
+                        Err(e) => {
+                            self.shared.reject("resume", &register.session, &e.to_string());
+                            let _ = query.reply_err(e.to_string()).wait();
+                        }
+                    }
+                }
             }
         }
         self.checkpoint()?;
@@ -339,24 +363,6 @@ pub fn run_learner(
     let _statuses = subscribe(keys.all_station_status(), Inbound::Status).map_err(zerr("subscribing"))?;
     drop(inbound_tx);
 
-    let register_key = keys.all_registers();
-    let frames = shared.clone();
-    let queryable = session
-        .declare_queryable(&register_key)
-        .callback(move |query| {
-            let agent = protocol::id_in_key(query.key_expr().as_str()).unwrap_or_default().to_string();
-            let frame = frames.frames.lock().ok().and_then(|f| f.get(&agent).cloned());
-            match frame {
-                Some(frame) => {
-                    let _ = query.reply(query.key_expr().clone(), frame).wait();
-                }
-                None => {
-                    let _ = query.reply_err(format!("no agent `{agent}` here")).wait();
-                }
-            }
-        })
-        .wait()
-        .map_err(zerr("declaring the register queryable"))?;
     let _alive = session
         .liveliness()
         .declare_token(keys.alive("learner", "learner").map_err(|e| LearnerError::Zenoh(e.to_string()))?)
@@ -405,13 +411,53 @@ pub fn run_learner(
         );
     }
 
-    let expected_stations: BTreeSet<String> = study.subjects.iter().map(|s| s.station.clone()).collect();
-    let mut ended_stations = BTreeSet::new();
+    let register_key = keys.all_registers();
+    let (frames, routes, study_id) = (shared.clone(), inboxes.clone(), study.id().to_string());
+    let queryable = session
+        .declare_queryable(&register_key)
+        .callback(move |query| {
+            let agent = protocol::id_in_key(query.key_expr().as_str()).unwrap_or_default().to_string();
+            let register = query.payload().map(|p| p.to_bytes()).filter(|b| !b.is_empty()).map(|bytes| {
+                if bytes.len() > limits::COMMAND {
+                    return Err("oversized registration".to_string());
+                }
+                serde_json::from_slice::<RegisterBody>(&bytes).map_err(|e| format!("registration: {e}")).and_then(|r| {
+                    if r.study != study_id || r.protocol_version != protocol::PROTOCOL_VERSION {
+                        Err(format!("registration for study `{}` v{}", r.study, r.protocol_version))
+                    } else {
+                        Ok(r)
+                    }
+                })
+            });
+            match (register, routes.get(&agent)) {
+                (Some(Ok(register)), Some(inbox)) => {
+                    let _ = inbox.send(Work::Resume(Box::new((register, query))));
+                }
+                (Some(Err(reason)), _) => {
+                    frames.reject("schema", query.key_expr().as_str(), &reason);
+                    let _ = query.reply_err(reason).wait();
+                }
+                _ => match frames.frames.lock().ok().and_then(|f| f.get(&agent).cloned()) {
+                    Some(frame) => {
+                        let _ = query.reply(query.key_expr().clone(), frame).wait();
+                    }
+                    None => {
+                        let _ = query.reply_err(format!("no agent `{agent}` here")).wait();
+                    }
+                },
+            }
+        })
+        .wait()
+        .map_err(zerr("declaring the register queryable"))?;
+
+    // A subject's session may be re-run on another station: the study ends by subject.
+    let expected_subjects: BTreeSet<String> = study.subjects.iter().map(|s| s.id.clone()).collect();
+    let mut ended_subjects = BTreeSet::new();
     let study_id = study.id().to_string();
     while !stop.load(Ordering::Relaxed) {
         if options.until_done {
             let finished = shared.finished.lock().map(|f| f.len()).unwrap_or(0);
-            if finished == inboxes.len() && ended_stations.is_superset(&expected_stations) {
+            if finished == inboxes.len() && ended_subjects.is_superset(&expected_subjects) {
                 break;
             }
         }
@@ -466,7 +512,7 @@ pub fn run_learner(
             Inbound::Status(key, bytes) => {
                 match protocol::decode::<StationStatusBody>(&study_id, &bytes, limits::STATUS) {
                     Ok(envelope) if matches!(envelope.body.state.as_str(), "done" | "failed") => {
-                        ended_stations.insert(envelope.station);
+                        ended_subjects.insert(envelope.subject);
                     }
                     Ok(_) => {}
                     Err(e) => shared.reject(e.reason(), &key, &e.to_string()),
@@ -474,6 +520,8 @@ pub fn run_learner(
             }
         }
     }
+    // The queryable holds senders to the workers: it goes first, so that they see the end.
+    let _ = queryable.undeclare().wait();
     drop(inboxes);
     let mut agents = Vec::new();
     for handle in handles {
@@ -482,7 +530,6 @@ pub fn run_learner(
             Err(_) => return Err(LearnerError::Zenoh("an agent's thread panicked".into())),
         }
     }
-    let _ = queryable.undeclare().wait();
     let counts = shared.counts.lock().map(|c| c.clone()).unwrap_or_default();
     let transition_to_ingest_ms = summarise(&shared.ingest_ms.lock().map(|s| s.clone()).unwrap_or_default());
     Ok(LearnerReport { counts, transition_to_ingest_ms, agents })

@@ -71,6 +71,13 @@ pub struct ZenohStationLink {
     outbox: Arc<Outbox>,
     resend_after: Duration,
     last_resend_check: Instant,
+    /// Training trial this session starts at (a re-run of an interrupted one), for the learner.
+    first_trial: u32,
+    /// The learner's answer when it refused a registration.
+    register_refusal: std::sync::Mutex<Option<String>>,
+    /// The learner has answered this session's registration: until then its transitions would
+    /// be refused, so no policy is used, however it arrived.
+    registered: std::sync::atomic::AtomicBool,
     _ack_subscriber: zenoh::pubsub::Subscriber<()>,
     _policy_subscriber: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::liveliness::LivelinessToken,
@@ -174,6 +181,9 @@ impl ZenohStationLink {
             outbox,
             resend_after: Duration::from_secs_f64(study.file.station.resend_after_s),
             last_resend_check: Instant::now(),
+            first_trial: 0,
+            register_refusal: std::sync::Mutex::new(None),
+            registered: std::sync::atomic::AtomicBool::new(false),
             _ack_subscriber: ack_subscriber,
             _policy_subscriber: subscriber,
             _alive: alive,
@@ -244,15 +254,40 @@ impl ZenohStationLink {
         StationError::Link { station: self.station.clone(), message }
     }
 
-    /// Asks the learner's register queryable for the current policy.
+    /// This session re-runs an interrupted one from training trial `first_trial`: the learner
+    /// is told so when the station registers (see `AgentLearner::resume`).
+    pub fn starting_at_trial(mut self, first_trial: u32) -> Self {
+        self.first_trial = first_trial;
+        self
+    }
+
+    /// Registers this session with the learner's queryable and takes the policy it answers.
     fn register(&self, timeout: Duration) {
         let Ok(key) = self.keys.register(&self.agent) else { return };
-        let Ok(replies) = self.session.get(&key).timeout(timeout).wait() else { return };
+        let body = protocol::RegisterBody {
+            protocol_version: protocol::PROTOCOL_VERSION,
+            study: self.study_id.clone(),
+            station: self.station.clone(),
+            subject: self.subject.clone(),
+            session: self.session_id.clone(),
+            first_trial: self.first_trial,
+        };
+        let payload = serde_json::to_vec(&body).unwrap_or_default();
+        let Ok(replies) = self.session.get(&key).payload(payload).timeout(timeout).wait() else { return };
         while let Ok(reply) = replies.recv() {
-            if let Ok(sample) = reply.result() {
-                let bytes = sample.payload().to_bytes();
-                if let Ok(frame) = accept_policy(&self.study_id, &self.agent, &bytes) {
-                    self.slot.offer(frame);
+            match reply.result() {
+                Ok(sample) => {
+                    let bytes = sample.payload().to_bytes();
+                    if let Ok(frame) = accept_policy(&self.study_id, &self.agent, &bytes) {
+                        self.registered.store(true, Ordering::Relaxed);
+                        self.slot.offer(frame);
+                    }
+                }
+                Err(e) => {
+                    let reason = e.payload().try_to_string().map(|s| s.into_owned()).unwrap_or_default();
+                    if let Ok(mut refusal) = self.register_refusal.lock() {
+                        *refusal = Some(reason);
+                    }
                 }
             }
         }
@@ -413,6 +448,10 @@ impl StationLink for ZenohStationLink {
         self.put(Stream::State, body, false)
     }
 
+    fn registration_refused(&self) -> Option<String> {
+        self.register_refusal.lock().ok().and_then(|r| r.clone())
+    }
+
     /// Policy frames and emotion samples refused so far.
     fn rejected(&self) -> u64 {
         self.rejected.load(Ordering::Relaxed) + self.emotion_slot.as_ref().map_or(0, EmotionSlot::rejected)
@@ -461,13 +500,14 @@ impl StationLink for ZenohStationLink {
         let deadline = Instant::now() + timeout;
         // Registered stations hear new policies on the policy key; the queryable is for the
         // first one and for a policy published before the subscription was in place.
-        let registered = self.slot.newest.lock().map(|n| n.is_some()).unwrap_or(false);
+        let registered = self.registered.load(Ordering::Relaxed);
         let mut next_register = Instant::now() + if registered { Duration::from_millis(500) } else { Duration::ZERO };
         loop {
             {
                 let newest = self.slot.newest.lock().map_err(|_| self.fail("policy slot poisoned".into()))?;
                 if let Some((header, bytes)) = newest.as_ref()
                     && want(header)
+                    && self.registered.load(Ordering::Relaxed)
                 {
                     return Ok(Some((header.clone(), bytes.clone())));
                 }

@@ -1,8 +1,10 @@
 //! A station: the game with its operator, deciding every window who flies. `session.rs` is the
 //! session logic without the network (the paper's Algorithm 1 from the station's side, the stale
 //! check, lockstep waits, evaluation blocks); `link.rs` is its Zenoh side; `emotion_slot.rs` the
-//! newest-sample slot for emotion vectors from a perception process.
+//! newest-sample slot for emotion vectors from a perception process; `worker.rs` a station the
+//! orchestrator gives sessions to.
 
 pub mod emotion_slot;
 pub mod link;
 pub mod session;
+pub mod worker;

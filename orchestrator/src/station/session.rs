@@ -31,8 +31,8 @@ const MAX_LATENCY_SAMPLES: usize = 100_000;
 pub enum StationError {
     #[error("station `{station}`: {message}")]
     Link { station: String, message: String },
-    #[error("station `{station}`: no policy from agent `{agent}` within {waited:?} (is the learner running?)")]
-    NoPolicy { station: String, agent: String, waited: Duration },
+    #[error("station `{station}`: no policy from agent `{agent}` within {waited:?} ({reason})")]
+    NoPolicy { station: String, agent: String, waited: Duration, reason: String },
     #[error("station `{station}`: policy from agent `{agent}` unusable: {message}")]
     BadPolicy { station: String, agent: String, message: String },
     #[error("station `{station}`: {message}")]
@@ -48,6 +48,10 @@ pub trait StationLink {
     fn publish_status(&mut self, body: StationStatusBody) -> Result<(), StationError>;
     /// Messages the link refused so far (broken or foreign policy frames), each logged.
     fn rejected(&self) -> u64;
+    /// Why the learner refused this session's registration, if it did.
+    fn registration_refused(&self) -> Option<String> {
+        None
+    }
     /// The newest sample from the station's emotion key and its age in seconds; `None` until
     /// one arrived (or where the study's faces are synthetic).
     fn external_emotion(&self) -> Option<([f32; 7], f64)>;
@@ -80,6 +84,10 @@ pub struct SessionResult {
     pub stage_means: Vec<f64>,
     /// Every evaluation trial's reward, per stage.
     pub stage_trial_rewards: Vec<Vec<f64>>,
+    /// The training stage this session started at: a re-run of an interrupted session starts
+    /// at the interrupted one, and its stage lists begin there.
+    #[serde(default)]
+    pub first_stage: u32,
     /// Standard reward of each training trial (per 1000 steps).
     pub training_rewards: Vec<f64>,
     /// Training decisions that gave the human control.
@@ -246,11 +254,12 @@ impl<L: StationLink> Session<'_, L> {
         Ok(total)
     }
 
-    fn new_trial(&self, seed: u64) -> Result<BlendingTrial, StationError> {
+    fn new_trial(&self, seed: u64, evaluation: bool) -> Result<BlendingTrial, StationError> {
         let p = &self.study.file.protocol;
+        let disturbance = if evaluation { p.evaluation_disturbance() } else { p.disturbance };
         BlendingTrial::with_disturbance(
             &self.subject.profile,
-            p.disturbance.kind(),
+            disturbance.kind(),
             p.steps_per_s,
             self.study.file.station.face_rate_hz,
             seed,
@@ -295,6 +304,22 @@ impl Pacer {
     }
 }
 
+/// The seed block of a subject's training trials (trial `t` is `trial_seed(block, t)`), for
+/// re-running a session's trials elsewhere (counterfactual replay).
+pub fn training_seed_block(subject_seed: u64) -> u64 {
+    Rng::derived(subject_seed, TRAINING_STREAM).next_u64()
+}
+
+/// One training stage as a station finished it: its training trial's reward (`None` when the
+/// learner already had the trial, from an interrupted session) and its evaluation block.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct StageRecord {
+    pub stage: u32,
+    pub training_reward: Option<f64>,
+    pub evaluation_rewards: Vec<f64>,
+    pub policy_version: u64,
+}
+
 /// Runs `subject`'s whole session: registration, the training trials with their decisions and
 /// transitions, and an evaluation block after each.
 pub fn run_session<L: StationLink>(
@@ -303,14 +328,30 @@ pub fn run_session<L: StationLink>(
     autopilot: &A2cPolicy,
     link: &mut L,
 ) -> Result<SessionResult, StationError> {
+    run_session_from(study, subject, autopilot, link, 0, &mut |_| {})
+}
+
+/// [`run_session`] from training stage `first_stage` on (the re-run of an interrupted session):
+/// stages whose training the learner already has (its policy says so) are only evaluated.
+/// `on_stage` hears of each stage as it finishes.
+pub fn run_session_from<L: StationLink>(
+    study: &Study,
+    subject: &ResolvedSubject,
+    autopilot: &A2cPolicy,
+    link: &mut L,
+    first_stage: u32,
+    on_stage: &mut dyn FnMut(&StageRecord),
+) -> Result<SessionResult, StationError> {
     let p = study.file.protocol.clone();
     let register_timeout = Duration::from_secs_f64(study.file.station.register_timeout_s);
     let mut status = StationStatusBody::new("registering", &subject.agent);
     link.publish_status(status.clone())?;
-    let (header, bytes) = link.await_policy(&|_| true, register_timeout)?.ok_or_else(|| StationError::NoPolicy {
+    let registered = link.await_policy(&|_| true, register_timeout)?;
+    let (header, bytes) = registered.ok_or_else(|| StationError::NoPolicy {
         station: subject.station.clone(),
         agent: subject.agent.clone(),
         waited: register_timeout,
+        reason: link.registration_refused().unwrap_or_else(|| "is the learner running?".into()),
     })?;
     let snapshot = &bytes[bytes.len() - header.snapshot_bytes as usize..];
     let policy =
@@ -335,7 +376,10 @@ pub fn run_session<L: StationLink>(
     };
 
     let lockstep = study.file.study.timing == Timing::Lockstep;
-    let mut actions = Rng::derived(subject.seed, ACTION_STREAM);
+    let mut actions = match first_stage {
+        0 => Rng::derived(subject.seed, ACTION_STREAM),
+        n => Rng::derived(Rng::derived(subject.seed, ACTION_STREAM).next_u64(), u64::from(n)),
+    };
     let mut pacer = Pacer::new(study.file.station.pace, p.steps_per_s);
     let mut result = SessionResult {
         subject: subject.id.clone(),
@@ -344,6 +388,7 @@ pub fn run_session<L: StationLink>(
         station: subject.station.clone(),
         stage_means: Vec::new(),
         stage_trial_rewards: Vec::new(),
+        first_stage,
         training_rewards: Vec::new(),
         human_decisions: 0,
         decisions: 0,
@@ -357,10 +402,24 @@ pub fn run_session<L: StationLink>(
         policy_adoption_ms: LatencyStats::default(),
     };
     let dpt = u64::from(p.decisions_per_trial);
-    for t in 0..p.training_trials {
+    for t in first_stage..p.training_trials {
         s.status.trial = t;
+        if s.held.header.offline_done_trials > t {
+            // The interrupted session finished this trial's training: evaluate only.
+            s.set_state("evaluating")?;
+            let rewards = evaluate(&mut s, &mut pacer, t)?;
+            let record = StageRecord {
+                stage: t,
+                training_reward: None,
+                evaluation_rewards: rewards,
+                policy_version: s.held.header.policy_version,
+            };
+            push_stage(&mut result, &record);
+            on_stage(&record);
+            continue;
+        }
         s.set_state("training")?;
-        let mut trial = s.new_trial(trial_seed(Rng::derived(subject.seed, TRAINING_STREAM).next_u64(), t))?;
+        let mut trial = s.new_trial(trial_seed(training_seed_block(subject.seed), t), false)?;
         let mut trial_reward = 0.0;
         for d in 0..dpt {
             let index = u64::from(t) * dpt + d;
@@ -406,16 +465,21 @@ pub fn run_session<L: StationLink>(
             })?;
         }
         let steps = dpt * u64::from(p.decision_period_steps);
-        result.training_rewards.push(trial_reward * 1000.0 / steps as f64);
+        let training_reward = trial_reward * 1000.0 / steps as f64;
 
         s.set_state("offline_wait")?;
         let done = t + 1;
         s.wait_for(&|h: &PolicyHeader| h.offline_done_trials >= done)?;
         s.set_state("evaluating")?;
         let rewards = evaluate(&mut s, &mut pacer, t)?;
-        result.stage_means.push(rewards.iter().sum::<f64>() / rewards.len().max(1) as f64);
-        result.stage_trial_rewards.push(rewards);
-        result.evaluation_policy_versions.push(s.held.header.policy_version);
+        let record = StageRecord {
+            stage: t,
+            training_reward: Some(training_reward),
+            evaluation_rewards: rewards,
+            policy_version: s.held.header.policy_version,
+        };
+        push_stage(&mut result, &record);
+        on_stage(&record);
     }
     let final_wait = Duration::from_secs_f64(study.file.station.final_ack_timeout_s);
     result.unacknowledged_transitions = s.link.settle(final_wait)?;
@@ -436,6 +500,17 @@ pub fn run_session<L: StationLink>(
     Ok(result)
 }
 
+/// Adds a finished stage to a session's result lists.
+pub fn push_stage(result: &mut SessionResult, record: &StageRecord) {
+    let rewards = &record.evaluation_rewards;
+    result.stage_means.push(rewards.iter().sum::<f64>() / rewards.len().max(1) as f64);
+    result.stage_trial_rewards.push(rewards.clone());
+    result.evaluation_policy_versions.push(record.policy_version);
+    if let Some(r) = record.training_reward {
+        result.training_rewards.push(r);
+    }
+}
+
 /// The evaluation block after training stage `stage`: the deterministic policy on the study's
 /// evaluation trials (the baselines fly the same ones). Reward per trial, scaled to 1000 steps.
 fn evaluate<L: StationLink>(s: &mut Session<'_, L>, pacer: &mut Pacer, stage: u32) -> Result<Vec<f64>, StationError> {
@@ -443,7 +518,7 @@ fn evaluate<L: StationLink>(s: &mut Session<'_, L>, pacer: &mut Pacer, stage: u3
     let eval_seed = s.study.evaluation_seed();
     let mut rewards = Vec::new();
     for i in 0..p.evaluation_trials {
-        let mut trial = s.new_trial(trial_seed(eval_seed, i))?;
+        let mut trial = s.new_trial(trial_seed(eval_seed, i), true)?;
         let mut total = 0.0;
         let mut done = 0;
         while done < p.evaluation_trial_steps {

@@ -10,7 +10,7 @@
 //! [study]      # format_version = 1, id, seed, timing = "lockstep" | "async"
 //! [protocol]   # training_trials, decisions_per_trial, offline_gradient_steps,
 //!              # evaluation_trials, evaluation_trial_steps, decision_period_steps, steps_per_s,
-//!              # disturbance = "fog" | "blur" | "wind"
+//!              # disturbance = "fog" | "blur" | "wind", evaluation_disturbance (default: the same)
 //! [station]    # pace = "simulated" | "real_time", face_rate_hz, stale_emotion_s,
 //!              # lockstep_timeout_s, register_timeout_s, game_state_period_steps,
 //!              # emotion_source = "synthetic" | "external", clock_sync_period_s,
@@ -18,12 +18,19 @@
 //! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
 //!              # reward_scale, learning_starts_transitions, seed, torch_threads, device,
 //!              # checkpoint_period_s
+//! [orchestrator] # on_station_loss = "reschedule" | "mark_interrupted", max_attempts,
+//!              # poll_period_s, station_lost_after_s, session_order = "file" | "counterbalanced",
+//!              # shutdown_learner_at_end
+//! [[cross_subject]] # kind = "leave_one_out" | "k_fold" | "matrix", subjects (default: all), k,
+//!              # gradient_steps (default: what a personal agent takes), evaluation_trials
 //! [deployment] # tls_root_ca_file, tls_router_certificate_file, tls_router_private_key_file,
 //!              # credentials_file, station_users, learner_users, viewer_users (see net_security)
 //! [[subjects]] # id, profile, agent (default: the subject's own), station (default: st-<id>), seed
 //! ```
 
 pub mod bench;
+pub mod counterfactual;
+pub mod cross_subject;
 pub mod results;
 pub mod run;
 
@@ -86,6 +93,16 @@ pub struct ProtocolSection {
     pub decision_period_steps: u32,
     pub steps_per_s: f64,
     pub disturbance: DisturbanceName,
+    /// The disturbance of the evaluation blocks and baselines (train on fog, test on another
+    /// kind); absent: the training's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub evaluation_disturbance: Option<DisturbanceName>,
+}
+
+impl ProtocolSection {
+    pub fn evaluation_disturbance(&self) -> DisturbanceName {
+        self.evaluation_disturbance.unwrap_or(self.disturbance)
+    }
 }
 
 impl Default for ProtocolSection {
@@ -99,6 +116,7 @@ impl Default for ProtocolSection {
             decision_period_steps: 50,
             steps_per_s: 10.0,
             disturbance: DisturbanceName::Fog,
+            evaluation_disturbance: None,
         }
     }
 }
@@ -216,6 +234,86 @@ impl Default for LearnerSection {
     }
 }
 
+/// What the orchestrator does when a station disappears in the middle of a session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StationLossPolicy {
+    /// Run the session on (another) free station from its interrupted trial.
+    Reschedule,
+    /// Record the session as interrupted and go on without it.
+    MarkInterrupted,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SessionOrder {
+    /// The subjects' order in the file.
+    File,
+    /// A seeded shuffle per study (recorded in the study directory's `assignment.json`), so
+    /// that no subject is systematically first on a fresh learner machine or last at night.
+    Counterbalanced,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OrchestratorSection {
+    pub on_station_loss: StationLossPolicy,
+    /// Attempts per session (the first included) before it is marked failed.
+    pub max_attempts: u32,
+    /// How often the orchestrator looks at its stations.
+    pub poll_period_s: f64,
+    /// A station whose liveliness token is gone this long has lost its session.
+    pub station_lost_after_s: f64,
+    pub session_order: SessionOrder,
+    /// Send the learner `shutdown` once every session has ended.
+    pub shutdown_learner_at_end: bool,
+}
+
+impl Default for OrchestratorSection {
+    fn default() -> Self {
+        Self {
+            on_station_loss: StationLossPolicy::Reschedule,
+            max_attempts: 3,
+            poll_period_s: 0.5,
+            station_lost_after_s: 2.0,
+            session_order: SessionOrder::Counterbalanced,
+            shutdown_learner_at_end: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CrossSubjectKind {
+    /// One fold per subject: a pooled agent trained on all the others, tested on it.
+    LeaveOneOut,
+    /// `k` folds of subjects (seeded), each held out in turn.
+    KFold,
+    /// Train on one subject, test on every subject (the diagonal is the personal agent's).
+    Matrix,
+}
+
+/// A cross-subject evaluation job: agents trained offline on the recorded transitions of some
+/// subjects, frozen, and evaluated live on others (synthetic or replayed).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CrossSubjectJob {
+    pub kind: CrossSubjectKind,
+    /// Subjects taking part; absent: all of the study's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subjects: Option<Vec<String>>,
+    /// Folds of `k_fold`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub k: Option<u32>,
+    /// Offline gradient steps per trained agent; absent: what one personal agent takes
+    /// (every transition's updates plus the offline phases).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gradient_steps: Option<u32>,
+    /// Evaluation trials per test; absent: the protocol's `evaluation_trials`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub evaluation_trials: Option<u32>,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SubjectEntry {
@@ -249,7 +347,11 @@ pub struct StudyFile {
     /// study file); absent: plain TCP, no authentication (one machine, or a trusted network).
     #[serde(default, skip_serializing_if = "is_default_deployment")]
     pub deployment: crate::net_security::DeploymentSection,
+    #[serde(default)]
+    pub orchestrator: OrchestratorSection,
     pub subjects: Vec<SubjectEntry>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cross_subject: Vec<CrossSubjectJob>,
 }
 
 fn is_default_deployment(d: &crate::net_security::DeploymentSection) -> bool {
@@ -419,6 +521,39 @@ impl Study {
             let seed = entry.seed.unwrap_or_else(|| Rng::derived(s.seed, i as u64 + 1).next_u64());
             subjects.push(ResolvedSubject { id: entry.id.clone(), profile: profile.clone(), agent, station, seed });
         }
+        for (i, job) in file.cross_subject.iter().enumerate() {
+            let here = line_for("[[cross_subject]]", i);
+            for id in job.subjects.iter().flatten() {
+                if !subjects.iter().any(|s| &s.id == id) {
+                    return Err(at(
+                        line_for(&format!("\"{id}\""), 0).or(here.clone()),
+                        format!("cross_subject job {}: no subject `{id}` in this study", i + 1),
+                    ));
+                }
+            }
+            let n = job.subjects.as_ref().map_or(subjects.len(), Vec::len);
+            if n < 2 {
+                return Err(at(here, format!("cross_subject job {}: needs at least 2 subjects, has {n}", i + 1)));
+            }
+            match (job.kind, job.k) {
+                (CrossSubjectKind::KFold, None) => {
+                    return Err(at(here, format!("cross_subject job {}: k_fold needs `k`", i + 1)));
+                }
+                (CrossSubjectKind::KFold, Some(k)) if k < 2 || k as usize > n => {
+                    return Err(at(
+                        line_for("k =", i).or(here),
+                        format!("cross_subject job {}: `k` = {k} must be 2..={n} (its subjects)", i + 1),
+                    ));
+                }
+                (kind, Some(_)) if kind != CrossSubjectKind::KFold => {
+                    return Err(at(here, format!("cross_subject job {}: `k` is for k_fold only", i + 1)));
+                }
+                _ => {}
+            }
+            if job.gradient_steps == Some(0) || job.evaluation_trials == Some(0) {
+                return Err(at(here, format!("cross_subject job {}: counts must be at least 1", i + 1)));
+            }
+        }
         Ok(Self { file, subjects, source: source.into() })
     }
 }
@@ -438,6 +573,7 @@ fn check_numbers(file: &StudyFile) -> Result<(), (&'static str, String)> {
         ("gradient_steps_per_transition", file.learner.gradient_steps_per_transition),
         ("batch_size", file.learner.batch_size),
         ("game_state_period_steps", file.station.game_state_period_steps),
+        ("max_attempts", file.orchestrator.max_attempts),
     ];
     for (name, v) in positive_u {
         if v == 0 {
@@ -456,6 +592,8 @@ fn check_numbers(file: &StudyFile) -> Result<(), (&'static str, String)> {
         ("checkpoint_period_s", file.learner.checkpoint_period_s),
         ("learning_rate", file.learner.learning_rate),
         ("reward_scale", file.learner.reward_scale),
+        ("poll_period_s", file.orchestrator.poll_period_s),
+        ("station_lost_after_s", file.orchestrator.station_lost_after_s),
     ];
     for (name, v) in positive_f {
         if !(v.is_finite() && v > 0.0) {
@@ -518,6 +656,15 @@ mod tests {
         assert!(e.contains("unknown field `gama`"), "{e}");
         let e = error(&base.replace("id = \"x\"", "id = \"a/b\""));
         assert!(e.starts_with("bad.toml:2:") && e.contains("a/b"), "{e}");
+        let jobs = format!(
+            "{base}\n[[subjects]]\nid = \"b\"\nprofile = \"stoic\"\n\n[[cross_subject]]\nkind = \"leave_one_out\"\nsubjects = [\"a\", \"zz\"]\n"
+        );
+        let e = error(&jobs);
+        assert!(e.starts_with("bad.toml:14:") && e.contains("no subject `zz`"), "{e}");
+        let e = error(&jobs.replace("\"leave_one_out\"", "\"k_fold\"").replace(", \"zz\"", ", \"b\"]\nk = 5\n#"));
+        assert!(e.contains("`k` = 5 must be 2..=2"), "{e}");
+        let e = error(&format!("{base}\n[orchestrator]\nmax_attempts = -1\n"));
+        assert!(e.starts_with("bad.toml:9:"), "{e}");
         let twice = format!("{base}\n[[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n");
         assert!(error(&twice).contains("appears twice"), "{}", error(&twice));
     }

@@ -92,18 +92,23 @@ pub fn run_stations_with_metrics(
     })
 }
 
-/// Every subject's baselines on the study's evaluation trials (the ones its stations fly).
-pub fn study_baselines(study: &Study) -> Result<Vec<ProfileBaselines>, RunError> {
+/// The study's evaluation trials: what its stations' evaluation blocks fly.
+pub fn evaluation_settings(study: &Study) -> TrialSettings {
     let p = &study.file.protocol;
-    let settings = TrialSettings {
+    TrialSettings {
         trial_steps: p.evaluation_trial_steps,
         decision_period_steps: p.decision_period_steps,
         steps_per_s: p.steps_per_s,
         trials: p.evaluation_trials,
         seed: study.evaluation_seed(),
         face_rate_hz: study.file.station.face_rate_hz,
-        disturbance: p.disturbance.kind(),
-    };
+        disturbance: p.evaluation_disturbance().kind(),
+    }
+}
+
+/// Every subject's baselines on the study's evaluation trials (the ones its stations fly).
+pub fn study_baselines(study: &Study) -> Result<Vec<ProfileBaselines>, RunError> {
+    let settings = evaluation_settings(study);
     let autopilot =
         builtin_policy(tch::Device::Cpu).map_err(|e| RunError::Thread(format!("loading the autopilot: {e}")))?;
     study

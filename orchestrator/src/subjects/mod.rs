@@ -13,6 +13,7 @@
 //! unknown fields are errors. The built-in six are `orchestrator/profiles/subjects.json`.
 
 pub mod baselines;
+pub mod policy_eval;
 pub mod trial;
 
 use std::path::Path;

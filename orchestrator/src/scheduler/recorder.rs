@@ -1,0 +1,245 @@
+//! Records every stream of a study into its directory as JSON Lines, one file per session and
+//! stream: `recordings/sessions/<session>/<stream>.jsonl` (each line the message as it was
+//! published, envelope included), the learner's under `recordings/learner/<agent>/` (policy
+//! frames as their JSON headers). One line of pandas or polars loads a file:
+//! `pd.read_json(path, lines=True)`, `pl.read_ndjson(path)`.
+//!
+//! Writes are buffered and flushed every half second; a killed orchestrator can leave a torn
+//! last line, which the next start cuts off. What is published while no orchestrator runs is
+//! not in the recordings (the learner's checkpoint has every transition); each start is logged
+//! in `recordings/starts.jsonl`, so that a gap shows.
+
+use std::collections::HashMap;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
+use std::time::{Duration, Instant};
+
+use zenoh::Wait as _;
+
+use crate::protocol::{self, StudyKeys, valid_id};
+
+/// Files open at once; a flood of made-up session ids cannot exhaust descriptors.
+const MAX_OPEN_FILES: usize = 512;
+/// Largest message recorded (a policy frame is reduced to its header first).
+const MAX_LINE_BYTES: usize = 64 * 1024;
+
+pub struct Recorder {
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+    writer: Option<std::thread::JoinHandle<()>>,
+    stop: SyncSender<Message>,
+    pub dropped: Arc<AtomicU64>,
+}
+
+impl std::fmt::Debug for Recorder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Recorder").field("dropped", &self.dropped).finish_non_exhaustive()
+    }
+}
+
+enum Message {
+    Sample(String, Vec<u8>),
+    Stop,
+}
+
+impl Recorder {
+    pub fn start(session: &zenoh::Session, study: &str, dir: &Path) -> Result<Self, String> {
+        let keys = StudyKeys::new(study).map_err(|e| e.to_string())?;
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        repair_torn_lines(dir);
+        let starts = dir.join("starts.jsonl");
+        let mut log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&starts)
+            .map_err(|e| format!("{}: {e}", starts.display()))?;
+        let _ = writeln!(log, "{}", serde_json::json!({"t_unix_s": crate::station::link::unix_now_s()}));
+        let (tx, rx) = sync_channel::<Message>(1 << 16);
+        let dropped = Arc::new(AtomicU64::new(0));
+        let subscriber = {
+            let (tx, dropped) = (tx.clone(), dropped.clone());
+            session
+                .declare_subscriber(keys.everything())
+                .callback(move |sample| {
+                    let message =
+                        Message::Sample(sample.key_expr().to_string(), sample.payload().to_bytes().into_owned());
+                    if tx.try_send(message).is_err() {
+                        dropped.fetch_add(1, Ordering::Relaxed);
+                    }
+                })
+                .wait()
+                .map_err(|e| format!("subscribing to the study's streams: {e}"))?
+        };
+        let (dir, study, dropped_w) = (dir.to_path_buf(), study.to_string(), dropped.clone());
+        let writer = std::thread::Builder::new()
+            .name("recorder".into())
+            .spawn(move || write_loop(&dir, &study, &rx, &dropped_w))
+            .map_err(|e| e.to_string())?;
+        Ok(Self { _subscriber: subscriber, writer: Some(writer), stop: tx, dropped })
+    }
+
+    /// Flushes everything received and closes the files.
+    pub fn finish(mut self) {
+        let _ = self.stop.send(Message::Stop);
+        if let Some(w) = self.writer.take() {
+            let _ = w.join();
+        }
+    }
+}
+
+/// Where a message on `key` is recorded, and the line to write; `None` for what is not a
+/// study stream (or is malformed: a recorder records, it does not judge).
+fn route(dir: &Path, study: &str, key: &str, payload: &[u8]) -> Option<(PathBuf, Vec<u8>)> {
+    let parts: Vec<&str> = key.split('/').collect();
+    let (kind, id, stream) = match parts.as_slice() {
+        [_, _, kind, id, stream] => (*kind, *id, *stream),
+        _ => return None,
+    };
+    if !valid_id(id) || !valid_id(stream) {
+        return None;
+    }
+    match kind {
+        "station" => {
+            if payload.len() > MAX_LINE_BYTES {
+                return None;
+            }
+            let value: serde_json::Value = serde_json::from_slice(payload).ok()?;
+            let session = value.get("session")?.as_str().filter(|s| valid_id(s))?;
+            let line = serde_json::to_vec(&value).ok()?;
+            Some((dir.join("sessions").join(session).join(format!("{stream}.jsonl")), line))
+        }
+        "learner" if stream == "policy" => {
+            let (header, _) = protocol::decode_policy(study, payload).ok()?;
+            Some((dir.join("learner").join(id).join("policy.jsonl"), serde_json::to_vec(&header).ok()?))
+        }
+        "learner" if payload.len() <= MAX_LINE_BYTES => {
+            let value: serde_json::Value = serde_json::from_slice(payload).ok()?;
+            Some((dir.join("learner").join(id).join(format!("{stream}.jsonl")), serde_json::to_vec(&value).ok()?))
+        }
+        _ => None,
+    }
+}
+
+fn write_loop(dir: &Path, study: &str, rx: &Receiver<Message>, dropped: &AtomicU64) {
+    let mut files: HashMap<PathBuf, std::io::BufWriter<std::fs::File>> = HashMap::new();
+    let mut last_flush = Instant::now();
+    loop {
+        let message = rx.recv_timeout(Duration::from_millis(100));
+        match message {
+            Ok(Message::Sample(key, payload)) => {
+                let Some((path, mut line)) = route(dir, study, &key, &payload) else { continue };
+                if !files.contains_key(&path) {
+                    if files.len() >= MAX_OPEN_FILES {
+                        dropped.fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    }
+                    let opened = path
+                        .parent()
+                        .map(std::fs::create_dir_all)
+                        .transpose()
+                        .and_then(|_| std::fs::OpenOptions::new().create(true).append(true).open(&path));
+                    match opened {
+                        Ok(f) => {
+                            files.insert(path.clone(), std::io::BufWriter::new(f));
+                        }
+                        Err(e) => {
+                            eprintln!("recorder: {}: {e}", path.display());
+                            dropped.fetch_add(1, Ordering::Relaxed);
+                            continue;
+                        }
+                    }
+                }
+                line.push(b'\n');
+                if let Some(f) = files.get_mut(&path)
+                    && f.write_all(&line).is_err()
+                {
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            Ok(Message::Stop) | Err(RecvTimeoutError::Disconnected) => break,
+            Err(RecvTimeoutError::Timeout) => {}
+        }
+        if last_flush.elapsed() >= Duration::from_millis(500) {
+            for f in files.values_mut() {
+                let _ = f.flush();
+            }
+            last_flush = Instant::now();
+        }
+    }
+    // What arrived before the stop is still in the channel.
+    while let Ok(Message::Sample(key, payload)) = rx.try_recv() {
+        if let Some((path, mut line)) = route(dir, study, &key, &payload)
+            && let Some(f) = files.get_mut(&path)
+        {
+            line.push(b'\n');
+            let _ = f.write_all(&line);
+        }
+    }
+    for f in files.values_mut() {
+        let _ = f.flush();
+    }
+}
+
+/// Cuts every `.jsonl` under `dir` back to its last complete line.
+fn repair_torn_lines(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        if path.is_dir() {
+            repair_torn_lines(&path);
+        } else if path.extension().is_some_and(|e| e == "jsonl")
+            && let Ok(bytes) = std::fs::read(&path)
+            && !bytes.is_empty()
+            && bytes.last() != Some(&b'\n')
+        {
+            let keep = bytes.iter().rposition(|b| *b == b'\n').map_or(0, |i| i + 1);
+            if let Ok(f) = std::fs::OpenOptions::new().write(true).open(&path) {
+                let _ = f.set_len(keep as u64);
+            }
+        }
+    }
+}
+
+/// Every line of a recorded stream, parsed; unparsable lines are counted, not fatal.
+pub fn read_lines<T: serde::de::DeserializeOwned>(path: &Path) -> (Vec<T>, usize) {
+    let Ok(text) = std::fs::read_to_string(path) else { return (Vec::new(), 0) };
+    let mut bad = 0;
+    let rows = text
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .filter_map(|l| {
+            let parsed = serde_json::from_str(l).ok();
+            bad += usize::from(parsed.is_none());
+            parsed
+        })
+        .collect();
+    (rows, bad)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn messages_go_to_their_session_and_hostile_ids_nowhere() {
+        let dir = Path::new("/rec");
+        let body = br#"{"session":"s01-a1","seq":3}"#;
+        let (path, _) = route(dir, "x", "blendlab/x/station/st-a/transition", body).expect("routed");
+        assert_eq!(path, dir.join("sessions/s01-a1/transition.jsonl"));
+        assert!(route(dir, "x", "blendlab/x/station/st-a/transition", br#"{"session":"../../etc"}"#).is_none());
+        assert!(route(dir, "x", "blendlab/x/station/st-a/transition", b"not json").is_none());
+        assert!(route(dir, "x", "blendlab/x/station/st-a", body).is_none());
+    }
+
+    #[test]
+    fn a_torn_last_line_is_cut_off() {
+        let dir = tempfile::tempdir().expect("dir");
+        let path = dir.path().join("a.jsonl");
+        std::fs::write(&path, "{\"a\":1}\n{\"a\":").expect("write");
+        repair_torn_lines(dir.path());
+        let (rows, bad) = read_lines::<serde_json::Value>(&path);
+        assert_eq!((rows.len(), bad), (1, 0));
+    }
+}

@@ -1,0 +1,164 @@
+//! A station worker (`blendlab station --worker ID`): a station with no subject of its own,
+//! which the orchestrator finds by its liveliness token and gives sessions to, one at a time,
+//! through its command queryable. The session runs exactly as a fixed station's does, under
+//! the worker's id; its stages and its end wait in the worker's state until the orchestrator
+//! has recorded them and says so (`release`), so that a restarted orchestrator loses nothing.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use zenoh::Wait as _;
+
+use super::link::ZenohStationLink;
+use super::session::{StationError, StationLink as _, run_session_from};
+use crate::protocol::{self, StudyKeys, WorkerCommand, WorkerState, limits, valid_id};
+use crate::study::Study;
+use crate::telemetry::Metrics;
+
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    #[error("worker `{worker}`: {message}")]
+    Setup { worker: String, message: String },
+}
+
+struct Shared {
+    state: Mutex<WorkerState>,
+}
+
+/// Serves as worker `worker` of `study` until `stop` is set (between sessions: a running one
+/// is finished first unless the process is killed).
+pub fn run_worker(
+    session: &zenoh::Session,
+    study: &Study,
+    worker: &str,
+    metrics: Option<Arc<Metrics>>,
+    stop: Arc<AtomicBool>,
+    on_event: &(dyn Fn(&str) + Sync),
+) -> Result<(), WorkerError> {
+    let fail = |message: String| WorkerError::Setup { worker: worker.into(), message };
+    if !valid_id(worker) {
+        return Err(fail(format!("`{worker}` is not 1-64 of A-Z a-z 0-9 _ -")));
+    }
+    let keys = StudyKeys::new(study.id()).map_err(|e| fail(e.to_string()))?;
+    let shared = Arc::new(Shared { state: Mutex::new(idle(study.id(), worker)) });
+    let (assign_tx, assignments) = std::sync::mpsc::channel::<(String, String, u32)>();
+    let queryable = {
+        let (shared, study_id, worker) = (shared.clone(), study.id().to_string(), worker.to_string());
+        let subjects: Vec<String> = study.subjects.iter().map(|s| s.id.clone()).collect();
+        session
+            .declare_queryable(keys.worker_command(worker.as_str()).map_err(|e| fail(e.to_string()))?)
+            .callback(move |query| {
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let command = if bytes.len() > limits::COMMAND {
+                    Err("oversized command".to_string())
+                } else {
+                    serde_json::from_slice::<WorkerCommand>(&bytes).map_err(|e| format!("command: {e}"))
+                };
+                let Ok(mut state) = shared.state.lock() else { return };
+                let answer = match command {
+                    Err(e) => Err(e),
+                    Ok(WorkerCommand::State) => Ok(()),
+                    Ok(WorkerCommand::Assign { session, subject, first_stage }) => {
+                        if state.session.as_deref() == Some(session.as_str()) {
+                            Ok(())
+                        } else if state.state != "idle" {
+                            Err(format!(
+                                "worker `{worker}` is {} with session {}",
+                                state.state,
+                                state.session.as_deref().unwrap_or("-")
+                            ))
+                        } else if !subjects.contains(&subject) || !valid_id(&session) {
+                            Err(format!("no subject `{subject}` in study `{study_id}`, or a bad session id"))
+                        } else {
+                            *state = WorkerState {
+                                state: "running".into(),
+                                session: Some(session.clone()),
+                                subject: Some(subject.clone()),
+                                ..idle(&study_id, &worker)
+                            };
+                            let _ = assign_tx.send((session, subject, first_stage));
+                            Ok(())
+                        }
+                    }
+                    Ok(WorkerCommand::Release { session }) => {
+                        if state.session.as_deref() == Some(session.as_str()) && state.state != "running" {
+                            *state = idle(&study_id, &worker);
+                        }
+                        Ok(())
+                    }
+                };
+                let _ = match answer {
+                    Ok(()) => {
+                        query.reply(query.key_expr().clone(), serde_json::to_vec(&*state).unwrap_or_default()).wait()
+                    }
+                    Err(e) => query.reply_err(e).wait(),
+                };
+            })
+            .wait()
+            .map_err(|e| fail(format!("declaring the command queryable: {e}")))?
+    };
+    let _alive = session
+        .liveliness()
+        .declare_token(keys.alive("worker", worker).map_err(|e| fail(e.to_string()))?)
+        .wait()
+        .map_err(|e| fail(format!("liveliness: {e}")))?;
+    let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu)
+        .map_err(|e| fail(format!("loading the autopilot: {e}")))?;
+    on_event(&format!("worker {worker} of study {} ready", study.id()));
+    while !stop.load(Ordering::Relaxed) {
+        let (session_id, subject_id, first_stage) = match assignments.recv_timeout(Duration::from_millis(200)) {
+            Ok(a) => a,
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+        };
+        let Some(mut subject) = study.subject(&subject_id).cloned() else { continue };
+        // The session flies under this worker's station id; the learner keys by subject.
+        subject.station = worker.to_string();
+        on_event(&format!("worker {worker}: session {session_id} of {subject_id} from stage {first_stage}"));
+        let outcome = (|| -> Result<_, StationError> {
+            let mut link = ZenohStationLink::open(session, study, &subject, &session_id, metrics.clone())?
+                .starting_at_trial(first_stage);
+            let result = run_session_from(study, &subject, &autopilot, &mut link, first_stage, &mut |stage| {
+                if let Ok(mut state) = shared.state.lock() {
+                    state.stages.push(stage.clone());
+                }
+            });
+            if let Err(e) = &result {
+                let mut status = protocol::StationStatusBody::new("failed", &subject.agent);
+                status.error = Some(e.to_string());
+                let _ = link.publish_status(status);
+            }
+            result
+        })();
+        if let Ok(mut state) = shared.state.lock() {
+            match outcome {
+                Ok(result) => {
+                    state.state = "done".into();
+                    state.result = Some(Box::new(result));
+                }
+                Err(e) => {
+                    state.state = "failed".into();
+                    state.error = Some(e.to_string());
+                }
+            }
+            on_event(&format!("worker {worker}: session {session_id} {}", state.state));
+        }
+    }
+    let _ = queryable.undeclare().wait();
+    Ok(())
+}
+
+fn idle(study: &str, worker: &str) -> WorkerState {
+    WorkerState {
+        protocol_version: protocol::PROTOCOL_VERSION,
+        study: study.into(),
+        worker: worker.into(),
+        state: "idle".into(),
+        session: None,
+        subject: None,
+        stages: Vec::new(),
+        result: None,
+        error: None,
+    }
+}
