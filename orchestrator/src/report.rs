@@ -239,7 +239,7 @@ fn learning_curves_svg(r: &StudyResults) -> String {
          <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n\
          <text x=\"{left}\" y=\"18\" font-size=\"13\">Mean evaluation reward after each stage (dashed: oracle, dotted: better floor)</text>\n"
     );
-    for (t, v) in [(0.0, lo), (0.5, (lo + hi) / 2.0), (1.0, hi)] {
+    for v in [lo, (lo + hi) / 2.0, hi] {
         let yy = y(v);
         let _ = writeln!(
             svg,
@@ -247,7 +247,6 @@ fn learning_curves_svg(r: &StudyResults) -> String {
             w - right,
             yy + 4.0
         );
-        let _ = t;
     }
     for i in 0..stages {
         let _ =

@@ -114,6 +114,7 @@ pub fn run_job(
     let transitions = subjects.iter().map(|s| (s.clone(), data.get(s).map_or(0, |t| t.len() as u64))).collect();
     let mut cells = Vec::new();
     for (f, (train, test)) in folds(job, &subjects, study.file.study.seed).into_iter().enumerate() {
+        // The study's learner settings, with a seed of the fold's own.
         let first = study.subject(&subjects[0]).map(|s| s.agent.clone()).unwrap_or_default();
         let mut config = AgentSettings::from_study(study, &first).sac;
         config.seed = Rng::derived(l.seed, (index as u64) << 32 | f as u64).next_u64();
