@@ -7,8 +7,9 @@ use std::path::Path;
 use blendlab_env::rng::Rng;
 use tch::{Device, Kind, Tensor};
 
-/// Version of the on-disk layout written by [`ReplayBuffer::save`].
-pub const REPLAY_FORMAT_VERSION: i64 = 1;
+/// Version of the on-disk layout written by [`ReplayBuffer::save`]. Version 2 added the
+/// `sources` row; version-1 files load with every source 0 (unknown).
+pub const REPLAY_FORMAT_VERSION: i64 = 2;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
@@ -59,6 +60,9 @@ pub struct ReplayBuffer {
     next_obs: Vec<f32>,
     terminated: Vec<f32>,
     truncated: Vec<f32>,
+    /// Who each transition came from, as the caller numbers them (0: unknown), so that one
+    /// source's transitions can be removed (a subject withdrawn from a study).
+    sources: Vec<u32>,
     /// Where the next transition goes once the ring is full.
     next: usize,
 }
@@ -88,6 +92,7 @@ impl ReplayBuffer {
             next_obs: Vec::new(),
             terminated: Vec::new(),
             truncated: Vec::new(),
+            sources: Vec::new(),
             next: 0,
         })
     }
@@ -106,6 +111,11 @@ impl ReplayBuffer {
 
     /// Stores a transition, replacing the oldest once full. A malformed one is refused whole.
     pub fn push(&mut self, t: Transition<'_>) -> Result<(), ReplayError> {
+        self.push_from(t, 0)
+    }
+
+    /// [`push`](Self::push), remembering that it came from `source`.
+    pub fn push_from(&mut self, t: Transition<'_>, source: u32) -> Result<(), ReplayError> {
         check("obs", t.obs, self.obs_dim)?;
         check("action", t.action, self.act_dim)?;
         check("next_obs", t.next_obs, self.obs_dim)?;
@@ -118,6 +128,7 @@ impl ReplayBuffer {
             self.next_obs.extend_from_slice(t.next_obs);
             self.terminated.push(flags.0);
             self.truncated.push(flags.1);
+            self.sources.push(source);
         } else {
             let i = self.next;
             self.obs[i * self.obs_dim..(i + 1) * self.obs_dim].copy_from_slice(t.obs);
@@ -126,9 +137,40 @@ impl ReplayBuffer {
             self.next_obs[i * self.obs_dim..(i + 1) * self.obs_dim].copy_from_slice(t.next_obs);
             self.terminated[i] = flags.0;
             self.truncated[i] = flags.1;
+            self.sources[i] = source;
         }
         self.next = (self.next + 1) % self.capacity;
         Ok(())
+    }
+
+    /// How many stored transitions came from `source`.
+    pub fn count_from(&self, source: u32) -> usize {
+        self.sources.iter().filter(|s| **s == source).count()
+    }
+
+    /// Removes every transition of `source`, keeping the others in the order they came;
+    /// returns how many went.
+    pub fn remove_source(&mut self, source: u32) -> usize {
+        let before = self.len();
+        // Oldest first: a full ring's oldest row is at `next`.
+        let start = if before == self.capacity { self.next } else { 0 };
+        let order: Vec<usize> =
+            (0..before).map(|k| (start + k) % before.max(1)).filter(|&i| self.sources[i] != source).collect();
+        if order.len() == before {
+            return 0;
+        }
+        let rows = |data: &[f32], dim: usize| -> Vec<f32> {
+            order.iter().flat_map(|&i| data[i * dim..(i + 1) * dim].iter().copied()).collect()
+        };
+        self.obs = rows(&self.obs, self.obs_dim);
+        self.actions = rows(&self.actions, self.act_dim);
+        self.next_obs = rows(&self.next_obs, self.obs_dim);
+        self.rewards = rows(&self.rewards, 1);
+        self.terminated = rows(&self.terminated, 1);
+        self.truncated = rows(&self.truncated, 1);
+        self.sources = order.iter().map(|&i| self.sources[i]).collect();
+        self.next = self.len() % self.capacity;
+        before - self.len()
     }
 
     /// `batch` transitions drawn uniformly with replacement, as tensors on `device`.
@@ -175,6 +217,7 @@ impl ReplayBuffer {
             ("next_obs", rows(&self.next_obs, self.obs_dim)),
             ("terminated", rows(&self.terminated, 1)),
             ("truncated", rows(&self.truncated, 1)),
+            ("sources", Tensor::from_slice(&self.sources.iter().map(|s| i64::from(*s)).collect::<Vec<_>>())),
         ];
         Tensor::write_safetensors(&tensors, path)
             .map_err(|e| ReplayError::File { path: path.display().to_string(), reason: e.to_string() })
@@ -192,8 +235,8 @@ impl ReplayBuffer {
             return Err(bad("`meta` is not the 6 integers of a replay buffer".into()));
         }
         let m: Vec<i64> = (0..6).map(|i| meta.int64_value(&[i])).collect();
-        if m[0] != REPLAY_FORMAT_VERSION {
-            return Err(bad(format!("format version {} (this build reads {REPLAY_FORMAT_VERSION})", m[0])));
+        if !(1..=REPLAY_FORMAT_VERSION).contains(&m[0]) {
+            return Err(bad(format!("format version {} (this build reads 1 to {REPLAY_FORMAT_VERSION})", m[0])));
         }
         let (capacity, n, next) = (m[1], m[2], m[3]);
         if m[4] != obs_dim as i64 || m[5] != act_dim as i64 {
@@ -216,10 +259,24 @@ impl ReplayBuffer {
             }
             Ok(values)
         };
+        let sources = if m[0] >= 2 {
+            let t = get("sources")?;
+            if t.kind() != Kind::Int64 || t.size() != [n] {
+                return Err(bad(format!("`sources` has shape {:?}, [{n}] of int64 expected", t.size())));
+            }
+            let values = Vec::<i64>::try_from(t).map_err(|e| bad(e.to_string()))?;
+            values
+                .into_iter()
+                .map(|v| u32::try_from(v).map_err(|_| bad(format!("`sources` holds {v}, not a source number"))))
+                .collect::<Result<Vec<u32>, _>>()?
+        } else {
+            vec![0; n as usize]
+        };
         Ok(Self {
             obs_dim,
             act_dim,
             capacity: capacity as usize,
+            sources,
             obs: rows("obs", obs_dim)?,
             actions: rows("actions", act_dim)?,
             rewards: rows("rewards", 1)?,
@@ -302,6 +359,39 @@ mod tests {
         ));
         assert!(b.is_empty());
         assert!(matches!(b.sample(1, &mut Rng::new(0), Device::Cpu), Err(ReplayError::Empty)));
+    }
+
+    #[test]
+    fn removing_a_source_keeps_the_others_in_the_order_they_came() {
+        let mut b = ReplayBuffer::new(2, 1, 5).expect("buffer");
+        for i in 0..8u32 {
+            let v = i as f32;
+            let t = Transition {
+                obs: &[v, -v],
+                action: &[v / 10.0],
+                reward: v,
+                next_obs: &[v + 1.0, -v - 1.0],
+                terminated: false,
+                truncated: i == 6,
+            };
+            b.push_from(t, 1 + i % 2).expect("valid");
+        }
+        // The ring holds 3..8, wrapped; source 2 gave the odd ones.
+        assert_eq!((b.count_from(1), b.count_from(2)), (2, 3));
+        assert_eq!(b.remove_source(2), 3);
+        assert_eq!(b.rewards, [4.0, 6.0], "oldest first");
+        assert_eq!(b.obs, [4.0, -4.0, 6.0, -6.0]);
+        assert_eq!(b.truncated, [0.0, 1.0]);
+        assert_eq!(b.remove_source(2), 0);
+        fill(&mut b, 20, 24);
+        // Full again: the oldest survivor (4) was the one replaced.
+        assert_eq!(b.rewards, [23.0, 6.0, 20.0, 21.0, 22.0], "the ring goes on from the survivors");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("replay.safetensors");
+        b.save(&path).expect("save");
+        let loaded = ReplayBuffer::load(&path, 2, 1).expect("load");
+        assert_eq!(loaded.count_from(1), 1, "sources are saved");
+        assert_eq!(loaded, b);
     }
 
     #[test]

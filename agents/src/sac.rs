@@ -327,7 +327,12 @@ impl Sac {
     /// Stores a transition and, once past `learning_starts`, takes the configured number of
     /// gradient steps; returns their losses.
     pub fn observe(&mut self, transition: Transition<'_>) -> Result<Vec<SacLosses>, SacError> {
-        self.replay.push(transition)?;
+        self.observe_from(transition, 0)
+    }
+
+    /// [`observe`](Self::observe), the replay remembering that it came from `source`.
+    pub fn observe_from(&mut self, transition: Transition<'_>, source: u32) -> Result<Vec<SacLosses>, SacError> {
+        self.replay.push_from(transition, source)?;
         self.env_steps += 1;
         if self.env_steps < self.config.learning_starts_steps {
             return Ok(Vec::new());
@@ -339,6 +344,11 @@ impl Sac {
     /// experience, benchmarks).
     pub fn replay_push(&mut self, transition: Transition<'_>) -> Result<(), SacError> {
         Ok(self.replay.push(transition)?)
+    }
+
+    /// Removes every replayed transition of `source`; the networks keep what they learnt.
+    pub fn remove_replay_source(&mut self, source: u32) -> usize {
+        self.replay.remove_source(source)
     }
 
     /// `n` gradient steps on the replay buffer (the offline phase of a study).

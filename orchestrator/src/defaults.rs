@@ -21,3 +21,17 @@ pub const PERCEIVE_BENCH_FRAMES: usize = 300;
 pub const MODELS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../.fixtures/models");
 /// The Rerun CLI of the rerun crate's version; `scripts/setup.sh` takes it out of the rerun-sdk wheel.
 pub const RERUN_CLI: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../.fixtures/tools/rerun");
+
+/// Where a station keeps its outbox when `--outbox-dir` is not given:
+/// `$XDG_STATE_HOME/blendlab/<study>/outbox` (or `~/.local/state/...`), one directory per
+/// station id below it. `None` when neither variable is set.
+pub fn outbox_root(study: &str) -> Option<std::path::PathBuf> {
+    let state =
+        std::env::var_os("XDG_STATE_HOME").filter(|v| !v.is_empty()).map(std::path::PathBuf::from).or_else(|| {
+            std::env::var_os("HOME").filter(|v| !v.is_empty()).map(|h| std::path::Path::new(&h).join(".local/state"))
+        })?;
+    Some(state.join("blendlab").join(study).join("outbox"))
+}
+
+/// How long `study forget` waits for the machines of the study to answer.
+pub const FORGET_WAIT_S: f64 = 5.0;

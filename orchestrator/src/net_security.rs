@@ -1,9 +1,11 @@
 //! TLS, user/password authentication and access control for a study's Zenoh network, from the
 //! study file's `[deployment]` settings (`studies/secure-example.toml` is a shipped example).
 //!
-//! Roles are by user name: `stations` may publish a station's streams and read their policies;
-//! `learners` may read transitions and publish policies; `viewers` may watch everything except
-//! emotion streams (faces are personal data) and may publish nothing. Every other user is
+//! Roles are by user name: `stations` may publish a station's streams and read their policies
+//! (and, as workers, answer the orchestrator's commands); `learners` may read transitions and
+//! publish policies; `orchestrators` may read every stream (they record the study), command
+//! workers and the learner, and ask for a subject to be forgotten; `viewers` may watch
+//! everything except emotion streams (faces are personal data) and may publish nothing. Every other user is
 //! refused by the router's authentication; a client without credentials cannot even connect.
 
 use std::path::{Path, PathBuf};
@@ -31,6 +33,7 @@ pub struct DeploymentSection {
     pub station_users: Vec<String>,
     pub learner_users: Vec<String>,
     pub viewer_users: Vec<String>,
+    pub orchestrator_users: Vec<String>,
 }
 
 /// A client's credentials, read from a file of one `user:password` line.
@@ -102,13 +105,23 @@ impl DeploymentSection {
         if let Some(dictionary) = &self.credentials_file {
             set(config, "transport/auth/usrpwd/dictionary_file", &path_json(dictionary))?;
         }
-        if self.station_users.is_empty() && self.learner_users.is_empty() && self.viewer_users.is_empty() {
+        if self.station_users.is_empty()
+            && self.learner_users.is_empty()
+            && self.viewer_users.is_empty()
+            && self.orchestrator_users.is_empty()
+        {
             return Ok(());
         }
         let root = format!("{}/{study}", crate::protocol::ROOT);
         let users = |u: &[String]| serde_json::to_string(u).unwrap_or_default();
-        let all: Vec<String> =
-            self.station_users.iter().chain(&self.learner_users).chain(&self.viewer_users).cloned().collect();
+        let all: Vec<String> = self
+            .station_users
+            .iter()
+            .chain(&self.learner_users)
+            .chain(&self.viewer_users)
+            .chain(&self.orchestrator_users)
+            .cloned()
+            .collect();
         // Default deny; each role gets what its process does and nothing else.
         let acl = format!(
             r#"{{
@@ -122,24 +135,43 @@ impl DeploymentSection {
     {{ id: "station", permission: "allow", flows: ["ingress", "egress"],
        messages: ["put", "declare_subscriber", "query", "reply", "liveliness_token"],
        key_exprs: ["{root}/station/**", "{root}/learner/*/policy", "{root}/learner/*/register", "{root}/clock", "{root}/alive/station/*"] }},
+    {{ id: "station_worker", permission: "allow", flows: ["ingress", "egress"],
+       messages: ["declare_queryable", "reply", "liveliness_token"],
+       key_exprs: ["{root}/worker/*/command", "{root}/forget", "{root}/alive/worker/*"] }},
+    {{ id: "answer_commands", permission: "allow", flows: ["egress"], messages: ["query"],
+       key_exprs: ["{root}/worker/*/command", "{root}/forget"] }},
+    {{ id: "learner_forget", permission: "allow", flows: ["ingress", "egress"],
+       messages: ["declare_queryable", "reply"], key_exprs: ["{root}/forget"] }},
+    {{ id: "station_watch", permission: "allow", flows: ["ingress", "egress"],
+       messages: ["declare_liveliness_subscriber", "liveliness_token"],
+       key_exprs: ["{root}/alive/learner/*"] }},
     {{ id: "learner", permission: "allow", flows: ["ingress", "egress"],
        messages: ["put", "declare_subscriber", "declare_queryable", "query", "reply", "liveliness_token"],
        key_exprs: ["{root}/station/*/transition", "{root}/station/*/status", "{root}/station/*/ack", "{root}/learner/**",
                    "{root}/control/learner", "{root}/clock", "{root}/alive/learner/*"] }},
+    {{ id: "orchestrator_read", permission: "allow", flows: ["ingress", "egress"],
+       messages: ["declare_subscriber", "put", "declare_liveliness_subscriber", "liveliness_query", "liveliness_token"],
+       key_exprs: ["{root}/station/**", "{root}/learner/**", "{root}/alive/**"] }},
+    {{ id: "orchestrator_command", permission: "allow", flows: ["ingress", "egress"],
+       messages: ["put", "query", "reply"],
+       key_exprs: ["{root}/worker/*/command", "{root}/forget", "{root}/control/learner", "{root}/clock"] }},
   ],
   subjects: [
     {{ id: "stations", usernames: {stations} }},
     {{ id: "learners", usernames: {learners} }},
+    {{ id: "orchestrators", usernames: {orchestrators} }},
     {{ id: "everyone", usernames: {all} }},
   ],
   policies: [
-    {{ rules: ["station"], subjects: ["stations"] }},
-    {{ rules: ["learner"], subjects: ["learners"] }},
+    {{ rules: ["station", "station_worker", "station_watch", "answer_commands"], subjects: ["stations"] }},
+    {{ rules: ["learner", "learner_forget", "answer_commands"], subjects: ["learners"] }},
+    {{ rules: ["orchestrator_read", "orchestrator_command"], subjects: ["orchestrators"] }},
     {{ rules: ["watch"], subjects: ["everyone"] }},
   ],
 }}"#,
             stations = users(&self.station_users),
             learners = users(&self.learner_users),
+            orchestrators = users(&self.orchestrator_users),
             all = users(&all),
         );
         set(config, "access_control", &acl)

@@ -203,6 +203,17 @@ impl StudyKeys {
     pub fn all_workers_alive(&self) -> String {
         format!("{ROOT}/{}/alive/worker/*", self.study)
     }
+
+    /// Queryable of every machine that holds a subject's data (the learner, station workers):
+    /// `blendlab study forget` asks with a [`ForgetRequest`]; each answers a [`ForgetReply`].
+    pub fn forget(&self) -> String {
+        format!("{ROOT}/{}/forget", self.study)
+    }
+
+    /// Every learner's liveliness token: a station resends what is waiting when one appears.
+    pub fn all_learners_alive(&self) -> String {
+        format!("{ROOT}/{}/alive/learner/*", self.study)
+    }
     /// Every key of the study (recorders, viewers).
     pub fn everything(&self) -> String {
         format!("{ROOT}/{}/**", self.study)
@@ -361,6 +372,10 @@ pub struct LearnerStatusBody {
     /// Training trials interrupted and re-run: their transitions stay in the replay, tagged.
     #[serde(default)]
     pub partial_trials: Vec<PartialTrial>,
+    /// Subjects withdrawn (`study forget`) after this agent learnt from them: their replay
+    /// entries are gone, what the networks learnt is not.
+    #[serde(default)]
+    pub trained_on_forgotten: Vec<String>,
 }
 
 /// A training trial that was interrupted (its station lost) and re-run in another session:
@@ -495,6 +510,59 @@ pub struct WorkerState {
     /// On `done`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub result: Option<Box<crate::station::session::SessionResult>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+/// Withdraw a subject from the study: every machine deletes what it holds of them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ForgetRequest {
+    pub protocol_version: u32,
+    pub study: String,
+    pub subject: String,
+}
+
+impl ForgetRequest {
+    /// A forget request, checked like every other command.
+    pub fn decode(study: &str, bytes: &[u8]) -> Result<Self, String> {
+        if bytes.len() > limits::COMMAND {
+            return Err("oversized forget request".into());
+        }
+        let request: Self = serde_json::from_slice(bytes).map_err(|e| format!("forget request: {e}"))?;
+        if request.study != study || request.protocol_version != PROTOCOL_VERSION {
+            return Err(format!("forget request for study `{}` v{}", request.study, request.protocol_version));
+        }
+        if !valid_id(&request.subject) {
+            return Err(format!("`{}` is not a subject id", request.subject));
+        }
+        Ok(request)
+    }
+}
+
+/// What one machine deleted for a [`ForgetRequest`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ForgetReply {
+    pub protocol_version: u32,
+    pub study: String,
+    /// `learner`, or `worker/<id>`.
+    pub machine: String,
+    pub subject: String,
+    /// Replay entries of the subject removed (learner).
+    #[serde(default)]
+    pub replay_removed: u64,
+    /// Replay entries whose source is unknown (checkpoints from before sources were kept):
+    /// they may hold the subject's and could not be removed.
+    #[serde(default)]
+    pub replay_unattributed: u64,
+    /// Unacknowledged transitions of the subject dropped from a station's outbox.
+    #[serde(default)]
+    pub outbox_removed: u64,
+    #[serde(default)]
+    pub files_removed: u64,
+    /// Agents that learnt from the subject: they cannot un-learn, and are marked.
+    #[serde(default)]
+    pub agents_marked: Vec<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }

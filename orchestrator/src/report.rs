@@ -22,6 +22,9 @@ pub struct SessionSummary {
     pub attempts: usize,
     pub interrupted_attempts: usize,
     pub stations: Vec<String>,
+    /// The subject withdrew (`study forget`): no results, no recordings.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub withdrawn: bool,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -49,9 +52,14 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
     results.wall_s = crate::station::link::unix_now_s() - state.started_unix_s;
     results.out_dir = Some(dir.root.display().to_string());
     let mut cross_subject = Vec::new();
+    let withdrawn: Vec<&str> = state.forgotten.iter().map(|f| f.subject.as_str()).collect();
     for (i, job) in study.file.cross_subject.iter().enumerate() {
+        // A withdrawn subject is neither trained on nor tested on.
+        let mut job = job.clone();
+        let subjects = job.subjects.take().unwrap_or_else(|| study.subjects.iter().map(|s| s.id.clone()).collect());
+        job.subjects = Some(subjects.into_iter().filter(|s| !withdrawn.contains(&s.as_str())).collect());
         cross_subject.push(
-            run_job(study, job, i, &dir.recordings(), &baselines)
+            run_job(study, &job, i, &dir.recordings(), &baselines)
                 .map_err(|e| format!("cross_subject job {}: {e}", i + 1))?,
         );
     }
@@ -64,6 +72,7 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
             attempts: s.attempts.len(),
             interrupted_attempts: s.attempts.iter().filter(|a| a.outcome == AttemptOutcome::Interrupted).count(),
             stations: s.attempts.iter().map(|a| a.station.clone()).collect(),
+            withdrawn: withdrawn.contains(&s.subject.as_str()),
         })
         .collect();
     let all = OrchestratedResults { results, sessions, cross_subject, orchestrator_starts: state.orchestrator_starts };

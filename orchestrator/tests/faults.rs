@@ -127,7 +127,10 @@ fn a_learner_killed_mid_trial_and_restarted_loses_and_doubles_nothing() {
 
     let _router = blendlab(&["router", "--listen", &endpoint], false);
     let first = blendlab(&learner_args, false);
-    let station = blendlab(&["station", "--study", &file, "--connect", &endpoint, "--json"], true);
+    let outbox = dir.path().join("outbox");
+    let outbox = outbox.to_str().expect("utf8");
+    let station =
+        blendlab(&["station", "--study", &file, "--connect", &endpoint, "--outbox-dir", outbox, "--json"], true);
     std::thread::sleep(Duration::from_secs(6));
     drop(first); // SIGKILL, mid-trial
     let killed_at = Instant::now();
@@ -268,17 +271,21 @@ fn a_station_cut_off_from_the_router_for_30_s_flies_on_and_loses_nothing() {
     let r = &results[0];
     eprintln!(
         "partitioned 30 s of a {:.0} s session: {} transitions sent, {} resent, {} unacknowledged at the end; \
-         the learner received {}, accepted {}, dropped {} duplicates",
+         the learner received {}, accepted {}, dropped {} duplicates; lost {}",
         started.elapsed().as_secs_f64(),
         r.decisions,
         r.resent_transitions,
         r.unacknowledged_transitions,
         report.counts.received,
         report.counts.accepted,
-        report.counts.duplicates
+        report.counts.duplicates,
+        r.decisions.saturating_sub(report.agents[0].transitions_ingested)
     );
     assert_eq!(r.decisions, DECISIONS, "the station flew on through the partition");
     assert!(r.resent_transitions > 0, "what was sent into the partition was sent again");
+    // Resends back off (1 s, 2 s, 4 s, ... up to 30 s) and pause while the learner is gone:
+    // each transition is sent again a handful of times, not every check for 30 s.
+    assert!(r.resent_transitions <= 8 * DECISIONS, "{} resends of {DECISIONS} transitions", r.resent_transitions);
     assert_eq!(r.unacknowledged_transitions, 0);
     assert_eq!(report.agents[0].transitions_ingested, DECISIONS, "every transition exactly once");
     assert_eq!(report.counts.accepted, DECISIONS);

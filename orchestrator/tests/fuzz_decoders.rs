@@ -187,6 +187,7 @@ fn no_input_makes_a_decoder_panic() {
             trial: 1,
             transitions: 3,
         }],
+        trained_on_forgotten: vec!["p02".into()],
     });
     tried += fuzz("learner status", &learner, 6, |b| {
         serde_json::from_slice::<LearnerStatusBody>(b).map(|_| ()).map_err(|e| e.to_string())
@@ -239,6 +240,37 @@ fn no_input_makes_a_decoder_panic() {
     });
     tried += fuzz("worker state", &worker, 15, |b| {
         serde_json::from_slice::<protocol::WorkerState>(b).map(|_| ()).map_err(|e| e.to_string())
+    });
+    let forget = json(&protocol::ForgetRequest { protocol_version: 1, study: "fuzz".into(), subject: "p01".into() });
+    tried += fuzz("forget request", &forget, 17, |b| protocol::ForgetRequest::decode("fuzz", b).map(|_| ()));
+    let forgot = json(&protocol::ForgetReply {
+        protocol_version: 1,
+        study: "fuzz".into(),
+        machine: "learner".into(),
+        subject: "p01".into(),
+        replay_removed: 40,
+        agents_marked: vec!["p01".into()],
+        ..Default::default()
+    });
+    tried += fuzz("forget reply", &forgot, 18, |b| {
+        serde_json::from_slice::<protocol::ForgetReply>(b).map(|_| ()).map_err(|e| e.to_string())
+    });
+    // A station's outbox file is read back after a crash: whatever the disk holds.
+    let outbox = tempfile::tempdir().expect("dir");
+    let file = outbox.path().join("p01-a1.jsonl");
+    let record = |seq: u64| {
+        let payload = String::from_utf8(transition.clone()).expect("utf8");
+        serde_json::json!({"held": {"seq": seq, "key": "blendlab/fuzz/station/st-p01/transition", "subject": "p01",
+                                    "payload": payload}})
+        .to_string()
+    };
+    let outbox_seed = format!("{}\n{}\n{{\"acked\":0}}\n", record(0), record(1));
+    tried += fuzz("outbox file", outbox_seed.as_bytes(), 19, |b| {
+        std::fs::write(&file, b).map_err(|e| e.to_string())?;
+        let found = blendlab_orchestrator::station::outbox::read_dir(outbox.path()).map_err(|e| e.to_string())?;
+        let _ = std::fs::remove_file(&file);
+        drop(found);
+        Ok(())
     });
     let clock = json(&ClockRequest { protocol_version: 1, t0_unix_s: 1.0 });
     tried +=

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use blendlab_orchestrator::net;
 use blendlab_orchestrator::scheduler::state::{AttemptOutcome, SessionStatus, StudyState};
 use blendlab_orchestrator::study::Study;
+use zenoh::Wait as _;
 
 mod common;
 use common::{Reaped, blendlab, finish};
@@ -25,6 +26,7 @@ struct Cluster {
     learner: Option<Reaped>,
     stations: Vec<(String, Option<Reaped>)>,
     dir: tempfile::TempDir,
+    study: PathBuf,
 }
 
 impl Cluster {
@@ -33,31 +35,34 @@ impl Cluster {
         let router = blendlab(&["router", "--listen", &endpoint], false);
         std::thread::sleep(Duration::from_millis(500));
         let dir = tempfile::tempdir().expect("dir");
-        let study = study.to_str().expect("path");
-        let checkpoints = dir.path().join("checkpoints");
-        let learner = blendlab(
-            &[
-                "learner",
-                "--study",
-                study,
-                "--connect",
-                &endpoint,
-                "--checkpoint-dir",
-                checkpoints.to_str().expect("path"),
-                "--json",
-            ],
-            true,
-        );
-        let stations = ["w1", "w2", "w3"]
-            .iter()
-            .map(|w| {
-                (
-                    w.to_string(),
-                    Some(blendlab(&["station", "--worker", w, "--study", study, "--connect", &endpoint], false)),
-                )
-            })
-            .collect();
-        Self { endpoint, _router: router, learner: Some(learner), stations, dir }
+        let mut cluster =
+            Self { endpoint, _router: router, learner: None, stations: Vec::new(), dir, study: study.into() };
+        cluster.learner = Some(cluster.start_learner());
+        for w in ["w1", "w2", "w3"] {
+            let station = cluster.start_station(w);
+            cluster.stations.push((w.to_string(), Some(station)));
+        }
+        cluster
+    }
+
+    /// A learner on the cluster's checkpoint directory (a restart resumes from it).
+    fn start_learner(&self) -> Reaped {
+        let checkpoints = self.dir.path().join("checkpoints");
+        let study = self.study.to_str().expect("path");
+        let args = ["learner", "--study", study, "--connect", &self.endpoint, "--checkpoint-dir"];
+        blendlab(&[&args[..], &[checkpoints.to_str().expect("path"), "--json"]].concat(), true)
+    }
+
+    /// A station worker with its outbox in the cluster's directory (a restart resends from it).
+    fn start_station(&self, worker: &str) -> Reaped {
+        let outbox = self.outbox_root();
+        let study = self.study.to_str().expect("path");
+        let args = ["station", "--worker", worker, "--study", study, "--connect", &self.endpoint, "--outbox-dir"];
+        blendlab(&[&args[..], &[outbox.to_str().expect("path")]].concat(), false)
+    }
+
+    fn outbox_root(&self) -> PathBuf {
+        self.dir.path().join("outbox")
     }
 
     fn study_dir(&self) -> PathBuf {
@@ -276,4 +281,163 @@ fn a_station_killed_mid_session_has_the_session_rescheduled_on_another() {
     let agent =
         learner["agents"].as_array().expect("agents").iter().find(|a| a["agent"] == subject.as_str()).expect("agent");
     eprintln!("{subject}'s agent after the re-run: {agent}");
+}
+
+/// Async stations in real time. The learner is SIGKILLed; while it is down, a station in the
+/// middle of a session is SIGKILLed too, so the transitions it made meanwhile exist only in
+/// its on-disk outbox. The learner restarts on its checkpoints, the station on its outbox:
+/// the session is re-run elsewhere per the study's policy, and every transition the killed
+/// session made reaches the learner exactly once. Then the subject withdraws (`study forget`).
+#[test]
+fn async_a_station_killed_while_the_learner_is_down_loses_nothing_and_its_subject_can_be_forgotten() {
+    const DECISIONS: u64 = 8;
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let files = tempfile::tempdir().expect("dir");
+    let file = files.path().join("async.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "[study]\nid = \"async-kill\"\nseed = 11\ntiming = \"async\"\n\
+             [protocol]\ntraining_trials = 2\ndecisions_per_trial = {DECISIONS}\noffline_gradient_steps = 20\n\
+             evaluation_trials = 1\nevaluation_trial_steps = 100\nsteps_per_s = 50.0\n\
+             [station]\npace = \"real_time\"\nresend_after_s = 1.0\nfinal_ack_timeout_s = 60.0\n\
+             lockstep_timeout_s = 60.0\nregister_timeout_s = 60.0\n\
+             [learner]\nhidden = [16]\nbatch_size = 8\nlearning_starts_transitions = 4\ncheckpoint_period_s = 0.5\n\
+             [orchestrator]\non_station_loss = \"reschedule\"\nmax_attempts = 3\npoll_period_s = 0.2\n\
+             station_lost_after_s = 1.0\nshutdown_learner_at_end = false\n\
+             [[subjects]]\nid = \"p1\"\nprofile = \"expressive\"\n[[subjects]]\nid = \"p2\"\nprofile = \"stoic\"\n"
+        ),
+    )
+    .expect("study file");
+    let study = Study::load(&file).expect("study");
+    let mut cluster = Cluster::start(&file);
+    let orchestrator = cluster.orchestrator(&file);
+    let running = cluster.wait_for(Duration::from_secs(120), "a session in its second training trial", |s| {
+        s.sessions.iter().any(|x| x.status == SessionStatus::Running && x.stages.len() == 1)
+    });
+    let victim =
+        running.sessions.iter().find(|x| x.status == SessionStatus::Running && x.stages.len() == 1).expect("one");
+    let (subject, attempt) = (victim.subject.clone(), victim.attempts.last().expect("attempt").clone());
+    std::thread::sleep(Duration::from_secs(1));
+    drop(cluster.learner.take()); // SIGKILL
+    let learner_killed = Instant::now();
+    std::thread::sleep(Duration::from_millis(2500));
+    let slot = cluster.stations.iter_mut().find(|(w, _)| *w == attempt.station).expect("station");
+    drop(slot.1.take()); // SIGKILL, with the learner still down
+    let outbox_file = cluster.outbox_root().join(&attempt.station).join(format!("{}.jsonl", attempt.session));
+    let held = held_in_outbox(&outbox_file);
+    let sent = held.last().map_or(0, |last| last + 1);
+    eprintln!(
+        "learner SIGKILLed, then {} in the middle of {}: {} transitions made, {} of them only in its outbox {held:?}",
+        attempt.station,
+        attempt.session,
+        sent,
+        held.len()
+    );
+    assert!(!held.is_empty(), "the learner was down: the killed station held transitions on disk");
+    std::thread::sleep(Duration::from_secs(1));
+    cluster.learner = Some(cluster.start_learner());
+    let learner_down_s = learner_killed.elapsed().as_secs_f64();
+    let restarted = cluster.start_station(&attempt.station);
+    cluster.stations.iter_mut().find(|(w, _)| *w == attempt.station).expect("station").1 = Some(restarted);
+    let state: StudyState =
+        serde_json::from_str(finish(orchestrator, Duration::from_secs(300)).trim()).expect("orchestrator json");
+    assert!(state.complete);
+    let session = state.sessions.iter().find(|s| s.subject == subject).expect("session");
+    assert_eq!(session.attempts[0].outcome, AttemptOutcome::Interrupted, "{session:?}");
+    assert_eq!(session.attempts.last().map(|a| a.outcome), Some(AttemptOutcome::Done));
+    assert_eq!(session.stages.len(), 2);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while outbox_file.exists() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(!outbox_file.exists(), "the restarted station's outbox emptied once the learner acknowledged");
+
+    // Withdraw the subject whose session was interrupted.
+    let forget = blendlab(
+        &[
+            "study",
+            "forget",
+            "--study",
+            cluster.study_dir().to_str().expect("path"),
+            &subject,
+            "--connect",
+            &cluster.endpoint,
+            "--json",
+        ],
+        true,
+    );
+    let forgot: serde_json::Value =
+        serde_json::from_str(finish(forget, Duration::from_secs(120)).trim()).expect("json");
+    eprintln!("study forget {subject}: {forgot}");
+    assert_eq!(forgot["learner_answered"], true, "{forgot}");
+    assert_eq!(forgot["agents_marked"], serde_json::json!([subject]), "{forgot}");
+    assert!(forgot["recording_files_removed"].as_u64().unwrap_or(0) > 0, "{forgot}");
+    assert_eq!(forgot["report_rewritten"], true);
+    let machines: Vec<String> = forgot["machines"]
+        .as_array()
+        .expect("machines")
+        .iter()
+        .map(|m| m["machine"].as_str().unwrap_or("").into())
+        .collect();
+    assert_eq!(machines, ["learner", "worker/w1", "worker/w2", "worker/w3"], "every machine answered");
+    for s in &session.attempts {
+        assert!(!cluster.study_dir().join("recordings/sessions").join(&s.session).exists(), "{} deleted", s.session);
+    }
+    let results: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(cluster.study_dir().join("results.json")).expect("results"))
+            .expect("json");
+    let table: Vec<&str> =
+        results["subjects"].as_array().expect("subjects").iter().filter_map(|s| s["subject"].as_str()).collect();
+    assert!(!table.contains(&subject.as_str()), "the rewritten results leave {subject} out: {table:?}");
+    assert_eq!(table.len(), 1, "{table:?}");
+    let summary = results["sessions"].as_array().expect("sessions").iter().find(|s| s["subject"] == subject.as_str());
+    assert_eq!(summary.map(|s| s["withdrawn"].clone()), Some(serde_json::json!(true)));
+
+    // The learner's own account, at its shutdown.
+    let client = zenoh::open(net::client_config(&[cluster.endpoint.clone()], Duration::from_secs(5)).expect("cfg"))
+        .wait()
+        .expect("client");
+    let keys = blendlab_orchestrator::protocol::StudyKeys::new(study.id()).expect("keys");
+    let shutdown = serde_json::to_vec(&blendlab_orchestrator::protocol::ControlBody::Shutdown).expect("json");
+    client.put(keys.control("learner").expect("key"), shutdown).wait().expect("shutdown");
+    let learner = cluster.learner_report();
+    let _ = client.close().wait();
+    let agent =
+        learner["agents"].as_array().expect("agents").iter().find(|a| a["agent"] == subject.as_str()).expect("agent");
+    let partial: u64 = agent["partial_trials"]
+        .as_array()
+        .expect("partial")
+        .iter()
+        .filter(|p| p["session"] == attempt.session.as_str())
+        .map(|p| p["transitions"].as_u64().unwrap_or(0))
+        .sum();
+    eprintln!(
+        "learner down {learner_down_s:.1} s; {}: {sent} transitions made, {} received from it (the first trial's \
+         {DECISIONS} + {partial} of the interrupted one), lost {}; the restarted learner dropped {} duplicates; \
+         agent after forget: {agent}",
+        attempt.session,
+        DECISIONS + partial,
+        sent.saturating_sub(DECISIONS + partial),
+        learner["counts"]["duplicates"]
+    );
+    assert_eq!(DECISIONS + partial, sent, "every transition of the killed session, exactly once");
+    assert_eq!(agent["transitions_ingested"].as_u64(), Some(study.total_decisions() + partial), "{agent}");
+    assert_eq!(agent["replay_size"].as_u64(), Some(0), "forgotten: nothing of the subject left in the replay");
+    assert_eq!(agent["trained_on_forgotten"], serde_json::json!([subject]));
+}
+
+/// The sequence numbers an outbox file still holds (not acknowledged).
+fn held_in_outbox(path: &Path) -> Vec<u64> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Vec::new() };
+    let mut held = std::collections::BTreeSet::new();
+    for line in text.lines() {
+        let Ok(record) = serde_json::from_str::<serde_json::Value>(line) else { continue };
+        if let Some(seq) = record["held"]["seq"].as_u64() {
+            held.insert(seq);
+        } else if let Some(through) = record["acked"].as_u64() {
+            held.retain(|s| *s > through);
+        }
+    }
+    held.into_iter().collect()
 }

@@ -93,8 +93,11 @@ fn listen(session: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>
 fn only_credentialed_roles_get_in_and_each_only_where_it_belongs() {
     let dir = tempfile::tempdir().expect("tempdir");
     certificates(dir.path());
-    std::fs::write(dir.path().join("users.txt"), "station:st-s3cret\nlearner:le-s3cret\nviewer:vi-s3cret\n")
-        .expect("users");
+    std::fs::write(
+        dir.path().join("users.txt"),
+        "station:st-s3cret\nlearner:le-s3cret\nviewer:vi-s3cret\norchestrator:or-s3cret\n",
+    )
+    .expect("users");
     let deployment = DeploymentSection {
         tls_root_ca_file: Some(dir.path().join("ca.pem")),
         tls_router_certificate_file: Some(dir.path().join("router.pem")),
@@ -103,6 +106,7 @@ fn only_credentialed_roles_get_in_and_each_only_where_it_belongs() {
         station_users: vec!["station".into()],
         learner_users: vec!["learner".into()],
         viewer_users: vec!["viewer".into()],
+        orchestrator_users: vec!["orchestrator".into()],
     };
     let endpoint = format!("tls/127.0.0.1:{}", net::free_local_port().expect("port"));
     let mut config = net::router_config(std::slice::from_ref(&endpoint)).expect("config");
@@ -148,7 +152,35 @@ fn only_credentialed_roles_get_in_and_each_only_where_it_belongs() {
     assert!(commands.recv_timeout(Duration::from_millis(300)).is_err(), "the viewer's command got through");
     assert_eq!(viewer_statuses.recv_timeout(wait).expect("the viewer watches statuses"), b"state");
     assert!(viewer_emotions.recv_timeout(Duration::from_millis(300)).is_err(), "the viewer read an emotion stream");
-    for s in [viewer, learner, station, router] {
+
+    // Forgetting a subject: the learner and the station answer the orchestrator, nobody else.
+    let orchestrator = join(Some(Credentials::new("orchestrator", "or-s3cret"))).expect("the orchestrator joins");
+    let answer = |who: &'static str| {
+        move |query: zenoh::query::Query| {
+            let _ = query.reply(query.key_expr().clone(), who.as_bytes().to_vec()).wait();
+        }
+    };
+    let _lq = learner.declare_queryable(keys.forget()).callback(answer("learner")).wait().expect("queryable");
+    let _sq = station.declare_queryable(keys.forget()).callback(answer("station")).wait().expect("queryable");
+    std::thread::sleep(Duration::from_millis(500));
+    let ask = |who: &zenoh::Session| -> Vec<String> {
+        let replies = who
+            .get(keys.forget())
+            .target(zenoh::query::QueryTarget::All)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .expect("get");
+        let mut out: Vec<String> = std::iter::from_fn(|| replies.recv().ok())
+            .filter_map(|r| r.result().ok().map(|s| String::from_utf8_lossy(&s.payload().to_bytes()).into_owned()))
+            .collect();
+        out.sort();
+        out
+    };
+    assert_eq!(ask(&orchestrator), ["learner", "station"], "the orchestrator reaches every machine");
+    assert!(ask(&viewer).is_empty(), "a viewer asked for a subject to be forgotten");
+    assert!(ask(&station).iter().all(|w| w == "station"), "a station reached the learner's forget queryable");
+    for s in [orchestrator, viewer, learner, station, router] {
         let _ = s.close().wait();
     }
 }

@@ -64,8 +64,13 @@ fn a_lockstep_study_gives_the_same_numbers_in_one_process_and_in_four() {
     let endpoint = net::tcp_endpoint(port);
     let _router = blendlab(&["router", "--listen", &endpoint], true);
     let learner = blendlab(&["learner", "--study", file, "--connect", &endpoint, "--until-done", "--json"], true);
-    let a = blendlab(&["station", "--study", file, "--connect", &endpoint, "--subjects", "p00,p02", "--json"], true);
-    let b = blendlab(&["station", "--study", file, "--connect", &endpoint, "--subjects", "p01", "--json"], true);
+    let outbox = tempfile::tempdir().expect("outbox dir");
+    let outbox = outbox.path().to_str().expect("utf8");
+    let station = |subjects: &str| {
+        let args = ["station", "--study", file, "--connect", &endpoint, "--subjects", subjects, "--outbox-dir", outbox];
+        blendlab(&[&args[..], &["--json"]].concat(), true)
+    };
+    let (a, b) = (station("p00,p02"), station("p01"));
     let mut sessions: Vec<SessionResult> = serde_json::from_str(&finish(a, Duration::from_secs(300))).expect("a");
     sessions.extend(serde_json::from_str::<Vec<SessionResult>>(&finish(b, Duration::from_secs(300))).expect("b"));
     let report: serde_json::Value =

@@ -46,6 +46,29 @@ pub struct StatusArgs {
     json: bool,
 }
 
+#[derive(Debug, Args)]
+pub struct ForgetArgs {
+    /// The study directory.
+    #[arg(long, value_name = "DIR")]
+    study: PathBuf,
+    /// The subject's pseudonymous id.
+    subject: String,
+    /// The study's router, to reach the learner and the station workers.
+    #[arg(long, value_name = "ENDPOINT", default_value = blendlab_orchestrator::defaults::ROUTER_ENDPOINT)]
+    connect: Vec<String>,
+    /// `user:password` for a study whose [deployment] requires authentication.
+    #[arg(long, value_name = "FILE")]
+    credentials: Option<PathBuf>,
+    /// How long to wait for the machines' answers.
+    #[arg(long, default_value_t = blendlab_orchestrator::defaults::FORGET_WAIT_S)]
+    wait_s: f64,
+    /// Only the study directory: no machine is asked (run again with the network later).
+    #[arg(long)]
+    offline: bool,
+    #[arg(long)]
+    json: bool,
+}
+
 #[derive(Debug, Subcommand)]
 pub enum EvalCommand {
     /// Pooled agents trained offline on some subjects' recorded transitions, tested live on others.
@@ -184,7 +207,15 @@ pub fn status(args: StatusArgs) -> anyhow::Result<ExitCode> {
     );
     println!("{:<12} {:<8} {:>8} {:>9}  {:<14} now", "subject", "status", "stages", "attempts", "station");
     for s in &state.sessions {
+        let withdrawn = state.forgotten.iter().find(|f| f.subject == s.subject);
         let now = match (s.status, s.attempts.last()) {
+            _ if withdrawn.is_some() => {
+                let marked = withdrawn.map(|f| f.agents_marked.join(", ")).unwrap_or_default();
+                format!(
+                    "withdrawn (study forget); agents that learnt from them: {}",
+                    if marked.is_empty() { "-" } else { &marked }
+                )
+            }
             (SessionStatus::Running, Some(a)) => format!("session {} from stage {}", a.session, a.first_stage + 1),
             (SessionStatus::Pending, Some(a)) => {
                 format!("waiting for a station ({})", a.reason.as_deref().unwrap_or("-"))
@@ -293,6 +324,70 @@ pub fn replay(command: ReplayCommand) -> anyhow::Result<ExitCode> {
             mean(&r.evaluation_rewards),
             r.recorded_last_stage_rewards.as_ref().map_or_else(|| "n/a".into(), |v| format!("{:.1}", mean(v)))
         );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn forget(args: ForgetArgs) -> anyhow::Result<ExitCode> {
+    use blendlab_orchestrator::scheduler::forget::forget_subject;
+    let dir = StudyDir::new(&args.study);
+    let study =
+        Study::load(&dir.study_file()).with_context(|| format!("{}: not a study directory", args.study.display()))?;
+    let session = if args.offline {
+        None
+    } else {
+        Some(super::parts::client(&args.connect, &study, args.credentials.as_deref())?)
+    };
+    let wait = std::time::Duration::from_secs_f64(args.wait_s.max(0.1));
+    let outcome = forget_subject(session.as_ref(), &dir, &args.subject, wait)?;
+    if let Some(session) = session {
+        let _ = zenoh::Wait::wait(session.close());
+    }
+    if args.json {
+        println!("{}", serde_json::to_string(&outcome)?);
+    } else {
+        println!(
+            "{}: {} recording files of sessions [{}] deleted from {}",
+            outcome.subject,
+            outcome.recording_files_removed,
+            outcome.sessions.join(", "),
+            args.study.display()
+        );
+        for m in &outcome.machines {
+            println!(
+                "  {}: {} replay entries, {} outbox transitions, {} files deleted{}",
+                m.machine,
+                m.replay_removed,
+                m.outbox_removed,
+                m.files_removed,
+                if m.replay_unattributed > 0 {
+                    format!("; {} replay entries of unknown source could not be checked", m.replay_unattributed)
+                } else {
+                    String::new()
+                }
+            );
+        }
+        if !outcome.agents_marked.is_empty() {
+            println!(
+                "  agents that learnt from them (marked; retrain without them): {}",
+                outcome.agents_marked.join(", ")
+            );
+        }
+        if outcome.report_rewritten {
+            println!("  results.json, report.md and the plots were written again without them");
+        }
+        for e in &outcome.errors {
+            eprintln!("  error: {e}");
+        }
+    }
+    if !outcome.learner_answered || !outcome.errors.is_empty() {
+        if !args.json {
+            eprintln!(
+                "not every machine confirmed (no learner answered, or errors above): run the same command again \
+                 once they are up; what is done stays done"
+            );
+        }
+        return Ok(ExitCode::from(3));
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -14,7 +14,7 @@ use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
 use blendlab_orchestrator::net;
 use blendlab_orchestrator::net_security::Credentials;
 use blendlab_orchestrator::study::Study;
-use blendlab_orchestrator::study::run::run_stations_with_metrics;
+use blendlab_orchestrator::study::run::run_stations_durable;
 
 #[derive(Debug, Args)]
 pub struct RouterArgs {
@@ -71,6 +71,11 @@ pub struct StationArgs {
     /// `user:password` for a study whose [deployment] requires authentication.
     #[arg(long, value_name = "FILE")]
     credentials: Option<PathBuf>,
+    /// Where unacknowledged transitions wait on disk, one directory per station id (default:
+    /// `$XDG_STATE_HOME/blendlab/<study>/outbox`, or `~/.local/state/...`). A station restarted
+    /// on the same directory sends again what its predecessor still held.
+    #[arg(long, value_name = "DIR")]
+    outbox_dir: Option<PathBuf>,
     /// Serve Prometheus metrics on this address (e.g. 127.0.0.1:9465; port 0 picks one).
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
@@ -169,6 +174,11 @@ pub async fn learner(args: LearnerArgs) -> anyhow::Result<ExitCode> {
 
 pub async fn station(args: StationArgs) -> anyhow::Result<ExitCode> {
     let study = Study::load(&args.study)?;
+    let outbox_root = match &args.outbox_dir {
+        Some(dir) => dir.clone(),
+        None => blendlab_orchestrator::defaults::outbox_root(study.id())
+            .context("neither XDG_STATE_HOME nor HOME is set: say where the outbox goes with --outbox-dir")?,
+    };
     if let Some(worker) = args.worker.clone() {
         let stop = Arc::new(AtomicBool::new(false));
         stop_on_signal(stop.clone());
@@ -177,11 +187,20 @@ pub async fn station(args: StationArgs) -> anyhow::Result<ExitCode> {
         tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
             tch::set_num_threads(study.file.learner.torch_threads);
             let session = client(&args.connect, &study, args.credentials.as_deref())?;
-            blendlab_orchestrator::station::worker::run_worker(&session, &study, &worker, metrics, stop, &|line| {
-                if !json {
-                    eprintln!("{line}");
-                }
-            })?;
+            let outbox = Some(outbox_root.join(&worker));
+            blendlab_orchestrator::station::worker::run_worker(
+                &session,
+                &study,
+                &worker,
+                metrics,
+                outbox,
+                stop,
+                &|line| {
+                    if !json {
+                        eprintln!("{line}");
+                    }
+                },
+            )?;
             let _ = zenoh::Wait::wait(session.close());
             Ok(())
         })
@@ -205,7 +224,7 @@ pub async fn station(args: StationArgs) -> anyhow::Result<ExitCode> {
     let (metrics, _server) = super::serve_metrics(args.metrics, args.json)?;
     let results = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
         let session = client(&args.connect, &study, args.credentials.as_deref())?;
-        let results = run_stations_with_metrics(&session, &study, &subjects, metrics, &|r| {
+        let results = run_stations_durable(&session, &study, &subjects, metrics, Some(&outbox_root), &|r| {
             if !json {
                 eprintln!("station {}: session of {} done, stage means {:?}", r.station, r.subject, r.stage_means);
             }

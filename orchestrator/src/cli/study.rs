@@ -22,6 +22,10 @@ pub enum StudyCommand {
     Bench(StudyBenchArgs),
     /// Progress of an orchestrated study: which subject, stage and station; what is left.
     Status(super::orchestrate::StatusArgs),
+    /// Withdraw a subject: delete their recordings here, their replay entries at the learner
+    /// and their waiting transitions at every station worker; mark the agents that learnt
+    /// from them.
+    Forget(super::orchestrate::ForgetArgs),
 }
 
 #[derive(Debug, Args)]
@@ -111,6 +115,7 @@ pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         StudyCommand::Status(args) => super::orchestrate::status(args),
+        StudyCommand::Forget(args) => super::orchestrate::forget(args),
         StudyCommand::Check(args) => {
             let study = Study::load(&args.file)?;
             print!("{}", study.resolved_toml());

@@ -41,6 +41,8 @@ pub enum Refusal {
     BadTransition(String),
     #[error("session `{session}` of subject `{subject}` at station `{station}` never registered with agent `{agent}`")]
     UnregisteredSession { agent: String, subject: String, station: String, session: String },
+    #[error("subject `{subject}` was withdrawn from the study (`study forget`)")]
+    Forgotten { subject: String },
 }
 
 impl Refusal {
@@ -50,6 +52,7 @@ impl Refusal {
             Self::NotAContributor { .. } => "not_a_contributor",
             Self::BadTransition(_) => "bad_transition",
             Self::UnregisteredSession { .. } => "unregistered_session",
+            Self::Forgotten { .. } => "forgotten_subject",
         }
     }
 }
@@ -120,6 +123,16 @@ struct Progress {
     /// Interrupted trials: their transitions stay in the replay, tagged here.
     #[serde(default)]
     partial: Vec<PartialTrial>,
+    /// Subjects withdrawn after the agent learnt from them; refused from then on.
+    #[serde(default)]
+    forgotten: BTreeSet<String>,
+}
+
+/// What forgetting a subject did to an agent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AgentForgot {
+    pub replay_removed: u64,
+    pub replay_unattributed: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -254,6 +267,9 @@ impl AgentLearner {
     /// What is refused before the agent takes a transition: a subject that does not feed it, a
     /// session that never registered (from this station, for this subject), bad values.
     pub fn check(&self, station: &str, subject: &str, session: &str, body: &TransitionBody) -> Result<(), Refusal> {
+        if self.progress.forgotten.contains(subject) {
+            return Err(Refusal::Forgotten { subject: subject.into() });
+        }
         if !self.settings.contributors.contains(subject) {
             return Err(Refusal::NotAContributor {
                 agent: self.name.clone(),
@@ -333,13 +349,34 @@ impl AgentLearner {
             terminated: body.terminated,
             truncated: body.truncated,
         };
-        let losses =
-            self.sac.observe(transition).map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
+        let losses = self
+            .sac
+            .observe_from(transition, self.source_of(subject))
+            .map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
         if let Some(last) = losses.last() {
             self.last_losses = Some(*last);
         }
         self.progress.ingested += 1;
         Ok(())
+    }
+
+    /// The replay's source number of a contributor: its place among them, from 1 (0 is unknown).
+    fn source_of(&self, subject: &str) -> u32 {
+        self.settings.contributors.iter().position(|c| c == subject).map_or(0, |i| i as u32 + 1)
+    }
+
+    /// Withdraws `subject`: its replay entries and waiting transitions go, its transitions are
+    /// refused from now on, and the agent is marked as having learnt from it. `None` when the
+    /// subject never fed this agent.
+    pub fn forget(&mut self, subject: &str) -> Option<AgentForgot> {
+        if !self.settings.contributors.contains(subject) {
+            return None;
+        }
+        let removed = self.sac.remove_replay_source(self.source_of(subject)) as u64;
+        self.pending.retain(|key, _| key.1 != subject);
+        self.progress.forgotten.insert(subject.into());
+        self.progress.version += 1;
+        Some(AgentForgot { replay_removed: removed, replay_unattributed: self.sac.replay().count_from(0) as u64 })
     }
 
     fn offline_phase(&mut self) -> Result<(), AgentError> {
@@ -387,7 +424,7 @@ impl AgentLearner {
         session: &str,
         first_trial: u32,
     ) -> Result<bool, ResumeError> {
-        if !self.settings.contributors.contains(subject) {
+        if !self.settings.contributors.contains(subject) || self.progress.forgotten.contains(subject) {
             return Err(ResumeError::NotAContributor { agent: self.name.clone(), subject: subject.into() });
         }
         match self.progress.sessions.get(session) {
@@ -483,6 +520,7 @@ impl AgentLearner {
             duplicates_total: self.duplicates,
             rejected,
             partial_trials: self.progress.partial.clone(),
+            trained_on_forgotten: self.progress.forgotten.iter().cloned().collect(),
         }
     }
 

@@ -13,7 +13,7 @@ use serde::Serialize;
 use zenoh::Wait as _;
 use zenoh::qos::CongestionControl;
 
-use super::agent::{AgentError, AgentLearner, AgentSettings};
+use super::agent::{AgentError, AgentForgot, AgentLearner, AgentSettings};
 use crate::latency::{LatencyStats, summarise};
 use crate::station::link::unix_now_s;
 use crate::telemetry::Metrics;
@@ -126,6 +126,8 @@ enum Work {
     Resume(Box<(RegisterBody, zenoh::query::Query)>),
     Extra(u32),
     Checkpoint,
+    /// Withdraw a subject (`study forget`); the agent answers with what it removed.
+    Forget(String, std::sync::mpsc::Sender<(String, Option<AgentForgot>)>),
 }
 
 struct Worker {
@@ -303,6 +305,15 @@ impl Worker {
                     self.publish()?;
                 }
                 Work::Checkpoint => self.checkpoint()?,
+                Work::Forget(subject, reply) => {
+                    let forgot = self.agent.forget(&subject);
+                    if forgot.is_some() {
+                        // On disk at once: a restart must not bring the entries back.
+                        self.checkpoint()?;
+                        self.publish()?;
+                    }
+                    let _ = reply.send((self.agent.name().to_string(), forgot));
+                }
                 Work::Resume(resume) => {
                     let (register, query) = *resume;
                     match self.agent.resume(
@@ -450,6 +461,29 @@ pub fn run_learner(
         .wait()
         .map_err(zerr("declaring the register queryable"))?;
 
+    let forget_queryable = {
+        let (routes, study_id) = (inboxes.clone(), study.id().to_string());
+        session
+            .declare_queryable(keys.forget())
+            .callback(move |query| {
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let request = protocol::ForgetRequest::decode(&study_id, &bytes);
+                let routes = routes.clone();
+                // The agents answer from their own threads; this one must not wait for them.
+                std::thread::spawn(move || {
+                    let answer = request.map(|r| forget_everywhere(&routes, &r));
+                    let _ = match answer {
+                        Ok(reply) => {
+                            query.reply(query.key_expr().clone(), serde_json::to_vec(&reply).unwrap_or_default()).wait()
+                        }
+                        Err(reason) => query.reply_err(reason).wait(),
+                    };
+                });
+            })
+            .wait()
+            .map_err(zerr("declaring the forget queryable"))?
+    };
+
     // A subject's session may be re-run on another station: the study ends by subject.
     let expected_subjects: BTreeSet<String> = study.subjects.iter().map(|s| s.id.clone()).collect();
     let mut ended_subjects = BTreeSet::new();
@@ -520,8 +554,9 @@ pub fn run_learner(
             }
         }
     }
-    // The queryable holds senders to the workers: it goes first, so that they see the end.
+    // The queryables hold senders to the workers: they go first, so that they see the end.
     let _ = queryable.undeclare().wait();
+    let _ = forget_queryable.undeclare().wait();
     drop(inboxes);
     let mut agents = Vec::new();
     for handle in handles {
@@ -533,4 +568,41 @@ pub fn run_learner(
     let counts = shared.counts.lock().map(|c| c.clone()).unwrap_or_default();
     let transition_to_ingest_ms = summarise(&shared.ingest_ms.lock().map(|s| s.clone()).unwrap_or_default());
     Ok(LearnerReport { counts, transition_to_ingest_ms, agents })
+}
+
+/// Asks every agent to forget the subject and adds up their answers.
+fn forget_everywhere(
+    routes: &HashMap<String, SyncSender<Work>>,
+    request: &protocol::ForgetRequest,
+) -> protocol::ForgetReply {
+    let (tx, rx) = std::sync::mpsc::channel();
+    let asked =
+        routes.values().filter(|inbox| inbox.send(Work::Forget(request.subject.clone(), tx.clone())).is_ok()).count();
+    drop(tx);
+    let mut reply = protocol::ForgetReply {
+        protocol_version: protocol::PROTOCOL_VERSION,
+        study: request.study.clone(),
+        machine: "learner".into(),
+        subject: request.subject.clone(),
+        ..protocol::ForgetReply::default()
+    };
+    let mut answered = 0;
+    while answered < asked {
+        match rx.recv_timeout(Duration::from_secs(60)) {
+            Ok((agent, forgot)) => {
+                answered += 1;
+                if let Some(f) = forgot {
+                    reply.replay_removed += f.replay_removed;
+                    reply.replay_unattributed += f.replay_unattributed;
+                    reply.agents_marked.push(agent);
+                }
+            }
+            Err(_) => {
+                reply.error = Some(format!("{} of {asked} agents did not answer", asked - answered));
+                break;
+            }
+        }
+    }
+    reply.agents_marked.sort();
+    reply
 }

@@ -5,6 +5,7 @@
 //! study without losing or repeating a session. `state.rs` is what it persists, `recorder.rs`
 //! records every stream; at the end it writes the results and the report (`crate::report`).
 
+pub mod forget;
 pub mod recorder;
 pub mod state;
 
@@ -65,6 +66,26 @@ impl StudyDir {
     pub fn report(&self) -> PathBuf {
         self.root.join("report.md")
     }
+    /// Held by the one process that may change the directory (an orchestrator, `study forget`).
+    pub fn lock(&self) -> Result<std::fs::File, OrchestratorError> {
+        std::fs::create_dir_all(&self.root)
+            .map_err(|e| OrchestratorError::Study(format!("{}: {e}", self.root.display())))?;
+        let path = self.root.join("orchestrator.lock");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(|e| OrchestratorError::Study(format!("{}: {e}", path.display())))?;
+        if file.try_lock().is_err() {
+            return Err(OrchestratorError::Study(format!(
+                "{}: another orchestrator (or `study forget`) is working on this directory",
+                self.root.display()
+            )));
+        }
+        Ok(file)
+    }
+
     /// The recorded stream `stream` of session `session`.
     pub fn session_stream(&self, session: &str, stream: &str) -> PathBuf {
         self.recordings().join("sessions").join(session).join(format!("{stream}.jsonl"))
@@ -133,6 +154,7 @@ pub fn open_state(study: &Study, dir: &StudyDir) -> Result<StudyState, Orchestra
         orchestrator_starts: 1,
         sessions,
         complete: false,
+        forgotten: Vec::new(),
     };
     state.save(&dir.state())?;
     Ok(state)
@@ -369,6 +391,7 @@ pub fn run_orchestrator(
     progress: &(dyn Fn(&Progress) + Sync),
 ) -> Result<StudyState, OrchestratorError> {
     let dir = StudyDir::new(dir);
+    let _lock = dir.lock()?;
     let state = open_state(study, &dir)?;
     let keys = StudyKeys::new(study.id()).map_err(|e| OrchestratorError::Study(e.to_string()))?;
     let recorder =

@@ -100,6 +100,21 @@ pub struct StudyState {
     /// The sessions in the order they are scheduled (see `assignment.json`).
     pub sessions: Vec<SessionState>,
     pub complete: bool,
+    /// Subjects withdrawn with `blendlab study forget`, and what each machine deleted.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub forgotten: Vec<ForgottenSubject>,
+}
+
+/// A withdrawn subject: their recordings are gone from the study directory, and the machines
+/// that answered deleted what they held; `agents_marked` learnt from them and cannot un-learn.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ForgottenSubject {
+    pub subject: String,
+    pub at_unix_s: f64,
+    pub sessions: Vec<String>,
+    pub recording_files_removed: u64,
+    pub machines: Vec<crate::protocol::ForgetReply>,
+    pub agents_marked: Vec<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -186,6 +201,7 @@ mod tests {
             orchestrator_starts: 1,
             sessions: vec![session],
             complete: false,
+            forgotten: Vec::new(),
         };
         let path = dir.path().join("state.json");
         state.save(&path).expect("save");

@@ -12,6 +12,7 @@ use zenoh::Wait as _;
 use zenoh::qos::CongestionControl;
 
 use super::emotion_slot::EmotionSlot;
+use super::outbox::{Outbox, OutboxSettings};
 use super::session::{StationError, StationLink};
 use crate::clock::{ClockOffset, ClockSync};
 use crate::protocol::{
@@ -69,8 +70,6 @@ pub struct ZenohStationLink {
     clock: ClockSync,
     published_offset: Option<ClockOffset>,
     outbox: Arc<Outbox>,
-    resend_after: Duration,
-    last_resend_check: Instant,
     /// Training trial this session starts at (a re-run of an interrupted one), for the learner.
     first_trial: u32,
     /// The learner's answer when it refused a registration.
@@ -78,7 +77,6 @@ pub struct ZenohStationLink {
     /// The learner has answered this session's registration: until then its transitions would
     /// be refused, so no policy is used, however it arrived.
     registered: std::sync::atomic::AtomicBool,
-    _ack_subscriber: zenoh::pubsub::Subscriber<()>,
     _policy_subscriber: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::liveliness::LivelinessToken,
 }
@@ -90,6 +88,7 @@ impl std::fmt::Debug for ZenohStationLink {
 }
 
 impl ZenohStationLink {
+    /// A link whose outbox is in memory only: for stations that share the learner's process.
     pub fn open(
         session: &zenoh::Session,
         study: &Study,
@@ -97,8 +96,30 @@ impl ZenohStationLink {
         session_id: &str,
         metrics: Option<Arc<Metrics>>,
     ) -> Result<Self, StationError> {
+        let outbox = open_outbox(session, study, &subject.station, None)?;
+        Self::open_with_outbox(session, study, subject, session_id, metrics, outbox)
+    }
+
+    /// A link whose transitions go through `outbox` (the station's durable one).
+    pub fn open_with_outbox(
+        session: &zenoh::Session,
+        study: &Study,
+        subject: &ResolvedSubject,
+        session_id: &str,
+        metrics: Option<Arc<Metrics>>,
+        outbox: Arc<Outbox>,
+    ) -> Result<Self, StationError> {
         let station = subject.station.clone();
         let fail = |m: String| StationError::Link { station: station.clone(), message: m };
+        if outbox.station() != station {
+            return Err(fail(format!("the outbox belongs to station `{}`", outbox.station())));
+        }
+        if outbox.recovered().iter().any(|r| r.session == session_id) {
+            return Err(fail(format!(
+                "session `{session_id}` has transitions left from an earlier run in the outbox: a session cannot \
+                 start again under the same id (the orchestrator re-runs an interrupted one under a new attempt id)"
+            )));
+        }
         let keys = StudyKeys::new(study.id()).map_err(|e| fail(e.to_string()))?;
         let slot = Arc::new(PolicySlot::default());
         let rejected = Arc::new(AtomicU64::new(0));
@@ -132,27 +153,6 @@ impl ZenohStationLink {
         } else {
             None
         };
-        let outbox = Arc::new(Outbox::default());
-        let ack_key = keys.ack(&station).map_err(|e| fail(e.to_string()))?;
-        let ack_subscriber = {
-            let (outbox, study_id, session_id) = (outbox.clone(), study.id().to_string(), session_id.to_string());
-            session
-                .declare_subscriber(&ack_key)
-                .callback(move |sample| {
-                    let bytes = sample.payload().to_bytes();
-                    if bytes.len() > protocol::limits::ACK {
-                        return;
-                    }
-                    if let Ok(ack) = serde_json::from_slice::<protocol::AckBody>(&bytes)
-                        && ack.study == study_id
-                        && ack.session == session_id
-                    {
-                        outbox.acknowledge(ack.acked_through);
-                    }
-                })
-                .wait()
-                .map_err(|e| fail(format!("subscribing to {ack_key}: {e}")))?
-        };
         let alive_key = keys.alive("station", &station).map_err(|e| fail(e.to_string()))?;
         let alive =
             session.liveliness().declare_token(&alive_key).wait().map_err(|e| fail(format!("liveliness: {e}")))?;
@@ -179,12 +179,9 @@ impl ZenohStationLink {
             ),
             published_offset: None,
             outbox,
-            resend_after: Duration::from_secs_f64(study.file.station.resend_after_s),
-            last_resend_check: Instant::now(),
             first_trial: 0,
             register_refusal: std::sync::Mutex::new(None),
             registered: std::sync::atomic::AtomicBool::new(false),
-            _ack_subscriber: ack_subscriber,
             _policy_subscriber: subscriber,
             _alive: alive,
         })
@@ -207,16 +204,6 @@ impl ZenohStationLink {
     }
 
     fn put<T: Serialize>(&mut self, stream: Stream, body: T, reliable: bool) -> Result<(), StationError> {
-        self.put_returning(stream, body, reliable).map(|_| ())
-    }
-
-    /// Publishes and returns (sequence number, key, payload), for the outbox.
-    fn put_returning<T: Serialize>(
-        &mut self,
-        stream: Stream,
-        body: T,
-        reliable: bool,
-    ) -> Result<(u64, String, Vec<u8>), StationError> {
         let key = match stream {
             Stream::Emotion => self.keys.emotion(&self.station),
             Stream::Decision => self.keys.decision(&self.station),
@@ -226,28 +213,15 @@ impl ZenohStationLink {
         }
         .map_err(|e| self.fail(e.to_string()))?;
         let envelope = self.envelope(stream, body);
-        let seq = envelope.seq;
         let bytes = serde_json::to_vec(&envelope).map_err(|e| self.fail(e.to_string()))?;
-        // Transitions and status must arrive; viewers' streams may drop under congestion.
+        // Status must arrive; viewers' streams may drop under congestion. Transitions go
+        // through the outbox.
         let congestion = if reliable { CongestionControl::Block } else { CongestionControl::Drop };
         self.session
-            .put(&key, bytes.clone())
+            .put(&key, bytes)
             .congestion_control(congestion)
             .wait()
-            .map_err(|e| self.fail(format!("put on {key}: {e}")))?;
-        Ok((seq, key, bytes))
-    }
-
-    /// Sends again what the learner has not acknowledged within `resend_after`.
-    fn resend_overdue(&mut self) -> Result<(), StationError> {
-        for (key, bytes) in self.outbox.overdue(self.resend_after) {
-            self.session
-                .put(&key, bytes)
-                .congestion_control(CongestionControl::Block)
-                .wait()
-                .map_err(|e| self.fail(format!("resending on {key}: {e}")))?;
-        }
-        Ok(())
+            .map_err(|e| self.fail(format!("put on {key}: {e}")))
     }
 
     fn fail(&self, message: String) -> StationError {
@@ -306,74 +280,31 @@ pub fn unix_now_s() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
 }
 
-/// Transitions published but not yet acknowledged, by sequence number (bounded by
-/// [`MAX_UNACKED`]; in memory: it outlives a learner's crash or a partition, not the station's).
-#[derive(Debug, Default)]
-struct Outbox {
-    held: Mutex<std::collections::BTreeMap<u64, Unacked>>,
-    resent: AtomicU64,
-}
-
-#[derive(Debug)]
-struct Unacked {
-    key: String,
-    bytes: Vec<u8>,
-    sent: Instant,
-}
-
-/// A whole paper session is 360 transitions; this is hours of a learner being away.
-const MAX_UNACKED: usize = 100_000;
-
-impl Outbox {
-    fn hold(&self, seq: u64, key: String, bytes: Vec<u8>) {
-        if let Ok(mut held) = self.held.lock() {
-            held.insert(seq, Unacked { key, bytes, sent: Instant::now() });
-        }
-    }
-
-    fn acknowledge(&self, through: u64) {
-        if let Ok(mut held) = self.held.lock() {
-            *held = held.split_off(&(through + 1));
-        }
-    }
-
-    fn len(&self) -> usize {
-        self.held.lock().map_or(0, |h| h.len())
-    }
-
-    /// The overdue ones, marked as sent now.
-    fn overdue(&self, after: Duration) -> Vec<(String, Vec<u8>)> {
-        let Ok(mut held) = self.held.lock() else { return Vec::new() };
-        let now = Instant::now();
-        let due: Vec<(String, Vec<u8>)> = held
-            .values_mut()
-            .filter(|u| now.duration_since(u.sent) >= after)
-            .map(|u| {
-                u.sent = now;
-                (u.key.clone(), u.bytes.clone())
-            })
-            .collect();
-        self.resent.fetch_add(due.len() as u64, Ordering::Relaxed);
-        due
-    }
+/// The outbox of `station` under `dir` (`None`: in memory), with the study's resend settings.
+pub fn open_outbox(
+    session: &zenoh::Session,
+    study: &Study,
+    station: &str,
+    dir: Option<std::path::PathBuf>,
+) -> Result<Arc<Outbox>, StationError> {
+    let fail = |m: String| StationError::Link { station: station.into(), message: m };
+    let keys = StudyKeys::new(study.id()).map_err(|e| fail(e.to_string()))?;
+    let s = &study.file.station;
+    let settings = OutboxSettings::new(dir, s.resend_after_s, s.resend_max_interval_s);
+    Outbox::open(session, &keys, station, settings).map(Arc::new).map_err(|e| fail(e.to_string()))
 }
 
 impl StationLink for ZenohStationLink {
     fn unacknowledged(&self) -> u64 {
-        self.outbox.len() as u64
+        self.outbox.unacknowledged(&self.session_id)
     }
 
     fn resent(&self) -> u64 {
-        self.outbox.resent.load(Ordering::Relaxed)
+        self.outbox.resent(&self.session_id)
     }
 
     fn settle(&mut self, timeout: Duration) -> Result<u64, StationError> {
-        let deadline = Instant::now() + timeout;
-        while self.outbox.len() > 0 && Instant::now() < deadline {
-            self.resend_overdue()?;
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        Ok(self.outbox.len() as u64)
+        Ok(self.outbox.settle(&self.session_id, timeout))
     }
 
     fn publish_emotion(&mut self, samples: &[FaceSample]) -> Result<(), StationError> {
@@ -403,13 +334,13 @@ impl StationLink for ZenohStationLink {
     }
 
     fn publish_transition(&mut self, body: TransitionBody) -> Result<(), StationError> {
-        if self.outbox.len() >= MAX_UNACKED {
-            return Err(self.fail(format!(
-                "{MAX_UNACKED} transitions unacknowledged: the learner has been unreachable too long to hold more"
-            )));
-        }
-        let (seq, key, bytes) = self.put_returning(Stream::Transition, body, true)?;
-        self.outbox.hold(seq, key, bytes);
+        let key = self.keys.transition(&self.station).map_err(|e| self.fail(e.to_string()))?;
+        let envelope = self.envelope(Stream::Transition, body);
+        let seq = envelope.seq;
+        let bytes = serde_json::to_vec(&envelope).map_err(|e| self.fail(e.to_string()))?;
+        self.outbox
+            .send(&self.session, &self.session_id, &self.subject, seq, &key, bytes)
+            .map_err(|e| self.fail(e.to_string()))?;
         if let Some(m) = &self.metrics {
             m.station.transitions_sent.with_label_values(&[self.station.as_str()]).inc();
         }
@@ -417,12 +348,6 @@ impl StationLink for ZenohStationLink {
     }
 
     fn stepped(&mut self, disturbed: bool, emotion_age_s: f64, stale: bool) {
-        if self.last_resend_check.elapsed() >= Duration::from_millis(250) {
-            self.last_resend_check = Instant::now();
-            if let Err(e) = self.resend_overdue() {
-                eprintln!("{e}");
-            }
-        }
         let Some(m) = &self.metrics else { return };
         let st = [self.station.as_str()];
         m.station.env_steps.with_label_values(&st).inc();

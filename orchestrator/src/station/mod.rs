@@ -6,5 +6,6 @@
 
 pub mod emotion_slot;
 pub mod link;
+pub mod outbox;
 pub mod session;
 pub mod worker;

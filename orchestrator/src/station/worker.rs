@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use zenoh::Wait as _;
 
-use super::link::ZenohStationLink;
+use super::link::{ZenohStationLink, open_outbox};
 use super::session::{StationError, StationLink as _, run_session_from};
 use crate::protocol::{self, StudyKeys, WorkerCommand, WorkerState, limits, valid_id};
 use crate::study::Study;
@@ -33,6 +33,7 @@ pub fn run_worker(
     study: &Study,
     worker: &str,
     metrics: Option<Arc<Metrics>>,
+    outbox_dir: Option<std::path::PathBuf>,
     stop: Arc<AtomicBool>,
     on_event: &(dyn Fn(&str) + Sync),
 ) -> Result<(), WorkerError> {
@@ -41,6 +42,16 @@ pub fn run_worker(
         return Err(fail(format!("`{worker}` is not 1-64 of A-Z a-z 0-9 _ -")));
     }
     let keys = StudyKeys::new(study.id()).map_err(|e| fail(e.to_string()))?;
+    // Before anything is announced: what a killed predecessor held goes out again first.
+    let outbox = open_outbox(session, study, worker, outbox_dir).map_err(|e| fail(e.to_string()))?;
+    for r in outbox.recovered() {
+        on_event(&format!(
+            "worker {worker}: resending {} unacknowledged transitions of session {} from the outbox{}",
+            r.transitions,
+            r.session,
+            if r.torn_lines > 0 { format!(" ({} torn line cut off)", r.torn_lines) } else { String::new() }
+        ));
+    }
     let shared = Arc::new(Shared { state: Mutex::new(idle(study.id(), worker)) });
     let (assign_tx, assignments) = std::sync::mpsc::channel::<(String, String, u32)>();
     let queryable = {
@@ -98,6 +109,34 @@ pub fn run_worker(
             .wait()
             .map_err(|e| fail(format!("declaring the command queryable: {e}")))?
     };
+    let _forget = {
+        let (outbox, study_id, machine) = (outbox.clone(), study.id().to_string(), format!("worker/{worker}"));
+        session
+            .declare_queryable(keys.forget())
+            .callback(move |query| {
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let answer = protocol::ForgetRequest::decode(&study_id, &bytes).and_then(|request| {
+                    let gone = outbox.forget_subject(&request.subject).map_err(|e| e.to_string())?;
+                    Ok(protocol::ForgetReply {
+                        protocol_version: protocol::PROTOCOL_VERSION,
+                        study: study_id.clone(),
+                        machine: machine.clone(),
+                        subject: request.subject,
+                        outbox_removed: gone.transitions,
+                        files_removed: gone.files,
+                        ..protocol::ForgetReply::default()
+                    })
+                });
+                let _ = match answer {
+                    Ok(reply) => {
+                        query.reply(query.key_expr().clone(), serde_json::to_vec(&reply).unwrap_or_default()).wait()
+                    }
+                    Err(reason) => query.reply_err(reason).wait(),
+                };
+            })
+            .wait()
+            .map_err(|e| fail(format!("declaring the forget queryable: {e}")))?
+    };
     let _alive = session
         .liveliness()
         .declare_token(keys.alive("worker", worker).map_err(|e| fail(e.to_string()))?)
@@ -117,8 +156,15 @@ pub fn run_worker(
         subject.station = worker.to_string();
         on_event(&format!("worker {worker}: session {session_id} of {subject_id} from stage {first_stage}"));
         let outcome = (|| -> Result<_, StationError> {
-            let mut link = ZenohStationLink::open(session, study, &subject, &session_id, metrics.clone())?
-                .starting_at_trial(first_stage);
+            let mut link = ZenohStationLink::open_with_outbox(
+                session,
+                study,
+                &subject,
+                &session_id,
+                metrics.clone(),
+                outbox.clone(),
+            )?
+            .starting_at_trial(first_stage);
             let result = run_session_from(study, &subject, &autopilot, &mut link, first_stage, &mut |stage| {
                 if let Ok(mut state) = shared.state.lock() {
                     state.stages.push(stage.clone());

@@ -14,7 +14,7 @@
 //! [station]    # pace = "simulated" | "real_time", face_rate_hz, stale_emotion_s,
 //!              # lockstep_timeout_s, register_timeout_s, game_state_period_steps,
 //!              # emotion_source = "synthetic" | "external", clock_sync_period_s,
-//!              # resend_after_s, final_ack_timeout_s
+//!              # resend_after_s, resend_max_interval_s, final_ack_timeout_s
 //! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
 //!              # reward_scale, learning_starts_transitions, seed, torch_threads, device,
 //!              # checkpoint_period_s
@@ -24,7 +24,8 @@
 //! [[cross_subject]] # kind = "leave_one_out" | "k_fold" | "matrix", subjects (default: all), k,
 //!              # gradient_steps (default: what a personal agent takes), evaluation_trials
 //! [deployment] # tls_root_ca_file, tls_router_certificate_file, tls_router_private_key_file,
-//!              # credentials_file, station_users, learner_users, viewer_users (see net_security)
+//!              # credentials_file, station_users, learner_users, viewer_users, orchestrator_users
+//!              # (see net_security)
 //! [[subjects]] # id, profile, agent (default: the subject's own), station (default: st-<id>), seed
 //! ```
 
@@ -160,6 +161,9 @@ pub struct StationSection {
     /// A transition not acknowledged by the learner this long after its publication is sent
     /// again (the learner drops repeats); longer than the learner's `checkpoint_period_s`.
     pub resend_after_s: f64,
+    /// Each further resend of the same transition waits twice as long as the one before, up
+    /// to this; an acknowledgement or the learner's reappearance resends at once.
+    pub resend_max_interval_s: f64,
     /// At the end of a session, how long a station waits for its last acknowledgements.
     pub final_ack_timeout_s: f64,
 }
@@ -183,6 +187,7 @@ impl Default for StationSection {
             emotion_source: EmotionSource::Synthetic,
             clock_sync_period_s: 5.0,
             resend_after_s: 5.0,
+            resend_max_interval_s: 30.0,
             final_ack_timeout_s: 60.0,
         }
     }
@@ -588,6 +593,7 @@ fn check_numbers(file: &StudyFile) -> Result<(), (&'static str, String)> {
         ("register_timeout_s", file.station.register_timeout_s),
         ("clock_sync_period_s", file.station.clock_sync_period_s),
         ("resend_after_s", file.station.resend_after_s),
+        ("resend_max_interval_s", file.station.resend_max_interval_s),
         ("final_ack_timeout_s", file.station.final_ack_timeout_s),
         ("checkpoint_period_s", file.learner.checkpoint_period_s),
         ("learning_rate", file.learner.learning_rate),

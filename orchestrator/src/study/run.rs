@@ -15,7 +15,7 @@ use super::results::{StudyResults, subject_result};
 use super::{ResolvedSubject, Study};
 use crate::learner::service::{LearnerOptions, LearnerReport, run_learner};
 use crate::net;
-use crate::station::link::ZenohStationLink;
+use crate::station::link::{ZenohStationLink, open_outbox};
 use crate::station::session::{SessionResult, run_session};
 use crate::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
 use crate::telemetry::Metrics;
@@ -62,6 +62,19 @@ pub fn run_stations_with_metrics(
     metrics: Option<Arc<Metrics>>,
     progress: &(dyn Fn(&SessionResult) + Sync),
 ) -> Result<Vec<SessionResult>, RunError> {
+    run_stations_durable(session, study, subjects, metrics, None, progress)
+}
+
+/// [`run_stations_with_metrics`], each station's outbox on disk in `outbox_root/<station>`
+/// (in memory without a root).
+pub fn run_stations_durable(
+    session: &zenoh::Session,
+    study: &Study,
+    subjects: &[ResolvedSubject],
+    metrics: Option<Arc<Metrics>>,
+    outbox_root: Option<&std::path::Path>,
+    progress: &(dyn Fn(&SessionResult) + Sync),
+) -> Result<Vec<SessionResult>, RunError> {
     std::thread::scope(|scope| {
         let handles: Vec<_> = subjects
             .iter()
@@ -71,7 +84,22 @@ pub fn run_stations_with_metrics(
                     tch::set_num_threads(study.file.learner.torch_threads);
                     let autopilot = builtin_policy(tch::Device::Cpu)
                         .map_err(|e| RunError::Thread(format!("loading the autopilot: {e}")))?;
-                    let mut link = ZenohStationLink::open(session, study, subject, &session_id(subject), metrics)?;
+                    let dir = outbox_root.map(|root| root.join(&subject.station));
+                    let outbox = open_outbox(session, study, &subject.station, dir)?;
+                    for r in outbox.recovered() {
+                        eprintln!(
+                            "station {}: resending {} unacknowledged transitions of session {} from its outbox",
+                            subject.station, r.transitions, r.session
+                        );
+                    }
+                    let mut link = ZenohStationLink::open_with_outbox(
+                        session,
+                        study,
+                        subject,
+                        &session_id(subject),
+                        metrics,
+                        outbox,
+                    )?;
                     let result = run_session(study, subject, &autopilot, &mut link);
                     if let Err(e) = &result {
                         use crate::station::session::StationLink as _;
