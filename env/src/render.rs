@@ -234,9 +234,24 @@ fn draw_flames(scene: &Scene, frame: &mut Frame) {
     }
 }
 
+/// 8-bit RGB pixels to a window's 32-bit `0x00RRGGBB` words (minifb's, X11's TrueColor), one
+/// per pixel; here rather than in the window's crate so that it runs optimised in every build.
+pub fn rgb_to_0rgb(rgb: &[u8], out: &mut [u32]) {
+    for (px, word) in rgb.chunks_exact(3).zip(out.iter_mut()) {
+        *word = (u32::from(px[0]) << 16) | (u32::from(px[1]) << 8) | u32::from(px[2]);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn window_words_carry_red_green_blue_in_that_order() {
+        let mut words = [0u32; 2];
+        rgb_to_0rgb(&[0x12, 0x34, 0x56, 0xFF, 0x00, 0x80], &mut words);
+        assert_eq!(words, [0x0012_3456, 0x00FF_0080]);
+    }
 
     #[test]
     fn polygon_fill_covers_a_square_exactly() {

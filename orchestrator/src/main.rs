@@ -48,7 +48,7 @@ enum Command {
     /// The central SAC learner of a study, as its own process.
     Learner(cli::parts::LearnerArgs),
     /// Simulated stations of a study (some or all of its subjects), as their own process.
-    Station(cli::parts::StationArgs),
+    Station(Box<cli::parts::StationArgs>),
     /// This machine's clock offset to a study's reference clock, as its stations measure it.
     Clock(cli::clock::ClockArgs),
     /// Schedule a study's sessions on the station workers of its router; resumable.
@@ -59,6 +59,11 @@ enum Command {
     /// Replays of recorded sessions.
     #[command(subcommand)]
     Replay(cli::orchestrate::ReplayCommand),
+    /// A practice flight at the keyboard (the human station's window, no learner).
+    Play(Box<cli::human::PlayArgs>),
+    /// A human station's face records (kept on the station, opt-in).
+    #[command(subcommand)]
+    Faces(cli::human::FacesCommand),
     /// Record a running study's signals in Rerun (an .rrd, and a live viewer), or write its blueprint.
     Viz(cli::viz::VizArgs),
 }
@@ -78,8 +83,10 @@ async fn main() -> ExitCode {
         Command::Demo(args) => tokio::task::block_in_place(|| cli::study::demo(args)),
         Command::Study(command) => tokio::task::block_in_place(|| cli::study::run(command)),
         Command::Router(args) => cli::parts::router(args).await,
+        Command::Play(args) => tokio::task::block_in_place(|| cli::human::run_play(*args)),
+        Command::Faces(command) => cli::human::faces(command),
         Command::Learner(args) => cli::parts::learner(args).await,
-        Command::Station(args) => cli::parts::station(args).await,
+        Command::Station(args) => cli::parts::station(*args).await,
         Command::Viz(args) => cli::viz::run(args).await,
         Command::Orchestrator(args) => cli::orchestrate::orchestrator(args).await,
         Command::Replay(command) => tokio::task::block_in_place(|| cli::orchestrate::replay(command)),

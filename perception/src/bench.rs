@@ -106,3 +106,22 @@ pub fn measure(perceiver: &mut Perceiver, frames: &[Mat]) -> Result<LatencyRepor
         full_detection_frames: detections,
     })
 }
+
+/// Writes `frames` as a Motion-JPEG AVI at `fps` (OpenCV's own writer: no codec library
+/// needed), so that a video of a moving face can stand in for a camera (`video:FILE`).
+pub fn write_video(frames: &[Mat], path: &std::path::Path, fps: f64) -> Result<(), PerceptionError> {
+    use opencv::videoio::{CAP_OPENCV_MJPEG, VideoWriter, VideoWriterTrait as _, VideoWriterTraitConst as _};
+    let fail = |m: String| PerceptionError::Frame(format!("{}: {m}", path.display()));
+    let first = frames.first().ok_or_else(|| fail("no frames to write".into()))?;
+    let size = Size::new(first.cols(), first.rows());
+    let fourcc = VideoWriter::fourcc('M', 'J', 'P', 'G').map_err(|e| fail(e.to_string()))?;
+    let mut writer = VideoWriter::new_with_backend(path, CAP_OPENCV_MJPEG, fourcc, fps, size, true)
+        .map_err(|e| fail(e.to_string()))?;
+    if !writer.is_opened().map_err(|e| fail(e.to_string()))? {
+        return Err(fail("OpenCV's MJPEG writer did not open".into()));
+    }
+    for frame in frames {
+        writer.write(frame).map_err(|e| fail(e.to_string()))?;
+    }
+    writer.release().map_err(|e| fail(e.to_string()))
+}

@@ -4,6 +4,7 @@ pub mod agents;
 pub mod autopilot;
 pub mod checks;
 pub mod clock;
+pub mod human;
 pub mod lander;
 pub mod orchestrate;
 pub mod parts;

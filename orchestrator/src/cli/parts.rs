@@ -79,6 +79,13 @@ pub struct StationArgs {
     /// Serve Prometheus metrics on this address (e.g. 127.0.0.1:9465; port 0 picks one).
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
+    /// A person flies (the game window, the keyboard, `--source` as the camera) as the one
+    /// subject named by `--subjects`.
+    #[arg(long, requires = "source", conflicts_with = "worker")]
+    human: bool,
+    #[command(flatten)]
+    person: super::human::HumanArgs,
+    /// With --human: `{"sessions": [...], "human": {...}}` (frame times, keys, camera).
     #[arg(long)]
     json: bool,
 }
@@ -222,6 +229,41 @@ pub async fn station(args: StationArgs) -> anyhow::Result<ExitCode> {
     };
     let json = args.json;
     let (metrics, _server) = super::serve_metrics(args.metrics, args.json)?;
+    if args.human {
+        let [subject] = subjects.as_slice() else {
+            bail!("--human flies one subject: name it with --subjects (the study has {})", subjects.len());
+        };
+        let subject = subject.clone();
+        let (report, result) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+            let session = client(&args.connect, &study, args.credentials.as_deref())?;
+            let session_id = blendlab_orchestrator::study::run::session_id(&subject);
+            let outcome = blendlab_orchestrator::station::human::run_human_session(
+                &session,
+                &study,
+                &subject,
+                &session_id,
+                args.person.options(),
+                args.person.perceiver(),
+                Some(outbox_root.join(&subject.station)),
+                metrics,
+            );
+            let _ = zenoh::Wait::wait(session.close());
+            let (result, report) = outcome?;
+            Ok((report, result))
+        })
+        .await
+        .context("the station's thread")??;
+        if json {
+            println!("{}", serde_json::json!({"sessions": [result], "human": report}));
+        } else {
+            eprintln!(
+                "station {}: session of {} done, stage means {:?}",
+                result.station, result.subject, result.stage_means
+            );
+            super::human::print_report(&report);
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
     let results = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
         let session = client(&args.connect, &study, args.credentials.as_deref())?;
         let results = run_stations_durable(&session, &study, &subjects, metrics, Some(&outbox_root), &|r| {

@@ -5,6 +5,7 @@
 //! orchestrator gives sessions to.
 
 pub mod emotion_slot;
+pub mod human;
 pub mod link;
 pub mod outbox;
 pub mod session;

@@ -37,7 +37,52 @@ pub enum StationError {
     BadPolicy { station: String, agent: String, message: String },
     #[error("station `{station}`: {message}")]
     Game { station: String, message: String },
+    #[error("station `{station}`: session aborted by the experimenter ({reason})")]
+    Aborted { station: String, reason: String },
 }
+
+/// What the step a front end is shown: the heads-up display of a human station.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepView {
+    pub phase: &'static str,
+    /// Training trial, or the stage an evaluation block follows.
+    pub stage: u32,
+    pub autopilot_flies: bool,
+    pub stale_emotion: bool,
+    pub disturbed: bool,
+    pub game_step: u64,
+    pub trial_steps: u64,
+    pub steps_per_s: f64,
+    pub outcome: Option<Outcome>,
+}
+
+/// A station's person-facing side (the window, the keys and the camera of a human station);
+/// a synthetic station has none ([`Headless`]). Every method is called on the session's thread.
+pub trait FrontEnd {
+    /// Who flies a new trial: `None` is the subject's synthetic pilot.
+    fn operator(&mut self) -> Option<crate::subjects::trial::Operator> {
+        None
+    }
+    /// Before a trial: the start screen, a countdown. An error aborts the session.
+    fn before_trial(&mut self, _phase: &'static str, _stage: u32, _trial: u32) -> Result<(), StationError> {
+        Ok(())
+    }
+    /// After every game step, with the trial as it is now. Where an experimenter's pause holds
+    /// the game and an abort ends the session.
+    fn after_step(&mut self, _trial: &BlendingTrial, _view: &StepView) -> Result<(), StationError> {
+        Ok(())
+    }
+    /// A training decision was taken (a face record's moment).
+    fn decided(&mut self, _decision: &DecisionBody, _disturbed: bool) {}
+    /// The session's state changed (`registering`, `training`, `offline_wait`, ...).
+    fn state(&mut self, _state: &str) {}
+}
+
+/// No window, no keys, no camera: the synthetic station.
+#[derive(Debug, Default)]
+pub struct Headless;
+
+impl FrontEnd for Headless {}
 
 /// The station's side of the network.
 pub trait StationLink {
@@ -122,6 +167,7 @@ struct Session<'a, L: StationLink> {
     subject: &'a ResolvedSubject,
     autopilot: &'a A2cPolicy,
     link: &'a mut L,
+    front: &'a mut dyn FrontEnd,
     held: Held,
     status: StationStatusBody,
     external: bool,
@@ -194,6 +240,7 @@ impl<L: StationLink> Session<'_, L> {
     }
 
     fn set_state(&mut self, state: &str) -> Result<(), StationError> {
+        self.front.state(state);
         self.status.state = state.into();
         self.link.publish_status(self.status.clone())
     }
@@ -206,7 +253,7 @@ impl<L: StationLink> Session<'_, L> {
         trial: &mut BlendingTrial,
         steps: u32,
         autopilot_flies: bool,
-        phase: &str,
+        phase: &'static str,
         trial_index: u32,
         trial_reward: &mut f64,
         pacer: &mut Pacer,
@@ -236,6 +283,18 @@ impl<L: StationLink> Session<'_, L> {
             }
             total += step.reward;
             *trial_reward += step.reward;
+            let view = StepView {
+                phase,
+                stage: trial_index,
+                autopilot_flies: autopilot,
+                stale_emotion: stale,
+                disturbed: trial.disturbed(),
+                game_step: trial.game_step(),
+                trial_steps: self.trial_steps(phase),
+                steps_per_s: self.study.file.protocol.steps_per_s,
+                outcome: step.outcome,
+            };
+            self.front.after_step(trial, &view)?;
             self.link.publish_emotion(&trial.take_face_samples())?;
             if trial.game_step().is_multiple_of(state_period) || step.outcome.is_some() {
                 self.link.publish_state(GameStateBody {
@@ -254,17 +313,33 @@ impl<L: StationLink> Session<'_, L> {
         Ok(total)
     }
 
-    fn new_trial(&self, seed: u64, evaluation: bool) -> Result<BlendingTrial, StationError> {
+    fn trial_steps(&self, phase: &str) -> u64 {
+        let p = &self.study.file.protocol;
+        if phase == "evaluation" {
+            u64::from(p.evaluation_trial_steps)
+        } else {
+            u64::from(p.decisions_per_trial) * u64::from(p.decision_period_steps)
+        }
+    }
+
+    fn new_trial(&mut self, seed: u64, evaluation: bool) -> Result<BlendingTrial, StationError> {
         let p = &self.study.file.protocol;
         let disturbance = if evaluation { p.evaluation_disturbance() } else { p.disturbance };
-        BlendingTrial::with_disturbance(
-            &self.subject.profile,
-            disturbance.kind(),
-            p.steps_per_s,
-            self.study.file.station.face_rate_hz,
-            seed,
-        )
-        .map_err(|e| self.err(e))
+        let rate = self.study.file.station.face_rate_hz;
+        let trial = match self.front.operator() {
+            None => {
+                BlendingTrial::with_disturbance(&self.subject.profile, disturbance.kind(), p.steps_per_s, rate, seed)
+            }
+            Some(operator) => BlendingTrial::with_operator(
+                &self.subject.profile,
+                crate::subjects::trial::default_disturbance(disturbance.kind(), p.steps_per_s, seed),
+                operator,
+                p.steps_per_s,
+                rate,
+                seed,
+            ),
+        };
+        trial.map_err(|e| self.err(e))
     }
 }
 
@@ -279,7 +354,7 @@ fn outcome_name(outcome: Outcome) -> String {
 }
 
 /// Real-time pacing: one step per `1 / steps_per_s` of wall-clock time; nothing when simulated.
-struct Pacer {
+pub(crate) struct Pacer {
     period: Option<Duration>,
     next: Instant,
 }
@@ -290,7 +365,11 @@ impl Pacer {
         Self { period, next: Instant::now() }
     }
 
-    fn tick(&mut self) {
+    pub(crate) fn real_time(steps_per_s: f64) -> Self {
+        Self::new(Pace::RealTime, steps_per_s)
+    }
+
+    pub(crate) fn tick(&mut self) {
         if let Some(period) = self.period {
             self.next += period;
             let now = Instant::now();
@@ -342,9 +421,47 @@ pub fn run_session_from<L: StationLink>(
     first_stage: u32,
     on_stage: &mut dyn FnMut(&StageRecord),
 ) -> Result<SessionResult, StationError> {
+    run_session_with(study, subject, autopilot, link, first_stage, on_stage, &mut Headless)
+}
+
+/// [`run_session_from`] with a person-facing `front` end (a human station's window, keys and
+/// camera). An abort from it still waits for the learner to acknowledge what was sent, so that
+/// nothing already recorded is lost.
+pub fn run_session_with<L: StationLink>(
+    study: &Study,
+    subject: &ResolvedSubject,
+    autopilot: &A2cPolicy,
+    link: &mut L,
+    first_stage: u32,
+    on_stage: &mut dyn FnMut(&StageRecord),
+    front: &mut dyn FrontEnd,
+) -> Result<SessionResult, StationError> {
+    let outcome = session_body(study, subject, autopilot, link, first_stage, on_stage, front);
+    if let Err(StationError::Aborted { .. }) = &outcome {
+        let left = link.settle(Duration::from_secs_f64(study.file.station.final_ack_timeout_s))?;
+        if left > 0 {
+            eprintln!(
+                "station {}: aborted with {left} transitions unacknowledged (kept in the outbox)",
+                subject.station
+            );
+        }
+    }
+    outcome
+}
+
+fn session_body<L: StationLink>(
+    study: &Study,
+    subject: &ResolvedSubject,
+    autopilot: &A2cPolicy,
+    link: &mut L,
+    first_stage: u32,
+    on_stage: &mut dyn FnMut(&StageRecord),
+    front: &mut dyn FrontEnd,
+) -> Result<SessionResult, StationError> {
     let p = study.file.protocol.clone();
     let register_timeout = Duration::from_secs_f64(study.file.station.register_timeout_s);
     let mut status = StationStatusBody::new("registering", &subject.agent);
+    front.state("registering");
     link.publish_status(status.clone())?;
     let registered = link.await_policy(&|_| true, register_timeout)?;
     let (header, bytes) = registered.ok_or_else(|| StationError::NoPolicy {
@@ -366,6 +483,7 @@ pub fn run_session_from<L: StationLink>(
         subject,
         autopilot,
         link,
+        front,
         held: Held { header, policy },
         status,
         external: study.file.station.emotion_source == EmotionSource::External,
@@ -419,6 +537,7 @@ pub fn run_session_from<L: StationLink>(
             continue;
         }
         s.set_state("training")?;
+        s.front.before_trial("training", t, t)?;
         let mut trial = s.new_trial(trial_seed(training_seed_block(subject.seed), t), false)?;
         let mut trial_reward = 0.0;
         for d in 0..dpt {
@@ -447,6 +566,9 @@ pub fn run_session_from<L: StationLink>(
                 policy_version: s.held.header.policy_version,
                 stale_emotion: stale_now,
             });
+            if let Some(decision) = &s.unpublished_decision {
+                s.front.decided(decision, trial.disturbed());
+            }
             result.decisions += 1;
             result.human_decisions += u64::from(human);
             let reward =
@@ -518,6 +640,7 @@ fn evaluate<L: StationLink>(s: &mut Session<'_, L>, pacer: &mut Pacer, stage: u3
     let eval_seed = s.study.evaluation_seed();
     let mut rewards = Vec::new();
     for i in 0..p.evaluation_trials {
+        s.front.before_trial("evaluation", stage, i)?;
         let mut trial = s.new_trial(trial_seed(eval_seed, i), true)?;
         let mut total = 0.0;
         let mut done = 0;

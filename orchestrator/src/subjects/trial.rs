@@ -1,7 +1,8 @@
-//! One subject's trial of continuous play, window by window: the synthetic pilot flies unless
-//! the autopilot has the window, the fog follows the default schedule (its seconds at the study's
-//! rate), and the synthetic face reacts to the latent state the game implies. The sync core of a
-//! station, shared by the baselines and the in-process blending probe.
+//! One subject's trial of continuous play, window by window: the operator (the synthetic pilot,
+//! or a person at the keyboard) flies unless the autopilot has the window, the fog follows the
+//! default schedule (its seconds at the study's rate), and the synthetic face reacts to the
+//! latent state the game implies. The sync core of a station, shared by the baselines, the
+//! in-process blending probe and the human station.
 
 use blendlab_agents::a2c::A2cPolicy;
 use blendlab_agents::autopilot::discrete_actions;
@@ -18,10 +19,48 @@ use super::baselines::BaselineError;
 /// How long after a landing or a crash the face shows it.
 const AFTERMATH_S: f64 = 2.0;
 
+/// Who flies when the autopilot does not: a person's keys, read once per step.
+pub trait HumanInput: Send + std::fmt::Debug {
+    /// The action the person's held keys ask for at game step `step`.
+    fn action(&mut self, step: u64) -> Action;
+}
+
+#[derive(Debug)]
+pub enum Operator {
+    Synthetic(Box<SyntheticPilot>),
+    Human(Box<dyn HumanInput>),
+}
+
+impl Operator {
+    fn act(&mut self, obs: &[f32; 8], visible: bool, step: u64) -> Action {
+        match self {
+            Self::Synthetic(pilot) => pilot.act(obs, visible),
+            Self::Human(input) => input.action(step),
+        }
+    }
+
+    /// Only the synthetic pilot has a belief to lose; a person's state is read from the face.
+    fn is_lost(&self) -> bool {
+        matches!(self, Self::Synthetic(pilot) if pilot.is_lost())
+    }
+
+    fn new_episode(&mut self) {
+        if let Self::Synthetic(pilot) = self {
+            pilot.new_episode();
+        }
+    }
+}
+
+/// The study's disturbance of `kind` on its default schedule (the paper's seconds at
+/// `steps_per_s`), drawn from `seed`: what every station's trials use.
+pub fn default_disturbance(kind: DisturbanceKind, steps_per_s: f64, seed: u64) -> DisturbanceConfig {
+    DisturbanceConfig { kind, schedule: ScheduleConfig::default_at(steps_per_s), seed, ..DisturbanceConfig::default() }
+}
+
 #[derive(Debug)]
 pub struct BlendingTrial {
     play: ContinuousPlay,
-    pilot: SyntheticPilot,
+    pilot: Operator,
     face: SyntheticFace,
     steps_per_s: f64,
     step: u64,
@@ -60,12 +99,21 @@ impl BlendingTrial {
         face_rate_hz: f64,
         seed: u64,
     ) -> Result<Self, BaselineError> {
-        let schedule = DisturbanceSchedule::new(DisturbanceConfig {
-            kind,
-            schedule: ScheduleConfig::default_at(steps_per_s),
-            seed,
-            ..DisturbanceConfig::default()
-        })?;
+        let config = default_disturbance(kind, steps_per_s, seed);
+        let pilot = Operator::Synthetic(Box::new(SyntheticPilot::new(profile.pilot.clone(), steps_per_s, seed)?));
+        Self::with_operator(profile, config, pilot, steps_per_s, face_rate_hz, seed)
+    }
+
+    /// A trial flown by `pilot` under the disturbances of `disturbance`.
+    pub fn with_operator(
+        profile: &SubjectProfile,
+        disturbance: DisturbanceConfig,
+        pilot: Operator,
+        steps_per_s: f64,
+        face_rate_hz: f64,
+        seed: u64,
+    ) -> Result<Self, BaselineError> {
+        let schedule = DisturbanceSchedule::new(disturbance)?;
         let lander = LunarLander::with_disturbances(LanderConfig::default(), schedule)?;
         let mut face = SyntheticFace::new(profile.face.clone(), face_rate_hz, 0.0, seed)
             .map_err(|e| BaselineError::Face(e.to_string()))?;
@@ -73,7 +121,7 @@ impl BlendingTrial {
         let newest_probs = first.iter().rev().find_map(|s| s.probs).map_or([0.0; 7], |p| p.0);
         Ok(Self {
             play: ContinuousPlay::new(lander, seed).0,
-            pilot: SyntheticPilot::new(profile.pilot.clone(), steps_per_s, seed)?,
+            pilot,
             face,
             steps_per_s,
             step: 0,
@@ -129,6 +177,11 @@ impl BlendingTrial {
         std::mem::take(&mut self.fresh_samples)
     }
 
+    /// The frame the operator sees now (the visual disturbance applied), into `frame`.
+    pub fn render_into(&self, frame: &mut blendlab_env::render::Frame) {
+        blendlab_env::render::render_into(self.play.lander(), frame);
+    }
+
     /// The lander's observation (what the game-state stream carries).
     pub fn lander_obs(&self) -> [f32; 8] {
         self.play.obs()
@@ -138,7 +191,7 @@ impl BlendingTrial {
     pub fn step(&mut self, autopilot_flies: bool, autopilot: &A2cPolicy) -> Result<TrialStep, BaselineError> {
         let obs = self.play.obs();
         // The person keeps watching (and pressing) while the autopilot flies.
-        let human = self.pilot.act(&obs, !self.fogged());
+        let human = self.pilot.act(&obs, !self.fogged(), self.step);
         let action = if autopilot_flies {
             let a = discrete_actions(autopilot, &obs).map_err(|e| BaselineError::Autopilot(e.to_string()))?;
             Action::Discrete(a.first().copied().unwrap_or(0))
