@@ -281,4 +281,59 @@ fn under_xvfb_keys_fly_the_lander_fog_reaches_the_window_and_transitions_reach_t
         .map(|d| d.filter_map(Result::ok).filter(|e| e.path().extension().is_some_and(|x| x == "jsonl")).count())
         .unwrap_or(0);
     assert_eq!(held, 0, "every transition made before the abort was acknowledged before the station exited");
+
+    // A person at an orchestrator's worker: the session it is assigned opens the window, and
+    // when the subject withdraws their face records on that station go too.
+    let orchestrated = dir.path().join("orchestrated.toml");
+    std::fs::write(
+        &orchestrated,
+        "[study]\nid = \"people\"\ntiming = \"async\"\n[protocol]\ntraining_trials = 1\ndecisions_per_trial = 3\n\
+         offline_gradient_steps = 5\nevaluation_trials = 1\nevaluation_trial_steps = 50\nsteps_per_s = 50.0\n\
+         [station]\npace = \"real_time\"\n[learner]\nhidden = [8]\nbatch_size = 4\nlearning_starts_transitions = 2\n\
+         [orchestrator]\npoll_period_s = 0.2\nstation_lost_after_s = 2.0\nshutdown_learner_at_end = false\n\
+         [[subjects]]\nid = \"r\"\nprofile = \"subtle\"\n",
+    )
+    .expect("study");
+    let orchestrated = orchestrated.to_str().expect("utf8");
+    let _learner = blendlab(&["learner", "--study", orchestrated, "--connect", &endpoint], false);
+    let worker_faces = dir.path().join("worker-faces");
+    let _worker = on_display(
+        &x.display,
+        &[
+            "station",
+            "--human",
+            "--worker",
+            "h1",
+            "--study",
+            orchestrated,
+            "--connect",
+            &endpoint,
+            "--source",
+            &video_source,
+            "--auto-start",
+            "--countdown-s",
+            "0",
+            "--record-faces",
+            worker_faces.to_str().expect("utf8"),
+            "--outbox-dir",
+            dir.path().join("worker-outbox").to_str().expect("utf8"),
+        ],
+    );
+    let study_dir = dir.path().join("people");
+    let study_dir = study_dir.to_str().expect("utf8");
+    let orchestrator = blendlab(
+        &["orchestrator", "--study", orchestrated, "--connect", &endpoint, "--dir", study_dir, "--json"],
+        true,
+    );
+    let state: serde_json::Value =
+        serde_json::from_str(finish(orchestrator, Duration::from_secs(120)).trim()).expect("orchestrator --json");
+    assert_eq!(state["complete"], true, "{state}");
+    assert_eq!(state["sessions"][0]["attempts"][0]["station"], "h1");
+    let records = worker_faces.join("r");
+    assert!(records.join("r-a1/decisions.jsonl").exists(), "the worker kept the session's face record");
+    let forget = blendlab(&["study", "forget", "--study", study_dir, "r", "--connect", &endpoint, "--json"], true);
+    let forgot: serde_json::Value = serde_json::from_str(finish(forget, Duration::from_secs(60)).trim()).expect("json");
+    let station = forgot["machines"].as_array().expect("machines").iter().find(|m| m["machine"] == "worker/h1");
+    assert!(station.is_some_and(|m| m["files_removed"].as_u64().unwrap_or(0) >= 2), "{forgot}");
+    assert!(!records.exists(), "the subject's face records are gone from the station");
 }

@@ -79,9 +79,9 @@ pub struct StationArgs {
     /// Serve Prometheus metrics on this address (e.g. 127.0.0.1:9465; port 0 picks one).
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
-    /// A person flies (the game window, the keyboard, `--source` as the camera) as the one
-    /// subject named by `--subjects`.
-    #[arg(long, requires = "source", conflicts_with = "worker")]
+    /// A person flies (the game window, the keyboard, `--source` as the camera): the one
+    /// subject named by `--subjects`, or, with `--worker`, whoever the orchestrator assigns.
+    #[arg(long, requires = "source")]
     human: bool,
     #[command(flatten)]
     person: super::human::HumanArgs,
@@ -195,12 +195,18 @@ pub async fn station(args: StationArgs) -> anyhow::Result<ExitCode> {
             tch::set_num_threads(study.file.learner.torch_threads);
             let session = client(&args.connect, &study, args.credentials.as_deref())?;
             let outbox = Some(outbox_root.join(&worker));
+            let human = args.human.then(|| {
+                let person = args.person.clone();
+                blendlab_orchestrator::station::human::HumanWorker {
+                    options: person.options(),
+                    perceiver: Box::new(move || person.perceiver()),
+                }
+            });
             blendlab_orchestrator::station::worker::run_worker(
                 &session,
                 &study,
                 &worker,
-                metrics,
-                outbox,
+                blendlab_orchestrator::station::worker::WorkerOptions { metrics, outbox_dir: outbox, human },
                 stop,
                 &|line| {
                     if !json {

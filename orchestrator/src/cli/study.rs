@@ -39,6 +39,10 @@ pub struct StudyBenchArgs {
     /// Hidden layers of the SAC networks (the policy frame's size follows): [256, 256] is SB3's.
     #[arg(long, value_delimiter = ',', default_values_t = [256, 256])]
     hidden: Vec<i64>,
+    /// Keep the stations' outbox in memory (default: on disk, written ahead and fsynced, as a
+    /// deployed station keeps it), to see what writing ahead costs.
+    #[arg(long)]
+    memory_outbox: bool,
     #[arg(long)]
     json: bool,
 }
@@ -90,7 +94,12 @@ pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
         }
         StudyCommand::Bench(args) => {
             let spinner = super::spinner(!args.json, "measuring the study loop over 127.0.0.1");
-            let bench = blendlab_orchestrator::study::bench::run(args.samples, args.decisions, &args.hidden)?;
+            let bench = blendlab_orchestrator::study::bench::run(
+                args.samples,
+                args.decisions,
+                &args.hidden,
+                !args.memory_outbox,
+            )?;
             spinner.finish_and_clear();
             if args.json {
                 println!("{}", serde_json::to_string(&bench)?);

@@ -11,7 +11,7 @@ use std::time::Duration;
 use zenoh::Wait as _;
 
 use super::link::{ZenohStationLink, open_outbox};
-use super::session::{StationError, StationLink as _, run_session_from};
+use super::session::{FrontEnd, Headless, StationError, StationLink as _, run_session_with};
 use crate::protocol::{self, StudyKeys, WorkerCommand, WorkerState, limits, valid_id};
 use crate::study::Study;
 use crate::telemetry::Metrics;
@@ -26,14 +26,23 @@ struct Shared {
     state: Mutex<WorkerState>,
 }
 
+/// What a worker runs with besides its study.
+#[derive(Debug, Default)]
+pub struct WorkerOptions {
+    pub metrics: Option<Arc<Metrics>>,
+    /// Its durable outbox (`None`: in memory).
+    pub outbox_dir: Option<std::path::PathBuf>,
+    /// A person flies its sessions (`station --human --worker`).
+    pub human: Option<super::human::HumanWorker>,
+}
+
 /// Serves as worker `worker` of `study` until `stop` is set (between sessions: a running one
 /// is finished first unless the process is killed).
 pub fn run_worker(
     session: &zenoh::Session,
     study: &Study,
     worker: &str,
-    metrics: Option<Arc<Metrics>>,
-    outbox_dir: Option<std::path::PathBuf>,
+    options: WorkerOptions,
     stop: Arc<AtomicBool>,
     on_event: &(dyn Fn(&str) + Sync),
 ) -> Result<(), WorkerError> {
@@ -41,6 +50,7 @@ pub fn run_worker(
     if !valid_id(worker) {
         return Err(fail(format!("`{worker}` is not 1-64 of A-Z a-z 0-9 _ -")));
     }
+    let WorkerOptions { metrics, outbox_dir, human } = options;
     let keys = StudyKeys::new(study.id()).map_err(|e| fail(e.to_string()))?;
     // Before anything is announced: what a killed predecessor held goes out again first.
     let outbox = open_outbox(session, study, worker, outbox_dir).map_err(|e| fail(e.to_string()))?;
@@ -109,6 +119,7 @@ pub fn run_worker(
             .wait()
             .map_err(|e| fail(format!("declaring the command queryable: {e}")))?
     };
+    let face_root = human.as_ref().and_then(|h| h.options.face_record_dir.clone());
     let _forget = {
         let (outbox, study_id, machine) = (outbox.clone(), study.id().to_string(), format!("worker/{worker}"));
         session
@@ -117,13 +128,19 @@ pub fn run_worker(
                 let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
                 let answer = protocol::ForgetRequest::decode(&study_id, &bytes).and_then(|request| {
                     let gone = outbox.forget_subject(&request.subject).map_err(|e| e.to_string())?;
+                    let faces = match &face_root {
+                        Some(root) => {
+                            super::human::face_record::forget(root, &request.subject).map_err(|e| e.to_string())?
+                        }
+                        None => 0,
+                    };
                     Ok(protocol::ForgetReply {
                         protocol_version: protocol::PROTOCOL_VERSION,
                         study: study_id.clone(),
                         machine: machine.clone(),
                         subject: request.subject,
                         outbox_removed: gone.transitions,
-                        files_removed: gone.files,
+                        files_removed: gone.files + faces,
                         ..protocol::ForgetReply::default()
                     })
                 });
@@ -156,20 +173,39 @@ pub fn run_worker(
         subject.station = worker.to_string();
         on_event(&format!("worker {worker}: session {session_id} of {subject_id} from stage {first_stage}"));
         let outcome = (|| -> Result<_, StationError> {
+            let flown = match &human {
+                Some(_) => super::human::HumanWorker::study(study),
+                None => study.clone(),
+            };
             let mut link = ZenohStationLink::open_with_outbox(
                 session,
-                study,
+                &flown,
                 &subject,
                 &session_id,
                 metrics.clone(),
                 outbox.clone(),
             )?
             .starting_at_trial(first_stage);
-            let result = run_session_from(study, &subject, &autopilot, &mut link, first_stage, &mut |stage| {
+            let mut person = human.as_ref().map(|h| h.front_end(session, &flown, &subject, &session_id)).transpose()?;
+            let mut headless = Headless;
+            let front: &mut dyn FrontEnd = match person.as_mut() {
+                Some(p) => p,
+                None => &mut headless,
+            };
+            let mut record_stage = |stage: &super::session::StageRecord| {
                 if let Ok(mut state) = shared.state.lock() {
                     state.stages.push(stage.clone());
                 }
-            });
+            };
+            let result =
+                run_session_with(&flown, &subject, &autopilot, &mut link, first_stage, &mut record_stage, front);
+            if let Some(person) = person {
+                let r = person.finish();
+                on_event(&format!(
+                    "worker {worker}: {} frames shown ({} in fog), frame time p99 {:.1} ms, {} face records",
+                    r.window.frames_presented, r.window.fog_frames_presented, r.frame_times.p99_ms, r.face_records
+                ));
+            }
             if let Err(e) = &result {
                 let mut status = protocol::StationStatusBody::new("failed", &subject.agent);
                 status.error = Some(e.to_string());

@@ -14,7 +14,7 @@ use zenoh::Wait as _;
 use zenoh::qos::CongestionControl;
 
 use super::Study;
-use super::run::{RunError, run_stations};
+use super::run::RunError;
 use crate::latency::{LatencyStats, summarise};
 use crate::learner::service::{LearnerOptions, run_learner};
 use crate::net;
@@ -34,6 +34,9 @@ pub struct LoopLatency {
 pub struct LoopBench {
     pub endpoint: String,
     pub policy_frame_bytes: usize,
+    /// Where the stations' outbox was: `disk` (written ahead and fsynced, as deployed stations
+    /// run) or `memory`.
+    pub outbox: String,
     pub latencies: Vec<LoopLatency>,
 }
 
@@ -53,7 +56,9 @@ fn client(endpoint: &str) -> Result<zenoh::Session, RunError> {
 }
 
 /// Measures every stage with `samples` emotion samples and `decisions` decisions per station.
-pub fn run(samples: usize, decisions: u32, hidden: &[i64]) -> Result<LoopBench, RunError> {
+/// The loop's latencies; `durable_outbox`: the stations write every transition ahead to disk
+/// (a temporary directory) as deployed stations do.
+pub fn run(samples: usize, decisions: u32, hidden: &[i64], durable_outbox: bool) -> Result<LoopBench, RunError> {
     let study = bench_study(hidden, decisions).map_err(|e| RunError::Thread(e.to_string()))?;
     let endpoint = net::tcp_endpoint(net::free_local_port()?);
     let router = zenoh::open(net::router_config(std::slice::from_ref(&endpoint))?)
@@ -96,9 +101,11 @@ pub fn run(samples: usize, decisions: u32, hidden: &[i64]) -> Result<LoopBench, 
 
     let stop = Arc::new(AtomicBool::new(false));
     let options = LearnerOptions { checkpoint_dir: None, until_done: true, metrics: None };
+    let outbox = tempfile::tempdir().map_err(|e| RunError::Thread(format!("a temporary outbox: {e}")))?;
+    let root = durable_outbox.then_some(outbox.path());
     let (sessions, report) = std::thread::scope(|scope| {
         let learner = scope.spawn(|| run_learner(&learner_session, &study, &options, stop.clone()));
-        let sessions = run_stations(&station, &study, &study.subjects, &|_| {});
+        let sessions = super::run::run_stations_durable(&station, &study, &study.subjects, None, root, &|_| {});
         if sessions.is_err() {
             stop.store(true, std::sync::atomic::Ordering::Relaxed);
         }
@@ -131,6 +138,7 @@ pub fn run(samples: usize, decisions: u32, hidden: &[i64]) -> Result<LoopBench, 
     Ok(LoopBench {
         endpoint,
         policy_frame_bytes: frame_bytes,
+        outbox: if durable_outbox { "disk" } else { "memory" }.into(),
         latencies: vec![
             stage("emotion_published_to_station_slot", 5.0, summarise(&emotion_ms)),
             stage("decision_computed_to_applied", 1.0, merge(&|s| &s.decision_to_applied_ms)),

@@ -461,6 +461,7 @@ pub fn run_human_session(
     .map_err(|e| fail(e.to_string()))?;
     let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu).map_err(|e| fail(e.to_string()))?;
     let face_root = options.face_record_dir.clone();
+    // (`HumanWorker::study` for a worker: the person's face comes from the camera.)
     let mut front = HumanFrontEnd::start(&subject.id, session_id, options, Some(perceiver), Some(publisher))?;
     let _forget = serve_forget(session, &study, &subject.station, face_root, front.recording_stopped.clone())
         .map_err(|e| fail(e.to_string()))?;
@@ -513,4 +514,47 @@ fn serve_forget(
             };
         })
         .wait()
+}
+
+/// A human station as an orchestrator's worker (`station --human --worker ID`): each session it
+/// is given opens the window for that subject, with a camera of its own.
+pub struct HumanWorker {
+    pub options: HumanOptions,
+    /// A fresh perception pipeline for each session's camera thread.
+    pub perceiver: Box<dyn Fn() -> PerceiverFactory + Send + Sync>,
+}
+
+impl std::fmt::Debug for HumanWorker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HumanWorker").field("options", &self.options).finish_non_exhaustive()
+    }
+}
+
+impl HumanWorker {
+    /// The study as a human station flies it: the person's face comes from the camera.
+    pub fn study(study: &crate::study::Study) -> crate::study::Study {
+        let mut study = study.clone();
+        study.file.station.emotion_source = crate::study::EmotionSource::External;
+        study
+    }
+
+    /// The front end of `subject`'s session `session_id`, flown at `station`.
+    pub fn front_end(
+        &self,
+        session: &zenoh::Session,
+        study: &crate::study::Study,
+        subject: &crate::study::ResolvedSubject,
+        session_id: &str,
+    ) -> Result<HumanFrontEnd, StationError> {
+        let fail = |m: String| StationError::Link { station: subject.station.clone(), message: m };
+        let publisher = crate::station::emotion_slot::EmotionPublisher::new(
+            session,
+            study.id(),
+            &subject.station,
+            &subject.id,
+            session_id,
+        )
+        .map_err(|e| fail(e.to_string()))?;
+        HumanFrontEnd::start(&subject.id, session_id, self.options.clone(), Some((self.perceiver)()), Some(publisher))
+    }
 }
