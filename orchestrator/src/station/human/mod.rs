@@ -445,24 +445,13 @@ pub fn run_human_session(
     if options.source.is_none() {
         return Err(fail("a human station needs a camera (--source camera:N, video:FILE or images:DIR)".into()));
     }
-    // The person's face is read by the camera, whatever the study's other stations use.
-    let mut study = study.clone();
-    study.file.station.emotion_source = crate::study::EmotionSource::External;
+    let study = HumanWorker::study(study);
     let outbox = super::link::open_outbox(session, &study, &subject.station, outbox_dir)?;
     let mut link =
         super::link::ZenohStationLink::open_with_outbox(session, &study, subject, session_id, metrics, outbox)?;
-    let publisher = crate::station::emotion_slot::EmotionPublisher::new(
-        session,
-        study.id(),
-        &subject.station,
-        &subject.id,
-        session_id,
-    )
-    .map_err(|e| fail(e.to_string()))?;
     let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu).map_err(|e| fail(e.to_string()))?;
     let face_root = options.face_record_dir.clone();
-    // (`HumanWorker::study` for a worker: the person's face comes from the camera.)
-    let mut front = HumanFrontEnd::start(&subject.id, session_id, options, Some(perceiver), Some(publisher))?;
+    let mut front = session_front_end(session, &study, subject, session_id, options, perceiver)?;
     let _forget = serve_forget(session, &study, &subject.station, face_root, front.recording_stopped.clone())
         .map_err(|e| fail(e.to_string()))?;
     let result = super::session::run_session_with(&study, subject, &autopilot, &mut link, 0, &mut |_| {}, &mut front);
@@ -531,7 +520,8 @@ impl std::fmt::Debug for HumanWorker {
 }
 
 impl HumanWorker {
-    /// The study as a human station flies it: the person's face comes from the camera.
+    /// The study as a human station flies it: the person's face comes from the camera,
+    /// whatever the study's other stations use.
     pub fn study(study: &crate::study::Study) -> crate::study::Study {
         let mut study = study.clone();
         study.file.station.emotion_source = crate::study::EmotionSource::External;
@@ -546,15 +536,27 @@ impl HumanWorker {
         subject: &crate::study::ResolvedSubject,
         session_id: &str,
     ) -> Result<HumanFrontEnd, StationError> {
-        let fail = |m: String| StationError::Link { station: subject.station.clone(), message: m };
-        let publisher = crate::station::emotion_slot::EmotionPublisher::new(
-            session,
-            study.id(),
-            &subject.station,
-            &subject.id,
-            session_id,
-        )
-        .map_err(|e| fail(e.to_string()))?;
-        HumanFrontEnd::start(&subject.id, session_id, self.options.clone(), Some((self.perceiver)()), Some(publisher))
+        session_front_end(session, study, subject, session_id, self.options.clone(), (self.perceiver)())
     }
+}
+
+/// The window, keys and camera of `subject`'s session, the camera publishing on the station's
+/// emotion key.
+fn session_front_end(
+    session: &zenoh::Session,
+    study: &crate::study::Study,
+    subject: &crate::study::ResolvedSubject,
+    session_id: &str,
+    options: HumanOptions,
+    perceiver: PerceiverFactory,
+) -> Result<HumanFrontEnd, StationError> {
+    let publisher = crate::station::emotion_slot::EmotionPublisher::new(
+        session,
+        study.id(),
+        &subject.station,
+        &subject.id,
+        session_id,
+    )
+    .map_err(|e| StationError::Link { station: subject.station.clone(), message: e.to_string() })?;
+    HumanFrontEnd::start(&subject.id, session_id, options, Some(perceiver), Some(publisher))
 }
