@@ -113,7 +113,6 @@ impl DeploymentSection {
             return Ok(());
         }
         let root = format!("{}/{study}", crate::protocol::ROOT);
-        let users = |u: &[String]| serde_json::to_string(u).unwrap_or_default();
         let all: Vec<String> = self
             .station_users
             .iter()
@@ -122,14 +121,39 @@ impl DeploymentSection {
             .chain(&self.orchestrator_users)
             .cloned()
             .collect();
-        // Default deny; each role gets what its process does and nothing else.
+        // A role nobody has is left out: Zenoh refuses a subject with no user names.
+        let rule_names = |names: &[&str]| names.iter().map(|n| (*n).to_string()).collect::<Vec<_>>();
+        let roles: Vec<(&str, &[String], Vec<String>)> = [
+            (
+                "stations",
+                &self.station_users[..],
+                rule_names(&["station", "station_worker", "station_watch", "answer_commands"]),
+            ),
+            ("learners", &self.learner_users[..], rule_names(&["learner", "learner_forget", "answer_commands"])),
+            (
+                "orchestrators",
+                &self.orchestrator_users[..],
+                rule_names(&["orchestrator_read", "orchestrator_receive", "orchestrator_command"]),
+            ),
+            ("everyone", &all[..], rule_names(&["watch", "watch_receive"])),
+        ]
+        .into_iter()
+        .filter(|(_, users, _)| !users.is_empty())
+        .collect();
+        // Default deny; each role gets what its process does and nothing else; receiving
+        // (egress) is granted apart from publishing (ingress).
+        let users = |u: &[String]| serde_json::to_string(u).unwrap_or_default();
         let acl = format!(
             r#"{{
   enabled: true,
   default_permission: "deny",
   rules: [
     {{ id: "watch", permission: "allow", flows: ["ingress", "egress"],
-       messages: ["declare_subscriber", "put", "delete", "query", "reply", "declare_liveliness_subscriber", "liveliness_query", "liveliness_token"],
+       messages: ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
+       key_exprs: ["{root}/station/*/state", "{root}/station/*/decision", "{root}/station/*/status", "{root}/station/*/clock",
+                   "{root}/learner/*/status", "{root}/alive/**", "{root}/clock"] }},
+    {{ id: "watch_receive", permission: "allow", flows: ["egress"],
+       messages: ["put", "delete", "reply", "liveliness_token"],
        key_exprs: ["{root}/station/*/state", "{root}/station/*/decision", "{root}/station/*/status", "{root}/station/*/clock",
                    "{root}/learner/*/status", "{root}/alive/**", "{root}/clock"] }},
     {{ id: "station", permission: "allow", flows: ["ingress", "egress"],
@@ -143,36 +167,34 @@ impl DeploymentSection {
     {{ id: "learner_forget", permission: "allow", flows: ["ingress", "egress"],
        messages: ["declare_queryable", "reply"], key_exprs: ["{root}/forget"] }},
     {{ id: "station_watch", permission: "allow", flows: ["ingress", "egress"],
-       messages: ["declare_liveliness_subscriber", "liveliness_token"],
-       key_exprs: ["{root}/alive/learner/*"] }},
+       messages: ["declare_liveliness_subscriber"], key_exprs: ["{root}/alive/learner/*"] }},
     {{ id: "learner", permission: "allow", flows: ["ingress", "egress"],
        messages: ["put", "declare_subscriber", "declare_queryable", "query", "reply", "liveliness_token"],
        key_exprs: ["{root}/station/*/transition", "{root}/station/*/status", "{root}/station/*/ack", "{root}/learner/**",
                    "{root}/control/learner", "{root}/clock", "{root}/alive/learner/*"] }},
     {{ id: "orchestrator_read", permission: "allow", flows: ["ingress", "egress"],
-       messages: ["declare_subscriber", "put", "declare_liveliness_subscriber", "liveliness_query", "liveliness_token"],
+       messages: ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+       key_exprs: ["{root}/station/**", "{root}/learner/**", "{root}/alive/**"] }},
+    {{ id: "orchestrator_receive", permission: "allow", flows: ["egress"],
+       messages: ["put", "delete", "reply", "liveliness_token"],
        key_exprs: ["{root}/station/**", "{root}/learner/**", "{root}/alive/**"] }},
     {{ id: "orchestrator_command", permission: "allow", flows: ["ingress", "egress"],
        messages: ["put", "query", "reply"],
        key_exprs: ["{root}/worker/*/command", "{root}/forget", "{root}/control/learner", "{root}/clock"] }},
   ],
-  subjects: [
-    {{ id: "stations", usernames: {stations} }},
-    {{ id: "learners", usernames: {learners} }},
-    {{ id: "orchestrators", usernames: {orchestrators} }},
-    {{ id: "everyone", usernames: {all} }},
-  ],
-  policies: [
-    {{ rules: ["station", "station_worker", "station_watch", "answer_commands"], subjects: ["stations"] }},
-    {{ rules: ["learner", "learner_forget", "answer_commands"], subjects: ["learners"] }},
-    {{ rules: ["orchestrator_read", "orchestrator_command"], subjects: ["orchestrators"] }},
-    {{ rules: ["watch"], subjects: ["everyone"] }},
-  ],
+  subjects: [{subjects}],
+  policies: [{policies}],
 }}"#,
-            stations = users(&self.station_users),
-            learners = users(&self.learner_users),
-            orchestrators = users(&self.orchestrator_users),
-            all = users(&all),
+            subjects = roles
+                .iter()
+                .map(|(id, u, _)| format!("{{ id: \"{id}\", usernames: {} }}", users(u)))
+                .collect::<Vec<_>>()
+                .join(", "),
+            policies = roles
+                .iter()
+                .map(|(id, _, rules)| format!("{{ rules: {}, subjects: [\"{id}\"] }}", users(rules)))
+                .collect::<Vec<_>>()
+                .join(", "),
         );
         set(config, "access_control", &acl)
     }

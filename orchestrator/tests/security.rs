@@ -243,3 +243,20 @@ fn nothing_a_station_publishes_carries_an_image() {
         let _ = s.close().wait();
     }
 }
+
+#[test]
+fn a_deployment_that_names_only_some_roles_still_starts_its_router() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(dir.path().join("users.txt"), "station:st-s3cret\nlearner:le-s3cret\n").expect("users");
+    let deployment = DeploymentSection {
+        credentials_file: Some(dir.path().join("users.txt")),
+        station_users: vec!["station".into()],
+        learner_users: vec!["learner".into()],
+        ..DeploymentSection::default()
+    };
+    let endpoint = net::tcp_endpoint(net::free_local_port().expect("port"));
+    let mut config = net::router_config(std::slice::from_ref(&endpoint)).expect("config");
+    deployment.secure_router(&mut config, "sec").expect("no viewers and no orchestrator: their roles are left out");
+    let router = zenoh::open(config).wait().expect("the router starts");
+    let _ = router.close().wait();
+}
