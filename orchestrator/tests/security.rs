@@ -133,6 +133,7 @@ fn only_credentialed_roles_get_in_and_each_only_where_it_belongs() {
     );
     let (_t, transitions) = listen(&learner, &transition);
     let (_c, commands) = listen(&learner, &control);
+    let (_ls, learner_statuses) = listen(&learner, &status);
     let (_e, viewer_emotions) = listen(&viewer, &emotion);
     let (_s, viewer_statuses) = listen(&viewer, &status);
     std::thread::sleep(Duration::from_millis(500));
@@ -152,6 +153,13 @@ fn only_credentialed_roles_get_in_and_each_only_where_it_belongs() {
     assert!(commands.recv_timeout(Duration::from_millis(300)).is_err(), "the viewer's command got through");
     assert_eq!(viewer_statuses.recv_timeout(wait).expect("the viewer watches statuses"), b"state");
     assert!(viewer_emotions.recv_timeout(Duration::from_millis(300)).is_err(), "the viewer read an emotion stream");
+    // A viewer watches statuses but cannot forge one (its own subscriber hears its put locally).
+    viewer.put(&status, b"forged state".to_vec()).wait().expect("put");
+    assert_eq!(learner_statuses.recv_timeout(wait).expect("the station's status reaches the learner"), b"state");
+    assert!(
+        learner_statuses.recv_timeout(Duration::from_millis(500)).is_err(),
+        "a viewer forged a station's status (it may watch, not publish)"
+    );
 
     // Forgetting a subject: the learner and the station answer the orchestrator, nobody else.
     let orchestrator = join(Some(Credentials::new("orchestrator", "or-s3cret"))).expect("the orchestrator joins");
