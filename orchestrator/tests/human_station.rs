@@ -291,7 +291,7 @@ fn under_xvfb_keys_fly_the_lander_fog_reaches_the_window_and_transitions_reach_t
          offline_gradient_steps = 5\nevaluation_trials = 1\nevaluation_trial_steps = 50\nsteps_per_s = 50.0\n\
          [station]\npace = \"real_time\"\n[learner]\nhidden = [8]\nbatch_size = 4\nlearning_starts_transitions = 2\n\
          [orchestrator]\npoll_period_s = 0.2\nstation_lost_after_s = 2.0\nshutdown_learner_at_end = false\n\
-         [[subjects]]\nid = \"r\"\nprofile = \"subtle\"\n",
+         [[subjects]]\nid = \"r\"\nprofile = \"subtle\"\nworker = \"h1\"\n",
     )
     .expect("study");
     let orchestrated = orchestrated.to_str().expect("utf8");

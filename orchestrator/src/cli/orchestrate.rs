@@ -220,7 +220,12 @@ pub fn status(args: StatusArgs) -> anyhow::Result<ExitCode> {
             (SessionStatus::Pending, Some(a)) => {
                 format!("waiting for a station ({})", a.reason.as_deref().unwrap_or("-"))
             }
-            (SessionStatus::Pending, None) => "waiting for a station".into(),
+            (SessionStatus::Pending, None) => {
+                match study.as_ref().and_then(|st| st.subject(&s.subject)).and_then(|r| r.worker.clone()) {
+                    Some(pinned) => format!("waiting for its station worker {pinned}"),
+                    None => "waiting for a station".into(),
+                }
+            }
             (SessionStatus::Failed, Some(a)) => a.reason.clone().unwrap_or_default(),
             _ => String::new(),
         };

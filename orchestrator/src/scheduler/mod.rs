@@ -338,8 +338,8 @@ impl Orchestrator<'_> {
             if state.state != "idle" {
                 continue;
             }
-            let Some(index) = self.state.sessions.iter().position(|s| s.status == SessionStatus::Pending) else {
-                break;
+            let Some(index) = next_pending(&self.state, self.study, worker) else {
+                continue;
             };
             let first_stage = self.state.sessions[index].contiguous_stages();
             let session = &mut self.state.sessions[index];
@@ -381,6 +381,14 @@ impl Orchestrator<'_> {
     }
 }
 
+/// The first pending session `worker` may run: one not pinned, or pinned to it.
+pub fn next_pending(state: &StudyState, study: &Study, worker: &str) -> Option<usize> {
+    state.sessions.iter().position(|s| {
+        s.status == SessionStatus::Pending
+            && study.subject(&s.subject).and_then(|r| r.worker.as_deref()).is_none_or(|pinned| pinned == worker)
+    })
+}
+
 /// Runs `study` to its end (or until `stop`), in `dir`, on `session` (a client of, or itself,
 /// the study's router). Returns the final state; the results and report are in `dir`.
 pub fn run_orchestrator(
@@ -417,4 +425,43 @@ pub fn run_orchestrator(
         (o.progress)(&Progress::Finished);
     }
     Ok(o.state)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pending(subject: &str) -> SessionState {
+        SessionState {
+            subject: subject.into(),
+            agent: subject.into(),
+            status: SessionStatus::Pending,
+            attempts: Vec::new(),
+            stages: BTreeMap::new(),
+            result: None,
+        }
+    }
+
+    #[test]
+    fn a_pinned_session_waits_for_its_worker_and_the_others_go_anywhere() {
+        let text = "[study]\nid = \"pins\"\n[[subjects]]\nid = \"a\"\nprofile = \"stoic\"\nworker = \"lab-a\"\n\
+                    [[subjects]]\nid = \"b\"\nprofile = \"stoic\"\n";
+        let study = Study::parse(text, "pins.toml", None).expect("study");
+        let mut state = StudyState {
+            format_version: state::STATE_FORMAT_VERSION,
+            study: "pins".into(),
+            started_unix_s: 0.0,
+            orchestrator_starts: 1,
+            sessions: vec![pending("a"), pending("b")],
+            complete: false,
+            forgotten: Vec::new(),
+        };
+        assert_eq!(next_pending(&state, &study, "w1"), Some(1), "w1 skips the session pinned to lab-a");
+        assert_eq!(next_pending(&state, &study, "lab-a"), Some(0));
+        state.sessions[1].status = SessionStatus::Running;
+        assert_eq!(next_pending(&state, &study, "w1"), None, "nothing w1 may run");
+        let bad = "[study]\nid = \"pins\"\n[[subjects]]\nid = \"a\"\nprofile = \"stoic\"\nworker = \"lab a\"\n";
+        let err = Study::parse(bad, "pins.toml", None).expect_err("a bad worker id");
+        assert!(err.to_string().contains("pins.toml:3") && err.to_string().contains("worker `lab a`"), "{err}");
+    }
 }

@@ -26,7 +26,8 @@
 //! [deployment] # tls_root_ca_file, tls_router_certificate_file, tls_router_private_key_file,
 //!              # credentials_file, station_users, learner_users, viewer_users, orchestrator_users
 //!              # (see net_security)
-//! [[subjects]] # id, profile, agent (default: the subject's own), station (default: st-<id>), seed
+//! [[subjects]] # id, profile, agent (default: the subject's own), station (default: st-<id>), seed,
+//!              # worker (orchestrated: pin the sessions to this station worker; default: any)
 //! ```
 
 pub mod bench;
@@ -332,6 +333,10 @@ pub struct SubjectEntry {
     pub station: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+    /// Orchestrated studies: only the station worker with this id runs the subject's sessions
+    /// (a person booked at a station); unset, any free worker does.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub worker: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -379,6 +384,8 @@ pub struct ResolvedSubject {
     pub agent: String,
     pub station: String,
     pub seed: u64,
+    /// The station worker the subject's sessions are pinned to.
+    pub worker: Option<String>,
 }
 
 /// A checked study: the file with its defaults, and its subjects resolved.
@@ -512,7 +519,10 @@ impl Study {
             })?;
             let agent = entry.agent.clone().unwrap_or_else(|| entry.id.clone());
             let station = entry.station.clone().unwrap_or_else(|| format!("st-{}", entry.id));
-            for (what, id) in [("subject id", &entry.id), ("agent", &agent), ("station", &station)] {
+            let pin = entry.worker.iter().map(|w| ("worker", w));
+            for (what, id) in
+                [("subject id", &entry.id), ("agent", &agent), ("station", &station)].into_iter().chain(pin)
+            {
                 if !valid_id(id) {
                     return Err(at(here.clone(), format!("{what} `{id}` is not 1-64 of A-Z a-z 0-9 _ -")));
                 }
@@ -524,7 +534,15 @@ impl Study {
                 return Err(at(here, format!("station `{station}` is given two subjects")));
             }
             let seed = entry.seed.unwrap_or_else(|| Rng::derived(s.seed, i as u64 + 1).next_u64());
-            subjects.push(ResolvedSubject { id: entry.id.clone(), profile: profile.clone(), agent, station, seed });
+            let worker = entry.worker.clone();
+            subjects.push(ResolvedSubject {
+                id: entry.id.clone(),
+                profile: profile.clone(),
+                agent,
+                station,
+                seed,
+                worker,
+            });
         }
         for (i, job) in file.cross_subject.iter().enumerate() {
             let here = line_for("[[cross_subject]]", i);
