@@ -267,7 +267,13 @@ fn under_xvfb_keys_fly_the_lander_fog_reaches_the_window_and_transitions_reach_t
     std::thread::sleep(Duration::from_secs(2));
     x.xdotool(&["key", "--window", &window, "space"]);
     std::thread::sleep(Duration::from_millis(4500));
-    x.xdotool(&["key", "--window", &window, "Escape"]);
+    // Only the press: the station aborts on it and its window is gone before a release could
+    // be sent (xdotool would fail with BadWindow). Whether it worked shows in the exit below.
+    let _ = Command::new("xdotool")
+        .args(["keydown", "--window", &window, "Escape"])
+        .env("DISPLAY", &x.display)
+        .stderr(Stdio::null())
+        .status();
     let started = Instant::now();
     let status = loop {
         if let Some(status) = station.0.try_wait().expect("wait") {
