@@ -20,16 +20,47 @@ fn have(tool: &str) -> bool {
         .is_ok_and(|s| s.success())
 }
 
-/// An X server of our own on a free display, gone when the test ends.
+/// An X server of our own on a free display, stopped with SIGTERM when the test ends (so that
+/// it removes its socket and lock file; a killed one leaves them, and they are cleared here
+/// when their server is gone).
 struct Xvfb {
     display: String,
-    _server: Reaped,
+    server: Reaped,
+}
+
+impl Drop for Xvfb {
+    fn drop(&mut self) {
+        let pid = self.server.0.id().to_string();
+        let _ = Command::new("kill").args(["-TERM", &pid]).status();
+        let started = Instant::now();
+        while started.elapsed() < Duration::from_secs(5) {
+            if self.server.0.try_wait().ok().flatten().is_some() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+/// A display whose lock names a process that is no longer running.
+fn stale(n: u32) -> bool {
+    let lock = format!("/tmp/.X{n}-lock");
+    let Ok(text) = std::fs::read_to_string(&lock) else { return false };
+    let Ok(pid) = text.trim().parse::<u32>() else { return false };
+    if Path::new(&format!("/proc/{pid}")).exists() {
+        return false;
+    }
+    let _ = std::fs::remove_file(&lock);
+    let _ = std::fs::remove_file(format!("/tmp/.X11-unix/X{n}"));
+    true
 }
 
 impl Xvfb {
     fn start() -> Self {
         for n in 90..140 {
-            if Path::new(&format!("/tmp/.X11-unix/X{n}")).exists() || Path::new(&format!("/tmp/.X{n}-lock")).exists() {
+            let taken =
+                Path::new(&format!("/tmp/.X11-unix/X{n}")).exists() || Path::new(&format!("/tmp/.X{n}-lock")).exists();
+            if taken && !stale(n) {
                 continue;
             }
             let display = format!(":{n}");
@@ -44,7 +75,7 @@ impl Xvfb {
             let started = Instant::now();
             while started.elapsed() < Duration::from_secs(10) {
                 if Path::new(&format!("/tmp/.X11-unix/X{n}")).exists() {
-                    return Self { display, _server: server };
+                    return Self { display, server };
                 }
                 std::thread::sleep(Duration::from_millis(50));
             }
