@@ -11,21 +11,28 @@ pub struct LatencyStats {
     pub max_ms: f64,
 }
 
-/// Nearest-rank percentiles of `samples_ms` (empty: all zero).
-pub fn summarise(samples_ms: &[f64]) -> LatencyStats {
+/// The finite samples, sorted, for [`nearest_rank`].
+pub fn sorted_finite(samples_ms: &[f64]) -> Vec<f64> {
     let mut sorted: Vec<f64> = samples_ms.iter().copied().filter(|v| v.is_finite()).collect();
     sorted.sort_by(f64::total_cmp);
-    let rank = |q: f64| -> f64 {
-        if sorted.is_empty() {
-            return 0.0;
-        }
-        let i = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1;
-        sorted[i]
-    };
+    sorted
+}
+
+/// The nearest-rank `q` quantile of `sorted` (empty: zero).
+pub fn nearest_rank(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
+}
+
+/// Nearest-rank percentiles of `samples_ms` (empty: all zero).
+pub fn summarise(samples_ms: &[f64]) -> LatencyStats {
+    let sorted = sorted_finite(samples_ms);
     LatencyStats {
         n: sorted.len(),
-        p50_ms: rank(0.5),
-        p99_ms: rank(0.99),
+        p50_ms: nearest_rank(&sorted, 0.5),
+        p99_ms: nearest_rank(&sorted, 0.99),
         max_ms: sorted.last().copied().unwrap_or(0.0),
     }
 }

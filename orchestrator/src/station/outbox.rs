@@ -271,16 +271,8 @@ impl Outbox {
         self.shared.with(|i| i.queues.get(session_id).map_or(0, |q| q.held.len() as u64))
     }
 
-    pub fn total_unacknowledged(&self) -> u64 {
-        self.shared.with(|i| i.entries as u64)
-    }
-
     pub fn resent(&self, session_id: &str) -> u64 {
         self.shared.with(|i| i.queues.get(session_id).map_or(0, |q| q.resent))
-    }
-
-    pub fn total_resent(&self) -> u64 {
-        self.shared.with(|i| i.resent)
     }
 
     /// Waits up to `timeout` for `session_id`'s transitions to be acknowledged; returns how

@@ -59,12 +59,12 @@ pub struct FrameTimes {
 
 impl FrameTimes {
     pub fn of(samples_ms: &[f64]) -> Self {
-        let mut sorted: Vec<f64> = samples_ms.iter().copied().filter(|v| v.is_finite()).collect();
-        sorted.sort_by(f64::total_cmp);
+        use crate::latency::{nearest_rank, sorted_finite};
+        let sorted = sorted_finite(samples_ms);
         if sorted.is_empty() {
             return Self::default();
         }
-        let rank = |q: f64| sorted[((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1];
+        let rank = |q: f64| nearest_rank(&sorted, q);
         let bounds = [15.0, 18.0, 19.0, 20.0, 21.0, 22.0, 25.0, 30.0, 40.0, f64::INFINITY];
         let histogram = bounds
             .iter()

@@ -167,13 +167,6 @@ impl GameWindow {
         }
     }
 
-    /// The camera corner's newest content (`None` hides it).
-    pub fn set_corner(&self, corner: Option<CameraCorner>) {
-        if let Ok(mut c) = self.corner.lock() {
-            *c = corner;
-        }
-    }
-
     pub fn corner_handle(&self) -> Arc<Mutex<Option<CameraCorner>>> {
         self.corner.clone()
     }
