@@ -39,6 +39,73 @@ pub struct PilotProfile {
     pub belief_drift_obs_per_sqrt_s: f64,
     /// Time to find the lander again once it is visible.
     pub reacquire_s: f64,
+    /// Whether the blind pilot's belief follows its own keys and gravity (dead reckoning, as a
+    /// practised player knows what a press does) rather than coasting on its last velocity.
+    pub blind_dead_reckoning: bool,
+    /// A synthetic-pilot corruption from the shared-autonomy literature applied to every key
+    /// this pilot presses (none: the base pilot as it is).
+    pub corruption: Option<Corruption>,
+}
+
+/// Reddy, Dragan and Levine, "Shared Autonomy via Deep Reinforcement Learning" (RSS 2018), §5:
+/// their Lunar Lander pilots corrupt a base pilot per step. Their six actions are
+/// main engine {off, on} x steering {left, none, right}; our four keys map onto them as
+/// `0` = (off, none), `1` = (off, left), `2` = (on, none), `3` = (off, right), and back with the
+/// main engine first (our lander fires one engine a step, as Gymnasium's discrete one does), so
+/// (on, any) = `2`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Corruption {
+    /// Repeats its previous key with `repeat_probability` per step (theirs: 0.8).
+    Laggy { repeat_probability: f64 },
+    /// The main engine flipped with `main_flip_probability` and the steering replaced by a
+    /// uniformly drawn one with `steer_replace_probability`, per step (theirs: 0.15 and 0.15).
+    Noisy { main_flip_probability: f64, steer_replace_probability: f64 },
+}
+
+impl Corruption {
+    pub const LAGGY: Self = Self::Laggy { repeat_probability: 0.8 };
+    pub const NOISY: Self = Self::Noisy { main_flip_probability: 0.15, steer_replace_probability: 0.15 };
+
+    fn probabilities(&self) -> Vec<(&'static str, f64)> {
+        match *self {
+            Self::Laggy { repeat_probability } => vec![("repeat_probability", repeat_probability)],
+            Self::Noisy { main_flip_probability, steer_replace_probability } => vec![
+                ("main_flip_probability", main_flip_probability),
+                ("steer_replace_probability", steer_replace_probability),
+            ],
+        }
+    }
+
+    /// The key actually pressed when the base pilot asks for `key` after pressing `previous`.
+    fn apply(&self, key: i64, previous: Option<i64>, rng: &mut Rng) -> i64 {
+        match *self {
+            Self::Laggy { repeat_probability } => match previous {
+                Some(previous) if rng.bernoulli(repeat_probability) => previous,
+                _ => key,
+            },
+            Self::Noisy { main_flip_probability, steer_replace_probability } => {
+                let mut main = key == 2;
+                let mut steer = match key {
+                    1 => -1,
+                    3 => 1,
+                    _ => 0,
+                };
+                if rng.bernoulli(main_flip_probability) {
+                    main = !main;
+                }
+                if rng.bernoulli(steer_replace_probability) {
+                    steer = rng.integers(-1, 2);
+                }
+                match (main, steer) {
+                    (true, _) => 2,
+                    (false, -1) => 1,
+                    (false, 1) => 3,
+                    _ => 0,
+                }
+            }
+        }
+    }
 }
 
 impl Default for PilotProfile {
@@ -56,6 +123,8 @@ impl Default for PilotProfile {
             hold_main_duty: 0.85,
             belief_drift_obs_per_sqrt_s: 0.15,
             reacquire_s: 0.5,
+            blind_dead_reckoning: false,
+            corruption: None,
         }
     }
 }
@@ -86,6 +155,11 @@ impl PilotProfile {
         if !(0.0..=1.0).contains(&self.skill) || !(0.0..=1.0).contains(&self.hold_main_duty) {
             return Err(PilotError("skill and hold_main_duty must lie in [0, 1]".into()));
         }
+        for (name, p) in self.corruption.iter().flat_map(Corruption::probabilities) {
+            if !(0.0..=1.0).contains(&p) {
+                return Err(PilotError(format!("corruption {name} = {p} must lie in [0, 1]")));
+            }
+        }
         if self.over_correct_weight + self.hold_main_weight + self.give_up_weight <= 0.0 {
             return Err(PilotError("at least one way of getting lost needs a positive weight".into()));
         }
@@ -114,7 +188,7 @@ pub enum PilotState {
     Reacquiring { mode: LostMode, remaining_steps: u32 },
 }
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct SyntheticPilot {
     profile: PilotProfile,
     steps_per_s: f64,
@@ -124,6 +198,9 @@ pub struct SyntheticPilot {
     pressed: VecDeque<i64>,
     belief: [f64; 8],
     state: PilotState,
+    /// The corruption's own stream, so that a corrupted pilot's base keys are the uncorrupted
+    /// pilot's until the corruption first changes one.
+    corruption_rng: Rng,
 }
 
 /// What one step of each key does to the observation's velocities, measured on the env
@@ -133,6 +210,29 @@ const GRAVITY_VY_OBS_PER_STEP: f64 = -0.0282;
 const MAIN_VY_OBS_PER_STEP: f64 = 0.0491;
 const LEFT_ENGINE_PER_STEP: (f64, f64) = (0.0369, -0.0096);
 const RIGHT_ENGINE_PER_STEP: (f64, f64) = (-0.0426, 0.0102);
+
+/// One step of the pilot's forward model: what pressing `key` does to the believed state.
+fn predict(b: &mut [f64; 8], key: i64, touching: bool) {
+    // On its legs the ground holds the lander up: no free fall to anticipate.
+    if !touching {
+        b[3] += GRAVITY_VY_OBS_PER_STEP;
+    }
+    match key {
+        2 => {
+            b[3] += MAIN_VY_OBS_PER_STEP * b[4].cos();
+            b[2] -= MAIN_VY_OBS_PER_STEP * 1.5 * b[4].sin();
+        }
+        1 | 3 => {
+            let (dw, dvx) = if key == 1 { LEFT_ENGINE_PER_STEP } else { RIGHT_ENGINE_PER_STEP };
+            b[5] += dw;
+            b[2] += dvx;
+        }
+        _ => {}
+    }
+    b[0] += b[2] / 100.0;
+    b[1] += b[3] / 44.444;
+    b[4] += b[5] / 20.0;
+}
 
 /// The heuristic's controller with its corrections multiplied by `gain`.
 fn steer(s: &[f64; 8], gain: f64) -> i64 {
@@ -171,6 +271,7 @@ impl SyntheticPilot {
             pressed: VecDeque::new(),
             belief: [0.0; 8],
             state: PilotState::Seeing,
+            corruption_rng: Rng::derived(seed, 0xC022),
         })
     }
 
@@ -251,26 +352,9 @@ impl SyntheticPilot {
             // and the main-engine presses they made since (they know their own keys).
             let mut b = *view;
             let touching = obs[6] != 0.0 || obs[7] != 0.0;
-            for &key in self.pressed.iter().rev().take(self.seen.len() - 1).collect::<Vec<_>>().iter().rev() {
-                // On its legs the ground holds the lander up: no free fall to anticipate.
-                if !touching {
-                    b[3] += GRAVITY_VY_OBS_PER_STEP;
-                }
-                match key {
-                    2 => {
-                        b[3] += MAIN_VY_OBS_PER_STEP * b[4].cos();
-                        b[2] -= MAIN_VY_OBS_PER_STEP * 1.5 * b[4].sin();
-                    }
-                    1 | 3 => {
-                        let (dw, dvx) = if *key == 1 { LEFT_ENGINE_PER_STEP } else { RIGHT_ENGINE_PER_STEP };
-                        b[5] += dw;
-                        b[2] += dvx;
-                    }
-                    _ => {}
-                }
-                b[0] += b[2] / 100.0;
-                b[1] += b[3] / 44.444;
-                b[4] += b[5] / 20.0;
+            let since_seen = self.seen.len() - 1;
+            for &key in self.pressed.iter().skip(self.pressed.len().saturating_sub(since_seen)) {
+                predict(&mut b, key, touching);
             }
             // Touchdown is felt at once, not seen late.
             b[6] = f64::from(obs[6]);
@@ -280,8 +364,16 @@ impl SyntheticPilot {
             // Blind: the belief coasts on its own velocity (one physics step moves x by vx/(W/2)^2
             // and y by vy/(H/2)^2 in observation units) and wanders in the person's time.
             let drift = self.profile.belief_drift_obs_per_sqrt_s * dt.sqrt();
-            self.belief[0] += self.belief[2] / 100.0;
-            self.belief[1] += self.belief[3] / 44.444;
+            if self.profile.blind_dead_reckoning {
+                // Touchdown is felt, even blind.
+                self.belief[6] = f64::from(obs[6]);
+                self.belief[7] = f64::from(obs[7]);
+                let last_key = self.pressed.back().copied().unwrap_or(0);
+                predict(&mut self.belief, last_key, obs[6] != 0.0 || obs[7] != 0.0);
+            } else {
+                self.belief[0] += self.belief[2] / 100.0;
+                self.belief[1] += self.belief[3] / 44.444;
+            }
             for i in 0..6 {
                 let n = self.noise(drift);
                 self.belief[i] += n;
@@ -307,6 +399,10 @@ impl SyntheticPilot {
                 }
                 LostMode::GivingUp => 0,
             },
+        };
+        let key = match self.profile.corruption {
+            Some(corruption) => corruption.apply(key, self.pressed.back().copied(), &mut self.corruption_rng),
+            None => key,
         };
         self.pressed.push_back(key);
         while self.pressed.len() > self.delay_steps + 1 {
@@ -407,6 +503,48 @@ mod tests {
             let d = measure(key);
             assert!(close(d[5], dw) && close(d[2], dvx), "key {key}: dw {} dvx {}", d[5], d[2]);
         }
+    }
+
+    /// Reddy et al.'s corruptions at their rates, on a stream of base keys: the laggy pilot
+    /// repeats its previous key at least 80% of the time, the noisy one changes
+    /// 0.15 + 0.85 * 0.15 * 2/3 of the keys that do not fire the main engine and 0.15 of those
+    /// that do.
+    #[test]
+    fn the_laggy_and_noisy_pilots_corrupt_at_their_rates() {
+        let mut draw = Rng::new(3);
+        let base: Vec<i64> = (0..40_000).map(|_| draw.integers(0, 4)).collect();
+        let corrupt = |c: Corruption| {
+            let mut rng = Rng::new(9);
+            let mut out: Vec<i64> = Vec::with_capacity(base.len());
+            for &k in &base {
+                let key = c.apply(k, out.last().copied(), &mut rng);
+                out.push(key);
+            }
+            out
+        };
+        let laggy = corrupt(Corruption::LAGGY);
+        let repeats = laggy.windows(2).filter(|w| w[0] == w[1]).count() as f64 / (laggy.len() - 1) as f64;
+        // 0.8 + 0.2 * P(a fresh key equals the previous one) = 0.8 + 0.2 / 4.
+        assert!((repeats - 0.85).abs() < 0.01, "laggy repeats {repeats}");
+        let noisy = corrupt(Corruption::NOISY);
+        let changed = |main: bool| {
+            let pairs: Vec<_> = base.iter().zip(&noisy).filter(|(k, _)| (**k == 2) == main).collect();
+            pairs.iter().filter(|(a, b)| a != b).count() as f64 / pairs.len() as f64
+        };
+        assert!((changed(true) - 0.15).abs() < 0.01, "main keys changed {}", changed(true));
+        assert!((changed(false) - (0.15 + 0.85 * 0.1)).abs() < 0.01, "other keys changed {}", changed(false));
+        let bad =
+            PilotProfile { corruption: Some(Corruption::Laggy { repeat_probability: 1.2 }), ..Default::default() };
+        let err = bad.validate().expect_err("probability");
+        assert!(err.to_string().contains("repeat_probability"), "{err}");
+        let keys = |corruption| {
+            let mut pilot =
+                SyntheticPilot::new(PilotProfile { corruption, ..Default::default() }, 50.0, 4).expect("pilot");
+            let obs = [0.1, 1.2, 0.05, -0.2, 0.02, 0.0, 0.0, 0.0];
+            (0..300).map(|_| pilot.act(&obs, true)).collect::<Vec<_>>()
+        };
+        assert_eq!(keys(Some(Corruption::NOISY)), keys(Some(Corruption::NOISY)));
+        assert_ne!(keys(Some(Corruption::NOISY)), keys(None));
     }
 
     #[test]

@@ -18,7 +18,7 @@ pub struct PlayStep {
     pub episode: u64,
 }
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct ContinuousPlay {
     lander: LunarLander,
     obs: [f32; 8],
@@ -62,5 +62,38 @@ impl ContinuousPlay {
         };
         self.obs = next_obs;
         Ok(PlayStep { step, next_obs, episode })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+    use crate::{DisturbanceConfig, DisturbanceSchedule, LanderConfig};
+
+    /// A copy taken mid-play (contacts, sleeping timers, the lander's and the fog's generators)
+    /// continues exactly as the original does, across landings and resets.
+    #[test]
+    fn a_cloned_world_continues_as_the_original_does() {
+        let schedule = DisturbanceSchedule::new(DisturbanceConfig { seed: 5, ..Default::default() }).expect("fog");
+        let lander = LunarLander::with_disturbances(LanderConfig::default(), schedule).expect("lander");
+        let (mut play, _) = ContinuousPlay::new(lander, 9);
+        let mut keys = Rng::new(1);
+        for _ in 0..300 {
+            play.step(Action::Discrete(keys.integers(0, 4))).expect("step");
+        }
+        let mut copy = play.clone();
+        let mut copy_keys = keys.clone();
+        let trace = |play: &mut ContinuousPlay, keys: &mut Rng| {
+            (0..2000)
+                .map(|_| {
+                    let s = play.step(Action::Discrete(keys.integers(0, 4))).expect("step");
+                    (s.next_obs.map(f32::to_bits), s.step.reward.to_bits(), s.episode, s.step.info.disturbance.active)
+                })
+                .collect::<Vec<_>>()
+        };
+        let original = trace(&mut play, &mut keys);
+        assert!(original.last().expect("steps").2 > 0, "no reset inside the traced stretch");
+        assert_eq!(original, trace(&mut copy, &mut copy_keys));
     }
 }

@@ -23,8 +23,16 @@ pub enum DisturbanceKind {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ScheduleConfig {
+    /// On every step while nothing is on, start one with `onset_probability_per_step`, lasting a
+    /// uniform number of steps in [`min_steps`, `max_steps`]. Memoryless: onsets fall uniformly
+    /// over any other clock of the game (the study's decision windows above all), as the paper's
+    /// fog timer ran apart from its 50-step decisions. The default.
+    Memoryless { onset_probability_per_step: f64, min_steps: u64, max_steps: u64 },
     /// Every `check_every_steps`, while nothing is on, start one with `onset_probability`,
-    /// lasting a uniform number of steps in [`min_steps`, `max_steps`].
+    /// lasting a uniform number of steps in [`min_steps`, `max_steps`]. Onsets then fall on
+    /// multiples of `check_every_steps`: in a study whose decision period divides it, every fog
+    /// starts exactly as a window does, which no face can show in time. Kept for study files
+    /// that name it; new studies should not.
     Random { check_every_steps: u64, onset_probability: f64, min_steps: u64, max_steps: u64 },
     /// On during each `[start, end)` of the schedule clock, in steps.
     Intervals { intervals_steps: Vec<[u64; 2]> },
@@ -35,11 +43,17 @@ pub const DEFAULT_SCHEDULE_STEPS_PER_S: f64 = 10.0;
 
 impl ScheduleConfig {
     /// The default schedule's timing in seconds, counted in steps of a study at `steps_per_s`
-    /// (at Gymnasium's 50 steps/s: a 50% chance every 500 steps of 500-1000 steps of fog).
+    /// (at Gymnasium's 50 steps/s: a 1/750 chance per clear step of 500-1000 steps of fog).
     pub fn default_at(steps_per_s: f64) -> Self {
         let scale = steps_per_s / DEFAULT_SCHEDULE_STEPS_PER_S;
         let steps = |s: u64| ((s as f64) * scale).round().max(1.0) as u64;
         match Self::default() {
+            // The mean clear gap, 1/p steps, is kept in seconds.
+            Self::Memoryless { onset_probability_per_step, min_steps, max_steps } => Self::Memoryless {
+                onset_probability_per_step: (onset_probability_per_step / scale).min(1.0),
+                min_steps: steps(min_steps),
+                max_steps: steps(max_steps),
+            },
             Self::Random { check_every_steps, onset_probability, min_steps, max_steps } => Self::Random {
                 check_every_steps: steps(check_every_steps),
                 onset_probability,
@@ -51,10 +65,16 @@ impl ScheduleConfig {
     }
 }
 
+/// The default fog's mean clear gap at [`DEFAULT_SCHEDULE_STEPS_PER_S`]: 15 s, so that fog is on
+/// about half of the time, as it was under the earlier "50% chance every 10 s" timer (its mean
+/// gap: half a check period to the next check, then a geometric number of checks, 5 + 10 s).
+pub const DEFAULT_MEAN_CLEAR_STEPS: f64 = 150.0;
+
 impl Default for ScheduleConfig {
-    /// The paper's fog at its observed ~10 steps/s: a 50% chance every 10 s of 10-20 s of fog.
+    /// The paper's fog at its observed ~10 steps/s: "roughly every 10 seconds" on a clock of its
+    /// own, 10-20 s of fog after a memoryless clear gap of 15 s on average.
     fn default() -> Self {
-        Self::Random { check_every_steps: 100, onset_probability: 0.5, min_steps: 100, max_steps: 200 }
+        Self::Memoryless { onset_probability_per_step: 1.0 / DEFAULT_MEAN_CLEAR_STEPS, min_steps: 100, max_steps: 200 }
     }
 }
 
@@ -172,7 +192,23 @@ pub struct DisturbanceSchedule {
 impl DisturbanceSchedule {
     pub fn new(config: DisturbanceConfig) -> Result<Self, DisturbanceError> {
         let invalid = |m: String| Err(DisturbanceError::Invalid(m));
+        let lengths = |min_steps: u64, max_steps: u64| {
+            if min_steps > max_steps || min_steps == 0 {
+                return Err(DisturbanceError::Invalid(format!(
+                    "need 1 <= min_steps <= max_steps, got {min_steps} and {max_steps}"
+                )));
+            }
+            Ok(())
+        };
         match &config.schedule {
+            ScheduleConfig::Memoryless { onset_probability_per_step, min_steps, max_steps } => {
+                if !(0.0..=1.0).contains(onset_probability_per_step) {
+                    return invalid(format!(
+                        "onset_probability_per_step {onset_probability_per_step} is outside [0, 1]"
+                    ));
+                }
+                lengths(*min_steps, *max_steps)?;
+            }
             ScheduleConfig::Random { check_every_steps, onset_probability, min_steps, max_steps } => {
                 if *check_every_steps == 0 {
                     return invalid("check_every_steps must be at least 1".into());
@@ -180,9 +216,7 @@ impl DisturbanceSchedule {
                 if !(0.0..=1.0).contains(onset_probability) {
                     return invalid(format!("onset_probability {onset_probability} is outside [0, 1]"));
                 }
-                if min_steps > max_steps || *min_steps == 0 {
-                    return invalid(format!("need 1 <= min_steps <= max_steps, got {min_steps} and {max_steps}"));
-                }
+                lengths(*min_steps, *max_steps)?;
             }
             ScheduleConfig::Intervals { intervals_steps } => {
                 for (i, [start, end]) in intervals_steps.iter().enumerate() {
@@ -227,18 +261,28 @@ impl DisturbanceSchedule {
         }
     }
 
+    fn start(&mut self, t: u64, min_steps: u64, max_steps: u64) {
+        let length = self.rng.integers(min_steps as i64, max_steps as i64 + 1) as u64;
+        self.active_from = t;
+        self.active_until = t + length;
+    }
+
     /// Moves the clock one step and says what holds on that step.
     pub fn advance(&mut self) -> DisturbanceState {
         let t = self.clock;
         self.clock += 1;
         let mut onset = false;
+        let on = t >= self.active_from && t < self.active_until;
         match &self.config.schedule {
+            ScheduleConfig::Memoryless { onset_probability_per_step, min_steps, max_steps } => {
+                if !on && self.rng.bernoulli(*onset_probability_per_step) {
+                    self.start(t, *min_steps, *max_steps);
+                    onset = true;
+                }
+            }
             ScheduleConfig::Random { check_every_steps, onset_probability, min_steps, max_steps } => {
-                let on = t >= self.active_from && t < self.active_until;
                 if !on && t.is_multiple_of(*check_every_steps) && self.rng.bernoulli(*onset_probability) {
-                    let length = self.rng.integers(*min_steps as i64, *max_steps as i64 + 1) as u64;
-                    self.active_from = t;
-                    self.active_until = t + length;
+                    self.start(t, *min_steps, *max_steps);
                     onset = true;
                 }
             }
@@ -275,13 +319,11 @@ mod tests {
         assert_eq!(on, [3, 4, 8]);
     }
 
-    #[test]
-    fn random_fog_starts_on_checks_only_while_clear_and_lasts_within_bounds() {
-        let mut s = schedule(ScheduleConfig::default(), 11);
-        let states: Vec<DisturbanceState> = (0..20_000).map(|_| s.advance()).collect();
+    /// Every (onset step, length) of `states`.
+    fn runs(states: &[DisturbanceState]) -> Vec<(u64, u64)> {
         let mut runs = Vec::new();
         let mut start = None;
-        for st in &states {
+        for st in states {
             if let Some(a) = start
                 && (!st.active || st.onset)
             {
@@ -293,15 +335,102 @@ mod tests {
                 start = Some(st.clock_step);
             }
         }
+        runs
+    }
+
+    fn on_fraction(states: &[DisturbanceState]) -> f64 {
+        states.iter().filter(|s| s.active).count() as f64 / states.len() as f64
+    }
+
+    /// Pearson's chi-square of `values` against the uniform distribution over `0..bins`.
+    fn chi_square_uniform(values: &[u64], bins: u64) -> f64 {
+        let mut counts = vec![0_u64; bins as usize];
+        for v in values {
+            counts[(*v % bins) as usize] += 1;
+        }
+        let expected = values.len() as f64 / bins as f64;
+        counts.iter().map(|&c| (c as f64 - expected).powi(2) / expected).sum()
+    }
+
+    #[test]
+    fn the_checked_schedule_starts_on_checks_only_while_clear_and_lasts_within_bounds() {
+        let checked =
+            ScheduleConfig::Random { check_every_steps: 100, onset_probability: 0.5, min_steps: 100, max_steps: 200 };
+        let mut s = schedule(checked, 11);
+        let states: Vec<DisturbanceState> = (0..20_000).map(|_| s.advance()).collect();
+        let runs = runs(&states);
         assert!(runs.len() > 30, "{} fogs", runs.len());
         for (onset, length) in &runs {
             assert_eq!(onset % 100, 0, "onset at {onset}");
             assert!((100..=200).contains(length), "length {length}");
         }
-        let on_fraction = states.iter().filter(|s| s.active).count() as f64 / states.len() as f64;
+        let on_fraction = on_fraction(&states);
         assert!((0.35..0.75).contains(&on_fraction), "{on_fraction}");
         let remaining: Vec<u64> = states.iter().skip_while(|s| !s.active).take(3).map(|s| s.remaining_steps).collect();
         assert!(remaining[0] > remaining[1] && remaining[1] > remaining[2]);
+    }
+
+    #[test]
+    fn the_default_fog_is_on_half_the_time_in_10_to_20_s_spells() {
+        let mut s = schedule(ScheduleConfig::default(), 11);
+        let states: Vec<DisturbanceState> = (0..200_000).map(|_| s.advance()).collect();
+        let runs = runs(&states);
+        assert!(runs.len() > 500, "{} fogs", runs.len());
+        assert!(runs.iter().all(|(_, length)| (100..=200).contains(length)), "a length outside 100..=200");
+        let mean_length = runs.iter().map(|(_, l)| *l as f64).sum::<f64>() / runs.len() as f64;
+        assert!((145.0..155.0).contains(&mean_length), "mean length {mean_length}");
+        let on_fraction = on_fraction(&states);
+        assert!((0.47..0.53).contains(&on_fraction), "{on_fraction}");
+    }
+
+    /// Onsets fall uniformly over a 50-step decision window *within* one trial: each trial's own
+    /// onsets, differenced pairwise, spread over the whole window. A schedule with a per-trial
+    /// phase (every onset of a trial at the same offset) would pass a test of onsets pooled over
+    /// trials and fail this one.
+    #[test]
+    fn the_default_fog_starts_anywhere_in_a_decision_window_within_each_trial() {
+        const WINDOW: u64 = 50;
+        // df 9 at p = 0.001.
+        const CHI2_CRITICAL: f64 = 27.88;
+        let mut within_trial = Vec::new();
+        for seed in 0..400 {
+            let mut s = schedule(ScheduleConfig::default(), seed);
+            let states: Vec<DisturbanceState> = (0..1000).map(|_| s.advance()).collect();
+            let onsets: Vec<u64> = states.iter().filter(|st| st.onset).map(|st| st.clock_step).collect();
+            for (i, a) in onsets.iter().enumerate() {
+                for b in &onsets[i + 1..] {
+                    within_trial.push((b - a) % WINDOW / 5);
+                }
+            }
+        }
+        assert!(within_trial.len() > 500, "{} pairs", within_trial.len());
+        let chi2 = chi_square_uniform(&within_trial, WINDOW / 5);
+        assert!(chi2 < CHI2_CRITICAL, "within-trial phase differences are not uniform: chi2 {chi2}");
+        // One long trial: its onsets' phases themselves.
+        let mut s = schedule(ScheduleConfig::default(), 3);
+        let phases: Vec<u64> =
+            (0..200_000).map(|_| s.advance()).filter(|st| st.onset).map(|st| st.clock_step % WINDOW / 5).collect();
+        let chi2 = chi_square_uniform(&phases, WINDOW / 5);
+        assert!(chi2 < CHI2_CRITICAL, "onset phases of one trial are not uniform: chi2 {chi2}");
+        // The test can fail: the checked schedule's onsets all share one phase.
+        let checked =
+            ScheduleConfig::Random { check_every_steps: 100, onset_probability: 0.5, min_steps: 100, max_steps: 200 };
+        let mut s = schedule(checked, 3);
+        let phases: Vec<u64> =
+            (0..200_000).map(|_| s.advance()).filter(|st| st.onset).map(|st| st.clock_step % WINDOW / 5).collect();
+        assert!(chi_square_uniform(&phases, WINDOW / 5) > CHI2_CRITICAL);
+    }
+
+    #[test]
+    fn the_default_keeps_its_seconds_at_any_rate() {
+        let ScheduleConfig::Memoryless { onset_probability_per_step, min_steps, max_steps } =
+            ScheduleConfig::default_at(50.0)
+        else {
+            panic!("the default is memoryless");
+        };
+        assert_eq!((min_steps, max_steps), (500, 1000));
+        assert!((1.0 / onset_probability_per_step - 5.0 * DEFAULT_MEAN_CLEAR_STEPS).abs() < 1e-9);
+        assert_eq!(ScheduleConfig::default_at(DEFAULT_SCHEDULE_STEPS_PER_S), ScheduleConfig::default());
     }
 
     #[test]
@@ -321,5 +450,10 @@ mod tests {
             ..Default::default()
         });
         assert!(bad.expect_err("min > max").to_string().contains("min_steps"));
+        let bad = DisturbanceSchedule::new(DisturbanceConfig {
+            schedule: ScheduleConfig::Memoryless { onset_probability_per_step: 1.5, min_steps: 1, max_steps: 2 },
+            ..Default::default()
+        });
+        assert!(bad.expect_err("p > 1").to_string().contains("onset_probability_per_step"));
     }
 }

@@ -130,7 +130,7 @@ pub struct FaceSample {
     pub probs: Option<EmotionProbs>,
 }
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct SyntheticFace {
     profile: FaceProfile,
     difficulty: f64,

@@ -155,7 +155,7 @@ pub(crate) struct Scene {
     pub side_direction: i8,
 }
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct LunarLander {
     config: LanderConfig,
     rng: Rng,

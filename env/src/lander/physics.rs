@@ -91,6 +91,48 @@ pub struct Physics {
     pending_torque: f32,
 }
 
+/// A copy that continues exactly as the original would: every set (bodies, colliders, joints,
+/// islands, broad and narrow phase with their contact manifolds, CCD) is cloned; the two
+/// pipelines hold only per-step workspace (rapier's own words) and start fresh. Checked bit for
+/// bit by `a_cloned_world_continues_as_the_original_does`. This is what lets a reference
+/// (the study's hindsight oracle) fly both arms of a decision from one state.
+impl Clone for Physics {
+    fn clone(&self) -> Self {
+        let w = &self.world;
+        Self {
+            world: PhysicsWorld {
+                gravity: w.gravity,
+                integration_parameters: w.integration_parameters,
+                physics_pipeline: rapier2d::prelude::PhysicsPipeline::new(),
+                collision_pipeline: rapier2d::prelude::CollisionPipeline::new(),
+                islands: w.islands.clone(),
+                broad_phase: w.broad_phase.clone(),
+                narrow_phase: w.narrow_phase.clone(),
+                bodies: w.bodies.clone(),
+                colliders: w.colliders.clone(),
+                impulse_joints: w.impulse_joints.clone(),
+                multibody_joints: w.multibody_joints.clone(),
+                soft_bodies: w.soft_bodies.clone(),
+                ccd_solver: w.ccd_solver.clone(),
+            },
+            hull: self.hull,
+            legs: self.legs,
+            motors: self.motors,
+            terrain: self.terrain.clone(),
+            hull_collider: self.hull_collider,
+            leg_colliders: self.leg_colliders,
+            ground_colliders: self.ground_colliders.clone(),
+            leg_touching: self.leg_touching,
+            leg_contact: self.leg_contact,
+            hull_touched: self.hull_touched,
+            angle_rad: self.angle_rad,
+            sleep_timer_s: self.sleep_timer_s,
+            pending_force: self.pending_force,
+            pending_torque: self.pending_torque,
+        }
+    }
+}
+
 impl std::fmt::Debug for Physics {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Physics")

@@ -8,6 +8,7 @@ use clap::{Args, Subcommand};
 use tch::Device;
 
 use blendlab_agents::autopilot::builtin_policy;
+use blendlab_env::DisturbanceKind;
 use blendlab_orchestrator::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
 use blendlab_orchestrator::subjects::{SubjectProfile, builtin_profiles, load_profiles};
 use blendlab_perception::separability::face_separability;
@@ -52,6 +53,12 @@ pub struct BaselineArgs {
     /// The study's real-time rate (the pilot's delays are seconds at this rate).
     #[arg(long, default_value_t = 50.0)]
     steps_per_s: f64,
+    /// Trials `face_ceiling`'s reader is fitted on (seeded apart from the evaluation's).
+    #[arg(long, default_value_t = 20)]
+    tuning_trials: u32,
+    /// Flies the blur disturbance instead of fog: the pilot sees everything (its clear-weather rate).
+    #[arg(long)]
+    blur: bool,
 }
 
 fn profiles(args: &CommonArgs) -> anyhow::Result<Vec<SubjectProfile>> {
@@ -102,6 +109,8 @@ fn baselines(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
         trials: args.trials,
         seed: args.common.seed,
         steps_per_s: args.steps_per_s,
+        tuning_trials: args.tuning_trials,
+        disturbance: if args.blur { DisturbanceKind::Blur } else { DisturbanceKind::Fog },
         ..Default::default()
     };
     if settings.trials < 2 {
@@ -127,19 +136,21 @@ fn baselines(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
         settings.trial_steps, settings.trials, settings.decision_period_steps, settings.seed
     );
     println!(
-        "{:<18} {:>6} {:>18} {:>18} {:>18} {:>18}",
-        "profile", "AUC", "oracle", "always human", "always autopilot", "random"
+        "{:<18} {:>6} {:>18} {:>18} {:>18} {:>18} {:>18} {:>18}",
+        "profile", "AUC", "oracle", "always human", "always autopilot", "random", "hindsight", "face ceiling"
     );
     let cell = |e: &blendlab_orchestrator::subjects::baselines::Estimate| format!("{:>8.1} ± {:<7.1}", e.mean, e.ci95);
     for b in &out {
         println!(
-            "{:<18} {:>6.3} {:>18} {:>18} {:>18} {:>18}",
+            "{:<18} {:>6.3} {:>18} {:>18} {:>18} {:>18} {:>18} {:>18}",
             b.name,
             b.separability_auc,
             cell(&b.oracle),
             cell(&b.always_human),
             cell(&b.always_autopilot),
-            cell(&b.random)
+            cell(&b.random),
+            cell(&b.hindsight),
+            cell(&b.face_ceiling)
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -400,6 +400,7 @@ pub struct Study {
 /// Trial seeds of the evaluation blocks: the same ten trials for every subject and stage, and
 /// for the baselines, so that every comparison is paired.
 const EVALUATION_STREAM: u64 = 0xE7A1;
+const TUNING_STREAM: u64 = 0x7E57;
 
 impl Study {
     pub fn id(&self) -> &str {
@@ -408,6 +409,12 @@ impl Study {
 
     pub fn evaluation_seed(&self) -> u64 {
         Rng::derived(self.file.study.seed, EVALUATION_STREAM).next_u64()
+    }
+
+    /// The seed of the references' tuning trials (the face reader of `face_ceiling`): a stream
+    /// of its own, so that nothing is fitted on a trial it is scored on.
+    pub fn tuning_seed(&self) -> u64 {
+        Rng::derived(self.file.study.seed, TUNING_STREAM).next_u64()
     }
 
     /// Subjects that feed `agent`, in the study's order.

@@ -23,6 +23,15 @@ pub struct SubjectResult {
     pub always_human: Estimate,
     pub always_autopilot: Estimate,
     pub random: Estimate,
+    /// The oracle improved by rollout (`subjects::baselines`); absent in results written before it.
+    #[serde(default)]
+    pub hindsight: Option<Estimate>,
+    /// What a logistic reader of the newest face sample achieves: the learner's ceiling.
+    #[serde(default)]
+    pub face_ceiling: Option<Estimate>,
+    /// `face_ceiling` on the normalised scale (0 the better floor, 1 the oracle).
+    #[serde(default)]
+    pub face_ceiling_score: Option<f64>,
     /// The oracle minus the better floor, paired by trial.
     pub oracle_headroom: Estimate,
     /// After the last stage; `null` where the oracle is not measurably better than the better
@@ -62,6 +71,9 @@ pub fn subject_result(session: &SessionResult, baselines: &ProfileBaselines) -> 
         always_human: baselines.always_human.clone(),
         always_autopilot: baselines.always_autopilot.clone(),
         random: baselines.random.clone(),
+        hindsight: Some(baselines.hindsight.clone()),
+        face_ceiling: Some(baselines.face_ceiling.clone()),
+        face_ceiling_score: normalised(baselines.face_ceiling.mean, baselines),
         oracle_headroom: baselines.oracle_headroom(),
         normalised_score: normalised_stage_scores.last().copied().flatten(),
         normalised_stage_scores,
@@ -135,19 +147,26 @@ impl StudyResults {
         for i in 0..stages {
             header.push_str(&format!("{:>9}", format!("stage {}", i + 1)));
         }
-        header.push_str(&format!(" {:>8} {:>8} {:>9} {:>10}\n", "oracle", "human", "autopilot", "normalised"));
+        header.push_str(&format!(
+            " {:>8} {:>8} {:>9} {:>9} {:>9} {:>10} {:>8}\n",
+            "oracle", "human", "autopilot", "hindsight", "face ceil", "normalised", "ceiling"
+        ));
         out.push_str(&header);
         for s in &self.subjects {
             let mut line = format!("{:<24} {:>5.3} ", format!("{} ({})", s.subject, s.name), s.separability_auc);
             for m in &s.stage_means {
                 line.push_str(&format!("{m:>9.1}"));
             }
+            let mean = |e: &Option<Estimate>| e.as_ref().map_or_else(|| "n/a".into(), |e| format!("{:.1}", e.mean));
             line.push_str(&format!(
-                " {:>8.1} {:>8.1} {:>9.1} {:>10}\n",
+                " {:>8.1} {:>8.1} {:>9.1} {:>9} {:>9} {:>10} {:>8}\n",
                 s.oracle.mean,
                 s.always_human.mean,
                 s.always_autopilot.mean,
-                score_text(s.normalised_score)
+                mean(&s.hindsight),
+                mean(&s.face_ceiling),
+                score_text(s.normalised_score),
+                score_text(s.face_ceiling_score)
             ));
             out.push_str(&line);
         }
@@ -155,7 +174,16 @@ impl StudyResults {
         for m in &self.median_stage_means {
             line.push_str(&format!("{m:>9.1}"));
         }
-        line.push_str(&format!(" {:>8} {:>8} {:>9} {:>10}\n", "", "", "", score_text(self.median_normalised_score)));
+        line.push_str(&format!(
+            " {:>8} {:>8} {:>9} {:>9} {:>9} {:>10} {:>8}\n",
+            "",
+            "",
+            "",
+            "",
+            "",
+            score_text(self.median_normalised_score),
+            ""
+        ));
         out.push_str(&line);
         out
     }

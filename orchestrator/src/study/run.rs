@@ -129,6 +129,8 @@ pub fn evaluation_settings(study: &Study) -> TrialSettings {
         steps_per_s: p.steps_per_s,
         trials: p.evaluation_trials,
         seed: study.evaluation_seed(),
+        tuning_trials: TrialSettings::default().tuning_trials,
+        tuning_seed: study.tuning_seed(),
         face_rate_hz: study.file.station.face_rate_hz,
         disturbance: p.evaluation_disturbance().kind(),
     }

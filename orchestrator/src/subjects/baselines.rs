@@ -1,15 +1,30 @@
-//! The floors and ceilings every learning result is reported between: the blending decided every
-//! 50 steps over 1000-step trials of continuous play under the default fog schedule, by an oracle
-//! (the autopilot when fog is on as the window starts: the best a 50-step decider can do), by
-//! always the human, always the autopilot, and a coin.
+//! The floors and references every learning result is reported between: the blending decided
+//! every 50 steps over 1000-step trials of continuous play under the default fog schedule, all
+//! flown on the same paired trials:
+//!
+//! - `always_human`, `always_autopilot`: the two fixed policies (the better is the floor, 0 of
+//!   the normalised score);
+//! - `random`: a fair coin per window;
+//! - `oracle`: knows the truth at the decision instant (the pilot is lost now: the disturbance is
+//!   on, or the pilot has not found the lander again) and gives the autopilot the window then.
+//!   1 of the normalised score. It cannot see a fog that starts inside the window it hands over;
+//! - `hindsight`: the oracle improved by rollout: at each window both arms are flown on exact
+//!   copies of the trial, each followed by the oracle to the trial's end, and the better arm is
+//!   kept. On a deterministic trial that is never worse than the oracle, trial by trial (rollout's
+//!   improvement property). A reference, not a bound;
+//! - `face_ceiling`: what the face can tell at all: a logistic reader of the newest emotion
+//!   sample, trained on the true labels of tuning trials (seeds never evaluated on), deciding at
+//!   the decision instant. A learner from the same sample is not expected to beat it.
 
 use blendlab_agents::a2c::A2cPolicy;
 use blendlab_env::DisturbanceKind;
 use blendlab_env::rng::Rng;
 use serde::Serialize;
 
+use blendlab_perception::separability::Logistic;
+
 use super::SubjectProfile;
-use super::trial::BlendingTrial;
+use super::trial::{BlendingTrial, OutcomeCounts};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -18,11 +33,31 @@ pub enum Strategy {
     AlwaysHuman,
     AlwaysAutopilot,
     Random,
+    Hindsight,
+    FaceCeiling,
 }
 
 impl Strategy {
-    pub const ALL: [Strategy; 4] =
-        [Strategy::Oracle, Strategy::AlwaysHuman, Strategy::AlwaysAutopilot, Strategy::Random];
+    pub const ALL: [Strategy; 6] = [
+        Strategy::Oracle,
+        Strategy::AlwaysHuman,
+        Strategy::AlwaysAutopilot,
+        Strategy::Random,
+        Strategy::Hindsight,
+        Strategy::FaceCeiling,
+    ];
+
+    /// The JSON key of the strategy's estimate.
+    pub fn key(self) -> &'static str {
+        match self {
+            Self::Oracle => "oracle",
+            Self::AlwaysHuman => "always_human",
+            Self::AlwaysAutopilot => "always_autopilot",
+            Self::Random => "random",
+            Self::Hindsight => "hindsight",
+            Self::FaceCeiling => "face_ceiling",
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -32,7 +67,11 @@ pub struct TrialSettings {
     pub steps_per_s: f64,
     pub trials: u32,
     pub seed: u64,
-    /// The synthetic face's sample rate (the face does not change these baselines).
+    /// The face reader of `face_ceiling` is trained on this many trials seeded from
+    /// `tuning_seed` (never the evaluation's seed).
+    pub tuning_trials: u32,
+    pub tuning_seed: u64,
+    /// The synthetic face's sample rate (only `face_ceiling` reads the face).
     pub face_rate_hz: f64,
     pub disturbance: DisturbanceKind,
 }
@@ -45,6 +84,8 @@ impl Default for TrialSettings {
             steps_per_s: 50.0,
             trials: 10,
             seed: 0,
+            tuning_trials: 20,
+            tuning_seed: 0x7E57,
             face_rate_hz: 3.0,
             disturbance: DisturbanceKind::Fog,
         }
@@ -89,6 +130,10 @@ pub enum BaselineError {
     Autopilot(String),
     #[error("face: {0}")]
     Face(String),
+    #[error("the hindsight reference needs a synthetic operator: a person's trial cannot be copied")]
+    NotForkable,
+    #[error("the face_ceiling reference needs a face reader (FaceReader::train)")]
+    NoFaceReader,
 }
 
 /// The seed of trial `trial` of a block seeded `seed` (baselines and evaluations share it, so
@@ -97,22 +142,128 @@ pub fn trial_seed(seed: u64, trial: u32) -> u64 {
     Rng::derived(seed, u64::from(trial)).next_u64()
 }
 
-/// One trial's standard reward per 1000 steps: `strategy` blends `profile`'s pilot with `autopilot`.
+/// The face's newest sample as the reader's features (log-probabilities, as `separability.rs`).
+fn face_features(probs: &[f32; 7]) -> Vec<f64> {
+    probs.iter().map(|p| f64::from(p.max(1e-7)).ln()).collect()
+}
+
+/// The `face_ceiling` reference's reader: a logistic classifier of "the operator is lost now"
+/// from the newest emotion sample, fitted on tuning trials only.
+#[derive(Debug, Clone)]
+pub struct FaceReader {
+    model: Logistic,
+    /// The samples it was fitted on, and how many of them were "lost".
+    pub samples: usize,
+    pub lost_samples: usize,
+}
+
+impl FaceReader {
+    /// Flies `settings.tuning_trials` trials of `profile` seeded from `settings.tuning_seed`,
+    /// a coin deciding each window (so that the face is seen both flying and watching), and fits
+    /// the reader on every step's newest sample against the truth after that step.
+    pub fn train(
+        profile: &SubjectProfile,
+        autopilot: &A2cPolicy,
+        settings: &TrialSettings,
+    ) -> Result<Self, BaselineError> {
+        let (mut features, mut labels) = (Vec::new(), Vec::new());
+        let period = settings.decision_period_steps.max(1);
+        for trial in 0..settings.tuning_trials {
+            let seed = trial_seed(settings.tuning_seed, trial);
+            let mut play = new_trial(profile, settings, seed)?;
+            let mut coin = Rng::derived(seed, 0xC017);
+            let mut done = 0;
+            while done < settings.trial_steps {
+                let steps = period.min(settings.trial_steps - done);
+                let autopilot_flies = coin.bernoulli(0.5);
+                for _ in 0..steps {
+                    play.step(autopilot_flies, autopilot)?;
+                    features.push(face_features(&play.newest_probs()));
+                    labels.push(play.operator_lost());
+                }
+                done += steps;
+            }
+        }
+        let lost_samples = labels.iter().filter(|l| **l).count();
+        Ok(Self { model: Logistic::fit(&features, &labels), samples: labels.len(), lost_samples })
+    }
+
+    /// The reader's probability that the operator is lost, from one sample.
+    pub fn lost_probability(&self, probs: &[f32; 7]) -> f64 {
+        self.model.probability(&face_features(probs))
+    }
+}
+
+fn new_trial(profile: &SubjectProfile, settings: &TrialSettings, seed: u64) -> Result<BlendingTrial, BaselineError> {
+    BlendingTrial::with_disturbance(profile, settings.disturbance, settings.steps_per_s, settings.face_rate_hz, seed)
+}
+
+/// What the references need besides the trial: the autopilot, and `face_ceiling`'s reader.
+#[derive(Debug, Clone, Copy)]
+pub struct Deciders<'a> {
+    pub autopilot: &'a A2cPolicy,
+    pub face_reader: Option<&'a FaceReader>,
+}
+
+/// The oracle flies the last `remaining_steps` of a trial from `play`, a decision every `period`
+/// steps; the reward summed.
+fn oracle_to_end(
+    play: &mut BlendingTrial,
+    mut remaining_steps: u32,
+    period: u32,
+    autopilot: &A2cPolicy,
+) -> Result<f64, BaselineError> {
+    let mut total = 0.0;
+    while remaining_steps > 0 {
+        let steps = period.min(remaining_steps);
+        total += play.window(steps, play.operator_lost(), autopilot)?;
+        remaining_steps -= steps;
+    }
+    Ok(total)
+}
+
+/// Hindsight's choice for the window starting now: both arms flown on copies, each followed by
+/// the oracle to the end; the oracle's own arm wins ties.
+fn hindsight_choice(
+    play: &BlendingTrial,
+    steps: u32,
+    remaining_steps: u32,
+    period: u32,
+    autopilot: &A2cPolicy,
+) -> Result<bool, BaselineError> {
+    let oracle_arm = play.operator_lost();
+    let value = |autopilot_flies: bool| -> Result<f64, BaselineError> {
+        let mut copy = play.fork().ok_or(BaselineError::NotForkable)?;
+        let window = copy.window(steps, autopilot_flies, autopilot)?;
+        Ok(window + oracle_to_end(&mut copy, remaining_steps - steps, period, autopilot)?)
+    };
+    let (keep, other) = (value(oracle_arm)?, value(!oracle_arm)?);
+    Ok(if other > keep { !oracle_arm } else { oracle_arm })
+}
+
+/// One trial's standard reward per 1000 steps: `strategy` blends `profile`'s pilot with the
+/// autopilot.
 pub fn run_trial(
     profile: &SubjectProfile,
-    autopilot: &A2cPolicy,
+    deciders: Deciders<'_>,
     strategy: Strategy,
     settings: &TrialSettings,
     trial: u32,
 ) -> Result<f64, BaselineError> {
+    Ok(run_trial_counted(profile, deciders, strategy, settings, trial)?.0)
+}
+
+/// [`run_trial`], with how the trial's landers ended.
+pub fn run_trial_counted(
+    profile: &SubjectProfile,
+    deciders: Deciders<'_>,
+    strategy: Strategy,
+    settings: &TrialSettings,
+    trial: u32,
+) -> Result<(f64, OutcomeCounts), BaselineError> {
     let trial_seed = trial_seed(settings.seed, trial);
-    let mut play = BlendingTrial::with_disturbance(
-        profile,
-        settings.disturbance,
-        settings.steps_per_s,
-        settings.face_rate_hz,
-        trial_seed,
-    )?;
+    let mut play = new_trial(profile, settings, trial_seed)?;
+    let autopilot = deciders.autopilot;
     let mut coin = Rng::derived(trial_seed, 0xC017);
     let period = settings.decision_period_steps.max(1);
     let mut total = 0.0;
@@ -120,15 +271,45 @@ pub fn run_trial(
     while done < settings.trial_steps {
         let steps = period.min(settings.trial_steps - done);
         let autopilot_flies = match strategy {
-            Strategy::Oracle => play.disturbed(),
+            Strategy::Oracle => play.operator_lost(),
             Strategy::AlwaysHuman => false,
             Strategy::AlwaysAutopilot => true,
             Strategy::Random => coin.bernoulli(0.5),
+            Strategy::Hindsight => hindsight_choice(&play, steps, settings.trial_steps - done, period, autopilot)?,
+            Strategy::FaceCeiling => {
+                let reader = deciders.face_reader.ok_or(BaselineError::NoFaceReader)?;
+                reader.lost_probability(&play.newest_probs()) > 0.5
+            }
         };
         total += play.window(steps, autopilot_flies, autopilot)?;
         done += steps;
     }
-    Ok(total * 1000.0 / f64::from(settings.trial_steps.max(1)))
+    Ok((total * 1000.0 / f64::from(settings.trial_steps.max(1)), play.outcomes()))
+}
+
+/// A strategy's landers per trial, on average over the trials.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OutcomeRates {
+    pub landed_per_trial: f64,
+    pub crashed_per_trial: f64,
+    /// Crashes (and flights out of bounds) while the disturbance was on.
+    pub crashed_disturbed_per_trial: f64,
+    pub disturbances_per_trial: f64,
+    pub time_limit_per_trial: f64,
+}
+
+impl OutcomeRates {
+    fn of(counts: &[OutcomeCounts]) -> Self {
+        let n = counts.len().max(1) as f64;
+        let mean = |f: fn(&OutcomeCounts) -> u32| counts.iter().map(|c| f64::from(f(c))).sum::<f64>() / n;
+        Self {
+            landed_per_trial: mean(|c| c.landed),
+            crashed_per_trial: mean(|c| c.crashed),
+            crashed_disturbed_per_trial: mean(|c| c.crashed_disturbed),
+            disturbances_per_trial: mean(|c| c.disturbances),
+            time_limit_per_trial: mean(|c| c.time_limit),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -139,24 +320,35 @@ pub struct ProfileBaselines {
     pub always_human: Estimate,
     pub always_autopilot: Estimate,
     pub random: Estimate,
+    pub hindsight: Estimate,
+    pub face_ceiling: Estimate,
+    /// How each strategy's landers ended, per trial (keys as above).
+    pub outcomes: std::collections::BTreeMap<String, OutcomeRates>,
     /// Every trial's reward per strategy, in trial order (for paired comparisons).
     #[serde(skip)]
     pub per_trial: Vec<(Strategy, Vec<f64>)>,
 }
 
-/// Every strategy's reward per 1000-step trial for `profile`.
+/// Every strategy's reward per 1000-step trial for `profile` (the face reader of `face_ceiling`
+/// trained first, on the tuning trials).
 pub fn profile_baselines(
     profile: &SubjectProfile,
     autopilot: &A2cPolicy,
     settings: &TrialSettings,
     separability_auc: f64,
 ) -> Result<ProfileBaselines, BaselineError> {
+    let reader = FaceReader::train(profile, autopilot, settings)?;
+    let deciders = Deciders { autopilot, face_reader: Some(&reader) };
+    let mut outcomes = std::collections::BTreeMap::new();
     let per_trial: Vec<(Strategy, Vec<f64>)> = Strategy::ALL
         .iter()
         .map(|&strategy| {
-            let rewards = (0..settings.trials)
-                .map(|i| run_trial(profile, autopilot, strategy, settings, i))
-                .collect::<Result<Vec<f64>, _>>()?;
+            let (rewards, counts): (Vec<f64>, Vec<OutcomeCounts>) = (0..settings.trials)
+                .map(|i| run_trial_counted(profile, deciders, strategy, settings, i))
+                .collect::<Result<Vec<_>, _>>()?
+                .into_iter()
+                .unzip();
+            outcomes.insert(strategy.key().to_string(), OutcomeRates::of(&counts));
             Ok((strategy, rewards))
         })
         .collect::<Result<_, BaselineError>>()?;
@@ -169,6 +361,9 @@ pub fn profile_baselines(
         always_human: of(Strategy::AlwaysHuman),
         always_autopilot: of(Strategy::AlwaysAutopilot),
         random: of(Strategy::Random),
+        hindsight: of(Strategy::Hindsight),
+        face_ceiling: of(Strategy::FaceCeiling),
+        outcomes,
         per_trial,
     })
 }
@@ -210,8 +405,32 @@ mod tests {
         let profiles = crate::subjects::builtin_profiles().expect("profiles");
         let autopilot = builtin_policy(tch::Device::Cpu).expect("autopilot");
         let settings = TrialSettings { trial_steps: 400, ..TrialSettings::default() };
-        let run = |s| run_trial(&profiles[0], &autopilot, s, &settings, 3).expect("trial");
+        let deciders = Deciders { autopilot: &autopilot, face_reader: None };
+        let run = |s| run_trial(&profiles[0], deciders, s, &settings, 3).expect("trial");
         assert_eq!(run(Strategy::AlwaysHuman).to_bits(), run(Strategy::AlwaysHuman).to_bits());
         assert_ne!(run(Strategy::AlwaysHuman), run(Strategy::AlwaysAutopilot));
+    }
+
+    /// Rollout never loses to its base policy on a deterministic trial: hindsight is at least
+    /// the oracle on every trial, so on average too.
+    #[test]
+    fn hindsight_is_at_least_the_oracle_and_the_face_ceiling_reads_the_face() {
+        let profiles = crate::subjects::builtin_profiles().expect("profiles");
+        let autopilot = builtin_policy(tch::Device::Cpu).expect("autopilot");
+        let settings = TrialSettings {
+            trial_steps: 300,
+            steps_per_s: 10.0,
+            trials: 4,
+            tuning_trials: 4,
+            ..TrialSettings::default()
+        };
+        let b = profile_baselines(&profiles[0], &autopilot, &settings, 0.9).expect("baselines");
+        for (h, o) in b.trials(Strategy::Hindsight).iter().zip(b.trials(Strategy::Oracle)) {
+            assert!(h + 1e-6 >= *o, "hindsight {h} below the oracle {o}");
+        }
+        assert!(b.hindsight.mean >= b.oracle.mean, "{b:?}");
+        let deciders = Deciders { autopilot: &autopilot, face_reader: None };
+        let err = run_trial(&profiles[0], deciders, Strategy::FaceCeiling, &settings, 0).expect_err("no reader");
+        assert!(matches!(err, BaselineError::NoFaceReader), "{err}");
     }
 }

@@ -49,6 +49,14 @@ impl Operator {
             pilot.new_episode();
         }
     }
+
+    /// A synthetic pilot copies (its generator and belief included); a person does not.
+    fn try_clone(&self) -> Option<Self> {
+        match self {
+            Self::Synthetic(pilot) => Some(Self::Synthetic(pilot.clone())),
+            Self::Human(_) => None,
+        }
+    }
 }
 
 /// The study's disturbance of `kind` on its default schedule (the paper's seconds at
@@ -65,11 +73,25 @@ pub struct BlendingTrial {
     steps_per_s: f64,
     step: u64,
     last_outcome: Option<(Outcome, u64)>,
+    outcomes: OutcomeCounts,
     newest_probs: [f32; 7],
     /// Game time of the newest sample that had a face (the staleness clock of a station).
     newest_face_t_s: f64,
     /// Samples the face produced since the last [`take_face_samples`](Self::take_face_samples).
     fresh_samples: Vec<blendlab_perception::synthetic_face::FaceSample>,
+}
+
+/// How the trial's landers ended so far.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct OutcomeCounts {
+    pub landed: u32,
+    /// Crashes and flights out of bounds.
+    pub crashed: u32,
+    /// Landers that crashed or left while the disturbance was on.
+    pub crashed_disturbed: u32,
+    pub time_limit: u32,
+    /// Disturbance spells begun.
+    pub disturbances: u32,
 }
 
 /// What one step did.
@@ -126,6 +148,7 @@ impl BlendingTrial {
             steps_per_s,
             step: 0,
             last_outcome: None,
+            outcomes: OutcomeCounts::default(),
             newest_probs,
             newest_face_t_s: 0.0,
             fresh_samples: first,
@@ -137,9 +160,33 @@ impl BlendingTrial {
         self.play.lander().disturbance().is_fog()
     }
 
-    /// Whether the disturbance is on right now (what an oracle decides on).
+    /// Whether the disturbance is on right now.
     pub fn disturbed(&self) -> bool {
         self.play.lander().disturbance().active
+    }
+
+    /// The truth the oracle decides by: the operator cannot fly now, because the disturbance is
+    /// on or the pilot has not found the lander again since it cleared.
+    pub fn operator_lost(&self) -> bool {
+        self.disturbed() || self.pilot.is_lost()
+    }
+
+    /// A copy of the whole trial (game, fog, pilot and face, generators included) that goes on
+    /// exactly as this one would; `None` when a person flies. The hindsight reference flies
+    /// both arms of a decision from it.
+    pub fn fork(&self) -> Option<Self> {
+        Some(Self {
+            play: self.play.clone(),
+            pilot: self.pilot.try_clone()?,
+            face: self.face.clone(),
+            steps_per_s: self.steps_per_s,
+            step: self.step,
+            last_outcome: self.last_outcome,
+            outcomes: self.outcomes,
+            newest_probs: self.newest_probs,
+            newest_face_t_s: self.newest_face_t_s,
+            fresh_samples: self.fresh_samples.clone(),
+        })
     }
 
     /// The newest emotion sample the face produced (the blending agent's state).
@@ -165,6 +212,11 @@ impl BlendingTrial {
 
     pub fn game_step(&self) -> u64 {
         self.step
+    }
+
+    /// How the landers of this trial ended so far.
+    pub fn outcomes(&self) -> OutcomeCounts {
+        self.outcomes
     }
 
     /// Seconds since the face last showed (game time): what a station's stale limit checks.
@@ -201,6 +253,18 @@ impl BlendingTrial {
         let step = self.play.step(action)?;
         self.step += 1;
         let outcome = step.step.info.outcome;
+        let disturbance = step.step.info.disturbance;
+        let counts = &mut self.outcomes;
+        counts.disturbances += u32::from(disturbance.onset);
+        match outcome {
+            Some(Outcome::Landed) => counts.landed += 1,
+            Some(Outcome::Crash | Outcome::OutOfBounds) => {
+                counts.crashed += 1;
+                counts.crashed_disturbed += u32::from(disturbance.active);
+            }
+            Some(Outcome::TimeLimit) => counts.time_limit += 1,
+            None => {}
+        }
         if let Some(outcome) = outcome {
             self.last_outcome = Some((outcome, self.step));
             self.pilot.new_episode();
