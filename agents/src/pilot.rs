@@ -31,6 +31,9 @@ pub struct PilotProfile {
     pub over_correct_weight: f64,
     pub hold_main_weight: f64,
     pub give_up_weight: f64,
+    /// Keeps flying its belief but holds the height it was at when sight went, instead of
+    /// descending to land blind (what a practised player does: wait the fog out).
+    pub hold_altitude_weight: f64,
     /// How much an over-correcting pilot exaggerates its corrections.
     pub over_correct_gain: f64,
     /// Share of steps a pilot holding the main engine keeps it down.
@@ -119,6 +122,7 @@ impl Default for PilotProfile {
             over_correct_weight: 1.0,
             hold_main_weight: 1.0,
             give_up_weight: 1.0,
+            hold_altitude_weight: 0.0,
             over_correct_gain: 4.0,
             hold_main_duty: 0.85,
             belief_drift_obs_per_sqrt_s: 0.15,
@@ -143,6 +147,7 @@ impl PilotProfile {
             ("over_correct_weight", self.over_correct_weight),
             ("hold_main_weight", self.hold_main_weight),
             ("give_up_weight", self.give_up_weight),
+            ("hold_altitude_weight", self.hold_altitude_weight),
             ("over_correct_gain", self.over_correct_gain),
             ("belief_drift_obs_per_sqrt_s", self.belief_drift_obs_per_sqrt_s),
             ("reacquire_s", self.reacquire_s),
@@ -160,7 +165,7 @@ impl PilotProfile {
                 return Err(PilotError(format!("corruption {name} = {p} must lie in [0, 1]")));
             }
         }
-        if self.over_correct_weight + self.hold_main_weight + self.give_up_weight <= 0.0 {
+        if self.over_correct_weight + self.hold_main_weight + self.give_up_weight + self.hold_altitude_weight <= 0.0 {
             return Err(PilotError("at least one way of getting lost needs a positive weight".into()));
         }
         Ok(())
@@ -174,6 +179,7 @@ pub enum LostMode {
     OverCorrecting,
     HoldingMain,
     GivingUp,
+    HoldingAltitude,
 }
 
 /// Where the pilot's attention is.
@@ -201,6 +207,8 @@ pub struct SyntheticPilot {
     /// The corruption's own stream, so that a corrupted pilot's base keys are the uncorrupted
     /// pilot's until the corruption first changes one.
     corruption_rng: Rng,
+    /// The believed height when sight was last lost (what `HoldingAltitude` keeps).
+    held_altitude: f64,
 }
 
 /// What one step of each key does to the observation's velocities, measured on the env
@@ -236,8 +244,12 @@ fn predict(b: &mut [f64; 8], key: i64, touching: bool) {
 
 /// The heuristic's controller with its corrections multiplied by `gain`.
 fn steer(s: &[f64; 8], gain: f64) -> i64 {
+    steer_towards(s, gain, 0.55 * s[0].abs())
+}
+
+/// [`steer`] with the height it aims for given (the heuristic's descends as it centres).
+fn steer_towards(s: &[f64; 8], gain: f64, hover_targ: f64) -> i64 {
     let angle_targ = (s[0] * 0.5 + s[2]).clamp(-0.4, 0.4);
-    let hover_targ = 0.55 * s[0].abs();
     let mut angle_todo = ((angle_targ - s[4]) * 0.5 - s[5]) * gain;
     let mut hover_todo = ((hover_targ - s[1]) * 0.5 - s[3] * 0.5) * gain;
     if s[6] != 0.0 || s[7] != 0.0 {
@@ -272,6 +284,7 @@ impl SyntheticPilot {
             belief: [0.0; 8],
             state: PilotState::Seeing,
             corruption_rng: Rng::derived(seed, 0xC022),
+            held_altitude: 0.0,
         })
     }
 
@@ -305,10 +318,10 @@ impl SyntheticPilot {
 
     fn draw_lost_mode(&mut self) -> LostMode {
         let p = &self.profile;
-        let weights = [p.over_correct_weight, p.hold_main_weight, p.give_up_weight];
+        let weights = [p.over_correct_weight, p.hold_main_weight, p.give_up_weight, p.hold_altitude_weight];
         let mut pick = self.rng.uniform(0.0, weights.iter().sum());
-        for (mode, w) in [LostMode::OverCorrecting, LostMode::HoldingMain, LostMode::GivingUp].into_iter().zip(weights)
-        {
+        let modes = [LostMode::OverCorrecting, LostMode::HoldingMain, LostMode::GivingUp, LostMode::HoldingAltitude];
+        for (mode, w) in modes.into_iter().zip(weights) {
             pick -= w;
             if pick < 0.0 {
                 return mode;
@@ -321,7 +334,10 @@ impl SyntheticPilot {
     pub fn act(&mut self, obs: &[f32; 8], visible: bool) -> Action {
         let dt = 1.0 / self.steps_per_s;
         self.state = match (self.state, visible) {
-            (PilotState::Seeing, false) => PilotState::Lost { mode: self.draw_lost_mode() },
+            (PilotState::Seeing, false) => {
+                self.held_altitude = self.belief[1];
+                PilotState::Lost { mode: self.draw_lost_mode() }
+            }
             (PilotState::Lost { mode }, true) => PilotState::Reacquiring {
                 mode,
                 remaining_steps: (self.profile.reacquire_s * self.steps_per_s).round() as u32,
@@ -398,6 +414,9 @@ impl SyntheticPilot {
                     }
                 }
                 LostMode::GivingUp => 0,
+                LostMode::HoldingAltitude => {
+                    steer_towards(&self.belief, self.profile.steering_gain, self.held_altitude)
+                }
             },
         };
         let key = match self.profile.corruption {
@@ -457,6 +476,24 @@ mod tests {
         let (_, lost) = outcomes(&profile, true);
         assert!(lost >= 0.60, "fog mid-flight: {lost} crashed or left");
         eprintln!("pilot: {landed:.2} landed without fog, {lost:.2} crashed or out with fog");
+    }
+
+    /// What the lost modes are for: a pilot that waits the fog out on a dead-reckoned belief
+    /// loses far fewer landers than one that gives up.
+    #[test]
+    fn holding_altitude_on_dead_reckoning_loses_fewer_landers_than_giving_up() {
+        let only = |over_correct, hold_main, give_up, hold_altitude| PilotProfile {
+            over_correct_weight: over_correct,
+            hold_main_weight: hold_main,
+            give_up_weight: give_up,
+            hold_altitude_weight: hold_altitude,
+            blind_dead_reckoning: true,
+            belief_drift_obs_per_sqrt_s: 0.0,
+            ..Default::default()
+        };
+        let (_, lost_holding) = outcomes(&only(0.0, 0.0, 0.0, 1.0), true);
+        let (_, lost_giving_up) = outcomes(&only(0.0, 0.0, 1.0, 0.0), true);
+        assert!(lost_holding + 0.3 < lost_giving_up, "holding {lost_holding}, giving up {lost_giving_up}");
     }
 
     #[test]

@@ -310,14 +310,22 @@ fn perceive_bench_reports_rate_and_latency_against_the_per_frame_baseline() {
 
 #[test]
 fn subjects_baselines_json_has_the_contract_keys() {
-    let report = json_of(&["subjects", "baselines", "--trials", "2", "--seed", "1", "--json"]);
+    let report = json_of(&["subjects", "baselines", "--trials", "2", "--tuning-trials", "2", "--seed", "1", "--json"]);
     let profiles = report["profiles"].as_array().expect("profiles list");
     assert_eq!(profiles.len(), 6, "{report}");
     for p in profiles {
         assert!(p["name"].is_string() && p["separability_auc"].is_number(), "{p}");
-        for s in ["oracle", "always_human", "always_autopilot", "random"] {
+        for s in ["oracle", "always_human", "always_autopilot", "random", "hindsight", "face_ceiling"] {
             assert!(p[s]["mean"].is_number() && p[s]["ci95"].is_number(), "{s} in {p}");
+            let outcomes = &p["outcomes"][s];
+            for key in
+                ["landed_per_trial", "crashed_per_trial", "crashed_disturbed_per_trial", "disturbances_per_trial"]
+            {
+                assert!(outcomes[key].as_f64().is_some_and(|v| v >= 0.0), "outcomes.{s}.{key} in {p}");
+            }
         }
+        // Rollout over exact copies never loses to the oracle it improves on.
+        assert!(p["hindsight"]["mean"].as_f64() >= p["oracle"]["mean"].as_f64(), "{p}");
     }
     let (out, text) = run(&mut blendlab(&["subjects", "list", "--profiles", "/nonexistent/subjects.json"]));
     assert!(!out.status.success() && text.contains("/nonexistent/subjects.json"), "{text}");

@@ -29,7 +29,10 @@ fn the_demo_records_every_signal_and_rerun_reads_it() {
             assert!(s.get(key).is_some(), "{key} missing in {s}");
         }
         assert_eq!(s["stage_means"].as_array().map(Vec::len), Some(3));
-        assert!(s["oracle"]["mean"].is_number() && s["oracle"]["ci95"].is_number());
+        for reference in ["oracle", "always_human", "always_autopilot", "random", "hindsight", "face_ceiling"] {
+            assert!(s[reference]["mean"].is_number() && s[reference]["ci95"].is_number(), "{reference} in {s}");
+        }
+        assert!(s["hindsight"]["mean"].as_f64() >= s["oracle"]["mean"].as_f64(), "hindsight below the oracle: {s}");
         assert!(s.get("normalised_score").is_some());
     }
     assert!(results.get("median_normalised_score").is_some());
