@@ -142,6 +142,12 @@ pub fn trial_seed(seed: u64, trial: u32) -> u64 {
     Rng::derived(seed, u64::from(trial)).next_u64()
 }
 
+/// The lengths of a trial's decision windows: `period` steps each, the last one what is left.
+fn windows(trial_steps: u32, period: u32) -> impl Iterator<Item = u32> {
+    let period = period.max(1);
+    (0..trial_steps.div_ceil(period)).map(move |i| period.min(trial_steps - i * period))
+}
+
 /// The face's newest sample as the reader's features (log-probabilities, as `separability.rs`).
 fn face_features(probs: &[f32; 7]) -> Vec<f64> {
     probs.iter().map(|p| f64::from(p.max(1e-7)).ln()).collect()
@@ -152,9 +158,6 @@ fn face_features(probs: &[f32; 7]) -> Vec<f64> {
 #[derive(Debug, Clone)]
 pub struct FaceReader {
     model: Logistic,
-    /// The samples it was fitted on, and how many of them were "lost".
-    pub samples: usize,
-    pub lost_samples: usize,
 }
 
 impl FaceReader {
@@ -167,25 +170,20 @@ impl FaceReader {
         settings: &TrialSettings,
     ) -> Result<Self, BaselineError> {
         let (mut features, mut labels) = (Vec::new(), Vec::new());
-        let period = settings.decision_period_steps.max(1);
         for trial in 0..settings.tuning_trials {
             let seed = trial_seed(settings.tuning_seed, trial);
             let mut play = new_trial(profile, settings, seed)?;
             let mut coin = Rng::derived(seed, 0xC017);
-            let mut done = 0;
-            while done < settings.trial_steps {
-                let steps = period.min(settings.trial_steps - done);
+            for steps in windows(settings.trial_steps, settings.decision_period_steps) {
                 let autopilot_flies = coin.bernoulli(0.5);
                 for _ in 0..steps {
                     play.step(autopilot_flies, autopilot)?;
                     features.push(face_features(&play.newest_probs()));
                     labels.push(play.operator_lost());
                 }
-                done += steps;
             }
         }
-        let lost_samples = labels.iter().filter(|l| **l).count();
-        Ok(Self { model: Logistic::fit(&features, &labels), samples: labels.len(), lost_samples })
+        Ok(Self { model: Logistic::fit(&features, &labels) })
     }
 
     /// The reader's probability that the operator is lost, from one sample.
@@ -209,15 +207,13 @@ pub struct Deciders<'a> {
 /// steps; the reward summed.
 fn oracle_to_end(
     play: &mut BlendingTrial,
-    mut remaining_steps: u32,
+    remaining_steps: u32,
     period: u32,
     autopilot: &A2cPolicy,
 ) -> Result<f64, BaselineError> {
     let mut total = 0.0;
-    while remaining_steps > 0 {
-        let steps = period.min(remaining_steps);
+    for steps in windows(remaining_steps, period) {
         total += play.window(steps, play.operator_lost(), autopilot)?;
-        remaining_steps -= steps;
     }
     Ok(total)
 }
@@ -268,8 +264,7 @@ pub fn run_trial_counted(
     let period = settings.decision_period_steps.max(1);
     let mut total = 0.0;
     let mut done = 0;
-    while done < settings.trial_steps {
-        let steps = period.min(settings.trial_steps - done);
+    for steps in windows(settings.trial_steps, period) {
         let autopilot_flies = match strategy {
             Strategy::Oracle => play.operator_lost(),
             Strategy::AlwaysHuman => false,
