@@ -1,16 +1,18 @@
 //! Steps from the first leg contact to the end of each heuristic episode (the rest test's
 //! latency; Box2D's: median 62, min 44, n = 49 in the reference), and what the heuristic fired
-//! after touchdown: `cargo run -p blendlab-env --example rest_time -- EPISODES`.
+//! after touchdown: `cargo run -p blendlab-env --example rest_time -- EPISODES [FIRST_SEED]`.
 
 use blendlab_env::heuristic::heuristic;
 use blendlab_env::{Action, LanderConfig, LunarLander, Outcome};
 
 fn main() {
     let episodes: u64 = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(200);
+    let first_seed: u64 = std::env::args().nth(2).and_then(|s| s.parse().ok()).unwrap_or(0);
     let mut env = LunarLander::new(LanderConfig::default()).expect("config");
     let (mut to_rest, mut fired_after, mut lengths) = (Vec::new(), Vec::new(), Vec::new());
     let mut limits = 0;
-    for seed in 0..episodes {
+    let mut limit_seeds = Vec::new();
+    for seed in first_seed..first_seed + episodes {
         let (mut obs, _) = env.reset(Some(seed));
         let (mut first_contact, mut fired) = (None, 0);
         loop {
@@ -31,7 +33,10 @@ fn main() {
                         to_rest.push(t - first_contact.unwrap_or(t));
                         fired_after.push(fired);
                     }
-                    Some(Outcome::TimeLimit) => limits += 1,
+                    Some(Outcome::TimeLimit) => {
+                        limits += 1;
+                        limit_seeds.push(seed);
+                    }
                     _ => {}
                 }
                 break;
@@ -48,5 +53,5 @@ fn main() {
     };
     println!("first contact to rest: {}", stats(&mut to_rest));
     println!("engine steps after first contact (landed): {}", stats(&mut fired_after));
-    println!("episode length: {}; time limits {limits}", stats(&mut lengths));
+    println!("episode length: {}; time limits {limits} (seeds {limit_seeds:?})", stats(&mut lengths));
 }

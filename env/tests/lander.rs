@@ -188,6 +188,10 @@ fn summary(policy: Policy, continuous: bool) -> blendlab_env::eval::EvalSummary 
 fn heuristic_discrete_matches_the_reference_returns() {
     let s = summary(Policy::Heuristic, false);
     assert!((s.return_mean - 244.8).abs() <= 25.0 && s.frac_return_gt_200 >= 0.85, "{s:#?}");
+    // Landers come to rest as fast as Box2D's (248.9 steps on average, 0.5% at the time limit):
+    // in continuous play the landing rate is what a pilot earns in clear weather.
+    assert!((s.length_mean - 248.9).abs() <= 0.1 * 248.9, "mean length {}", s.length_mean);
+    assert!(s.outcomes["time_limit"] <= 0.015, "time limits {}", s.outcomes["time_limit"]);
 }
 
 #[test]

@@ -3,6 +3,8 @@
 //! the 0.01 m skin, sqrt friction mixing, Collide-first contact flags, one-step forces, an
 //! unwrapped angle, and island sleep as the landing test.
 
+use std::collections::VecDeque;
+
 use rapier2d::prelude::*;
 
 use super::constants::*;
@@ -87,6 +89,8 @@ pub struct Physics {
     /// The hull's angle, accumulated (Box2D never wraps it).
     pub angle_rad: f64,
     sleep_timer_s: [f64; 3],
+    /// The bodies' poses before each of the last [`REST_WINDOW_STEPS`] steps, oldest first.
+    rest_window: VecDeque<[(Vector, f32); 3]>,
     pending_force: Vector,
     pending_torque: f32,
 }
@@ -127,6 +131,7 @@ impl Clone for Physics {
             hull_touched: self.hull_touched,
             angle_rad: self.angle_rad,
             sleep_timer_s: self.sleep_timer_s,
+            rest_window: self.rest_window.clone(),
             pending_force: self.pending_force,
             pending_torque: self.pending_torque,
         }
@@ -217,6 +222,7 @@ impl Physics {
             hull_touched: false,
             angle_rad: 0.0,
             sleep_timer_s: [0.0; 3],
+            rest_window: VecDeque::with_capacity(REST_WINDOW_STEPS),
             pending_force: Vector::ZERO,
             pending_torque: 0.0,
         }
@@ -281,7 +287,7 @@ impl Physics {
         let raw_after = self.hull_body().rotation().angle();
         self.angle_rad += f64::from(wrap_pi(raw_after - raw_before));
         self.update_contacts();
-        self.update_sleep_timers(&before);
+        self.update_sleep_timers(before);
     }
 
     /// Whether leg `k` may reach the ground within the next step: its lowest corner is closer to
@@ -349,14 +355,23 @@ impl Physics {
 
     /// Box2D resets a body's sleep timer when its speed exceeds the tolerances. Rapier's
     /// end-of-step velocities carry solver vibration at rest (the hull's ω flickers by
-    /// ±0.4 rad/s while its angle holds to 1e-3), so speeds here are the motion over the
-    /// step: displacement and rotation divided by dt, which for Box2D's still bodies is the same.
-    fn update_sleep_timers(&mut self, before: &[(Vector, f32); 3]) {
+    /// ±0.4 rad/s while its angle holds to 1e-3), so speeds here are the motion over the last
+    /// [`REST_WINDOW_STEPS`] steps: displacement and rotation divided by the window's time, which
+    /// for Box2D's still bodies is the same. One step was not enough: a resting leg's angle
+    /// wobbled with a period of 2-4 steps at ±0.04 rad/s, just over the 0.035 rad/s tolerance,
+    /// and held 2-5% of heuristic episodes at the time limit though nothing moved on average.
+    fn update_sleep_timers(&mut self, before: [(Vector, f32); 3]) {
+        if self.rest_window.len() == REST_WINDOW_STEPS {
+            self.rest_window.pop_front();
+        }
+        self.rest_window.push_back(before);
+        let window_s = DT_S * self.rest_window.len() as f64;
+        let oldest = self.rest_window[0];
         let handles = [self.hull, self.legs[0], self.legs[1]];
-        for ((timer, handle), (p0, a0)) in self.sleep_timer_s.iter_mut().zip(handles).zip(before) {
+        for ((timer, handle), (p0, a0)) in self.sleep_timer_s.iter_mut().zip(handles).zip(oldest) {
             let body = &self.world.bodies[handle];
-            let speed = f64::from((body.translation() - *p0).length()) / DT_S;
-            let w = f64::from(wrap_pi(body.rotation().angle() - a0)) / DT_S;
+            let speed = f64::from((body.translation() - p0).length()) / window_s;
+            let w = f64::from(wrap_pi(body.rotation().angle() - a0)) / window_s;
             if w.abs() > SLEEP_ANGULAR_TOLERANCE_RAD_S || speed > SLEEP_LINEAR_TOLERANCE_M_S {
                 *timer = 0.0;
             } else {
@@ -419,6 +434,9 @@ impl Physics {
         wrap_pi(relative) - self.motors[k].reference
     }
 }
+
+/// The rest test's window (see `Physics::update_sleep_timers`).
+const REST_WINDOW_STEPS: usize = 4;
 
 /// Torque with which a leg is kept pressed on its stop, so that it follows a returning stop.
 const LEG_PRESS_NM: f32 = 5.0;
@@ -535,9 +553,16 @@ impl LegMotor {
 /// - 3 substeps, 2 PGS iterations each: with 1 substep the heuristic's legs folded and nearly
 ///   every landing crashed; 2 doubled the heuristic's crashes (7.5% against Box2D's 3.5%);
 ///   4 and more matched no better and cost 20-60% more time per step;
-/// - warm-start 0.5 (default 1): fully warm-started, a lander resting on its legs crept sideways
+/// - friction in the biased pass too (rapier's default solves it in the relax pass only): without
+///   it a lander touching down on the pad at 0.3 m/s slid for about 80 steps with its speed
+///   decaying exponentially, where Box2D's Coulomb friction (mu = sqrt(0.2 * 0.1)) stops it in
+///   about 11; the heuristic's first contact to rest took a median 137 steps (Box2D: 62) and its
+///   episodes 366.5 on average (Box2D: 248.9). With it: median about 80 and 264
+///   (`examples/rest_time.rs`);
+/// - warm-start 0.3 (default 1): fully warm-started, a lander resting on its legs crept sideways
 ///   at about 0.012 m/s, above Box2D's 0.01 m/s sleep tolerance, and most heuristic episodes ran
-///   into the time limit instead of landing;
+///   into the time limit instead of landing; 0.5 did best before friction moved into the biased
+///   pass, 0.3 after it (0.4: 6.5% time limits, 0.1: 14.5%);
 /// - ground contacts at 30 Hz natural frequency, damping ratio 10 (rapier's default for dynamic
 ///   pairs; its static default of 60 Hz made resting contacts ring).
 fn solver_parameters() -> IntegrationParameters {
@@ -546,7 +571,8 @@ fn solver_parameters() -> IntegrationParameters {
         num_solver_iterations: 3,
         num_internal_pgs_iterations: 2,
         num_internal_stabilization_iterations: 1,
-        warmstart_coefficient: 0.5,
+        warmstart_coefficient: 0.3,
+        friction_in_bias_pass: true,
         static_contact_softness: SpringCoefficients { natural_frequency: 30.0, damping_ratio: 10.0 },
         ..Default::default()
     }
