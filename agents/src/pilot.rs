@@ -5,7 +5,10 @@
 //! the fog clears it needs a moment to find the lander again.
 //!
 //! Time is a person's: delays and durations are seconds of game time at the study's rate
-//! (`steps_per_s`, Gymnasium's 50 by default), whatever the simulation's speed.
+//! (`steps_per_s`, Gymnasium's 50 by default), whatever the simulation's speed. One exception:
+//! the blind belief drifts with the lander's own time (1/50 s of flight a step), since what
+//! makes it wrong is how far the lander moves unseen, not how long the person waits. At 50
+//! steps/s the two clocks agree; at the paper's 10 steps/s a 10 s fog is 2 s of flight.
 
 use std::collections::VecDeque;
 
@@ -38,7 +41,8 @@ pub struct PilotProfile {
     pub over_correct_gain: f64,
     /// Share of steps a pilot holding the main engine keeps it down.
     pub hold_main_duty: f64,
-    /// Random walk of the believed state while blind, observation units per sqrt(second).
+    /// Random walk of the believed state while blind, observation units per sqrt(second of
+    /// flight: the simulation's 1/50 s a step, whatever the study's rate).
     pub belief_drift_obs_per_sqrt_s: f64,
     /// Time to find the lander again once it is visible.
     pub reacquire_s: f64,
@@ -122,12 +126,12 @@ impl Default for PilotProfile {
             over_correct_weight: 1.0,
             hold_main_weight: 1.0,
             give_up_weight: 1.0,
-            hold_altitude_weight: 0.0,
+            hold_altitude_weight: 3.0,
             over_correct_gain: 4.0,
             hold_main_duty: 0.85,
-            belief_drift_obs_per_sqrt_s: 0.15,
+            belief_drift_obs_per_sqrt_s: 0.05,
             reacquire_s: 0.5,
-            blind_dead_reckoning: false,
+            blind_dead_reckoning: true,
             corruption: None,
         }
     }
@@ -210,6 +214,9 @@ pub struct SyntheticPilot {
     /// The believed height when sight was last lost (what `HoldingAltitude` keeps).
     held_altitude: f64,
 }
+
+/// Simulated flight per step (Gymnasium's FPS), the blind belief's clock.
+const FLIGHT_S_PER_STEP: f64 = blendlab_env::lander::constants::DT_S;
 
 /// What one step of each key does to the observation's velocities, measured on the env
 /// (`probe_engines`): gravity and the main engine on vy (s3), a side engine on the angular rate
@@ -379,7 +386,7 @@ impl SyntheticPilot {
         } else {
             // Blind: the belief coasts on its own velocity (one physics step moves x by vx/(W/2)^2
             // and y by vy/(H/2)^2 in observation units) and wanders in the person's time.
-            let drift = self.profile.belief_drift_obs_per_sqrt_s * dt.sqrt();
+            let drift = self.profile.belief_drift_obs_per_sqrt_s * FLIGHT_S_PER_STEP.sqrt();
             if self.profile.blind_dead_reckoning {
                 // Touchdown is felt, even blind.
                 self.belief[6] = f64::from(obs[6]);
@@ -436,10 +443,11 @@ mod tests {
     use super::*;
     use blendlab_env::{LanderConfig, LunarLander, Outcome};
 
-    /// One episode from `reset(seed)` with the lander hidden during `fog` (first step, steps).
-    fn fly(profile: &PilotProfile, seed: u64, fog: Option<(u32, u32)>) -> Option<Outcome> {
+    /// One episode from `reset(seed)` at `steps_per_s` with the lander hidden during `fog`
+    /// (first step, steps).
+    fn fly_at(profile: &PilotProfile, steps_per_s: f64, seed: u64, fog: Option<(u32, u32)>) -> Option<Outcome> {
         let mut env = LunarLander::new(LanderConfig::default()).expect("env");
-        let mut pilot = SyntheticPilot::new(profile.clone(), 50.0, seed).expect("pilot");
+        let mut pilot = SyntheticPilot::new(profile.clone(), steps_per_s, seed).expect("pilot");
         let (mut obs, _) = env.reset(Some(seed));
         for t in 0..1000 {
             let visible = fog.is_none_or(|(start, len)| t < start || t >= start + len);
@@ -453,13 +461,17 @@ mod tests {
     }
 
     fn outcomes(profile: &PilotProfile, fogged: bool) -> (f64, f64) {
+        outcomes_at(profile, fogged, 50.0)
+    }
+
+    fn outcomes_at(profile: &PilotProfile, fogged: bool, steps_per_s: f64) -> (f64, f64) {
         let n = 100;
         let (mut landed, mut lost) = (0, 0);
         for seed in 0..n {
             let mut draw = Rng::derived(seed, 0xF06);
             // The default schedule's fog (100-200 steps), starting mid-flight.
             let fog = fogged.then(|| (draw.integers(40, 101) as u32, draw.integers(100, 201) as u32));
-            match fly(profile, seed, fog) {
+            match fly_at(profile, steps_per_s, seed, fog) {
                 Some(Outcome::Landed) => landed += 1,
                 Some(Outcome::Crash | Outcome::OutOfBounds) => lost += 1,
                 _ => {}
@@ -476,6 +488,19 @@ mod tests {
         let (_, lost) = outcomes(&profile, true);
         assert!(lost >= 0.60, "fog mid-flight: {lost} crashed or left");
         eprintln!("pilot: {landed:.2} landed without fog, {lost:.2} crashed or out with fog");
+    }
+
+    /// At the paper's 10 steps/s (its 10-20 s fog is 100-200 steps, 2-4 s of flight), the
+    /// default pilot lands in the clear and, lost in a fog that starts as a fresh lander
+    /// descends (the hardest moment), loses it often but not always (the paper's subject had
+    /// "several crashes" in a stage with random hand-overs, not one per fog).
+    #[test]
+    fn at_the_papers_rate_the_pilot_lands_and_crashes_sometimes_in_fog() {
+        let (landed, _) = outcomes_at(&PilotProfile::default(), false, 10.0);
+        assert!(landed >= 0.9, "no fog at 10 steps/s: {landed} landed");
+        let (_, lost) = outcomes_at(&PilotProfile::default(), true, 10.0);
+        assert!(lost <= 0.75, "fog mid-flight at 10 steps/s: {lost} crashed or left");
+        eprintln!("pilot at 10 steps/s: {landed:.2} landed without fog, {lost:.2} crashed or out with fog");
     }
 
     /// What the lost modes are for: a pilot that waits the fog out on a dead-reckoned belief

@@ -10,7 +10,8 @@
 //!
 //! Every field of `face` and `pilot` is optional and defaults as documented on
 //! `blendlab_perception::synthetic_face::FaceProfile` and `blendlab_agents::pilot::PilotProfile`;
-//! unknown fields are errors. The built-in six are `orchestrator/profiles/subjects.json`.
+//! unknown fields are errors. `provenance` maps a field (`pilot.reaction_delay_s`) to where its
+//! value came from. The built-in six are `orchestrator/profiles/subjects.json`.
 
 pub mod baselines;
 pub mod policy_eval;
@@ -35,6 +36,10 @@ pub struct SubjectProfile {
     pub face: FaceProfile,
     #[serde(default)]
     pub pilot: PilotProfile,
+    /// Where each calibration figure came from: field name (`pilot.skill`, `face.onset_s`, or
+    /// `pilot` / `face` for the defaults they take) to a sentence naming the source.
+    #[serde(default)]
+    pub provenance: std::collections::BTreeMap<String, String>,
 }
 
 #[derive(Debug, Deserialize)]
