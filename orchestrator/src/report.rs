@@ -44,7 +44,9 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
     for (i, s) in study.subjects.iter().enumerate() {
         let Some(session) = state.sessions.iter().find(|x| x.subject == s.id) else { continue };
         if let (SessionStatus::Done, Some(result)) = (session.status, session.merged_result()) {
-            subjects.push(subject_result(&result, &baselines[i]));
+            let mut merged = subject_result(&result, &baselines[i], s.profile.separable);
+            merged.learner_seeds = vec![study.file.learner.seed];
+            subjects.push(merged);
         }
     }
     let timing = format!("{:?}", study.file.study.timing).to_lowercase();

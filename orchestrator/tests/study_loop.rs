@@ -91,6 +91,34 @@ fn a_lockstep_study_gives_the_same_numbers_in_one_process_and_in_four() {
     assert_eq!(one["learner"]["accepted"], 60);
 }
 
+/// Learner seeds are whole runs of their own: the numbers are the seeds' alone, whether the
+/// seeds run one at a time or side by side, and each seed is the single-seed run of that seed.
+#[test]
+fn several_learner_seeds_give_the_same_numbers_whatever_the_thread_count() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = |name: &str, seeds: &str, threads: usize| {
+        let text = study_text("seeds", "lockstep", 2, None, 6).replace("[learner]\n", &format!("[learner]\n{seeds}\n"));
+        common::study_run(dir.path(), name, &text, threads, Duration::from_secs(300))
+    };
+    let one_thread = run("one", "seeds = [3, 4, 5]", 1);
+    let two_threads = run("two", "seeds = [3, 4, 5]", 2);
+    assert_eq!(one_thread["subjects"], two_threads["subjects"]);
+    let only_4 = run("only4", "seed = 4", 1);
+    for (merged, single) in one_thread["subjects"]
+        .as_array()
+        .expect("subjects")
+        .iter()
+        .zip(only_4["subjects"].as_array().expect("subjects"))
+    {
+        assert_eq!(merged["learner_seeds"], serde_json::json!([3, 4, 5]));
+        assert_eq!(merged["normalised_scores_by_seed"][1], single["normalised_scores_by_seed"][0], "{merged} {single}");
+        let n = merged["normalised_scores_by_seed"].as_array().expect("by seed");
+        if n.iter().all(serde_json::Value::is_number) {
+            assert!(merged["normalised_score_ci95"].is_number(), "{merged}");
+        }
+    }
+}
+
 #[test]
 fn thirty_two_async_stations_deliver_every_transition_exactly_once() {
     let study = Study::parse(&study_text("crowd", "async", 32, Some(4), 12), "crowd.toml", None).expect("study");

@@ -35,7 +35,21 @@ fn the_demo_records_every_signal_and_rerun_reads_it() {
         assert!(s["hindsight"]["mean"].as_f64() >= s["oracle"]["mean"].as_f64(), "hindsight below the oracle: {s}");
         assert!(s.get("normalised_score").is_some());
     }
-    assert!(results.get("median_normalised_score").is_some());
+    // The demo's own figures (studies/paper.toml): every subject has headroom, so a score with
+    // an interval over its learner seeds; the references sit where the calibration put them.
+    assert!(results["median_normalised_score"].is_number(), "{results}");
+    assert!(results["median_normalised_score_separable"].is_number(), "{results}");
+    for s in subjects {
+        assert!(s["normalised_score"].is_number() && s["normalised_score_ci95"].is_number(), "{s}");
+        assert!(s["learner_seeds"].as_array().is_some_and(|seeds| seeds.len() >= 5), "{s}");
+    }
+    let median_of = |key: &str| {
+        let mut v: Vec<f64> = subjects.iter().map(|s| s[key]["mean"].as_f64().expect("mean")).collect();
+        v.sort_by(f64::total_cmp);
+        (v[v.len() / 2 - 1] + v[v.len() / 2]) / 2.0
+    };
+    assert!(median_of("oracle") >= 150.0, "median oracle {}", median_of("oracle"));
+    assert!((-300.0..=300.0).contains(&median_of("random")), "median random {}", median_of("random"));
 
     let rrd = dir.path().join("paper-fog.rrd");
     let rrd = rrd.to_str().expect("utf8");

@@ -78,6 +78,9 @@ pub struct OutputArgs {
     /// With --viz, stream to this live viewer too (e.g. rerun+http://127.0.0.1:9876/proxy).
     #[arg(long, value_name = "URL", requires = "viz")]
     viz_viewer: Option<String>,
+    /// Learner seeds run at once (default: the machine's cores); the numbers do not depend on it.
+    #[arg(long, value_name = "N")]
+    threads: Option<usize>,
 }
 
 #[derive(Debug, Args)]
@@ -176,7 +179,7 @@ fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
         std::fs::remove_dir_all(&checkpoints)
             .with_context(|| format!("clearing the checkpoints of an earlier run in {}", checkpoints.display()))?;
     }
-    let bar = progress_bar(!output.json, study.subjects.len() as u64, "sessions");
+    let bar = progress_bar(!output.json, (study.subjects.len() * study.learner_seeds().len()) as u64, "sessions");
     let (metrics, _server) = super::serve_metrics(output.metrics, output.json)?;
     let viz_rrd = output.viz.then(|| out.join(format!("{}.rrd", study.id())));
     if let Some(rrd) = &viz_rrd {
@@ -185,8 +188,14 @@ fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
             eprintln!("recording every signal into {}", rrd.display());
         }
     }
-    let options =
-        InProcessOptions { checkpoint_dir: Some(checkpoints), metrics, viz_rrd, viz_viewer: output.viz_viewer.clone() };
+    let threads = output.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from));
+    let options = InProcessOptions {
+        checkpoint_dir: Some(checkpoints),
+        metrics,
+        viz_rrd,
+        viz_viewer: output.viz_viewer.clone(),
+        threads,
+    };
     let (mut results, _learner) = run_in_process(study, &options, &|session| {
         bar.inc(1);
         bar.set_message(format!("{} done", session.subject));

@@ -9,7 +9,7 @@ use tch::Device;
 
 use blendlab_agents::autopilot::builtin_policy;
 use blendlab_env::DisturbanceKind;
-use blendlab_orchestrator::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
+use blendlab_orchestrator::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines, rescue_rate};
 use blendlab_orchestrator::subjects::{SubjectProfile, builtin_profiles, load_profiles};
 use blendlab_perception::separability::face_separability;
 
@@ -118,16 +118,28 @@ fn baselines(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
     }
     let bar = progress_bar(!args.common.json, profiles.len() as u64, "profiles");
     let mut out: Vec<ProfileBaselines> = Vec::new();
+    let mut rescues = Vec::new();
     for p in &profiles {
         let auc = separability(p, &args.common)?;
         out.push(
             profile_baselines(p, &autopilot, &settings, auc).with_context(|| format!("baselines of `{}`", p.name))?,
         );
+        rescues.push(rescue_rate(p, &autopilot, &settings).with_context(|| format!("rescues of `{}`", p.name))?);
         bar.inc(1);
     }
     bar.finish_and_clear();
     if args.common.json {
-        let report = serde_json::json!({ "settings": settings, "difficulty": args.common.difficulty, "profiles": out });
+        let profiles: Vec<serde_json::Value> = out
+            .iter()
+            .zip(&rescues)
+            .map(|(b, r)| {
+                let mut v = serde_json::to_value(b).unwrap_or_default();
+                v["autopilot_rescue"] = serde_json::to_value(r).unwrap_or_default();
+                v
+            })
+            .collect();
+        let report =
+            serde_json::json!({ "settings": settings, "difficulty": args.common.difficulty, "profiles": profiles });
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(ExitCode::SUCCESS);
     }
@@ -136,13 +148,13 @@ fn baselines(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
         settings.trial_steps, settings.trials, settings.decision_period_steps, settings.seed
     );
     println!(
-        "{:<18} {:>6} {:>18} {:>18} {:>18} {:>18} {:>18} {:>18}",
-        "profile", "AUC", "oracle", "always human", "always autopilot", "random", "hindsight", "face ceiling"
+        "{:<18} {:>6} {:>18} {:>18} {:>18} {:>18} {:>18} {:>18} {:>8}",
+        "profile", "AUC", "oracle", "always human", "always autopilot", "random", "hindsight", "face ceiling", "rescue"
     );
     let cell = |e: &blendlab_orchestrator::subjects::baselines::Estimate| format!("{:>8.1} ± {:<7.1}", e.mean, e.ci95);
-    for b in &out {
+    for (b, r) in out.iter().zip(&rescues) {
         println!(
-            "{:<18} {:>6.3} {:>18} {:>18} {:>18} {:>18} {:>18} {:>18}",
+            "{:<18} {:>6.3} {:>18} {:>18} {:>18} {:>18} {:>18} {:>18} {:>8.3}",
             b.name,
             b.separability_auc,
             cell(&b.oracle),
@@ -150,7 +162,8 @@ fn baselines(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
             cell(&b.always_autopilot),
             cell(&b.random),
             cell(&b.hindsight),
-            cell(&b.face_ceiling)
+            cell(&b.face_ceiling),
+            r.rescue_rate
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -16,7 +16,7 @@
 //!              # emotion_source = "synthetic" | "external", clock_sync_period_s,
 //!              # resend_after_s, resend_max_interval_s, final_ack_timeout_s
 //! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
-//!              # reward_scale, learning_starts_transitions, seed, torch_threads, device,
+//!              # reward_scale, learning_starts_transitions, seed, seeds, torch_threads, device,
 //!              # checkpoint_period_s
 //! [orchestrator] # on_station_loss = "reschedule" | "mark_interrupted", max_attempts,
 //!              # poll_period_s, station_lost_after_s, session_order = "file" | "counterbalanced",
@@ -209,6 +209,10 @@ pub struct LearnerSection {
     /// Transitions per agent before it trains; until then stations act uniformly at random.
     pub learning_starts_transitions: u32,
     pub seed: u64,
+    /// Learner seeds a study in one process (`study run`, `demo`) is repeated over, each a
+    /// whole run with its own agents, to give every score an interval over seeds; empty: `seed`
+    /// alone. The stations, the subjects and the evaluation trials are the same in every run.
+    pub seeds: Vec<u64>,
     /// libtorch intra-op threads; pinned so that results do not depend on the machine.
     pub torch_threads: i32,
     /// `cpu` or `cuda` / `cuda:N`.
@@ -221,18 +225,25 @@ pub struct LearnerSection {
 
 impl Default for LearnerSection {
     fn default() -> Self {
-        // Chosen with `orchestrator/examples/blend_sim.rs`: a small network, a high
+        // Chosen with `orchestrator/examples/learner_tune.rs` on the tuning profiles and seeds
+        // (3 learner seeds each, median last-stage normalised score): a small network, a high
         // update-to-data ratio (360 transitions per subject are all the data there is) and a
-        // short horizon (a window's consequences are mostly inside it).
+        // short horizon (a window's consequences are mostly inside it). Measured: learning
+        // starts after 60 transitions 0.21, after 20 0.70, after 10 0.58; gamma 0 0.12, 0.9 0.20;
+        // reward scale 0.003 0.30; 5 gradient steps per transition 0.22 (0.61 with a start at
+        // 20); a [32, 32] network 0.38 (0.64); 2000 offline steps 0.24. 5 gradient steps per
+        // transition it is: within the tuning runs' noise of 20, and a quarter of the learner's
+        // time, which keeps the demo's five seeds of six subjects under 5 minutes on 2 cores.
         Self {
             hidden: vec![64, 64],
-            gradient_steps_per_transition: 20,
+            gradient_steps_per_transition: 5,
             batch_size: 128,
             learning_rate: 3e-4,
             gamma: 0.5,
             reward_scale: 0.01,
-            learning_starts_transitions: 60,
+            learning_starts_transitions: 20,
             seed: 1,
+            seeds: Vec::new(),
             torch_threads: 1,
             device: "cpu".into(),
             checkpoint_period_s: 2.0,
@@ -409,6 +420,21 @@ impl Study {
 
     pub fn evaluation_seed(&self) -> u64 {
         Rng::derived(self.file.study.seed, EVALUATION_STREAM).next_u64()
+    }
+
+    /// The learner seeds a study in one process runs over (`[learner] seeds`, else `seed`).
+    pub fn learner_seeds(&self) -> Vec<u64> {
+        let l = &self.file.learner;
+        if l.seeds.is_empty() { vec![l.seed] } else { l.seeds.clone() }
+    }
+
+    /// This study with its learner seeded `seed` and no other seeds: one run of
+    /// [`learner_seeds`](Self::learner_seeds).
+    pub fn with_learner_seed(&self, seed: u64) -> Self {
+        let mut study = self.clone();
+        study.file.learner.seed = seed;
+        study.file.learner.seeds.clear();
+        study
     }
 
     /// The seed of the references' tuning trials (the face reader of `face_ceiling`): a stream
@@ -630,6 +656,11 @@ fn check_numbers(file: &StudyFile) -> Result<(), (&'static str, String)> {
         if !(v.is_finite() && v > 0.0) {
             return Err((name, format!("must be a positive number, not {v}")));
         }
+    }
+    let mut seeds = file.learner.seeds.clone();
+    seeds.sort_unstable();
+    if let Some(w) = seeds.windows(2).find(|w| w[0] == w[1]) {
+        return Err(("seeds", format!("seed {} appears twice", w[0])));
     }
     if !(0.0..1.0).contains(&file.learner.gamma) {
         return Err(("gamma", format!("must be in [0, 1), not {}", file.learner.gamma)));

@@ -16,9 +16,19 @@ pub struct SubjectResult {
     pub agent: String,
     pub station: String,
     pub separability_auc: f64,
-    /// Mean reward per evaluation trial after each training stage.
+    /// The profile is one of the separable set (`median_normalised_score_separable`).
+    #[serde(default)]
+    pub separable: bool,
+    /// The learner seeds this subject's figures are over (one whole run each).
+    #[serde(default)]
+    pub learner_seeds: Vec<u64>,
+    /// Mean reward per evaluation trial after each training stage (mean over the seeds).
     pub stage_means: Vec<f64>,
+    /// Per stage, over the evaluation trials, each trial's reward the mean over the seeds.
     pub stages: Vec<Estimate>,
+    /// The last stage minus the first, paired by evaluation trial (seed means).
+    #[serde(default)]
+    pub stage_rise: Option<Estimate>,
     pub oracle: Estimate,
     pub always_human: Estimate,
     pub always_autopilot: Estimate,
@@ -34,9 +44,18 @@ pub struct SubjectResult {
     pub face_ceiling_score: Option<f64>,
     /// The oracle minus the better floor, paired by trial.
     pub oracle_headroom: Estimate,
-    /// After the last stage; `null` where the oracle is not measurably better than the better
-    /// floor (see [`normalised`]).
+    /// After the last stage, the mean over the seeds; `null` where the oracle is not measurably
+    /// better than the better floor (see [`normalised`]).
     pub normalised_score: Option<f64>,
+    /// Half-width of its 95% interval over the seeds (`null` with one seed or no score).
+    #[serde(default)]
+    pub normalised_score_ci95: Option<f64>,
+    #[serde(default)]
+    pub normalised_scores_by_seed: Vec<Option<f64>>,
+    /// The last stage's mean reward minus the better floor's, paired by trial, one value per
+    /// seed; the estimate is over the seeds.
+    #[serde(default)]
+    pub advantage_over_floor: Option<Estimate>,
     pub normalised_stage_scores: Vec<Option<f64>>,
     pub training_rewards: Vec<f64>,
     /// Fraction of training decisions that gave the human control.
@@ -56,17 +75,60 @@ pub fn normalised(value: f64, baselines: &ProfileBaselines) -> Option<f64> {
     (span > 1e-9 && headroom.mean - headroom.ci95 > 0.0).then(|| (value - floor) / span)
 }
 
-pub fn subject_result(session: &SessionResult, baselines: &ProfileBaselines) -> SubjectResult {
-    let normalised_stage_scores: Vec<Option<f64>> =
-        session.stage_means.iter().map(|m| normalised(*m, baselines)).collect();
+/// One run's result: [`merge_seeds`] of one.
+pub fn subject_result(session: &SessionResult, baselines: &ProfileBaselines, separable: bool) -> SubjectResult {
+    merge_seeds(&[(0, session)], baselines, separable)
+}
+
+/// A subject's result over whole runs with different learner seeds, on the same evaluation
+/// trials: stage means and scores averaged over the seeds, intervals over the seeds for the
+/// score and the advantage, over the trials (seed means) for the stages.
+pub fn merge_seeds(runs: &[(u64, &SessionResult)], baselines: &ProfileBaselines, separable: bool) -> SubjectResult {
+    let first = runs[0].1;
+    let n = runs.len() as f64;
+    let stages = first.stage_trial_rewards.len();
+    // Per stage, per trial: the mean over the seeds.
+    let seed_mean_trials: Vec<Vec<f64>> = (0..stages)
+        .map(|k| {
+            let trials = runs.iter().map(|(_, r)| r.stage_trial_rewards[k].len()).min().unwrap_or(0);
+            (0..trials).map(|i| runs.iter().map(|(_, r)| r.stage_trial_rewards[k][i]).sum::<f64>() / n).collect()
+        })
+        .collect();
+    let stage_means: Vec<f64> =
+        (0..first.stage_means.len()).map(|k| runs.iter().map(|(_, r)| r.stage_means[k]).sum::<f64>() / n).collect();
+    let normalised_stage_scores: Vec<Option<f64>> = stage_means.iter().map(|m| normalised(*m, baselines)).collect();
+    let by_seed: Vec<Option<f64>> =
+        runs.iter().map(|(_, r)| r.stage_means.last().and_then(|m| normalised(*m, baselines))).collect();
+    let scores: Option<Vec<f64>> = by_seed.iter().copied().collect();
+    let floor = baselines.better_floor();
+    let advantages: Vec<f64> = runs
+        .iter()
+        .filter_map(|(_, r)| r.stage_trial_rewards.last())
+        .map(|last| {
+            let diffs: Vec<f64> = last.iter().zip(baselines.trials(floor)).map(|(l, f)| l - f).collect();
+            estimate(&diffs).mean
+        })
+        .collect();
+    let stage_rise = (stages >= 2).then(|| {
+        let diffs: Vec<f64> =
+            seed_mean_trials[stages - 1].iter().zip(&seed_mean_trials[0]).map(|(l, f)| l - f).collect();
+        estimate(&diffs)
+    });
+    let mean_of = |f: &dyn Fn(&SessionResult) -> f64| runs.iter().map(|(_, r)| f(r)).sum::<f64>() / n;
+    let training_rewards = (0..first.training_rewards.len())
+        .map(|k| runs.iter().map(|(_, r)| r.training_rewards.get(k).copied().unwrap_or(f64::NAN)).sum::<f64>() / n)
+        .collect();
     SubjectResult {
-        name: session.profile.clone(),
-        subject: session.subject.clone(),
-        agent: session.agent.clone(),
-        station: session.station.clone(),
+        name: first.profile.clone(),
+        subject: first.subject.clone(),
+        agent: first.agent.clone(),
+        station: first.station.clone(),
         separability_auc: baselines.separability_auc,
-        stage_means: session.stage_means.clone(),
-        stages: session.stage_trial_rewards.iter().map(|r| estimate(r)).collect(),
+        separable,
+        learner_seeds: runs.iter().map(|(seed, _)| *seed).collect(),
+        stages: seed_mean_trials.iter().map(|r| estimate(r)).collect(),
+        stage_rise,
+        stage_means,
         oracle: baselines.oracle.clone(),
         always_human: baselines.always_human.clone(),
         always_autopilot: baselines.always_autopilot.clone(),
@@ -75,17 +137,26 @@ pub fn subject_result(session: &SessionResult, baselines: &ProfileBaselines) -> 
         face_ceiling: Some(baselines.face_ceiling.clone()),
         face_ceiling_score: normalised(baselines.face_ceiling.mean, baselines),
         oracle_headroom: baselines.oracle_headroom(),
-        normalised_score: normalised_stage_scores.last().copied().flatten(),
+        normalised_score: scores.as_ref().map(|s| estimate(s).mean),
+        normalised_score_ci95: scores.as_ref().filter(|s| s.len() > 1).map(|s| estimate(s).ci95),
+        normalised_scores_by_seed: by_seed,
+        advantage_over_floor: Some(estimate(&advantages)),
         normalised_stage_scores,
-        training_rewards: session.training_rewards.clone(),
-        human_decision_fraction: session.human_decisions as f64 / session.decisions.max(1) as f64,
-        stale_steps: session.stale_steps,
-        lockstep_timeouts: session.lockstep_timeouts,
+        training_rewards,
+        human_decision_fraction: mean_of(&|r| r.human_decisions as f64 / r.decisions.max(1) as f64),
+        stale_steps: runs.iter().map(|(_, r)| r.stale_steps).sum(),
+        lockstep_timeouts: runs.iter().map(|(_, r)| r.lockstep_timeouts).sum(),
     }
 }
 
 fn score_text(score: Option<f64>) -> String {
     score.map_or_else(|| "n/a".into(), |s| format!("{s:.2}"))
+}
+
+/// The median of `values`; `None` when there are none.
+fn median_of(values: impl Iterator<Item = f64>) -> Option<f64> {
+    let values: Vec<f64> = values.collect();
+    (!values.is_empty()).then(|| median(&values))
 }
 
 pub fn median(values: &[f64]) -> f64 {
@@ -105,6 +176,12 @@ pub struct StudyResults {
     pub subjects: Vec<SubjectResult>,
     /// Over the subjects whose score is defined; `null` when none is.
     pub median_normalised_score: Option<f64>,
+    /// The same over the separable set's subjects.
+    #[serde(default)]
+    pub median_normalised_score_separable: Option<f64>,
+    /// The median `face_ceiling_score` over the separable set: what their faces allow.
+    #[serde(default)]
+    pub median_face_ceiling_score_separable: Option<f64>,
     /// Subjects whose oracle is not measurably better than their better floor (score `null`).
     pub subjects_without_headroom: usize,
     /// The median over subjects of each stage's mean reward (the paper's learning curve).
@@ -126,10 +203,13 @@ impl StudyResults {
         Self {
             study: study.into(),
             timing: timing.into(),
-            median_normalised_score: {
-                let scores: Vec<f64> = subjects.iter().filter_map(|s| s.normalised_score).collect();
-                (!scores.is_empty()).then(|| median(&scores))
-            },
+            median_normalised_score: median_of(subjects.iter().filter_map(|s| s.normalised_score)),
+            median_normalised_score_separable: median_of(
+                subjects.iter().filter(|s| s.separable).filter_map(|s| s.normalised_score),
+            ),
+            median_face_ceiling_score_separable: median_of(
+                subjects.iter().filter(|s| s.separable).filter_map(|s| s.face_ceiling_score),
+            ),
             subjects_without_headroom: subjects.iter().filter(|s| s.normalised_score.is_none()).count(),
             median_stage_means,
             subjects,
@@ -148,7 +228,7 @@ impl StudyResults {
             header.push_str(&format!("{:>9}", format!("stage {}", i + 1)));
         }
         header.push_str(&format!(
-            " {:>8} {:>8} {:>9} {:>9} {:>9} {:>10} {:>8}\n",
+            " {:>8} {:>8} {:>9} {:>9} {:>9} {:>12} {:>8}\n",
             "oracle", "human", "autopilot", "hindsight", "face ceil", "normalised", "ceiling"
         ));
         out.push_str(&header);
@@ -159,13 +239,16 @@ impl StudyResults {
             }
             let mean = |e: &Option<Estimate>| e.as_ref().map_or_else(|| "n/a".into(), |e| format!("{:.1}", e.mean));
             line.push_str(&format!(
-                " {:>8.1} {:>8.1} {:>9.1} {:>9} {:>9} {:>10} {:>8}\n",
+                " {:>8.1} {:>8.1} {:>9.1} {:>9} {:>9} {:>12} {:>8}\n",
                 s.oracle.mean,
                 s.always_human.mean,
                 s.always_autopilot.mean,
                 mean(&s.hindsight),
                 mean(&s.face_ceiling),
-                score_text(s.normalised_score),
+                match (s.normalised_score, s.normalised_score_ci95) {
+                    (Some(score), Some(ci)) => format!("{score:.2}±{ci:.2}"),
+                    (score, _) => score_text(score),
+                },
                 score_text(s.face_ceiling_score)
             ));
             out.push_str(&line);
@@ -175,7 +258,7 @@ impl StudyResults {
             line.push_str(&format!("{m:>9.1}"));
         }
         line.push_str(&format!(
-            " {:>8} {:>8} {:>9} {:>9} {:>9} {:>10} {:>8}\n",
+            " {:>8} {:>8} {:>9} {:>9} {:>9} {:>12} {:>8}\n",
             "",
             "",
             "",
@@ -185,6 +268,11 @@ impl StudyResults {
             ""
         ));
         out.push_str(&line);
+        out.push_str(&format!(
+            "separable set: median normalised {}, median face ceiling {}\n",
+            score_text(self.median_normalised_score_separable),
+            score_text(self.median_face_ceiling_score_separable)
+        ));
         out
     }
 }

@@ -11,7 +11,7 @@ use std::time::Instant;
 use blendlab_agents::autopilot::builtin_policy;
 use blendlab_perception::separability::face_separability;
 
-use super::results::{StudyResults, subject_result};
+use super::results::{StudyResults, merge_seeds};
 use super::{ResolvedSubject, Study};
 use crate::learner::service::{LearnerOptions, LearnerReport, run_learner};
 use crate::net;
@@ -165,6 +165,8 @@ pub struct InProcessOptions {
     pub viz_rrd: Option<PathBuf>,
     /// ... and stream it to this viewer too (`rerun+http://127.0.0.1:9876/proxy`).
     pub viz_viewer: Option<String>,
+    /// Learner seeds run at once (each seed is a whole study run; 0 or 1: one at a time).
+    pub threads: usize,
 }
 
 impl std::fmt::Debug for InProcessOptions {
@@ -177,6 +179,12 @@ impl std::fmt::Debug for InProcessOptions {
     }
 }
 
+/// The whole study in this process, once per learner seed (`Study::learner_seeds`), up to
+/// `options.threads` seeds at a time; the baselines computed once beside them. Each seed is a
+/// lockstep run of its own (its own in-process Zenoh session, learner and stations), so the
+/// numbers depend on the seeds alone, whatever the thread count. The recording, the metrics and
+/// the learner report are the first seed's; checkpoints go to `seed-<seed>/` under the
+/// checkpoint directory when there are several seeds.
 pub fn run_in_process(
     study: &Study,
     options: &InProcessOptions,
@@ -184,6 +192,70 @@ pub fn run_in_process(
 ) -> Result<(StudyResults, LearnerReport), RunError> {
     let started = Instant::now();
     tch::set_num_threads(study.file.learner.torch_threads);
+    let seeds = study.learner_seeds();
+    let several = seeds.len() > 1;
+    let seed_options = |i: usize, seed: u64| InProcessOptions {
+        checkpoint_dir: options
+            .checkpoint_dir
+            .as_ref()
+            .map(|d| if several { d.join(format!("seed-{seed}")) } else { d.clone() }),
+        metrics: if i == 0 { options.metrics.clone() } else { None },
+        viz_rrd: if i == 0 { options.viz_rrd.clone() } else { None },
+        viz_viewer: if i == 0 { options.viz_viewer.clone() } else { None },
+        threads: 1,
+    };
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let (runs, baselines) = std::thread::scope(|scope| {
+        let baselines = scope.spawn(|| study_baselines(study));
+        let workers: Vec<_> = (0..options.threads.clamp(1, seeds.len()))
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut done = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let Some(&seed) = seeds.get(i) else { break done };
+                        done.push((i, run_one_seed(&study.with_learner_seed(seed), &seed_options(i, seed), progress)));
+                    }
+                })
+            })
+            .collect();
+        let mut runs = workers
+            .into_iter()
+            .map(|w| w.join().map_err(|_| RunError::Thread("a seed's thread panicked".into())))
+            .collect::<Result<Vec<_>, _>>()
+            .map(|per_worker| per_worker.into_iter().flatten().collect::<Vec<_>>());
+        if let Ok(runs) = &mut runs {
+            runs.sort_by_key(|(i, _)| *i);
+        }
+        let baselines = baselines.join().map_err(|_| RunError::Thread("the baselines thread panicked".into()));
+        (runs, baselines)
+    });
+    let mut runs = runs?.into_iter().map(|(_, run)| run).collect::<Result<Vec<_>, _>>()?;
+    let baselines = baselines??;
+    let subjects = study
+        .subjects
+        .iter()
+        .enumerate()
+        .map(|(k, subject)| {
+            let by_seed: Vec<(u64, &SessionResult)> =
+                seeds.iter().copied().zip(runs.iter().map(|(s, _)| &s[k])).collect();
+            merge_seeds(&by_seed, &baselines[k], subject.profile.separable)
+        })
+        .collect();
+    let timing = format!("{:?}", study.file.study.timing).to_lowercase();
+    let mut results = StudyResults::new(study.id(), &timing, subjects);
+    results.wall_s = started.elapsed().as_secs_f64();
+    let (_, learner) = runs.swap_remove(0);
+    results.learner = serde_json::to_value(&learner.counts).unwrap_or_default();
+    Ok((results, learner))
+}
+
+/// One learner seed's run: the learner and every station on one in-process Zenoh session.
+fn run_one_seed(
+    study: &Study,
+    options: &InProcessOptions,
+    progress: &(dyn Fn(&SessionResult) + Sync),
+) -> Result<(Vec<SessionResult>, LearnerReport), RunError> {
     let session = zenoh::Wait::wait(zenoh::open(net::local_config()?))
         .map_err(net::zenoh_err("opening the study's in-process Zenoh session"))?;
     let viz = match &options.viz_rrd {
@@ -195,31 +267,23 @@ pub fn run_in_process(
     };
     let (checkpoint_dir, metrics) = (options.checkpoint_dir.clone(), options.metrics.clone());
     let stop = Arc::new(AtomicBool::new(false));
-    let options = LearnerOptions { checkpoint_dir, until_done: true, metrics: metrics.clone() };
-    let (sessions, learner, baselines) = std::thread::scope(|scope| {
-        let learner = scope.spawn(|| run_learner(&session, study, &options, stop.clone()));
-        let baselines = scope.spawn(|| study_baselines(study));
+    let learner_options = LearnerOptions { checkpoint_dir, until_done: true, metrics: metrics.clone() };
+    let (sessions, learner) = std::thread::scope(|scope| {
+        let learner = scope.spawn(|| run_learner(&session, study, &learner_options, stop.clone()));
         let sessions = run_stations_with_metrics(&session, study, &study.subjects, metrics, progress);
         if sessions.is_err() {
             stop.store(true, std::sync::atomic::Ordering::Relaxed);
         }
         let learner = learner.join().map_err(|_| RunError::Thread("the learner thread panicked".into()));
-        let baselines = baselines.join().map_err(|_| RunError::Thread("the baselines thread panicked".into()));
-        (sessions, learner, baselines)
+        (sessions, learner)
     });
     if let Some(viz) = viz {
         viz.finish();
     }
     let sessions = sessions?;
     let learner = learner??;
-    let baselines = baselines??;
     let _ = zenoh::Wait::wait(session.close());
-    let subjects = sessions.iter().zip(&baselines).map(|(s, b)| subject_result(s, b)).collect();
-    let timing = format!("{:?}", study.file.study.timing).to_lowercase();
-    let mut results = StudyResults::new(study.id(), &timing, subjects);
-    results.wall_s = started.elapsed().as_secs_f64();
-    results.learner = serde_json::to_value(&learner.counts).unwrap_or_default();
-    Ok((results, learner))
+    Ok((sessions, learner))
 }
 
 /// Writes `results.json` and the resolved `study.toml` into `dir`.

@@ -282,6 +282,45 @@ pub fn run_trial_counted(
     Ok((total * 1000.0 / f64::from(settings.trial_steps.max(1)), play.outcomes()))
 }
 
+/// The autopilot judged where the study uses it: from every state the oracle hands it over in
+/// (the pilot lost at a decision instant, mid-trial), a copy of the trial flown by the
+/// autopilot alone; rescued when no lander crashes or leaves within `RESCUE_STEPS`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RescueRate {
+    pub handovers: u32,
+    pub rescued: u32,
+    pub rescue_rate: f64,
+}
+
+/// Steps the autopilot must keep a handed-over lander up to count as a rescue.
+pub const RESCUE_STEPS: u32 = 1000;
+
+pub fn rescue_rate(
+    profile: &SubjectProfile,
+    autopilot: &A2cPolicy,
+    settings: &TrialSettings,
+) -> Result<RescueRate, BaselineError> {
+    let (mut handovers, mut rescued) = (0, 0);
+    for trial in 0..settings.trials {
+        let mut play = new_trial(profile, settings, trial_seed(settings.seed, trial))?;
+        let mut was_lost = false;
+        for steps in windows(settings.trial_steps, settings.decision_period_steps) {
+            let lost = play.operator_lost();
+            // A hand-over: the first window of a loss, from the pilot's own flying.
+            if lost && !was_lost {
+                let mut copy = play.fork().ok_or(BaselineError::NotForkable)?;
+                let before = copy.outcomes().crashed;
+                copy.window(RESCUE_STEPS, true, autopilot)?;
+                handovers += 1;
+                rescued += u32::from(copy.outcomes().crashed == before);
+            }
+            was_lost = lost;
+            play.window(steps, lost, autopilot)?;
+        }
+    }
+    Ok(RescueRate { handovers, rescued, rescue_rate: f64::from(rescued) / f64::from(handovers.max(1)) })
+}
+
 /// A strategy's landers per trial, on average over the trials.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct OutcomeRates {
@@ -368,16 +407,20 @@ impl ProfileBaselines {
         self.per_trial.iter().find(|(s, _)| *s == strategy).map_or(&[], |(_, r)| r.as_slice())
     }
 
-    /// The oracle's headroom over the better floor, trial by trial (a paired estimate: the
-    /// trials' own luck cancels).
-    pub fn oracle_headroom(&self) -> Estimate {
-        let floor = if self.always_human.mean >= self.always_autopilot.mean {
+    /// The better of the two fixed policies (0 of the normalised score).
+    pub fn better_floor(&self) -> Strategy {
+        if self.always_human.mean >= self.always_autopilot.mean {
             Strategy::AlwaysHuman
         } else {
             Strategy::AlwaysAutopilot
-        };
+        }
+    }
+
+    /// The oracle's headroom over the better floor, trial by trial (a paired estimate: the
+    /// trials' own luck cancels).
+    pub fn oracle_headroom(&self) -> Estimate {
         let diffs: Vec<f64> =
-            self.trials(Strategy::Oracle).iter().zip(self.trials(floor)).map(|(o, f)| o - f).collect();
+            self.trials(Strategy::Oracle).iter().zip(self.trials(self.better_floor())).map(|(o, f)| o - f).collect();
         estimate(&diffs)
     }
 }

@@ -40,6 +40,10 @@ pub struct SubjectProfile {
     /// `pilot` / `face` for the defaults they take) to a sentence naming the source.
     #[serde(default)]
     pub provenance: std::collections::BTreeMap<String, String>,
+    /// One of the separable set: the faces a study's separable median is taken over (named by
+    /// the profile, whatever recalibration later does to its AUC).
+    #[serde(default)]
+    pub separable: bool,
 }
 
 #[derive(Debug, Deserialize)]

@@ -52,6 +52,17 @@ pub fn finish(mut child: Reaped, limit: Duration) -> String {
     }
 }
 
+/// Writes `text` as `<dir>/<name>.toml` and returns what `blendlab study run` of it prints with
+/// `--json`, `threads` learner seeds at a time, its output in `<dir>/<name>/`.
+pub fn study_run(dir: &std::path::Path, name: &str, text: &str, threads: usize, limit: Duration) -> serde_json::Value {
+    let file = dir.join(format!("{name}.toml"));
+    std::fs::write(&file, text).expect("write the study file");
+    let (file, out) = (file.display().to_string(), dir.join(name).display().to_string());
+    let threads = threads.to_string();
+    let args = ["study", "run", &file, "--json", "--threads", &threads, "--out", &out];
+    serde_json::from_str(&finish(blendlab(&args, true), limit)).expect("study run --json")
+}
+
 /// A router on a free port of 127.0.0.1 and its endpoint.
 pub fn router() -> (zenoh::Session, String) {
     for _ in 0..5 {
