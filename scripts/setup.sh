@@ -190,8 +190,11 @@ rerun_cli() {
   local dest="$repo/.fixtures/tools/rerun"
   wheel_files "rerun-sdk==$rerun_version" rerun_sdk/rerun_cli/rerun "$dest"
   chmod +x "$dest"
-  "$dest" --version | grep -q "rerun-cli $rerun_version " \
-    || fail "$dest is not rerun $rerun_version; delete it and run setup again"
+  # The whole output first: `grep -q` stops reading at its match, and the CLI then dies of a
+  # broken pipe, which pipefail reports as a wrong version.
+  local version; version=$("$dest" --version 2>&1) || fail "$dest --version failed: $version"
+  grep -q "rerun-cli $rerun_version " <<<"$version" \
+    || fail "$dest is not rerun $rerun_version ($version); delete it and run setup again"
   # No usage reports from test machines (the CLI asks once, on first use).
   "$dest" analytics disable >/dev/null 2>&1 || true
 }
