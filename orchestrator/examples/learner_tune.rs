@@ -15,10 +15,13 @@ use blendlab_agents::a2c::A2cPolicy;
 use blendlab_agents::autopilot::builtin_policy;
 use blendlab_agents::replay::Transition;
 use blendlab_agents::sac::{Sac, SacConfig};
+use blendlab_agents::snapshot::Policy;
 use blendlab_env::rng::Rng;
+use blendlab_orchestrator::learner::agent::{ACT_DIM, OBS_DIM};
 use blendlab_orchestrator::study::LearnerSection;
 use blendlab_orchestrator::study::results::median;
 use blendlab_orchestrator::subjects::baselines::{TrialSettings, estimate, profile_baselines, trial_seed};
+use blendlab_orchestrator::subjects::policy_eval::evaluate_policy;
 use blendlab_orchestrator::subjects::trial::BlendingTrial;
 use blendlab_orchestrator::subjects::{SubjectProfile, load_profiles};
 
@@ -97,21 +100,11 @@ fn window(trial: &mut BlendingTrial, autopilot: &A2cPolicy, human: bool, steps: 
         .sum()
 }
 
-/// One stage's evaluation: the deterministic policy per window.
+/// One stage's evaluation: the station's evaluation block (`policy_eval`), on the actor's
+/// snapshot as a station would receive it.
 fn evaluate(profile: &SubjectProfile, autopilot: &A2cPolicy, agent: &Sac, settings: &TrialSettings) -> Vec<f64> {
-    let period = settings.decision_period_steps;
-    (0..settings.trials)
-        .map(|i| {
-            let mut trial = new_trial(profile, settings, trial_seed(settings.seed, i));
-            let total: f64 = (0..settings.trial_steps / period)
-                .map(|_| {
-                    let human = agent.act_deterministic(&trial.newest_probs()).expect("act")[0] > 0.0;
-                    window(&mut trial, autopilot, human, period)
-                })
-                .sum();
-            total * 1000.0 / f64::from(settings.trial_steps)
-        })
-        .collect()
+    let policy = Policy::from_snapshot(&agent.policy_snapshot(), OBS_DIM, ACT_DIM, tch::Device::Cpu).expect("snapshot");
+    evaluate_policy(profile, autopilot, &policy, settings, STALE_EMOTION_S).expect("evaluation").0
 }
 
 /// The paper's three stages for one learner seed; every stage's evaluation rewards.
