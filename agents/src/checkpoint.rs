@@ -135,6 +135,7 @@ impl Sac {
         if (got_obs, got_act) != (obs_dim, act_dim) {
             return Err(CheckpointError::Dimensions { path, got_obs, got_act, want_obs: obs_dim, want_act: act_dim });
         }
+        let stored_obs_dim = obs_dim + sidecar.config.privileged_dim;
         let mut agent = Sac::new(sidecar.config, device)?;
         let weights = dir.join(WEIGHTS);
         let saved = Tensor::read_safetensors(&weights).map_err(|e| file_err(&weights, e))?;
@@ -154,7 +155,7 @@ impl Sac {
             parts.critic_opt.load_state(&under("critic_opt", &saved)).map_err(opt_err)?;
             parts.alpha_opt.load_state(&under("alpha_opt", &saved)).map_err(opt_err)?;
             *parts.rng = sidecar.rng;
-            *parts.replay = ReplayBuffer::load(&dir.join(REPLAY), obs_dim, act_dim)?;
+            *parts.replay = ReplayBuffer::load(&dir.join(REPLAY), stored_obs_dim, act_dim)?;
             *parts.env_steps = sidecar.env_steps;
             *parts.gradient_steps = sidecar.gradient_steps;
         }
@@ -166,7 +167,7 @@ impl Sac {
 mod tests {
     use super::*;
     use crate::probes::IdentityTask;
-    use crate::sac::SacLosses;
+    use crate::sac::{ActionSpace, SacLosses};
 
     fn config() -> SacConfig {
         SacConfig {
@@ -190,18 +191,44 @@ mod tests {
 
     #[test]
     fn a_resumed_learner_continues_exactly() {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let mut agent = Sac::new(config(), Device::Cpu).expect("agent");
-        let mut task = IdentityTask::new(9);
-        run(&mut agent, &mut task, 60);
-        agent.save_checkpoint(dir.path()).expect("save");
-        let mut task_copy = task.clone();
-        let uninterrupted = run(&mut agent, &mut task, 30);
+        for action_space in [ActionSpace::Continuous, ActionSpace::Binary] {
+            let dir = tempfile::tempdir().expect("tempdir");
+            let mut agent = Sac::new(SacConfig { action_space, ..config() }, Device::Cpu).expect("agent");
+            let mut task = IdentityTask::new(9);
+            run(&mut agent, &mut task, 60);
+            agent.save_checkpoint(dir.path()).expect("save");
+            let mut task_copy = task.clone();
+            let uninterrupted = run(&mut agent, &mut task, 30);
 
-        let mut resumed = Sac::load_checkpoint(dir.path(), 1, 1, Device::Cpu).expect("load");
-        assert_eq!((resumed.env_steps(), resumed.gradient_steps()), (60, 41));
-        let after_resume = run(&mut resumed, &mut task_copy, 30);
-        assert_eq!(bits(&after_resume), bits(&uninterrupted));
+            let mut resumed = Sac::load_checkpoint(dir.path(), 1, 1, Device::Cpu).expect("load");
+            assert_eq!(resumed.config().action_space, action_space);
+            assert_eq!((resumed.env_steps(), resumed.gradient_steps()), (60, 41));
+            let after_resume = run(&mut resumed, &mut task_copy, 30);
+            assert_eq!(bits(&after_resume), bits(&uninterrupted), "{action_space:?}");
+        }
+    }
+
+    #[test]
+    fn a_checkpoint_keeps_the_privileged_part_of_its_replay() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut agent = Sac::new(SacConfig { privileged_dim: 2, ..config() }, Device::Cpu).expect("agent");
+        for i in 0..30 {
+            let obs = [i as f32 / 30.0, 1.0, -1.0];
+            let t = crate::replay::Transition {
+                obs: &obs,
+                action: &[0.5],
+                reward: 1.0,
+                next_obs: &obs,
+                terminated: false,
+                truncated: false,
+            };
+            agent.observe(t).expect("observe");
+        }
+        agent.save_checkpoint(dir.path()).expect("save");
+        let resumed = Sac::load_checkpoint(dir.path(), 1, 1, Device::Cpu).expect("load");
+        assert_eq!(resumed.replay().len(), 30);
+        let probe = [0.2_f32, 1.0, -1.0];
+        assert_eq!(resumed.q_values(&probe, &[0.5]).expect("q"), agent.q_values(&probe, &[0.5]).expect("q"));
     }
 
     #[test]

@@ -14,6 +14,24 @@ use crate::nets::{Mlp, init_like_pytorch, normal};
 use crate::optim::{Adam, AdamConfig};
 use crate::replay::{ReplayBuffer, ReplayError, Transition};
 
+/// What the actor's output means.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionSpace {
+    /// SB3's squashed Gaussian on [-1, 1]^act_dim.
+    #[default]
+    Continuous,
+    /// One choice between -1 and +1 (SAC for discrete actions, Christodoulou 2019): a Bernoulli
+    /// whose logit is the actor's mean head, and critics read at both actions, so that the
+    /// target's value, the actor's loss and the entropy are exact sums over the two actions
+    /// instead of one-sample estimates.
+    Binary,
+}
+
+/// The binary policy's default entropy target, in nats: half of the most a coin can have
+/// (ln 2), so that the temperature keeps it exploring without holding it at a fair coin.
+pub const BINARY_TARGET_ENTROPY: f64 = 0.5 * std::f64::consts::LN_2;
+
 /// SAC's settings; the defaults are SB3's (with its 1e6 buffer cut to what a study holds).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -40,6 +58,11 @@ pub struct SacConfig {
     pub target_critics: usize,
     pub buffer_capacity: usize,
     pub seed: u64,
+    pub action_space: ActionSpace,
+    /// Values after the actor's `obs_dim` in every stored observation that only the critics
+    /// read (an asymmetric actor-critic: the critics learn from state known while training,
+    /// the policy acts from its own observation alone). 0: the critics see what the actor sees.
+    pub privileged_dim: usize,
 }
 
 impl Default for SacConfig {
@@ -61,6 +84,8 @@ impl Default for SacConfig {
             target_critics: 2,
             buffer_capacity: 100_000,
             seed: 0,
+            action_space: ActionSpace::Continuous,
+            privileged_dim: 0,
         }
     }
 }
@@ -132,6 +157,34 @@ impl Actor {
     pub(crate) fn deterministic(&self, obs: &Tensor) -> Tensor {
         self.heads(obs).0.tanh()
     }
+
+    /// The binary policy's log-probabilities of +1 and of -1, each `[B, 1]`.
+    pub(crate) fn binary_log_probs(&self, obs: &Tensor) -> (Tensor, Tensor) {
+        let logit = self.heads(obs).0;
+        (logit.log_sigmoid(), (-logit).log_sigmoid())
+    }
+
+    /// The binary policy's more likely action, +1 or -1.
+    pub(crate) fn binary_mode(&self, obs: &Tensor) -> Tensor {
+        self.heads(obs).0.gt(0.0).to_kind(Kind::Float) * 2.0 - 1.0
+    }
+
+    /// The binary policy's probability of +1, one value per row.
+    pub(crate) fn binary_probability(&self, obs: &Tensor) -> Vec<f64> {
+        let p = self.heads(obs).0.sigmoid().to_kind(Kind::Double).flatten(0, -1).to_device(Device::Cpu);
+        Vec::<f64>::try_from(p).unwrap_or_default()
+    }
+}
+
+/// The binary choice a stored action stands for: a station acts on the sign (a warm-up draw
+/// from [-1, 1], a continuous policy's sample), so +1 above zero and -1 otherwise.
+fn binary_decision(action: &[f32]) -> [f32; 1] {
+    [if action.first().copied().unwrap_or(0.0) > 0.0 { 1.0 } else { -1.0 }]
+}
+
+/// +1 with probability `p`, else -1.
+pub(crate) fn binary_draw(p: f64, rng: &mut Rng) -> f32 {
+    if rng.unit() < p { 1.0 } else { -1.0 }
 }
 
 /// N critics as one network: layer weights `[N, in, out]`, so that every layer of every critic
@@ -236,6 +289,9 @@ impl Sac {
                 config.critics, config.target_critics
             )));
         }
+        if config.action_space == ActionSpace::Binary && config.act_dim != 1 {
+            return Err(SacError::Config(format!("a binary action space has act_dim 1, not {}", config.act_dim)));
+        }
         if config.initial_alpha <= 0.0 || config.fixed_alpha.is_some_and(|a| a.is_nan() || a < 0.0) {
             return Err(SacError::Config("initial_alpha must be positive, fixed_alpha non-negative".into()));
         }
@@ -246,10 +302,11 @@ impl Sac {
         init_like_pytorch(&actor_vs, &mut rng);
         let n = config.critics as i64;
         let critic_vs = nn::VarStore::new(device);
-        let critics = CriticEnsemble::new(&(critic_vs.root() / "q"), n, obs, act, &config.hidden);
+        let critic_obs = obs + config.privileged_dim as i64;
+        let critics = CriticEnsemble::new(&(critic_vs.root() / "q"), n, critic_obs, act, &config.hidden);
         init_like_pytorch(&critic_vs, &mut rng);
         let mut target_vs = nn::VarStore::new(device);
-        let target = CriticEnsemble::new(&(target_vs.root() / "q"), n, obs, act, &config.hidden);
+        let target = CriticEnsemble::new(&(target_vs.root() / "q"), n, critic_obs, act, &config.hidden);
         target_vs.copy(&critic_vs).map_err(|e| SacError::Config(e.to_string()))?;
         target_vs.freeze();
         let log_alpha = Tensor::from(config.initial_alpha.ln() as f32).to_device(device).set_requires_grad(true);
@@ -258,7 +315,7 @@ impl Sac {
             actor_opt: Adam::new(actor_vs.trainable_variables(), adam),
             critic_opt: Adam::new(critic_vs.trainable_variables(), adam),
             alpha_opt: Adam::new(vec![log_alpha.shallow_clone()], adam),
-            replay: ReplayBuffer::new(config.obs_dim, config.act_dim, config.buffer_capacity)?,
+            replay: ReplayBuffer::new(config.obs_dim + config.privileged_dim, config.act_dim, config.buffer_capacity)?,
             config,
             device,
             actor_vs,
@@ -299,28 +356,51 @@ impl Sac {
         self.config.fixed_alpha.unwrap_or_else(|| self.log_alpha.exp().double_value(&[]))
     }
 
+    /// The actor's part of an observation: its own `obs_dim` values, or a stored observation
+    /// with the privileged values after them.
     fn obs_tensor(&self, obs: &[f32]) -> Result<Tensor, SacError> {
-        if obs.len() != self.config.obs_dim {
-            return Err(SacError::Observation { got: obs.len(), want: self.config.obs_dim });
+        let want = self.config.obs_dim;
+        if obs.len() != want && obs.len() != want + self.config.privileged_dim {
+            return Err(SacError::Observation { got: obs.len(), want });
         }
-        Ok(Tensor::from_slice(obs).view([1, obs.len() as i64]).to_device(self.device))
+        Ok(Tensor::from_slice(&obs[..want]).view([1, want as i64]).to_device(self.device))
+    }
+
+    /// The actor's columns of a batch of stored observations.
+    fn actor_view(&self, stored: &Tensor) -> Tensor {
+        if self.config.privileged_dim == 0 {
+            stored.shallow_clone()
+        } else {
+            stored.narrow(1, 0, self.config.obs_dim as i64)
+        }
     }
 
     /// The training action: uniform random before `learning_starts`, then a policy sample.
     pub fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>, SacError> {
+        let binary = self.config.action_space == ActionSpace::Binary;
         if self.env_steps < self.config.learning_starts_steps {
+            if binary {
+                return Ok(vec![binary_draw(0.5, &mut self.rng)]);
+            }
             return Ok((0..self.config.act_dim).map(|_| self.rng.uniform(-1.0, 1.0) as f32).collect());
         }
         let obs = self.obs_tensor(obs)?;
+        if binary {
+            let p = tch::no_grad(|| self.actor.binary_probability(&obs));
+            return Ok(vec![binary_draw(p.first().copied().unwrap_or(0.5), &mut self.rng)]);
+        }
         let noise = normal(&mut self.rng, 1, self.config.act_dim as i64).to_device(self.device);
         let action = tch::no_grad(|| self.actor.sample(&obs, &noise).0);
         Ok(Vec::<f32>::try_from(action.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
     }
 
-    /// The evaluation action, tanh of the mean.
+    /// The evaluation action: tanh of the mean, or the binary policy's more likely action.
     pub fn act_deterministic(&self, obs: &[f32]) -> Result<Vec<f32>, SacError> {
         let obs = self.obs_tensor(obs)?;
-        let action = tch::no_grad(|| self.actor.deterministic(&obs));
+        let action = tch::no_grad(|| match self.config.action_space {
+            ActionSpace::Continuous => self.actor.deterministic(&obs),
+            ActionSpace::Binary => self.actor.binary_mode(&obs),
+        });
         Ok(Vec::<f32>::try_from(action.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
     }
 
@@ -332,6 +412,8 @@ impl Sac {
 
     /// [`observe`](Self::observe), the replay remembering that it came from `source`.
     pub fn observe_from(&mut self, transition: Transition<'_>, source: u32) -> Result<Vec<SacLosses>, SacError> {
+        let decided = self.binary_choice(transition.action);
+        let transition = decided.as_ref().map_or(transition, |d| Transition { action: d, ..transition });
         self.replay.push_from(transition, source)?;
         self.env_steps += 1;
         if self.env_steps < self.config.learning_starts_steps {
@@ -343,6 +425,8 @@ impl Sac {
     /// Stores a transition without counting an env step or training (restoring recorded
     /// experience, benchmarks).
     pub fn replay_push(&mut self, transition: Transition<'_>) -> Result<(), SacError> {
+        let decided = self.binary_choice(transition.action);
+        let transition = decided.as_ref().map_or(transition, |d| Transition { action: d, ..transition });
         Ok(self.replay.push(transition)?)
     }
 
@@ -351,19 +435,28 @@ impl Sac {
         self.replay.remove_source(source)
     }
 
+    /// The action a binary agent stores for `action` (`None`: a continuous agent stores it as is).
+    fn binary_choice(&self, action: &[f32]) -> Option<[f32; 1]> {
+        (self.config.action_space == ActionSpace::Binary).then(|| binary_decision(action))
+    }
+
     /// `n` gradient steps on the replay buffer (the offline phase of a study).
     pub fn update(&mut self, n: usize) -> Result<Vec<SacLosses>, SacError> {
         (0..n).map(|_| self.gradient_step()).collect()
     }
 
     fn gradient_step(&mut self) -> Result<SacLosses, SacError> {
+        if self.config.action_space == ActionSpace::Binary {
+            return self.binary_gradient_step();
+        }
         let (batch_size, act_dim) = (self.config.batch_size as i64, self.config.act_dim as i64);
         let batch = self.replay.sample(self.config.batch_size, &mut self.rng, self.device)?;
         let noise = normal(&mut self.rng, batch_size, act_dim).to_device(self.device);
         let next_noise = normal(&mut self.rng, batch_size, act_dim).to_device(self.device);
         let target_entropy = self.config.target_entropy.unwrap_or(-(self.config.act_dim as f64));
 
-        let (action_pi, logp_pi) = self.actor.sample(&batch.obs, &noise);
+        let (actor_obs, actor_next_obs) = (self.actor_view(&batch.obs), self.actor_view(&batch.next_obs));
+        let (action_pi, logp_pi) = self.actor.sample(&actor_obs, &noise);
 
         let (alpha, alpha_loss) = match self.config.fixed_alpha {
             Some(fixed) => (Tensor::from(fixed as f32).to_device(self.device), Tensor::from(0.0_f32)),
@@ -376,7 +469,7 @@ impl Sac {
 
         let subset = self.target_subset();
         let target_q: Tensor = tch::no_grad(|| {
-            let (next_action, next_logp) = self.actor.sample(&batch.next_obs, &next_noise);
+            let (next_action, next_logp) = self.actor.sample(&actor_next_obs, &next_noise);
             let all = self.target.all(&batch.next_obs, &next_action, false);
             let chosen = match &subset {
                 Some(indices) => all.index_select(0, indices),
@@ -395,16 +488,79 @@ impl Sac {
         let q_pi = self.critics.all(&batch.obs, &action_pi, true);
         let q_pi = if self.config.critics == 2 { q_pi.amin(0, false) } else { q_pi.mean_dim(0, false, Kind::Float) };
         let actor_loss = (&alpha * &logp_pi - q_pi).mean(Kind::Float);
-        self.actor_opt.backward_step(&actor_loss);
+        Ok(self.finish_step(&actor_loss, &critic_loss, &alpha_loss, &alpha))
+    }
 
+    /// The actor's update (after the critics'), the targets' Polyak step, and the losses.
+    fn finish_step(
+        &mut self,
+        actor_loss: &Tensor,
+        critic_loss: &Tensor,
+        alpha_loss: &Tensor,
+        alpha: &Tensor,
+    ) -> SacLosses {
+        self.actor_opt.backward_step(actor_loss);
         self.polyak();
         self.gradient_steps += 1;
-        Ok(SacLosses {
+        SacLosses {
             critic: critic_loss.double_value(&[]),
             actor: actor_loss.double_value(&[]),
             alpha: alpha_loss.double_value(&[]),
             alpha_value: alpha.double_value(&[]),
-        })
+        }
+    }
+
+    /// The discrete-action step: the same order as the continuous one (temperature, critics,
+    /// then the actor against the updated critics), with every expectation over the policy
+    /// summed over both actions.
+    fn binary_gradient_step(&mut self) -> Result<SacLosses, SacError> {
+        let batch = self.replay.sample(self.config.batch_size, &mut self.rng, self.device)?;
+        let target_entropy = self.config.target_entropy.unwrap_or(BINARY_TARGET_ENTROPY);
+        let rows = batch.obs.size()[0];
+        let plus = Tensor::ones([rows, 1], (Kind::Float, self.device));
+        let minus = -&plus;
+
+        let (actor_obs, actor_next_obs) = (self.actor_view(&batch.obs), self.actor_view(&batch.next_obs));
+        let (logp_plus, logp_minus) = self.actor.binary_log_probs(&actor_obs);
+        let (p_plus, p_minus) = (logp_plus.exp(), logp_minus.exp());
+        let entropy = -(&p_plus * &logp_plus + &p_minus * &logp_minus);
+
+        let (alpha, alpha_loss) = match self.config.fixed_alpha {
+            Some(fixed) => (Tensor::from(fixed as f32).to_device(self.device), Tensor::from(0.0_f32)),
+            None => {
+                let alpha_loss = (&self.log_alpha * (entropy.detach() - target_entropy)).mean(Kind::Float);
+                self.alpha_opt.backward_step(&alpha_loss);
+                (self.log_alpha.exp().detach(), alpha_loss)
+            }
+        };
+
+        let subset = self.target_subset();
+        let target_q: Tensor = tch::no_grad(|| {
+            let (next_plus, next_minus) = self.actor.binary_log_probs(&actor_next_obs);
+            let value = |action: &Tensor, logp: &Tensor| {
+                let all = self.target.all(&batch.next_obs, action, false);
+                let chosen = match &subset {
+                    Some(indices) => all.index_select(0, indices),
+                    None => all,
+                };
+                logp.exp() * (chosen.amin(0, false) - &alpha * logp)
+            };
+            let next_v = value(&plus, &next_plus) + value(&minus, &next_minus);
+            &batch.rewards + (1.0 - &batch.terminated) * self.config.gamma * next_v
+        });
+        let q = self.critics.all(&batch.obs, &batch.actions, false);
+        let critic_loss =
+            (q - target_q.unsqueeze(0)).square().mean_dim(&[1_i64, 2][..], false, Kind::Float).sum(Kind::Float) * 0.5;
+        self.critic_opt.backward_step(&critic_loss);
+
+        let q_at = |action: &Tensor| {
+            let all = tch::no_grad(|| self.critics.all(&batch.obs, action, false));
+            if self.config.critics == 2 { all.amin(0, false) } else { all.mean_dim(0, false, Kind::Float) }
+        };
+        let actor_loss = (&p_plus * (&alpha * &logp_plus - q_at(&plus))
+            + &p_minus * (&alpha * &logp_minus - q_at(&minus)))
+        .mean(Kind::Float);
+        Ok(self.finish_step(&actor_loss, &critic_loss, &alpha_loss, &alpha))
     }
 
     /// REDQ's random subset of critics for this step's target; `None` when the target uses all.
@@ -466,7 +622,11 @@ impl Sac {
 
     /// Q-values of every critic for one state-action pair (diagnostics and value probes).
     pub fn q_values(&self, obs: &[f32], action: &[f32]) -> Result<Vec<f64>, SacError> {
-        let obs = self.obs_tensor(obs)?;
+        let want = self.config.obs_dim + self.config.privileged_dim;
+        if obs.len() != want {
+            return Err(SacError::Observation { got: obs.len(), want });
+        }
+        let obs = Tensor::from_slice(obs).view([1, want as i64]).to_device(self.device);
         let action = Tensor::from_slice(action).view([1, action.len() as i64]).to_device(self.device);
         let q = tch::no_grad(|| self.critics.all(&obs, &action, false));
         Ok(Vec::<f64>::try_from(q.flatten(0, -1).to_kind(Kind::Double).to_device(Device::Cpu)).unwrap_or_default())
@@ -626,6 +786,114 @@ mod tests {
         assert!(total / 5.0 > 90.0, "REDQ mean episode reward {}", total / 5.0);
         assert_eq!(agent.q_values(&[0.0], &[0.0]).expect("q").len(), 10);
         assert!(Sac::new(SacConfig { critics: 2, target_critics: 3, ..Default::default() }, Device::Cpu).is_err());
+    }
+
+    /// A contextual bandit: +1 is right when the observation is positive, -1 otherwise.
+    fn train_sign_task(seed: u64, steps: u32) -> Sac {
+        let config =
+            SacConfig { action_space: ActionSpace::Binary, learning_starts_steps: 20, ..identity_config(seed) };
+        let mut agent = Sac::new(config, Device::Cpu).expect("agent");
+        let mut rng = Rng::new(seed + 50);
+        let mut obs = [rng.uniform(-1.0, 1.0) as f32];
+        for _ in 0..steps {
+            let action = agent.act(&obs).expect("act");
+            assert!(action == [1.0] || action == [-1.0], "a binary action is -1 or +1: {action:?}");
+            let next = [rng.uniform(-1.0, 1.0) as f32];
+            let reward = if action[0] * obs[0] > 0.0 { 1.0 } else { 0.0 };
+            let t =
+                Transition { obs: &obs, action: &action, reward, next_obs: &next, terminated: false, truncated: false };
+            agent.observe(t).expect("observe");
+            obs = next;
+        }
+        agent
+    }
+
+    #[test]
+    fn a_binary_agent_learns_a_contextual_choice_and_keeps_exploring() {
+        for seed in 0..2 {
+            let agent = train_sign_task(seed, 300);
+            let grid: Vec<f32> = (1..=20).flat_map(|i| [i as f32 / 20.0, -(i as f32) / 20.0]).collect();
+            let right = grid.iter().filter(|&&x| agent.act_deterministic(&[x]).expect("act")[0] * x > 0.0).count();
+            assert!(right >= 38, "seed {seed}: {right} of 40 right");
+            // The temperature holds the entropy near its target: never a certain choice.
+            let obs = Tensor::from_slice(&[0.9_f32]).view([1, 1]);
+            let p = agent.actor.binary_probability(&obs)[0];
+            assert!((0.5..0.999).contains(&p), "seed {seed}: P(+1 | 0.9) = {p}");
+        }
+    }
+
+    #[test]
+    fn binary_actions_are_stored_as_the_decision_taken() {
+        let config = SacConfig { action_space: ActionSpace::Binary, learning_starts_steps: 1000, ..identity_config(0) };
+        let mut agent = Sac::new(config, Device::Cpu).expect("agent");
+        for a in [0.3_f32, -0.2, 0.0] {
+            let t = Transition {
+                obs: &[0.0],
+                action: &[a],
+                reward: 0.0,
+                next_obs: &[0.0],
+                terminated: false,
+                truncated: false,
+            };
+            agent.observe(t).expect("observe");
+        }
+        let batch = agent.replay().sample(3, &mut Rng::new(1), Device::Cpu).expect("sample");
+        let mut stored = Vec::<f32>::try_from(batch.actions.flatten(0, -1)).expect("actions");
+        stored.sort_by(f32::total_cmp);
+        assert!(stored.iter().all(|a| *a == 1.0 || *a == -1.0), "{stored:?}");
+        assert!(
+            Sac::new(SacConfig { act_dim: 2, action_space: ActionSpace::Binary, ..Default::default() }, Device::Cpu)
+                .is_err()
+        );
+    }
+
+    #[test]
+    fn privileged_values_reach_the_critics_and_never_the_policy() {
+        let config = SacConfig {
+            obs_dim: 1,
+            privileged_dim: 1,
+            action_space: ActionSpace::Binary,
+            learning_starts_steps: 20,
+            ..identity_config(4)
+        };
+        let mut agent = Sac::new(config, Device::Cpu).expect("agent");
+        let mut rng = Rng::new(40);
+        // The privileged value is the truth; the policy's observation is a noisy copy of it.
+        let draw = |rng: &mut Rng| {
+            let truth = if rng.bernoulli(0.5) { 1.0_f32 } else { -1.0 };
+            [truth * 0.5 + rng.uniform(-0.4, 0.4) as f32, truth]
+        };
+        let mut stored = draw(&mut rng);
+        for _ in 0..300 {
+            let action = agent.act(&stored).expect("act");
+            let reward = if action[0] * stored[1] > 0.0 { 1.0 } else { 0.0 };
+            let next = draw(&mut rng);
+            let t = Transition {
+                obs: &stored,
+                action: &action,
+                reward,
+                next_obs: &next,
+                terminated: false,
+                truncated: false,
+            };
+            agent.observe(t).expect("observe");
+            stored = next;
+        }
+        assert_eq!(agent.act_deterministic(&[0.5]).expect("act"), vec![1.0]);
+        assert_eq!(agent.act_deterministic(&[-0.5]).expect("act"), vec![-1.0]);
+        assert_eq!(
+            agent.act_deterministic(&[0.5, -1.0]).expect("act"),
+            vec![1.0],
+            "the policy ignores the privileged value"
+        );
+        assert!(agent.act_deterministic(&[0.0; 3]).is_err());
+        assert!(agent.q_values(&[0.5], &[1.0]).is_err(), "the critics read the privileged value too");
+        let q =
+            |obs: [f32; 2], a: f32| agent.q_values(&obs, &[a]).expect("q").into_iter().fold(f64::INFINITY, f64::min);
+        assert!(q([0.1, 1.0], 1.0) > q([0.1, -1.0], 1.0), "the critics learnt from the truth");
+        let policy =
+            crate::snapshot::Policy::from_snapshot(&agent.policy_snapshot(), 1, 1, Device::Cpu).expect("snapshot");
+        assert_eq!(policy.act(&[0.5]).expect("act"), vec![1.0]);
     }
 
     #[test]

@@ -10,7 +10,7 @@ use tch::{Device, Kind, Tensor, nn};
 use blendlab_env::rng::Rng;
 
 use crate::nets::normal;
-use crate::sac::{Actor, Sac};
+use crate::sac::{ActionSpace, Actor, Sac, binary_draw};
 
 pub const SNAPSHOT_MAGIC: &[u8; 4] = b"BLPS";
 pub const SNAPSHOT_FORMAT_VERSION: u32 = 1;
@@ -175,10 +175,17 @@ impl Sac {
     /// The actor as a snapshot, tagged with the number of gradient steps behind it.
     pub fn policy_snapshot(&self) -> Vec<u8> {
         let c = self.config();
-        let header = SnapshotHeader::new("sac-actor", c.obs_dim, c.act_dim, &c.hidden, self.gradient_steps());
+        let mut header = SnapshotHeader::new("sac-actor", c.obs_dim, c.act_dim, &c.hidden, self.gradient_steps());
+        if c.action_space == ActionSpace::Binary {
+            header.action_space = Some(BINARY.into());
+        }
         encode_snapshot(header, &named_variables(self.parts().actor_vs, |_| true))
     }
 }
+
+/// A SAC actor's `action_space` in its snapshot header when it chooses between -1 and +1 (a
+/// continuous actor's header names none).
+const BINARY: &str = "binary";
 
 /// A deployed policy: the deterministic actor of a snapshot.
 #[derive(Debug)]
@@ -186,6 +193,7 @@ pub struct Policy {
     header: SnapshotHeader,
     _vs: nn::VarStore,
     actor: Actor,
+    action_space: ActionSpace,
     device: Device,
 }
 
@@ -194,10 +202,19 @@ impl Policy {
     pub fn from_snapshot(bytes: &[u8], obs_dim: usize, act_dim: usize, device: Device) -> Result<Self, SnapshotError> {
         let (header, tensors) = decode_snapshot(bytes, "sac-actor")?;
         check_dimensions(&header, obs_dim, act_dim)?;
+        let action_space = match header.action_space.as_deref() {
+            None => ActionSpace::Continuous,
+            Some(BINARY) if act_dim == 1 => ActionSpace::Binary,
+            Some(other) => {
+                return Err(SnapshotError::Malformed(format!(
+                    "action space `{other}` of a {act_dim}-action SAC actor (none, or `{BINARY}` with one action)"
+                )));
+            }
+        };
         let vs = nn::VarStore::new(device);
         let actor = Actor::new(&vs.root(), obs_dim as i64, &header.hidden, act_dim as i64);
         load_into(&named_variables(&vs, |_| true), &tensors)?;
-        Ok(Self { header, _vs: vs, actor, device })
+        Ok(Self { header, _vs: vs, actor, action_space, device })
     }
 
     pub fn header(&self) -> &SnapshotHeader {
@@ -209,17 +226,24 @@ impl Policy {
             return Err(SnapshotError::Observation { got: obs.len(), want: self.header.obs_dim });
         }
         let obs = Tensor::from_slice(obs).view([1, obs.len() as i64]).to_device(self.device);
-        let action = tch::no_grad(|| self.actor.deterministic(&obs));
+        let action = tch::no_grad(|| match self.action_space {
+            ActionSpace::Continuous => self.actor.deterministic(&obs),
+            ActionSpace::Binary => self.actor.binary_mode(&obs),
+        });
         Ok(Vec::<f32>::try_from(action.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
     }
 
-    /// A training action: a squashed-Gaussian sample with its noise from `rng`, so that a
-    /// station explores reproducibly wherever its policy copy came from.
+    /// A training action (a squashed-Gaussian sample, or a binary draw) with its randomness
+    /// from `rng`, so that a station explores reproducibly wherever its policy copy came from.
     pub fn sample(&self, obs: &[f32], rng: &mut Rng) -> Result<Vec<f32>, SnapshotError> {
         if obs.len() != self.header.obs_dim {
             return Err(SnapshotError::Observation { got: obs.len(), want: self.header.obs_dim });
         }
         let obs = Tensor::from_slice(obs).view([1, obs.len() as i64]).to_device(self.device);
+        if self.action_space == ActionSpace::Binary {
+            let p = tch::no_grad(|| self.actor.binary_probability(&obs));
+            return Ok(vec![binary_draw(p.first().copied().unwrap_or(0.5), rng)]);
+        }
         let noise = normal(rng, 1, self.header.act_dim as i64).to_device(self.device);
         let action = tch::no_grad(|| self.actor.sample(&obs, &noise).0);
         Ok(Vec::<f32>::try_from(action.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
@@ -229,7 +253,7 @@ impl Policy {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sac::SacConfig;
+    use crate::sac::{ActionSpace, SacConfig};
 
     #[test]
     fn a_snapshot_acts_as_the_learner_does() {
@@ -261,6 +285,34 @@ mod tests {
         assert!(a.iter().all(|v| v.abs() <= 1.0));
         let mean = policy.act(&obs).expect("act")[0];
         assert!(a.iter().any(|v| (v - mean).abs() > 1e-3), "a sample is not the mean");
+    }
+
+    #[test]
+    fn a_binary_snapshot_decides_and_samples_as_the_learner_does() {
+        let config = SacConfig { hidden: vec![16], seed: 3, action_space: ActionSpace::Binary, ..Default::default() };
+        let agent = Sac::new(config, Device::Cpu).expect("agent");
+        let bytes = agent.policy_snapshot();
+        let policy = Policy::from_snapshot(&bytes, 7, 1, Device::Cpu).expect("snapshot");
+        assert_eq!(policy.header().action_space.as_deref(), Some("binary"));
+        let mut rng = Rng::new(8);
+        for k in 0..20 {
+            let obs: Vec<f32> = (0..7).map(|i| ((i * 5 + k) as f32 * 0.61).cos()).collect();
+            let decided = policy.act(&obs).expect("act");
+            assert_eq!(decided, agent.act_deterministic(&obs).expect("act"));
+            assert!(decided == [1.0] || decided == [-1.0], "{decided:?}");
+            let drawn = policy.sample(&obs, &mut rng).expect("sample");
+            assert!(drawn == [1.0] || drawn == [-1.0], "{drawn:?}");
+        }
+        // A two-action actor cannot be binary, and an unknown space is named.
+        let text = String::from_utf8_lossy(&bytes).into_owned();
+        assert!(text.contains("\"action_space\":\"binary\""));
+        let renamed = bytes
+            .windows(8)
+            .position(|w| w == b"\"binary\"")
+            .map(|at| [&bytes[..at + 1], b"ternar", &bytes[at + 7..]].concat())
+            .expect("the header names the space");
+        let err = Policy::from_snapshot(&renamed, 7, 1, Device::Cpu).expect_err("unknown space");
+        assert!(err.to_string().contains("action space `ternar`"), "{err}");
     }
 
     #[test]

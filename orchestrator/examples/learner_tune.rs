@@ -6,9 +6,18 @@
 //! same evaluation trials. Same station semantics as the study loop: uniform actions before
 //! learning starts, the autopilot on any step whose emotion sample is stale.
 //!
-//! `cargo run -p blendlab-orchestrator --example learner_tune -- [key=value ...]` with keys
+//! `cargo run -p blendlab-orchestrator --example learner_tune -- [key=value ...]`. SAC's keys:
 //! `utd`, `gamma`, `reward_scale`, `hidden` (`64x64`), `lr`, `batch`, `start`, `offline`,
-//! `seeds`, `trials`, `profiles` (a profile file). Prints one JSON line per profile and one for
+//! `action` (`continuous` | `binary`), `alpha0` (initial temperature), `entropy` (its target),
+//! `critics`, `tcrit` (REDQ), `tau`, `privileged` (1: the critics also read the lander's state
+//! and the fog flag, an asymmetric actor-critic). The run's: `seeds`, `trials`, `decisions` (per
+//! training trial), `profiles` (a profile file), `features` (`probs` | `clr`: the learner reads
+//! the centred log-ratio of the softmax). `learner` decomposes the learner's shortfall against
+//! `face_ceiling`: `sac` (default), `ridge` (a reward regression per arm on the log-probabilities,
+//! epsilon-greedy, on the same windows: is it SAC or the rewards?), `labels` (a logistic reader
+//! on the true labels of the windows a coin flies: is it the number of windows or what a reward
+//! says about each? `threshold`: the reader's P(lost) below which the human flies, 0.5). `stats=1` prints the window rewards by controller and truth instead.
+//! One JSON line per profile (with P(human | clear) and P(human | lost) per stage) and one for
 //! the median.
 
 use blendlab_agents::a2c::A2cPolicy;
@@ -21,15 +30,25 @@ use blendlab_orchestrator::learner::agent::{ACT_DIM, OBS_DIM};
 use blendlab_orchestrator::study::LearnerSection;
 use blendlab_orchestrator::study::results::median;
 use blendlab_orchestrator::subjects::baselines::{TrialSettings, estimate, profile_baselines, trial_seed};
-use blendlab_orchestrator::subjects::policy_eval::evaluate_policy;
+use blendlab_orchestrator::subjects::policy_eval::{DecisionCounts, evaluate_decider};
 use blendlab_orchestrator::subjects::trial::BlendingTrial;
 use blendlab_orchestrator::subjects::{SubjectProfile, load_profiles};
+use blendlab_perception::separability::Logistic;
 
 /// Seeds of the tuning runs: training trials, evaluation trials and the references' face reader.
 const TUNING_TRAINING_SEED: u64 = 0x7E57_0001;
 const TUNING_EVALUATION_SEED: u64 = 0x7E57_0002;
 const STALE_EMOTION_S: f64 = 2.0;
-const DECISIONS_PER_TRIAL: u32 = 120;
+const STAGES: u32 = 3;
+/// Size of the privileged state: the lander's 8 observations and the fog flag.
+const PRIVILEGED_DIM: usize = 9;
+
+#[derive(Clone, Copy, PartialEq)]
+enum Learner {
+    Sac,
+    Ridge,
+    Labels,
+}
 
 struct Args {
     sac: SacConfig,
@@ -38,6 +57,15 @@ struct Args {
     seeds: u64,
     settings: TrialSettings,
     profiles: String,
+    decisions: u32,
+    learner: Learner,
+    centred_log_ratio: bool,
+    stats: bool,
+    /// Windows summed into one transition's reward, and their discount.
+    nstep: usize,
+    nstep_gamma: f64,
+    /// `labels`: the human flies when the reader's P(lost) is below this.
+    threshold: f64,
 }
 
 /// The study defaults (`LearnerSection::default`), overridden by `key=value` arguments.
@@ -51,6 +79,7 @@ fn parse() -> Args {
             batch_size: l.batch_size as usize,
             gamma: l.gamma,
             learning_rate: l.learning_rate,
+            action_space: l.action_space,
             ..SacConfig::default()
         },
         reward_scale: l.reward_scale,
@@ -64,6 +93,13 @@ fn parse() -> Args {
             ..TrialSettings::default()
         },
         profiles: "orchestrator/profiles/tuning.json".into(),
+        decisions: 120,
+        learner: Learner::Sac,
+        centred_log_ratio: false,
+        stats: false,
+        threshold: 0.5,
+        nstep: 1,
+        nstep_gamma: 1.0,
     };
     for arg in std::env::args().skip(1) {
         let (key, value) = arg.split_once('=').unwrap_or_else(|| panic!("`{arg}`: expected key=value"));
@@ -77,9 +113,30 @@ fn parse() -> Args {
             "batch" => a.sac.batch_size = num() as usize,
             "start" => a.sac.learning_starts_steps = num() as u64,
             "offline" => a.offline = num() as usize,
+            "action" => a.sac.action_space = serde_json::from_value(serde_json::json!(value)).expect("action"),
+            "alpha0" => a.sac.initial_alpha = num(),
+            "entropy" => a.sac.target_entropy = Some(num()),
+            "critics" => a.sac.critics = num() as usize,
+            "tcrit" => a.sac.target_critics = num() as usize,
+            "tau" => a.sac.tau = num(),
+            "privileged" => a.sac.privileged_dim = if num() > 0.0 { PRIVILEGED_DIM } else { 0 },
             "seeds" => a.seeds = num() as u64,
             "trials" => a.settings.trials = num() as u32,
+            "decisions" => a.decisions = num() as u32,
             "profiles" => a.profiles = value.into(),
+            "features" => a.centred_log_ratio = value == "clr",
+            "stats" => a.stats = num() > 0.0,
+            "threshold" => a.threshold = num(),
+            "nstep" => a.nstep = (num() as usize).max(1),
+            "ngamma" => a.nstep_gamma = num(),
+            "learner" => {
+                a.learner = match value {
+                    "sac" => Learner::Sac,
+                    "ridge" => Learner::Ridge,
+                    "labels" => Learner::Labels,
+                    _ => panic!("`{arg}`: sac, ridge or labels"),
+                }
+            }
             _ => panic!("unknown key `{key}`"),
         }
     }
@@ -88,6 +145,11 @@ fn parse() -> Args {
 
 fn new_trial(profile: &SubjectProfile, settings: &TrialSettings, seed: u64) -> BlendingTrial {
     BlendingTrial::new(profile, settings.steps_per_s, settings.face_rate_hz, seed).expect("trial")
+}
+
+fn stage_trial(profile: &SubjectProfile, args: &Args, learner_seed: u64, stage: u32) -> BlendingTrial {
+    let seed = trial_seed(Rng::derived(TUNING_TRAINING_SEED, learner_seed).next_u64(), stage);
+    new_trial(profile, &args.settings, seed)
 }
 
 /// `steps` steps with the human flying when `human` and the sample is fresh; the reward summed.
@@ -100,41 +162,197 @@ fn window(trial: &mut BlendingTrial, autopilot: &A2cPolicy, human: bool, steps: 
         .sum()
 }
 
-/// One stage's evaluation: the station's evaluation block (`policy_eval`), on the actor's
-/// snapshot as a station would receive it.
-fn evaluate(profile: &SubjectProfile, autopilot: &A2cPolicy, agent: &Sac, settings: &TrialSettings) -> Vec<f64> {
-    let policy = Policy::from_snapshot(&agent.policy_snapshot(), OBS_DIM, ACT_DIM, tch::Device::Cpu).expect("snapshot");
-    evaluate_policy(profile, autopilot, &policy, settings, STALE_EMOTION_S).expect("evaluation").0
+/// What the learner reads of a sample: the softmax, or its centred log-ratio (the logits up to
+/// their mean, on a scale where a faint emotion's changes are as visible as a strong one's).
+fn features(args: &Args, probs: &[f32; 7]) -> [f32; 7] {
+    if !args.centred_log_ratio {
+        return *probs;
+    }
+    let logs = probs.map(|p| p.max(1e-4).ln());
+    let mean = logs.iter().sum::<f32>() / 7.0;
+    logs.map(|l| (l - mean) / 2.0)
 }
 
-/// The paper's three stages for one learner seed; every stage's evaluation rewards.
-fn learn(profile: &SubjectProfile, autopilot: &A2cPolicy, args: &Args, seed: u64) -> Vec<Vec<f64>> {
+fn log_probs(probs: &[f32; 7]) -> Vec<f64> {
+    probs.iter().map(|p| f64::from(p.max(1e-4)).ln()).collect()
+}
+
+/// One stage's evaluation through the station's evaluation block.
+fn evaluate(
+    profile: &SubjectProfile,
+    autopilot: &A2cPolicy,
+    settings: &TrialSettings,
+    decide: impl FnMut(&[f32; 7]) -> bool,
+) -> (Vec<f64>, DecisionCounts) {
+    let mut decide = decide;
+    evaluate_decider(profile, autopilot, settings, STALE_EMOTION_S, |p| Ok(decide(p))).expect("evaluation")
+}
+
+type Stages = Vec<(Vec<f64>, DecisionCounts)>;
+
+/// The paper's three stages for one learner seed: every stage's evaluation.
+fn learn_sac(profile: &SubjectProfile, autopilot: &A2cPolicy, args: &Args, seed: u64) -> Stages {
     let mut agent = Sac::new(SacConfig { seed, ..args.sac.clone() }, tch::Device::Cpu).expect("sac");
-    let period = args.settings.decision_period_steps;
-    (0..3)
+    let stored = |trial: &BlendingTrial| {
+        let mut v = features(args, &trial.newest_probs()).to_vec();
+        if args.sac.privileged_dim > 0 {
+            v.extend(trial.lander_obs());
+            v.push(if trial.disturbed() { 1.0 } else { 0.0 });
+        }
+        v
+    };
+    (0..STAGES)
         .map(|stage| {
-            let seed = trial_seed(Rng::derived(TUNING_TRAINING_SEED, seed).next_u64(), stage);
-            let mut trial = new_trial(profile, &args.settings, seed);
-            for d in 0..DECISIONS_PER_TRIAL {
-                let obs = trial.newest_probs();
+            let mut trial = stage_trial(profile, args, seed, stage);
+            // Windows waiting for their n-step return: observation, action, window reward.
+            let mut pending: std::collections::VecDeque<(Vec<f32>, Vec<f32>, f64)> = Default::default();
+            for d in 0..args.decisions {
+                let obs = stored(&trial);
                 let action = agent.act(&obs).expect("act");
-                let reward = window(&mut trial, autopilot, action[0] > 0.0, period);
-                let next = trial.newest_probs();
-                agent
-                    .observe(Transition {
-                        obs: &obs,
-                        action: &action,
-                        reward: (reward * args.reward_scale) as f32,
-                        next_obs: &next,
-                        terminated: false,
-                        truncated: d + 1 == DECISIONS_PER_TRIAL,
-                    })
-                    .expect("observe");
+                let reward = window(&mut trial, autopilot, action[0] > 0.0, args.settings.decision_period_steps);
+                let next = stored(&trial);
+                pending.push_back((obs, action, reward));
+                let last = d + 1 == args.decisions;
+                while pending.len() >= args.nstep || (last && !pending.is_empty()) {
+                    let n_step_return: f64 = pending
+                        .iter()
+                        .take(args.nstep)
+                        .enumerate()
+                        .map(|(i, w)| args.nstep_gamma.powi(i as i32) * w.2)
+                        .sum();
+                    let (obs, action, _) = pending.pop_front().expect("pending");
+                    agent
+                        .observe(Transition {
+                            obs: &obs,
+                            action: &action,
+                            reward: (n_step_return * args.reward_scale) as f32,
+                            next_obs: &next,
+                            terminated: false,
+                            truncated: last,
+                        })
+                        .expect("observe");
+                }
             }
             agent.update(args.offline).expect("offline");
-            evaluate(profile, autopilot, &agent, &args.settings)
+            // The actor's snapshot, as a station would receive it.
+            let policy =
+                Policy::from_snapshot(&agent.policy_snapshot(), OBS_DIM, ACT_DIM, tch::Device::Cpu).expect("snapshot");
+            evaluate(profile, autopilot, &args.settings, |p| policy.act(&features(args, p)).expect("act")[0] > 0.0)
         })
         .collect()
+}
+
+/// Ridge regression (penalty 1 on the weights, none on the bias) of `ys` on `xs` plus a bias.
+fn ridge(xs: &[Vec<f64>], ys: &[f64]) -> Vec<f64> {
+    let d = xs.first().map_or(0, Vec::len) + 1;
+    let mut a = vec![vec![0.0; d + 1]; d];
+    for (x, y) in xs.iter().zip(ys) {
+        let row: Vec<f64> = x.iter().copied().chain([1.0]).collect();
+        for i in 0..d {
+            for j in 0..d {
+                a[i][j] += row[i] * row[j];
+            }
+            a[i][d] += row[i] * y;
+        }
+    }
+    for (i, r) in a.iter_mut().enumerate() {
+        r[i] += if i + 1 < d { 1.0 } else { 1e-6 };
+    }
+    for c in 0..d {
+        let pivot = (c..d).max_by(|&i, &j| a[i][c].abs().total_cmp(&a[j][c].abs())).unwrap_or(c);
+        a.swap(c, pivot);
+        for r in 0..d {
+            if r != c {
+                let f = a[r][c] / a[c][c];
+                let pivot_row = a[c].clone();
+                for (k, v) in a[r].iter_mut().enumerate().skip(c) {
+                    *v -= f * pivot_row[k];
+                }
+            }
+        }
+    }
+    (0..d).map(|i| a[i][d] / a[i][i]).collect()
+}
+
+fn predict(w: &[f64], x: &[f64]) -> f64 {
+    w.iter().zip(x.iter().chain([&1.0])).map(|(a, b)| a * b).sum()
+}
+
+/// A per-arm reward regression on the same windows, epsilon-greedy (0.2) after 20 coin flips.
+fn learn_ridge(profile: &SubjectProfile, autopilot: &A2cPolicy, args: &Args, seed: u64) -> Stages {
+    let mut data: [(Vec<Vec<f64>>, Vec<f64>); 2] = Default::default();
+    let mut weights = [vec![0.0; 8], vec![0.0; 8]];
+    let mut rng = Rng::derived(seed, 0x21D6E);
+    (0..STAGES)
+        .map(|stage| {
+            let mut trial = stage_trial(profile, args, seed, stage);
+            for _ in 0..args.decisions {
+                let x = log_probs(&trial.newest_probs());
+                let seen = data[0].1.len() + data[1].1.len();
+                let human = if seen < 20 || rng.bernoulli(0.2) {
+                    rng.bernoulli(0.5)
+                } else {
+                    predict(&weights[1], &x) > predict(&weights[0], &x)
+                };
+                let reward = window(&mut trial, autopilot, human, args.settings.decision_period_steps);
+                let arm = &mut data[usize::from(human)];
+                arm.0.push(x);
+                arm.1.push(reward);
+                weights[usize::from(human)] = ridge(&arm.0, &arm.1);
+            }
+            let w = weights.clone();
+            evaluate(profile, autopilot, &args.settings, |p| {
+                let x = log_probs(p);
+                predict(&w[1], &x) > predict(&w[0], &x)
+            })
+        })
+        .collect()
+}
+
+/// `face_ceiling`'s reader fitted on the true labels of only the windows the learner sees.
+fn learn_labels(profile: &SubjectProfile, autopilot: &A2cPolicy, args: &Args, seed: u64) -> Stages {
+    let (mut xs, mut ys) = (Vec::new(), Vec::new());
+    let mut coin = Rng::derived(seed, 0x1ABE1);
+    (0..STAGES)
+        .map(|stage| {
+            let mut trial = stage_trial(profile, args, seed, stage);
+            for _ in 0..args.decisions {
+                xs.push(log_probs(&trial.newest_probs()));
+                ys.push(trial.operator_lost());
+                window(&mut trial, autopilot, coin.bernoulli(0.5), args.settings.decision_period_steps);
+            }
+            let reader = Logistic::fit(&xs, &ys);
+            evaluate(profile, autopilot, &args.settings, |p| reader.probability(&log_probs(p)) < args.threshold)
+        })
+        .collect()
+}
+
+/// Window rewards under a coin, by controller and by the truth at the decision instant.
+fn reward_stats(profile: &SubjectProfile, autopilot: &A2cPolicy, args: &Args) -> serde_json::Value {
+    let mut groups: [Vec<f64>; 4] = Default::default();
+    let mut coin = Rng::derived(TUNING_TRAINING_SEED, 0x57A7);
+    for t in 0..30 {
+        let mut trial = new_trial(profile, &args.settings, trial_seed(TUNING_TRAINING_SEED ^ 9, t));
+        for _ in 0..args.decisions {
+            let lost = trial.operator_lost();
+            let human = coin.bernoulli(0.5);
+            let reward = window(&mut trial, autopilot, human, args.settings.decision_period_steps);
+            groups[usize::from(human) * 2 + usize::from(lost)].push(reward);
+        }
+    }
+    let names = ["autopilot_clear", "autopilot_lost", "human_clear", "human_lost"];
+    let summary: serde_json::Map<String, serde_json::Value> = names
+        .iter()
+        .zip(&groups)
+        .map(|(name, g)| {
+            let mean = g.iter().sum::<f64>() / g.len().max(1) as f64;
+            let sd = (g.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / g.len().max(1) as f64).sqrt();
+            let below = g.iter().filter(|&&x| x < -60.0).count() as f64 / g.len().max(1) as f64;
+            let value = serde_json::json!({ "windows": g.len(), "mean": mean, "sd": sd, "below_minus_60": below });
+            ((*name).to_string(), value)
+        })
+        .collect();
+    serde_json::json!({ "profile": profile.name, "window_rewards": summary })
 }
 
 fn main() {
@@ -145,16 +363,36 @@ fn main() {
     let profiles = load_profiles(std::path::Path::new(&args.profiles)).expect("profiles");
     let mut medians = Vec::new();
     for profile in &profiles {
+        if args.stats {
+            println!("{}", reward_stats(profile, &autopilot, &args));
+            continue;
+        }
         let b = profile_baselines(profile, &autopilot, &args.settings, f64::NAN).expect("baselines");
         let floor = b.always_human.mean.max(b.always_autopilot.mean);
         let span = b.oracle.mean - floor;
         let score = |v: f64| (v - floor) / span;
-        let runs: Vec<Vec<f64>> = (0..args.seeds)
-            .map(|s| learn(profile, &autopilot, &args, s).iter().map(|r| estimate(r).mean).collect())
+        let learn = match args.learner {
+            Learner::Sac => learn_sac,
+            Learner::Ridge => learn_ridge,
+            Learner::Labels => learn_labels,
+        };
+        let runs: Vec<Stages> = (0..args.seeds).map(|s| learn(profile, &autopilot, &args, s)).collect();
+        let mean_of = |stage: usize| -> Vec<f64> { runs.iter().map(|r| estimate(&r[stage].0).mean).collect() };
+        let last: Vec<f64> = mean_of(STAGES as usize - 1).into_iter().map(score).collect();
+        let stage_means: Vec<f64> = (0..STAGES as usize).map(|i| estimate(&mean_of(i)).mean).collect();
+        let by_truth: Vec<serde_json::Value> = (0..STAGES as usize)
+            .map(|i| {
+                let c = runs.iter().fold(DecisionCounts::default(), |mut acc, r| {
+                    let s = r[i].1;
+                    acc.human_clear += s.human_clear;
+                    acc.autopilot_clear += s.autopilot_clear;
+                    acc.human_lost += s.human_lost;
+                    acc.autopilot_lost += s.autopilot_lost;
+                    acc
+                });
+                serde_json::json!({ "human_given_clear": c.human_given_clear(), "human_given_lost": c.human_given_lost() })
+            })
             .collect();
-        let last: Vec<f64> = runs.iter().map(|r| score(r[2])).collect();
-        let stage_means: Vec<f64> =
-            (0..3).map(|i| runs.iter().map(|r| r[i]).sum::<f64>() / runs.len() as f64).collect();
         medians.push(estimate(&last).mean);
         println!(
             "{}",
@@ -163,9 +401,12 @@ fn main() {
                 "normalised": estimate(&last),
                 "face_ceiling": score(b.face_ceiling.mean),
                 "stage_means": stage_means,
+                "decisions_by_truth": by_truth,
                 "oracle": b.oracle.mean, "floor": floor,
             })
         );
     }
-    println!("{}", serde_json::json!({ "median_normalised": median(&medians) }));
+    if !args.stats {
+        println!("{}", serde_json::json!({ "median_normalised": median(&medians) }));
+    }
 }

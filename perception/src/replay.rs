@@ -153,6 +153,7 @@ impl FaceImagesSubject {
             LatentState::JustCrashed,
             LatentState::JustLanded,
             LatentState::WatchingAutopilot,
+            LatentState::NearMiss,
         ] {
             let path =
                 images.get(&state).ok_or_else(|| PerceptionError::Frame(format!("no face image for {state:?}")))?;
@@ -169,6 +170,7 @@ impl FaceImagesSubject {
             (LatentState::WatchingAutopilot, happy.to_path_buf()),
             (LatentState::LostInFog, neutral.to_path_buf()),
             (LatentState::JustCrashed, neutral.to_path_buf()),
+            (LatentState::NearMiss, neutral.to_path_buf()),
         ])
     }
 

@@ -8,7 +8,12 @@
 //! difficulty)`; the displayed logits follow the target with time constant `smoothing_s`; each
 //! sample adds drift (a random walk) and Gaussian noise scaled by `1 + 2 * difficulty`, then a
 //! softmax. A state takes effect `onset_s` after it begins, and the return to `in_control`
-//! `offset_s` after it does.
+//! `offset_s` after it does. Habituation shrinks every shift as the face's time goes on, by
+//! `exp(-habituation_per_min * minutes)`.
+//!
+//! Some states are confounders: expressions the face shows when the operator is *not* lost, so
+//! that a face is not a copy of the fog: `just_crashed` and `just_landed` (relief) after an
+//! ending, and `near_miss` (fear or surprise at a hard landing or a near-crash in clear weather).
 
 use std::collections::VecDeque;
 
@@ -26,6 +31,9 @@ pub enum LatentState {
     JustCrashed,
     JustLanded,
     WatchingAutopilot,
+    /// Low and fast or steeply tilted near the ground while the operator can see: a hard
+    /// landing or a near-crash, a scare that has nothing to do with the fog.
+    NearMiss,
 }
 
 /// A subject's face, as data. Shifts are added to the baseline's logits, one value per class in
@@ -41,6 +49,11 @@ pub struct FaceProfile {
     pub just_crashed: [f64; 7],
     pub just_landed: [f64; 7],
     pub watching_autopilot: [f64; 7],
+    /// The shift of a near miss in clear weather; zero (the default) shows nothing.
+    pub near_miss: [f64; 7],
+    /// Habituation: every shift shrinks by this fraction per minute of the face's time,
+    /// compounded (0: none).
+    pub habituation_per_min: f64,
     /// Scales every shift.
     pub expressiveness: f64,
     pub onset_s: f64,
@@ -64,6 +77,8 @@ impl Default for FaceProfile {
             just_crashed: [1.0, 0.3, 0.8, -1.0, 1.2, 0.8, -1.0],
             just_landed: [-0.5, 0.0, -0.5, 1.8, -0.5, 0.3, -0.5],
             watching_autopilot: [0.0, 0.0, 0.0, 0.0, 0.0, 0.2, 0.3],
+            near_miss: [0.0; 7],
+            habituation_per_min: 0.0,
             expressiveness: 1.0,
             onset_s: 0.6,
             offset_s: 1.5,
@@ -95,6 +110,7 @@ impl FaceProfile {
             ("smoothing_s", self.smoothing_s),
             ("noise_logit", self.noise_logit),
             ("drift_logit_per_sqrt_min", self.drift_logit_per_sqrt_min),
+            ("habituation_per_min", self.habituation_per_min),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(bad(format!("{name} = {v} must be finite and non-negative")));
@@ -103,7 +119,8 @@ impl FaceProfile {
         if !(0.0..1.0).contains(&self.no_face_fraction) {
             return Err(bad(format!("no_face_fraction = {} must lie in [0, 1)", self.no_face_fraction)));
         }
-        let shifts = [&self.lost_in_fog, &self.just_crashed, &self.just_landed, &self.watching_autopilot];
+        let shifts =
+            [&self.lost_in_fog, &self.just_crashed, &self.just_landed, &self.watching_autopilot, &self.near_miss];
         if shifts.iter().any(|s| s.iter().any(|v| !v.is_finite())) {
             return Err(bad("shifts must be finite".into()));
         }
@@ -117,6 +134,7 @@ impl FaceProfile {
             LatentState::JustCrashed => self.just_crashed,
             LatentState::JustLanded => self.just_landed,
             LatentState::WatchingAutopilot => self.watching_autopilot,
+            LatentState::NearMiss => self.near_miss,
         }
     }
 }
@@ -185,10 +203,11 @@ impl SyntheticFace {
         self.rng.normal()
     }
 
-    fn target(&self) -> [f64; 7] {
+    fn target(&self, t_s: f64) -> [f64; 7] {
         let total: f64 = self.profile.baseline.iter().sum();
         let shift = self.profile.shift(self.shown);
-        let scale = self.profile.expressiveness * (1.0 - self.difficulty);
+        let habituation = (-self.profile.habituation_per_min * t_s / 60.0).exp();
+        let scale = self.profile.expressiveness * (1.0 - self.difficulty) * habituation;
         std::array::from_fn(|i| (self.profile.baseline[i] / total).ln() + scale * shift[i] + self.drift[i])
     }
 
@@ -214,7 +233,7 @@ impl SyntheticFace {
                 let n = self.normal();
                 self.drift[i] += walk * n;
             }
-            let target = self.target();
+            let target = self.target(at);
             let follow =
                 if self.profile.smoothing_s > 0.0 { 1.0 - (-dt / self.profile.smoothing_s).exp() } else { 1.0 };
             for (logit, goal) in self.logits.iter_mut().zip(target) {
@@ -285,6 +304,49 @@ mod tests {
         fear_at(&mut face, 20.0, LatentState::InControl);
         let back = fear_at(&mut face, 30.0, LatentState::InControl);
         assert!((back - calm).abs() < 0.01, "and goes: {back} vs {calm}");
+    }
+
+    /// Mean fear over the samples of `latent` between `from_s` and `to_s`, noise-free.
+    fn mean_fear(profile: FaceProfile, latent: LatentState, from_s: f64, to_s: f64) -> f64 {
+        let quiet = FaceProfile { noise_logit: 0.0, drift_logit_per_sqrt_min: 0.0, no_face_fraction: 0.0, ..profile };
+        let mut face = SyntheticFace::new(quiet, 3.0, 0.0, 1).expect("face");
+        let (mut sum, mut n) = (0.0, 0);
+        for i in 1..=(to_s * 10.0) as u32 {
+            let t = f64::from(i) * 0.1;
+            for s in face.advance(t, latent) {
+                if s.t_s >= from_s {
+                    sum += f64::from(s.probs.and_then(|p| p.get("fear")).unwrap_or(0.0));
+                    n += 1;
+                }
+            }
+        }
+        sum / f64::from(n.max(1))
+    }
+
+    #[test]
+    fn a_near_miss_shows_only_where_the_profile_gives_it_a_shift() {
+        let calm = mean_fear(FaceProfile::default(), LatentState::InControl, 5.0, 10.0);
+        let unshifted = mean_fear(FaceProfile::default(), LatentState::NearMiss, 5.0, 10.0);
+        assert!((unshifted - calm).abs() < 1e-6, "the default near miss shows nothing: {calm} {unshifted}");
+        let startled = FaceProfile { near_miss: [0.0, 0.0, 1.5, -0.5, 0.0, 1.0, -0.5], ..FaceProfile::default() };
+        let scared = mean_fear(startled, LatentState::NearMiss, 5.0, 10.0);
+        assert!(scared > 2.0 * calm, "a startled face fears a near miss: {calm} -> {scared}");
+    }
+
+    #[test]
+    fn habituation_shrinks_the_same_expression_over_time() {
+        let habituating = FaceProfile { habituation_per_min: 0.5, ..FaceProfile::default() };
+        let calm = mean_fear(habituating.clone(), LatentState::InControl, 5.0, 10.0);
+        let early = mean_fear(habituating.clone(), LatentState::LostInFog, 5.0, 10.0);
+        let late = mean_fear(habituating.clone(), LatentState::LostInFog, 235.0, 240.0);
+        assert!(early > late && late > calm, "fear fades but stays: {calm} {early} {late}");
+        let steady = mean_fear(FaceProfile::default(), LatentState::LostInFog, 235.0, 240.0);
+        let steady_early = mean_fear(FaceProfile::default(), LatentState::LostInFog, 5.0, 10.0);
+        assert!((steady - steady_early).abs() < 1e-3, "no habituation by default: {steady_early} {steady}");
+        let bad = FaceProfile { habituation_per_min: -0.1, ..FaceProfile::default() };
+        assert!(
+            SyntheticFace::new(bad, 3.0, 0.0, 0).expect_err("negative").to_string().contains("habituation_per_min")
+        );
     }
 
     #[test]

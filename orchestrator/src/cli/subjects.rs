@@ -148,15 +148,25 @@ fn baselines(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
         settings.trial_steps, settings.trials, settings.decision_period_steps, settings.seed
     );
     println!(
-        "{:<18} {:>6} {:>18} {:>18} {:>18} {:>18} {:>18} {:>18} {:>8}",
-        "profile", "AUC", "oracle", "always human", "always autopilot", "random", "hindsight", "face ceiling", "rescue"
+        "{:<18} {:>6} {:>6} {:>18} {:>18} {:>18} {:>18} {:>18} {:>18} {:>8}",
+        "profile",
+        "AUC",
+        "play",
+        "oracle",
+        "always human",
+        "always autopilot",
+        "random",
+        "hindsight",
+        "face ceiling",
+        "rescue"
     );
     let cell = |e: &blendlab_orchestrator::subjects::baselines::Estimate| format!("{:>8.1} ± {:<7.1}", e.mean, e.ci95);
     for (b, r) in out.iter().zip(&rescues) {
         println!(
-            "{:<18} {:>6.3} {:>18} {:>18} {:>18} {:>18} {:>18} {:>18} {:>8.3}",
+            "{:<18} {:>6.3} {:>6.3} {:>18} {:>18} {:>18} {:>18} {:>18} {:>18} {:>8.3}",
             b.name,
             b.separability_auc,
+            b.in_play_auc,
             cell(&b.oracle),
             cell(&b.always_human),
             cell(&b.always_autopilot),

@@ -85,6 +85,7 @@ impl AgentSettings {
                 learning_starts_steps: u64::from(l.learning_starts_transitions),
                 gradient_steps_per_env_step: l.gradient_steps_per_transition as usize,
                 seed: blendlab_env::rng::Rng::derived(l.seed, index).next_u64(),
+                action_space: l.action_space,
                 ..SacConfig::default()
             },
             timing: study.file.study.timing,

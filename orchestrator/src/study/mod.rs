@@ -17,7 +17,7 @@
 //!              # resend_after_s, resend_max_interval_s, final_ack_timeout_s
 //! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
 //!              # reward_scale, learning_starts_transitions, seed, seeds, torch_threads, device,
-//!              # checkpoint_period_s
+//!              # checkpoint_period_s, action_space = "continuous" | "binary"
 //! [orchestrator] # on_station_loss = "reschedule" | "mark_interrupted", max_attempts,
 //!              # poll_period_s, station_lost_after_s, session_order = "file" | "counterbalanced",
 //!              # shutdown_learner_at_end
@@ -37,6 +37,8 @@ pub mod results;
 pub mod run;
 
 use std::path::{Path, PathBuf};
+
+use blendlab_agents::sac::ActionSpace;
 
 use blendlab_env::DisturbanceKind;
 use blendlab_env::rng::Rng;
@@ -221,6 +223,9 @@ pub struct LearnerSection {
     /// checkpointed transitions are acknowledged, so a killed learner loses nothing a station
     /// still holds.
     pub checkpoint_period_s: f64,
+    /// `continuous`: the paper's one-dimensional squashed-Gaussian action, the human flying when
+    /// it is above zero; `binary`: SAC for discrete actions over the same two choices.
+    pub action_space: ActionSpace,
 }
 
 impl Default for LearnerSection {
@@ -234,6 +239,10 @@ impl Default for LearnerSection {
         // 20); a [32, 32] network 0.38 (0.64); 2000 offline steps 0.24. 5 gradient steps per
         // transition it is: within the tuning runs' noise of 20, and a quarter of the learner's
         // time, which keeps the demo's five seeds of six subjects under 5 minutes on 2 cores.
+        // The paper's continuous action stays: on the tuning set (5 seeds, 20 evaluation trials)
+        // the binary action space scored within noise of it (0.36-0.46 against 0.31-0.42), as did
+        // REDQ critics, an initial temperature of 0.05-0.1, gamma 0.8-0.9, n-step returns,
+        // centred-log-ratio inputs and critics that also read the lander and the fog.
         Self {
             hidden: vec![64, 64],
             gradient_steps_per_transition: 5,
@@ -247,6 +256,7 @@ impl Default for LearnerSection {
             torch_threads: 1,
             device: "cpu".into(),
             checkpoint_period_s: 2.0,
+            action_space: ActionSpace::Continuous,
         }
     }
 }

@@ -16,6 +16,9 @@ pub struct SubjectResult {
     pub agent: String,
     pub station: String,
     pub separability_auc: f64,
+    /// The face's AUC in play, confounders included (`subjects::baselines::FaceReader`).
+    #[serde(default)]
+    pub in_play_auc: f64,
     /// The profile is one of the separable set (`median_normalised_score_separable`).
     #[serde(default)]
     pub separable: bool,
@@ -124,6 +127,7 @@ pub fn merge_seeds(runs: &[(u64, &SessionResult)], baselines: &ProfileBaselines,
         agent: first.agent.clone(),
         station: first.station.clone(),
         separability_auc: baselines.separability_auc,
+        in_play_auc: baselines.in_play_auc,
         separable,
         learner_seeds: runs.iter().map(|(seed, _)| *seed).collect(),
         stages: seed_mean_trials.iter().map(|r| estimate(r)).collect(),
@@ -223,7 +227,7 @@ impl StudyResults {
     pub fn table(&self) -> String {
         let stages = self.median_stage_means.len();
         let mut out = String::new();
-        let mut header = format!("{:<24} {:>5} ", "subject", "AUC");
+        let mut header = format!("{:<24} {:>5} {:>5} ", "subject", "AUC", "play");
         for i in 0..stages {
             header.push_str(&format!("{:>9}", format!("stage {}", i + 1)));
         }
@@ -233,7 +237,8 @@ impl StudyResults {
         ));
         out.push_str(&header);
         for s in &self.subjects {
-            let mut line = format!("{:<24} {:>5.3} ", format!("{} ({})", s.subject, s.name), s.separability_auc);
+            let subject = format!("{} ({})", s.subject, s.name);
+            let mut line = format!("{subject:<24} {:>5.3} {:>5.3} ", s.separability_auc, s.in_play_auc);
             for m in &s.stage_means {
                 line.push_str(&format!("{m:>9.1}"));
             }

@@ -21,7 +21,7 @@ use blendlab_env::DisturbanceKind;
 use blendlab_env::rng::Rng;
 use serde::Serialize;
 
-use blendlab_perception::separability::Logistic;
+use blendlab_perception::separability::{Logistic, auc};
 
 use super::SubjectProfile;
 use super::trial::{BlendingTrial, OutcomeCounts};
@@ -149,6 +149,11 @@ fn windows(trial_steps: u32, period: u32) -> impl Iterator<Item = u32> {
 }
 
 /// The face's newest sample as the reader's features (log-probabilities, as `separability.rs`).
+/// Index of the first sample of trial `trial` of `trials` equal-length trials.
+fn trial_boundary(samples: &[Vec<f64>], trial: u32, trials: u32) -> usize {
+    samples.len() * trial as usize / trials.max(1) as usize
+}
+
 fn face_features(probs: &[f32; 7]) -> Vec<f64> {
     probs.iter().map(|p| f64::from(p.max(1e-7)).ln()).collect()
 }
@@ -158,12 +163,15 @@ fn face_features(probs: &[f32; 7]) -> Vec<f64> {
 #[derive(Debug, Clone)]
 pub struct FaceReader {
     model: Logistic,
+    in_play_auc: f64,
 }
 
 impl FaceReader {
     /// Flies `settings.tuning_trials` trials of `profile` seeded from `settings.tuning_seed`,
     /// a coin deciding each window (so that the face is seen both flying and watching), and fits
-    /// the reader on every step's newest sample against the truth after that step.
+    /// the reader on every step's newest sample against the truth after that step. The in-play
+    /// AUC comes from a second reader fitted on the first half of those trials and scored on the
+    /// second half.
     pub fn train(
         profile: &SubjectProfile,
         autopilot: &A2cPolicy,
@@ -183,7 +191,18 @@ impl FaceReader {
                 }
             }
         }
-        Ok(Self { model: Logistic::fit(&features, &labels) })
+        let half = trial_boundary(&features, settings.tuning_trials / 2, settings.tuning_trials);
+        let held_out = Logistic::fit(&features[..half], &labels[..half]);
+        let scores: Vec<f64> = features[half..].iter().map(|f| held_out.probability(f)).collect();
+        Ok(Self { model: Logistic::fit(&features, &labels), in_play_auc: auc(&scores, &labels[half..]) })
+    }
+
+    /// How well a face tells "lost" from "not lost" in play (held-out AUC of the reader over the
+    /// steps of whole trials): unlike `separability_auc`, which shows the face fog and clear
+    /// alone, it counts everything else the face shows (crashes, landings, near misses,
+    /// habituation, watching the autopilot) against it.
+    pub fn in_play_auc(&self) -> f64 {
+        self.in_play_auc
     }
 
     /// The reader's probability that the operator is lost, from one sample.
@@ -350,6 +369,8 @@ impl OutcomeRates {
 pub struct ProfileBaselines {
     pub name: String,
     pub separability_auc: f64,
+    /// The face's AUC in play, confounders included ([`FaceReader::in_play_auc`]).
+    pub in_play_auc: f64,
     pub oracle: Estimate,
     pub always_human: Estimate,
     pub always_autopilot: Estimate,
@@ -391,6 +412,7 @@ pub fn profile_baselines(
     Ok(ProfileBaselines {
         name: profile.name.clone(),
         separability_auc,
+        in_play_auc: reader.in_play_auc(),
         oracle: of(Strategy::Oracle),
         always_human: of(Strategy::AlwaysHuman),
         always_autopilot: of(Strategy::AlwaysAutopilot),
@@ -470,5 +492,24 @@ mod tests {
         let deciders = Deciders { autopilot: &autopilot, face_reader: None };
         let err = run_trial(&profiles[0], deciders, Strategy::FaceCeiling, &settings, 0).expect_err("no reader");
         assert!(matches!(err, BaselineError::NoFaceReader), "{err}");
+    }
+
+    #[test]
+    fn the_in_play_auc_sees_a_face_that_shows_the_fog_and_not_one_that_shows_nothing() {
+        let profiles = crate::subjects::builtin_profiles().expect("profiles");
+        let autopilot = builtin_policy(tch::Device::Cpu).expect("autopilot");
+        let settings = TrialSettings { steps_per_s: 10.0, tuning_trials: 4, ..TrialSettings::default() };
+        let expressive = profiles.iter().find(|p| p.name == "expressive").expect("expressive");
+        let shown = FaceReader::train(expressive, &autopilot, &settings).expect("reader").in_play_auc();
+        let mut blank = expressive.clone();
+        let face = &mut blank.face;
+        for shift in
+            [&mut face.lost_in_fog, &mut face.just_crashed, &mut face.just_landed, &mut face.watching_autopilot]
+        {
+            *shift = [0.0; 7];
+        }
+        let hidden = FaceReader::train(&blank, &autopilot, &settings).expect("reader").in_play_auc();
+        assert!(shown > 0.85, "an expressive face in play: AUC {shown}");
+        assert!((0.35..0.65).contains(&hidden), "a blank face in play: AUC {hidden}");
     }
 }

@@ -19,6 +19,20 @@ use super::baselines::BaselineError;
 /// How long after a landing or a crash the face shows it.
 const AFTERMATH_S: f64 = 2.0;
 
+/// A near miss as the operator sees one, in the lander's observation units (Gymnasium's: height
+/// over the pad in half-viewports, 6.7 m; speed in the same per 1/50 s): below about 2 m and
+/// coming down faster than about 3 m/s (a hard landing, where a controlled one touches at about
+/// 1 m/s), or tilted past 0.5 rad that low, legs off the ground.
+const NEAR_MISS_HEIGHT: f32 = 0.3;
+const NEAR_MISS_DESCENT: f32 = 0.4;
+const NEAR_MISS_TILT_RAD: f32 = 0.5;
+
+fn near_miss(obs: &[f32; 8]) -> bool {
+    let (height, descent, tilt) = (obs[1], -obs[3], obs[4].abs());
+    let airborne = obs[6] < 0.5 && obs[7] < 0.5;
+    height < NEAR_MISS_HEIGHT && airborne && (descent > NEAR_MISS_DESCENT || tilt > NEAR_MISS_TILT_RAD)
+}
+
 /// Who flies when the autopilot does not: a person's keys, read once per step.
 pub trait HumanInput: Send + std::fmt::Debug {
     /// The action the person's held keys ask for at game step `step`.
@@ -79,6 +93,8 @@ pub struct BlendingTrial {
     newest_face_t_s: f64,
     /// Samples the face produced since the last [`take_face_samples`](Self::take_face_samples).
     fresh_samples: Vec<blendlab_perception::synthetic_face::FaceSample>,
+    /// What the subject went through on the last step (the face shows it after its latency).
+    latent: LatentState,
 }
 
 /// How the trial's landers ended so far.
@@ -152,6 +168,7 @@ impl BlendingTrial {
             newest_probs,
             newest_face_t_s: 0.0,
             fresh_samples: first,
+            latent: LatentState::InControl,
         })
     }
 
@@ -186,6 +203,7 @@ impl BlendingTrial {
             newest_probs: self.newest_probs,
             newest_face_t_s: self.newest_face_t_s,
             fresh_samples: self.fresh_samples.clone(),
+            latent: self.latent,
         })
     }
 
@@ -200,9 +218,15 @@ impl BlendingTrial {
             Some((Outcome::Crash | Outcome::OutOfBounds, at)) if self.step - at < aftermath => LatentState::JustCrashed,
             Some((Outcome::Landed, at)) if self.step - at < aftermath => LatentState::JustLanded,
             _ if self.pilot.is_lost() => LatentState::LostInFog,
+            _ if !self.fogged() && near_miss(&self.play.obs()) => LatentState::NearMiss,
             _ if autopilot_flies => LatentState::WatchingAutopilot,
             _ => LatentState::InControl,
         }
+    }
+
+    /// What the subject went through on the last step.
+    pub fn latent_state(&self) -> LatentState {
+        self.latent
     }
 
     /// Game time, seconds at the study's rate.
@@ -270,6 +294,7 @@ impl BlendingTrial {
             self.pilot.new_episode();
         }
         let latent = self.latent(autopilot_flies);
+        self.latent = latent;
         let samples = self.face.advance(self.time_s(), latent);
         for sample in &samples {
             if let Some(p) = sample.probs {
@@ -292,5 +317,38 @@ impl BlendingTrial {
             total += self.step(autopilot_flies, autopilot)?.reward;
         }
         Ok(total)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::subjects::builtin_profiles;
+
+    /// Steps of `profile` flown by the person alone at the paper's 10 steps/s, counted by what
+    /// the subject went through while the fog was off.
+    fn clear_latents(name: &str, steps: u32) -> std::collections::HashMap<LatentState, u32> {
+        let profiles = builtin_profiles().expect("profiles");
+        let profile = profiles.iter().find(|p| p.name == name).expect("profile");
+        let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu).expect("autopilot");
+        let mut trial = BlendingTrial::new(profile, 10.0, 3.0, 11).expect("trial");
+        let mut counts = std::collections::HashMap::new();
+        for _ in 0..steps {
+            trial.step(false, &autopilot).expect("step");
+            if !trial.fogged() {
+                *counts.entry(trial.latent_state()).or_insert(0) += 1;
+            }
+        }
+        counts
+    }
+
+    #[test]
+    fn near_misses_are_a_minority_of_clear_weather_and_do_happen() {
+        let counts = clear_latents("smiler", 20_000);
+        let clear: u32 = counts.values().sum();
+        let near = counts.get(&LatentState::NearMiss).copied().unwrap_or(0);
+        let fraction = f64::from(near) / f64::from(clear.max(1));
+        eprintln!("near misses: {near} of {clear} clear steps ({fraction:.3}); {counts:?}");
+        assert!((0.005..0.15).contains(&fraction), "near-miss fraction of clear steps {fraction}");
     }
 }
