@@ -147,9 +147,10 @@ fn thirty_two_async_stations_deliver_every_transition_exactly_once() {
     assert_eq!(results.len(), 32);
     let sent: u64 = results.iter().map(|r| r.decisions).sum();
     assert_eq!(sent, 32 * 2 * 12);
-    assert_eq!(report.counts.received, sent, "{:?}", report.counts);
-    assert_eq!(report.counts.accepted, sent);
-    assert_eq!(report.counts.duplicates, 0);
+    // Exactly once: every transition accepted one time. A station resends what is not
+    // acknowledged in time, so under load some arrive twice; those must be the duplicates.
+    assert_eq!(report.counts.accepted, sent, "{:?}", report.counts);
+    assert_eq!(report.counts.received, report.counts.accepted + report.counts.duplicates, "{:?}", report.counts);
     assert!(report.counts.rejected.is_empty(), "{:?}", report.counts.rejected);
     let ingested: u64 = report.agents.iter().map(|a| a.transitions_ingested).sum();
     assert_eq!(ingested, sent, "every accepted transition reached its agent's replay");

@@ -113,12 +113,21 @@ pub fn run_stations_durable(
                 })
             })
             .collect();
-        handles
+        let results = handles
             .into_iter()
             .map(|h| h.join().map_err(|_| RunError::Thread("a station thread panicked".into()))?)
-            .collect()
+            .collect();
+        // A put returns once queued, and a caller closes the session next. A learner running
+        // `--until-done` waits for every station's `done` status, and once (CI, 2 cores under
+        // load) it waited forever after its stations had returned; a status lost at close is
+        // the likely cause, not proven. Give the queue time to drain first.
+        std::thread::sleep(FINAL_STATUS_LINGER);
+        results
     })
 }
+
+/// How long the stations' session stays open after their last status.
+const FINAL_STATUS_LINGER: std::time::Duration = std::time::Duration::from_millis(300);
 
 /// The study's evaluation trials: what its stations' evaluation blocks fly.
 pub fn evaluation_settings(study: &Study) -> TrialSettings {
