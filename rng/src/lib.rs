@@ -118,4 +118,48 @@ mod tests {
         a.sort_unstable();
         assert_eq!(a, (0..20).collect::<Vec<_>>());
     }
+
+    /// The published vectors: SplitMix64 from 0 (Vigna's reference), and xoshiro256** from the
+    /// state [1, 2, 3, 4] (the test vector of `rand_xoshiro`); checked against an independent
+    /// Python implementation of both.
+    #[test]
+    fn the_generators_match_their_reference_vectors() {
+        let mut x = 0;
+        assert_eq!(splitmix64(&mut x), 0xE220_A839_7B1D_CDAF);
+        let mut r = Rng { state: [1, 2, 3, 4] };
+        let first: Vec<u64> = (0..6).map(|_| r.next_u64()).collect();
+        assert_eq!(
+            first,
+            [11520, 0, 1_509_978_240, 1_215_971_899_390_074_240, 1_216_172_134_540_287_360, 607_988_272_756_665_600]
+        );
+    }
+
+    /// Golden values of the streams every simulation here is seeded from: a change to seeding,
+    /// stream derivation or a distribution changes every study's numbers, and must show here.
+    #[test]
+    fn seeds_and_streams_give_the_same_numbers_as_ever() {
+        let mut r = Rng::new(42);
+        let first: Vec<u64> = (0..4).map(|_| r.next_u64()).collect();
+        assert_eq!(
+            first,
+            [
+                1_546_998_764_402_558_742,
+                6_990_951_692_964_543_102,
+                12_544_586_762_248_559_009,
+                17_057_574_109_182_124_193
+            ]
+        );
+        let mut d = Rng::derived(42, 7);
+        let derived: Vec<u64> = (0..3).map(|_| d.next_u64()).collect();
+        assert_eq!(derived, [16_732_980_149_798_131_320, 3_342_928_671_691_963_703, 2_594_451_982_308_863_121]);
+        let mut u = Rng::new(42);
+        assert_eq!([u.unit(), u.unit()], [0.083_862_971_059_882_16, 0.378_980_250_662_668_6]);
+        let mut i = Rng::new(42);
+        let ints: Vec<i64> = (0..8).map(|_| i.integers(-3, 3)).collect();
+        assert_eq!(ints, [-3, -1, 1, 2, 2, 1, 1, 2]);
+        // ln and cos come from the platform's libm, which IEEE 754 does not pin to the last
+        // bit: a normal draw is checked to 1e-15, the integer streams above exactly.
+        let normal = Rng::new(42).normal();
+        assert!((normal - -1.613_223_751_384_916_1).abs() < 1e-15, "{normal}");
+    }
 }
