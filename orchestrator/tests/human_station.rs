@@ -73,8 +73,19 @@ impl Xvfb {
                     .expect("spawn Xvfb"),
             );
             let started = Instant::now();
+            // The socket appears before the server accepts clients (a game started in between
+            // failed XOpenDisplay once under CI load): ready is when a client gets an answer.
             while started.elapsed() < Duration::from_secs(10) {
-                if Path::new(&format!("/tmp/.X11-unix/X{n}")).exists() {
+                let answers = || {
+                    Command::new("xdotool")
+                        .arg("getdisplaygeometry")
+                        .env("DISPLAY", &display)
+                        .stdout(Stdio::null())
+                        .stderr(Stdio::null())
+                        .status()
+                        .is_ok_and(|s| s.success())
+                };
+                if Path::new(&format!("/tmp/.X11-unix/X{n}")).exists() && answers() {
                     return Self { display, server };
                 }
                 std::thread::sleep(Duration::from_millis(50));
