@@ -174,6 +174,20 @@ impl Actor {
         let p = self.heads(obs).0.sigmoid().to_kind(Kind::Double).flatten(0, -1).to_device(Device::Cpu);
         Vec::<f64>::try_from(p).unwrap_or_default()
     }
+
+    /// A binary training action for one observation, its coin from `rng`.
+    pub(crate) fn binary_sample(&self, obs: &Tensor, rng: &mut Rng) -> Vec<f32> {
+        let p = tch::no_grad(|| self.binary_probability(obs));
+        vec![binary_draw(p.first().copied().unwrap_or(0.5), rng)]
+    }
+
+    /// The evaluation action in `space`: tanh of the mean, or the more likely binary action.
+    pub(crate) fn decide(&self, obs: &Tensor, space: ActionSpace) -> Tensor {
+        tch::no_grad(|| match space {
+            ActionSpace::Continuous => self.deterministic(obs),
+            ActionSpace::Binary => self.binary_mode(obs),
+        })
+    }
 }
 
 /// The binary choice a stored action stands for: a station acts on the sign (a warm-up draw
@@ -183,7 +197,7 @@ fn binary_decision(action: &[f32]) -> [f32; 1] {
 }
 
 /// +1 with probability `p`, else -1.
-pub(crate) fn binary_draw(p: f64, rng: &mut Rng) -> f32 {
+fn binary_draw(p: f64, rng: &mut Rng) -> f32 {
     if rng.unit() < p { 1.0 } else { -1.0 }
 }
 
@@ -386,8 +400,7 @@ impl Sac {
         }
         let obs = self.obs_tensor(obs)?;
         if binary {
-            let p = tch::no_grad(|| self.actor.binary_probability(&obs));
-            return Ok(vec![binary_draw(p.first().copied().unwrap_or(0.5), &mut self.rng)]);
+            return Ok(self.actor.binary_sample(&obs, &mut self.rng));
         }
         let noise = normal(&mut self.rng, 1, self.config.act_dim as i64).to_device(self.device);
         let action = tch::no_grad(|| self.actor.sample(&obs, &noise).0);
@@ -397,10 +410,7 @@ impl Sac {
     /// The evaluation action: tanh of the mean, or the binary policy's more likely action.
     pub fn act_deterministic(&self, obs: &[f32]) -> Result<Vec<f32>, SacError> {
         let obs = self.obs_tensor(obs)?;
-        let action = tch::no_grad(|| match self.config.action_space {
-            ActionSpace::Continuous => self.actor.deterministic(&obs),
-            ActionSpace::Binary => self.actor.binary_mode(&obs),
-        });
+        let action = self.actor.decide(&obs, self.config.action_space);
         Ok(Vec::<f32>::try_from(action.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
     }
 
@@ -458,37 +468,60 @@ impl Sac {
         let (actor_obs, actor_next_obs) = (self.actor_view(&batch.obs), self.actor_view(&batch.next_obs));
         let (action_pi, logp_pi) = self.actor.sample(&actor_obs, &noise);
 
-        let (alpha, alpha_loss) = match self.config.fixed_alpha {
-            Some(fixed) => (Tensor::from(fixed as f32).to_device(self.device), Tensor::from(0.0_f32)),
-            None => {
-                let alpha_loss = -(&self.log_alpha * (logp_pi.detach() + target_entropy)).mean(Kind::Float);
-                self.alpha_opt.backward_step(&alpha_loss);
-                (self.log_alpha.exp().detach(), alpha_loss)
-            }
-        };
+        let (alpha, alpha_loss) =
+            self.temperature_step(|log_alpha| -(log_alpha * (logp_pi.detach() + target_entropy)).mean(Kind::Float));
 
         let subset = self.target_subset();
         let target_q: Tensor = tch::no_grad(|| {
             let (next_action, next_logp) = self.actor.sample(&actor_next_obs, &next_noise);
-            let all = self.target.all(&batch.next_obs, &next_action, false);
-            let chosen = match &subset {
-                Some(indices) => all.index_select(0, indices),
-                None => all,
-            };
-            let next_q = chosen.amin(0, false) - &alpha * next_logp;
+            let next_q = self.target_min(&batch.next_obs, &next_action, subset.as_ref()) - &alpha * next_logp;
             // Only a terminal state stops the bootstrap; a truncated episode still has a future.
             &batch.rewards + (1.0 - &batch.terminated) * self.config.gamma * next_q
         });
-        let q = self.critics.all(&batch.obs, &batch.actions, false);
-        // SB3's 0.5 * sum over critics of each critic's mean squared error.
+        let critic_loss = self.critic_step(&batch.obs, &batch.actions, &target_q);
+
+        let q_pi = self.actor_q(self.critics.all(&batch.obs, &action_pi, true));
+        let actor_loss = (&alpha * &logp_pi - q_pi).mean(Kind::Float);
+        Ok(self.finish_step(&actor_loss, &critic_loss, &alpha_loss, &alpha))
+    }
+
+    /// The temperature and its loss: the fixed one, or one step of the automatic one on
+    /// `loss(log_alpha)`.
+    fn temperature_step(&mut self, loss: impl FnOnce(&Tensor) -> Tensor) -> (Tensor, Tensor) {
+        match self.config.fixed_alpha {
+            Some(fixed) => (Tensor::from(fixed as f32).to_device(self.device), Tensor::from(0.0_f32)),
+            None => {
+                let alpha_loss = loss(&self.log_alpha);
+                self.alpha_opt.backward_step(&alpha_loss);
+                (self.log_alpha.exp().detach(), alpha_loss)
+            }
+        }
+    }
+
+    /// The target critics' minimum at (`next_obs`, `action`), over `subset` when REDQ draws one.
+    fn target_min(&self, next_obs: &Tensor, action: &Tensor, subset: Option<&Tensor>) -> Tensor {
+        let all = self.target.all(next_obs, action, false);
+        match subset {
+            Some(indices) => all.index_select(0, indices),
+            None => all,
+        }
+        .amin(0, false)
+    }
+
+    /// One step of the critics towards `target_q`; the loss, SB3's 0.5 * sum over critics of
+    /// each critic's mean squared error.
+    fn critic_step(&mut self, obs: &Tensor, actions: &Tensor, target_q: &Tensor) -> Tensor {
+        let q = self.critics.all(obs, actions, false);
         let critic_loss =
             (q - target_q.unsqueeze(0)).square().mean_dim(&[1_i64, 2][..], false, Kind::Float).sum(Kind::Float) * 0.5;
         self.critic_opt.backward_step(&critic_loss);
+        critic_loss
+    }
 
-        let q_pi = self.critics.all(&batch.obs, &action_pi, true);
-        let q_pi = if self.config.critics == 2 { q_pi.amin(0, false) } else { q_pi.mean_dim(0, false, Kind::Float) };
-        let actor_loss = (&alpha * &logp_pi - q_pi).mean(Kind::Float);
-        Ok(self.finish_step(&actor_loss, &critic_loss, &alpha_loss, &alpha))
+    /// The value the actor climbs, from every critic's `[N, B, 1]`: the twin minimum, or an
+    /// ensemble's mean.
+    fn actor_q(&self, all: Tensor) -> Tensor {
+        if self.config.critics == 2 { all.amin(0, false) } else { all.mean_dim(0, false, Kind::Float) }
     }
 
     /// The actor's update (after the critics'), the targets' Polyak step, and the losses.
@@ -525,38 +558,21 @@ impl Sac {
         let (p_plus, p_minus) = (logp_plus.exp(), logp_minus.exp());
         let entropy = -(&p_plus * &logp_plus + &p_minus * &logp_minus);
 
-        let (alpha, alpha_loss) = match self.config.fixed_alpha {
-            Some(fixed) => (Tensor::from(fixed as f32).to_device(self.device), Tensor::from(0.0_f32)),
-            None => {
-                let alpha_loss = (&self.log_alpha * (entropy.detach() - target_entropy)).mean(Kind::Float);
-                self.alpha_opt.backward_step(&alpha_loss);
-                (self.log_alpha.exp().detach(), alpha_loss)
-            }
-        };
+        let (alpha, alpha_loss) =
+            self.temperature_step(|log_alpha| (log_alpha * (entropy.detach() - target_entropy)).mean(Kind::Float));
 
         let subset = self.target_subset();
         let target_q: Tensor = tch::no_grad(|| {
             let (next_plus, next_minus) = self.actor.binary_log_probs(&actor_next_obs);
             let value = |action: &Tensor, logp: &Tensor| {
-                let all = self.target.all(&batch.next_obs, action, false);
-                let chosen = match &subset {
-                    Some(indices) => all.index_select(0, indices),
-                    None => all,
-                };
-                logp.exp() * (chosen.amin(0, false) - &alpha * logp)
+                logp.exp() * (self.target_min(&batch.next_obs, action, subset.as_ref()) - &alpha * logp)
             };
             let next_v = value(&plus, &next_plus) + value(&minus, &next_minus);
             &batch.rewards + (1.0 - &batch.terminated) * self.config.gamma * next_v
         });
-        let q = self.critics.all(&batch.obs, &batch.actions, false);
-        let critic_loss =
-            (q - target_q.unsqueeze(0)).square().mean_dim(&[1_i64, 2][..], false, Kind::Float).sum(Kind::Float) * 0.5;
-        self.critic_opt.backward_step(&critic_loss);
+        let critic_loss = self.critic_step(&batch.obs, &batch.actions, &target_q);
 
-        let q_at = |action: &Tensor| {
-            let all = tch::no_grad(|| self.critics.all(&batch.obs, action, false));
-            if self.config.critics == 2 { all.amin(0, false) } else { all.mean_dim(0, false, Kind::Float) }
-        };
+        let q_at = |action: &Tensor| self.actor_q(tch::no_grad(|| self.critics.all(&batch.obs, action, false)));
         let actor_loss = (&p_plus * (&alpha * &logp_plus - q_at(&plus))
             + &p_minus * (&alpha * &logp_minus - q_at(&minus)))
         .mean(Kind::Float);

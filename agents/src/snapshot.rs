@@ -10,7 +10,7 @@ use tch::{Device, Kind, Tensor, nn};
 use blendlab_env::rng::Rng;
 
 use crate::nets::normal;
-use crate::sac::{ActionSpace, Actor, Sac, binary_draw};
+use crate::sac::{ActionSpace, Actor, Sac};
 
 pub const SNAPSHOT_MAGIC: &[u8; 4] = b"BLPS";
 pub const SNAPSHOT_FORMAT_VERSION: u32 = 1;
@@ -226,10 +226,7 @@ impl Policy {
             return Err(SnapshotError::Observation { got: obs.len(), want: self.header.obs_dim });
         }
         let obs = Tensor::from_slice(obs).view([1, obs.len() as i64]).to_device(self.device);
-        let action = tch::no_grad(|| match self.action_space {
-            ActionSpace::Continuous => self.actor.deterministic(&obs),
-            ActionSpace::Binary => self.actor.binary_mode(&obs),
-        });
+        let action = self.actor.decide(&obs, self.action_space);
         Ok(Vec::<f32>::try_from(action.flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default())
     }
 
@@ -241,8 +238,7 @@ impl Policy {
         }
         let obs = Tensor::from_slice(obs).view([1, obs.len() as i64]).to_device(self.device);
         if self.action_space == ActionSpace::Binary {
-            let p = tch::no_grad(|| self.actor.binary_probability(&obs));
-            return Ok(vec![binary_draw(p.first().copied().unwrap_or(0.5), rng)]);
+            return Ok(self.actor.binary_sample(&obs, rng));
         }
         let noise = normal(rng, 1, self.header.act_dim as i64).to_device(self.device);
         let action = tch::no_grad(|| self.actor.sample(&obs, &noise).0);

@@ -182,9 +182,8 @@ fn evaluate(
     profile: &SubjectProfile,
     autopilot: &A2cPolicy,
     settings: &TrialSettings,
-    decide: impl FnMut(&[f32; 7]) -> bool,
+    mut decide: impl FnMut(&[f32; 7]) -> bool,
 ) -> (Vec<f64>, DecisionCounts) {
-    let mut decide = decide;
     evaluate_decider(profile, autopilot, settings, STALE_EMOTION_S, |p| Ok(decide(p))).expect("evaluation")
 }
 

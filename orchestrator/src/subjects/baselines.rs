@@ -149,11 +149,6 @@ fn windows(trial_steps: u32, period: u32) -> impl Iterator<Item = u32> {
 }
 
 /// The face's newest sample as the reader's features (log-probabilities, as `separability.rs`).
-/// Index of the first sample of trial `trial` of `trials` equal-length trials.
-fn trial_boundary(samples: &[Vec<f64>], trial: u32, trials: u32) -> usize {
-    samples.len() * trial as usize / trials.max(1) as usize
-}
-
 fn face_features(probs: &[f32; 7]) -> Vec<f64> {
     probs.iter().map(|p| f64::from(p.max(1e-7)).ln()).collect()
 }
@@ -178,7 +173,12 @@ impl FaceReader {
         settings: &TrialSettings,
     ) -> Result<Self, BaselineError> {
         let (mut features, mut labels) = (Vec::new(), Vec::new());
+        // The first sample of the second half of the trials (the in-play AUC's held-out part).
+        let mut half = 0;
         for trial in 0..settings.tuning_trials {
+            if trial == settings.tuning_trials / 2 {
+                half = features.len();
+            }
             let seed = trial_seed(settings.tuning_seed, trial);
             let mut play = new_trial(profile, settings, seed)?;
             let mut coin = Rng::derived(seed, 0xC017);
@@ -191,7 +191,6 @@ impl FaceReader {
                 }
             }
         }
-        let half = trial_boundary(&features, settings.tuning_trials / 2, settings.tuning_trials);
         let held_out = Logistic::fit(&features[..half], &labels[..half]);
         let scores: Vec<f64> = features[half..].iter().map(|f| held_out.probability(f)).collect();
         Ok(Self { model: Logistic::fit(&features, &labels), in_play_auc: auc(&scores, &labels[half..]) })
