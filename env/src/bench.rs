@@ -7,9 +7,10 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use crate::disturbance::{DisturbanceConfig, DisturbanceKind, DisturbanceSchedule, ScheduleConfig};
+use crate::frame::Frame;
 use crate::lander::{Action, EnvError, LanderConfig, LunarLander};
-use crate::render::{Frame, render_into};
-use crate::rng::Rng;
+use crate::render::render_into;
+use blendlab_rng::Rng;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct StepThroughput {

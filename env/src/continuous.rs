@@ -68,8 +68,8 @@ impl ContinuousPlay {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::Rng;
     use crate::{DisturbanceConfig, DisturbanceSchedule, LanderConfig};
+    use blendlab_rng::Rng;
 
     /// A copy taken mid-play (contacts, sleeping timers, the lander's and the fog's generators)
     /// continues exactly as the original does, across landings and resets.

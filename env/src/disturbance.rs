@@ -6,8 +6,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::render::Frame;
-use crate::rng::Rng;
+use crate::frame::Frame;
+use blendlab_rng::Rng;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

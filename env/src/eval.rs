@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::heuristic::heuristic;
 use crate::lander::{Action, EnvError, LanderConfig, LunarLander, Outcome};
-use crate::rng::Rng;
+use blendlab_rng::Rng;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -6,6 +6,7 @@ pub mod bench;
 pub mod continuous;
 pub mod disturbance;
 pub mod eval;
+pub mod frame;
 pub mod heuristic;
 pub mod lander;
 pub mod parallel;
@@ -18,5 +19,5 @@ pub use blendlab_rng as rng;
 pub mod vector;
 
 pub use disturbance::{DisturbanceConfig, DisturbanceKind, DisturbanceSchedule, DisturbanceState, ScheduleConfig};
+pub use frame::Frame;
 pub use lander::{Action, EnvError, LanderConfig, LunarLander, Outcome, Step, StepInfo};
-pub use render::Frame;

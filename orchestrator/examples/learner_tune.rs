@@ -1,5 +1,5 @@
 //! The learner's hyperparameters, tuned where they may be: the paper's Algorithm 1 in one process
-//! (no network), on the tuning profiles (`orchestrator/profiles/tuning.json`, faces unlike every
+//! (no network), on the tuning profiles (`core/profiles/tuning.json`, faces unlike every
 //! shipped one) and tuning seeds (never used for reporting), at the paper's protocol (3 trials of
 //! 120 decisions at 10 steps/s, offline updates between them, 10 evaluation trials after each
 //! stage), each learner seed's last-stage normalised score against the references flown on the
@@ -25,14 +25,14 @@ use blendlab_agents::autopilot::builtin_policy;
 use blendlab_agents::replay::Transition;
 use blendlab_agents::sac::{Sac, SacConfig};
 use blendlab_agents::snapshot::Policy;
+use blendlab_core::protocol::{ACT_DIM, OBS_DIM};
+use blendlab_core::results::median;
+use blendlab_core::study::LearnerSection;
+use blendlab_core::subjects::baselines::{TrialSettings, estimate, profile_baselines, trial_seed};
+use blendlab_core::subjects::policy_eval::{DecisionCounts, evaluate_decider};
+use blendlab_core::subjects::trial::BlendingTrial;
+use blendlab_core::subjects::{SubjectProfile, load_profiles};
 use blendlab_env::rng::Rng;
-use blendlab_orchestrator::learner::agent::{ACT_DIM, OBS_DIM};
-use blendlab_orchestrator::study::LearnerSection;
-use blendlab_orchestrator::study::results::median;
-use blendlab_orchestrator::subjects::baselines::{TrialSettings, estimate, profile_baselines, trial_seed};
-use blendlab_orchestrator::subjects::policy_eval::{DecisionCounts, evaluate_decider};
-use blendlab_orchestrator::subjects::trial::BlendingTrial;
-use blendlab_orchestrator::subjects::{SubjectProfile, load_profiles};
 use blendlab_perception::separability::Logistic;
 
 /// Seeds of the tuning runs: training trials, evaluation trials and the references' face reader.
@@ -92,7 +92,7 @@ fn parse() -> Args {
             tuning_seed: TUNING_EVALUATION_SEED ^ 1,
             ..TrialSettings::default()
         },
-        profiles: "orchestrator/profiles/tuning.json".into(),
+        profiles: "core/profiles/tuning.json".into(),
         decisions: 120,
         learner: Learner::Sac,
         centred_log_ratio: false,

@@ -13,8 +13,8 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use zenoh::Wait as _;
 
-use crate::protocol::{self, StudyKeys, limits};
-use crate::station::link::unix_now_s;
+use blendlab_core::protocol::{self, StudyKeys, limits};
+use blendlab_core::time::unix_now_s;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ClockRequest {

@@ -5,15 +5,13 @@
 pub mod clock;
 pub mod defaults;
 pub mod doctor;
-pub mod latency;
+pub mod jobs;
 pub mod learner;
 pub mod net;
 pub mod net_security;
-pub mod protocol;
 pub mod report;
 pub mod scheduler;
 pub mod selfcheck;
 pub mod station;
-pub mod study;
-pub mod subjects;
+pub mod study_dir;
 pub mod telemetry;

@@ -8,33 +8,11 @@
 //! everything except emotion streams (faces are personal data) and may publish nothing. Every other user is
 //! refused by the router's authentication; a client without credentials cannot even connect.
 
-use std::path::{Path, PathBuf};
-
-use serde::{Deserialize, Serialize};
+use std::path::Path;
 
 use crate::net::NetError;
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DeploymentSection {
-    /// PEM files; with them every endpoint is `tls/HOST:PORT`.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub tls_root_ca_file: Option<PathBuf>,
-    /// The router's certificate and key (only the router needs them).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub tls_router_certificate_file: Option<PathBuf>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub tls_router_private_key_file: Option<PathBuf>,
-    /// The router's `user:password` lines (Zenoh's dictionary file); never published.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub credentials_file: Option<PathBuf>,
-    /// User names per role (see the module docs); with any of them set, the router enforces
-    /// access control.
-    pub station_users: Vec<String>,
-    pub learner_users: Vec<String>,
-    pub viewer_users: Vec<String>,
-    pub orchestrator_users: Vec<String>,
-}
+use blendlab_core::deployment::DeploymentSection;
 
 /// A client's credentials, read from a file of one `user:password` line.
 #[derive(Clone, PartialEq, Eq)]
@@ -77,74 +55,72 @@ fn path_json(path: &Path) -> String {
     serde_json::to_string(&path.display().to_string()).unwrap_or_default()
 }
 
-impl DeploymentSection {
-    pub fn uses_tls(&self) -> bool {
-        self.tls_root_ca_file.is_some()
+fn tls(deployment: &DeploymentSection, config: &mut zenoh::Config, router: bool) -> Result<(), NetError> {
+    let Some(ca) = &deployment.tls_root_ca_file else { return Ok(()) };
+    install_crypto_provider();
+    set(config, "transport/link/tls/root_ca_certificate", &path_json(ca))?;
+    if router {
+        let (Some(cert), Some(key)) =
+            (&deployment.tls_router_certificate_file, &deployment.tls_router_private_key_file)
+        else {
+            return Err(NetError::Config {
+                key: "deployment".into(),
+                message: "a TLS router needs tls_router_certificate_file and tls_router_private_key_file".into(),
+            });
+        };
+        set(config, "transport/link/tls/listen_certificate", &path_json(cert))?;
+        set(config, "transport/link/tls/listen_private_key", &path_json(key))?;
     }
+    Ok(())
+}
 
-    fn tls(&self, config: &mut zenoh::Config, router: bool) -> Result<(), NetError> {
-        let Some(ca) = &self.tls_root_ca_file else { return Ok(()) };
-        install_crypto_provider();
-        set(config, "transport/link/tls/root_ca_certificate", &path_json(ca))?;
-        if router {
-            let (Some(cert), Some(key)) = (&self.tls_router_certificate_file, &self.tls_router_private_key_file) else {
-                return Err(NetError::Config {
-                    key: "deployment".into(),
-                    message: "a TLS router needs tls_router_certificate_file and tls_router_private_key_file".into(),
-                });
-            };
-            set(config, "transport/link/tls/listen_certificate", &path_json(cert))?;
-            set(config, "transport/link/tls/listen_private_key", &path_json(key))?;
-        }
-        Ok(())
+/// Secures a router configuration (from `net::router_config`) for `study`.
+pub fn secure_router(deployment: &DeploymentSection, config: &mut zenoh::Config, study: &str) -> Result<(), NetError> {
+    let d = deployment;
+    tls(d, config, true)?;
+    if let Some(dictionary) = &d.credentials_file {
+        set(config, "transport/auth/usrpwd/dictionary_file", &path_json(dictionary))?;
     }
-
-    /// Secures a router configuration (from `net::router_config`) for `study`.
-    pub fn secure_router(&self, config: &mut zenoh::Config, study: &str) -> Result<(), NetError> {
-        self.tls(config, true)?;
-        if let Some(dictionary) = &self.credentials_file {
-            set(config, "transport/auth/usrpwd/dictionary_file", &path_json(dictionary))?;
-        }
-        if self.station_users.is_empty()
-            && self.learner_users.is_empty()
-            && self.viewer_users.is_empty()
-            && self.orchestrator_users.is_empty()
-        {
-            return Ok(());
-        }
-        let root = format!("{}/{study}", crate::protocol::ROOT);
-        let all: Vec<String> = self
-            .station_users
-            .iter()
-            .chain(&self.learner_users)
-            .chain(&self.viewer_users)
-            .chain(&self.orchestrator_users)
-            .cloned()
-            .collect();
-        // A role nobody has is left out: Zenoh refuses a subject with no user names.
-        let rule_names = |names: &[&str]| names.iter().map(|n| (*n).to_string()).collect::<Vec<_>>();
-        let roles: Vec<(&str, &[String], Vec<String>)> = [
-            (
-                "stations",
-                &self.station_users[..],
-                rule_names(&["station", "station_worker", "station_watch", "answer_commands"]),
-            ),
-            ("learners", &self.learner_users[..], rule_names(&["learner", "learner_forget", "answer_commands"])),
-            (
-                "orchestrators",
-                &self.orchestrator_users[..],
-                rule_names(&["orchestrator_read", "orchestrator_receive", "orchestrator_command"]),
-            ),
-            ("everyone", &all[..], rule_names(&["watch", "watch_receive"])),
-        ]
-        .into_iter()
-        .filter(|(_, users, _)| !users.is_empty())
+    if d.station_users.is_empty()
+        && d.learner_users.is_empty()
+        && d.viewer_users.is_empty()
+        && d.orchestrator_users.is_empty()
+    {
+        return Ok(());
+    }
+    let root = format!("{}/{study}", blendlab_core::protocol::ROOT);
+    let all: Vec<String> = d
+        .station_users
+        .iter()
+        .chain(&d.learner_users)
+        .chain(&d.viewer_users)
+        .chain(&d.orchestrator_users)
+        .cloned()
         .collect();
-        // Default deny; each role gets what its process does and nothing else; receiving
-        // (egress) is granted apart from publishing (ingress).
-        let users = |u: &[String]| serde_json::to_string(u).unwrap_or_default();
-        let acl = format!(
-            r#"{{
+    // A role nobody has is left out: Zenoh refuses a subject with no user names.
+    let rule_names = |names: &[&str]| names.iter().map(|n| (*n).to_string()).collect::<Vec<_>>();
+    let roles: Vec<(&str, &[String], Vec<String>)> = [
+        (
+            "stations",
+            &d.station_users[..],
+            rule_names(&["station", "station_worker", "station_watch", "answer_commands"]),
+        ),
+        ("learners", &d.learner_users[..], rule_names(&["learner", "learner_forget", "answer_commands"])),
+        (
+            "orchestrators",
+            &d.orchestrator_users[..],
+            rule_names(&["orchestrator_read", "orchestrator_receive", "orchestrator_command"]),
+        ),
+        ("everyone", &all[..], rule_names(&["watch", "watch_receive"])),
+    ]
+    .into_iter()
+    .filter(|(_, users, _)| !users.is_empty())
+    .collect();
+    // Default deny; each role gets what its process does and nothing else; receiving
+    // (egress) is granted apart from publishing (ingress).
+    let users = |u: &[String]| serde_json::to_string(u).unwrap_or_default();
+    let acl = format!(
+        r#"{{
   enabled: true,
   default_permission: "deny",
   rules: [
@@ -185,27 +161,30 @@ impl DeploymentSection {
   subjects: [{subjects}],
   policies: [{policies}],
 }}"#,
-            subjects = roles
-                .iter()
-                .map(|(id, u, _)| format!("{{ id: \"{id}\", usernames: {} }}", users(u)))
-                .collect::<Vec<_>>()
-                .join(", "),
-            policies = roles
-                .iter()
-                .map(|(id, _, rules)| format!("{{ rules: {}, subjects: [\"{id}\"] }}", users(rules)))
-                .collect::<Vec<_>>()
-                .join(", "),
-        );
-        set(config, "access_control", &acl)
-    }
+        subjects = roles
+            .iter()
+            .map(|(id, u, _)| format!("{{ id: \"{id}\", usernames: {} }}", users(u)))
+            .collect::<Vec<_>>()
+            .join(", "),
+        policies = roles
+            .iter()
+            .map(|(id, _, rules)| format!("{{ rules: {}, subjects: [\"{id}\"] }}", users(rules)))
+            .collect::<Vec<_>>()
+            .join(", "),
+    );
+    set(config, "access_control", &acl)
+}
 
-    /// Secures a client configuration (from `net::client_config`) with `credentials`.
-    pub fn secure_client(&self, config: &mut zenoh::Config, credentials: Option<&Credentials>) -> Result<(), NetError> {
-        self.tls(config, false)?;
-        if let Some(c) = credentials {
-            set(config, "transport/auth/usrpwd/user", &serde_json::to_string(&c.user).unwrap_or_default())?;
-            set(config, "transport/auth/usrpwd/password", &serde_json::to_string(&c.password).unwrap_or_default())?;
-        }
-        Ok(())
+/// Secures a client configuration (from `net::client_config`) with `credentials`.
+pub fn secure_client(
+    deployment: &DeploymentSection,
+    config: &mut zenoh::Config,
+    credentials: Option<&Credentials>,
+) -> Result<(), NetError> {
+    tls(deployment, config, false)?;
+    if let Some(c) = credentials {
+        set(config, "transport/auth/usrpwd/user", &serde_json::to_string(&c.user).unwrap_or_default())?;
+        set(config, "transport/auth/usrpwd/password", &serde_json::to_string(&c.password).unwrap_or_default())?;
     }
+    Ok(())
 }

@@ -5,13 +5,13 @@ use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use blendlab_core::protocol::{self, StationStatusBody, StudyKeys, limits};
+use blendlab_core::study::Study;
+use blendlab_core::time::unix_now_s;
+use blendlab_orchestrator::jobs::run::run_stations_with_metrics;
 use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
 use blendlab_orchestrator::net;
-use blendlab_orchestrator::protocol::{self, StationStatusBody, StudyKeys, limits};
 use blendlab_orchestrator::station::emotion_slot::EmotionPublisher;
-use blendlab_orchestrator::station::link::unix_now_s;
-use blendlab_orchestrator::study::Study;
-use blendlab_orchestrator::study::run::run_stations_with_metrics;
 use blendlab_orchestrator::telemetry::Metrics;
 use zenoh::Wait as _;
 
@@ -136,7 +136,7 @@ fn a_learner_killed_mid_trial_and_restarted_loses_and_doubles_nothing() {
     let killed_at = Instant::now();
     std::thread::sleep(Duration::from_secs(3));
     let second = blendlab(&learner_args, true);
-    let sessions: Vec<blendlab_orchestrator::station::session::SessionResult> =
+    let sessions: Vec<blendlab_core::record::SessionResult> =
         serde_json::from_str(&finish(station, Duration::from_secs(120))).expect("station --json");
     let report: serde_json::Value =
         serde_json::from_str(&finish(second, Duration::from_secs(60))).expect("learner --json");
@@ -263,7 +263,7 @@ fn a_station_cut_off_from_the_router_for_30_s_flies_on_and_loses_nothing() {
         }
     });
     let started = Instant::now();
-    let results = blendlab_orchestrator::study::run::run_stations(&station_session, &study, &study.subjects, &|_| {})
+    let results = blendlab_orchestrator::jobs::run::run_stations(&station_session, &study, &study.subjects, &|_| {})
         .expect("the station finishes its session");
     partition.join().expect("partition");
     proxy.partition(false);

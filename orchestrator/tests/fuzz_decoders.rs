@@ -4,13 +4,13 @@
 
 use blendlab_agents::sac::{Sac, SacConfig};
 use blendlab_agents::snapshot::Policy;
-use blendlab_env::rng::Rng;
-use blendlab_orchestrator::clock::ClockRequest;
-use blendlab_orchestrator::protocol::{
+use blendlab_core::protocol::{
     self, ControlBody, DecisionBody, EmotionBody, Envelope, GameStateBody, LearnerStatusBody, PolicyHeader,
     StationStatusBody, TransitionBody, limits,
 };
-use blendlab_orchestrator::study::{PAPER_STUDY, Study};
+use blendlab_core::study::{PAPER_STUDY, Study};
+use blendlab_env::rng::Rng;
+use blendlab_orchestrator::clock::ClockRequest;
 use serde::Serialize;
 
 /// Mutated inputs per seed message.
@@ -229,7 +229,7 @@ fn no_input_makes_a_decoder_panic() {
         state: "running".into(),
         session: Some("p01-a1".into()),
         subject: Some("p01".into()),
-        stages: vec![blendlab_orchestrator::station::session::StageRecord {
+        stages: vec![blendlab_core::record::StageRecord {
             stage: 0,
             training_reward: Some(-3.0),
             evaluation_rewards: vec![1.0, 2.0],

@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+use blendlab_core::study::Study;
 use blendlab_orchestrator::net;
 use blendlab_orchestrator::scheduler::state::{AttemptOutcome, SessionStatus, StudyState};
-use blendlab_orchestrator::study::Study;
 use zenoh::Wait as _;
 
 mod common;
@@ -398,8 +398,8 @@ fn async_a_station_killed_while_the_learner_is_down_loses_nothing_and_its_subjec
     let client = zenoh::open(net::client_config(&[cluster.endpoint.clone()], Duration::from_secs(5)).expect("cfg"))
         .wait()
         .expect("client");
-    let keys = blendlab_orchestrator::protocol::StudyKeys::new(study.id()).expect("keys");
-    let shutdown = serde_json::to_vec(&blendlab_orchestrator::protocol::ControlBody::Shutdown).expect("json");
+    let keys = blendlab_core::protocol::StudyKeys::new(study.id()).expect("keys");
+    let shutdown = serde_json::to_vec(&blendlab_core::protocol::ControlBody::Shutdown).expect("json");
     client.put(keys.control("learner").expect("key"), shutdown).wait().expect("shutdown");
     let learner = cluster.learner_report();
     let _ = client.close().wait();

@@ -8,9 +8,10 @@ use std::process::Command;
 use std::sync::mpsc::{Receiver, channel};
 use std::time::Duration;
 
+use blendlab_core::deployment::DeploymentSection;
+use blendlab_core::protocol::StudyKeys;
 use blendlab_orchestrator::net;
-use blendlab_orchestrator::net_security::{Credentials, DeploymentSection};
-use blendlab_orchestrator::protocol::StudyKeys;
+use blendlab_orchestrator::net_security::{Credentials, secure_client, secure_router};
 use zenoh::Wait as _;
 
 mod common;
@@ -110,12 +111,12 @@ fn only_credentialed_roles_get_in_and_each_only_where_it_belongs() {
     };
     let endpoint = format!("tls/127.0.0.1:{}", net::free_local_port().expect("port"));
     let mut config = net::router_config(std::slice::from_ref(&endpoint)).expect("config");
-    deployment.secure_router(&mut config, "sec").expect("secure router");
+    secure_router(&deployment, &mut config, "sec").expect("secure router");
     let router = zenoh::open(config).wait().expect("a TLS router with authentication and access control");
 
     let join = |credentials: Option<Credentials>| {
         let mut config = net::client_config(std::slice::from_ref(&endpoint), Duration::from_secs(3)).expect("config");
-        deployment.secure_client(&mut config, credentials.as_ref()).expect("secure client");
+        secure_client(&deployment, &mut config, credentials.as_ref()).expect("secure client");
         zenoh::open(config).wait()
     };
     assert!(join(None).is_err(), "a client without credentials joined");
@@ -195,8 +196,8 @@ fn only_credentialed_roles_get_in_and_each_only_where_it_belongs() {
 
 #[test]
 fn nothing_a_station_publishes_carries_an_image() {
+    use blendlab_core::study::Study;
     use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
-    use blendlab_orchestrator::study::Study;
     use std::sync::atomic::AtomicBool;
     use std::sync::{Arc, Mutex};
 
@@ -228,7 +229,7 @@ fn nothing_a_station_publishes_carries_an_image() {
             run_learner(&learner_session, &study, &options, Arc::new(AtomicBool::new(false))).expect("learner")
         })
     };
-    blendlab_orchestrator::study::run::run_stations(&station_session, &study, &study.subjects, &|_| {})
+    blendlab_orchestrator::jobs::run::run_stations(&station_session, &study, &study.subjects, &|_| {})
         .expect("stations");
     learner.join().expect("learner");
     std::thread::sleep(Duration::from_millis(300));
@@ -264,7 +265,7 @@ fn a_deployment_that_names_only_some_roles_still_starts_its_router() {
     };
     let endpoint = net::tcp_endpoint(net::free_local_port().expect("port"));
     let mut config = net::router_config(std::slice::from_ref(&endpoint)).expect("config");
-    deployment.secure_router(&mut config, "sec").expect("no viewers and no orchestrator: their roles are left out");
+    secure_router(&deployment, &mut config, "sec").expect("no viewers and no orchestrator: their roles are left out");
     let router = zenoh::open(config).wait().expect("the router starts");
     let _ = router.close().wait();
 }

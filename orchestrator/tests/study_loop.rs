@@ -7,11 +7,11 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use blendlab_core::protocol::{self, StudyKeys};
+use blendlab_core::record::SessionResult;
+use blendlab_core::study::Study;
+use blendlab_orchestrator::jobs::run::run_stations;
 use blendlab_orchestrator::net;
-use blendlab_orchestrator::protocol::{self, StudyKeys};
-use blendlab_orchestrator::station::session::SessionResult;
-use blendlab_orchestrator::study::Study;
-use blendlab_orchestrator::study::run::run_stations;
 use common::{blendlab, client, finish, learner_thread, router};
 use zenoh::Wait as _;
 
@@ -273,8 +273,8 @@ fn a_face_that_stays_away_hands_the_lander_to_the_autopilot_and_is_flagged() {
     text = format!("profiles_file = \"faces.json\"\n\n{text}");
     text.push_str("\n[[subjects]]\nid = \"away\"\nprofile = \"turned-away\"\n");
     let study = Study::parse(&text, "stale.toml", Some(dir.path())).expect("study");
-    let (results, _) = blendlab_orchestrator::study::run::run_in_process(&study, &Default::default(), &|_| {})
-        .expect("the study runs");
+    let (results, _) =
+        blendlab_orchestrator::jobs::run::run_in_process(&study, &Default::default(), &|_| {}).expect("the study runs");
     let by = |id: &str| results.subjects.iter().find(|s| s.subject == id).expect("subject").stale_steps;
     assert_eq!(by("p00"), 0, "an expressive face in view is never stale");
     assert!(by("away") > 100, "a face missing 95% of samples goes stale: {}", by("away"));

@@ -8,11 +8,11 @@ use opencv::imgproc;
 use opencv::prelude::*;
 use serde::Serialize;
 
+use crate::error::{OpencvContext, PerceptionError};
 use crate::haar::HaarDetector;
 use crate::pipeline::Perceiver;
 use crate::source::Frame;
 use crate::tracker::Located;
-use crate::{OpencvContext, PerceptionError};
 
 pub const BENCH_WIDTH_PX: i32 = 640;
 pub const BENCH_HEIGHT_PX: i32 = 480;

@@ -7,7 +7,7 @@ use opencv::prelude::*;
 use opencv::videoio::{CAP_V4L2, VideoCapture};
 use serde::Serialize;
 
-use crate::{OpencvContext, PerceptionError};
+use crate::error::{OpencvContext, PerceptionError};
 
 /// `/dev/video*`, sorted.
 pub fn video_devices() -> Vec<PathBuf> {

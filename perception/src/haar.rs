@@ -10,7 +10,7 @@ use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc};
 use serde::Serialize;
 
-use crate::{OpencvContext, PerceptionError};
+use crate::error::{OpencvContext, PerceptionError};
 
 /// Where Debian's `opencv-data` installs the frontal-face cascade.
 pub const DEFAULT_HAAR_CASCADE: &str = "/usr/share/opencv4/haarcascades/haarcascade_frontalface_default.xml";

@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod camera;
 pub mod emotion;
+pub mod error;
 pub mod haar;
 pub mod opencv_info;
 pub mod pipeline;
@@ -14,36 +15,11 @@ pub mod ssd;
 pub mod synthetic_face;
 pub mod tracker;
 
+pub use error::PerceptionError;
 pub use haar::{DEFAULT_HAAR_CASCADE, FaceBox, HaarDetector};
 pub use opencv_info::{OpencvInfo, opencv_info};
 
-#[derive(Debug, thiserror::Error)]
-pub enum PerceptionError {
-    #[error("OpenCV: {context}: {source}")]
-    Opencv {
-        context: String,
-        #[source]
-        source: opencv::Error,
-    },
-    #[error("{path}: {reason}")]
-    BadFile { path: String, reason: String },
-    #[error("frame: {0}")]
-    Frame(String),
-    #[error("emotion model {model}: {reason}")]
-    Model { model: String, reason: String },
-    #[error("frame source {source_name}: {reason}")]
-    Source { source_name: String, reason: String },
-}
-
-pub(crate) trait OpencvContext<T> {
-    fn context(self, context: impl FnOnce() -> String) -> Result<T, PerceptionError>;
-}
-
-impl<T> OpencvContext<T> for opencv::Result<T> {
-    fn context(self, context: impl FnOnce() -> String) -> Result<T, PerceptionError> {
-        self.map_err(|source| PerceptionError::Opencv { context: context(), source })
-    }
-}
+use error::OpencvContext;
 
 /// Limits OpenCV's own worker threads (benchmarks on one core).
 pub fn set_opencv_threads(threads: i32) -> Result<(), PerceptionError> {

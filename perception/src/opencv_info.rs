@@ -2,7 +2,7 @@
 
 use serde::Serialize;
 
-use crate::{OpencvContext, PerceptionError};
+use crate::error::{OpencvContext, PerceptionError};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct OpencvInfo {

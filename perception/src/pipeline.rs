@@ -7,9 +7,9 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use serde::Serialize;
 
-use crate::PerceptionError;
 use crate::emotion::preprocess::PaddedFrame;
 use crate::emotion::{EmotionModel, EmotionProbs};
+use crate::error::PerceptionError;
 use crate::source::{Frame, FrameSource};
 use crate::tracker::{FaceObservation, FaceTracker, Located};
 

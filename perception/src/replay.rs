@@ -19,8 +19,8 @@ use std::path::{Path, PathBuf};
 use opencv::core::Mat;
 use serde_json::Value;
 
-use crate::PerceptionError;
 use crate::emotion::{EMOTION_CLASSES, EmotionProbs};
+use crate::error::PerceptionError;
 use crate::pipeline::{EmotionSample, Perceiver};
 use crate::source::Frame;
 use crate::synthetic_face::{FaceSample, LatentState};

@@ -9,7 +9,7 @@ use opencv::core::Mat;
 use opencv::prelude::*;
 use opencv::videoio::{self, CAP_ANY, CAP_V4L2, VideoCapture};
 
-use crate::{OpencvContext, PerceptionError};
+use crate::error::{OpencvContext, PerceptionError};
 
 /// One captured frame (8-bit BGR).
 #[derive(Debug)]

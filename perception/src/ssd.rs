@@ -10,9 +10,9 @@ use opencv::core::{Mat, Scalar, Size};
 use opencv::prelude::*;
 use opencv::{dnn, imgproc};
 
+use crate::error::{OpencvContext, PerceptionError};
 use crate::haar::FaceBox;
 use crate::tracker::FaceDetector;
-use crate::{OpencvContext, PerceptionError};
 
 pub const SSD_MODEL: &str = "res10_300x300_ssd_iter_140000.caffemodel";
 pub const SSD_CONFIG: &str = "res10_deploy.prototxt";

@@ -8,8 +8,8 @@ use opencv::imgproc;
 use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::error::{OpencvContext, PerceptionError};
 use crate::haar::{FaceBox, HaarDetector};
-use crate::{OpencvContext, PerceptionError};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

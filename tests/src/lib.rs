@@ -13,3 +13,5 @@ pub fn fixture(relative: &str) -> PathBuf {
     assert!(path.is_file(), "missing fixture {}: run scripts/setup.sh", path.display());
     path
 }
+
+pub mod modgraph;

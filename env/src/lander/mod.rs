@@ -5,14 +5,16 @@
 
 pub mod constants;
 pub mod hover;
+pub mod outcome;
 pub mod physics;
 
 use serde::{Deserialize, Serialize};
 
 use crate::disturbance::{DisturbanceSchedule, DisturbanceState};
-use crate::rng::Rng;
+use blendlab_rng::Rng;
 use constants::*;
 pub use hover::HoverConfig;
+pub use outcome::Outcome;
 use physics::{Physics, Terrain};
 
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
@@ -92,20 +94,6 @@ pub enum Action {
 impl Action {
     pub const NOOP_DISCRETE: Action = Action::Discrete(0);
     pub const NOOP_CONTINUOUS: Action = Action::Continuous([0.0, 0.0]);
-}
-
-/// How an episode ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Outcome {
-    /// The lander came to rest (Box2D island sleep): +100.
-    Landed,
-    /// The hull touched the ground: -100.
-    Crash,
-    /// The body origin left 0 < x < 20 m: -100.
-    OutOfBounds,
-    /// The time limit: `truncated`, not `terminated`.
-    TimeLimit,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]

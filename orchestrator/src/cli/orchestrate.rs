@@ -9,11 +9,12 @@ use std::sync::atomic::AtomicBool;
 use anyhow::{Context as _, bail};
 use clap::{Args, Subcommand};
 
+use blendlab_core::study::{CrossSubjectJob, CrossSubjectKind, Study};
+use blendlab_orchestrator::jobs::cross_subject::run_job;
 use blendlab_orchestrator::net;
 use blendlab_orchestrator::scheduler::state::{SessionStatus, StudyState};
-use blendlab_orchestrator::scheduler::{Progress, StudyDir, run_orchestrator};
-use blendlab_orchestrator::study::cross_subject::run_job;
-use blendlab_orchestrator::study::{CrossSubjectJob, CrossSubjectKind, Study};
+use blendlab_orchestrator::scheduler::{Progress, run_orchestrator};
+use blendlab_orchestrator::study_dir::StudyDir;
 
 #[derive(Debug, Args)]
 pub struct OrchestratorArgs {
@@ -136,7 +137,7 @@ fn connect(args: &OrchestratorArgs, study: &Study) -> anyhow::Result<zenoh::Sess
         return super::parts::client(&connect, study, args.credentials.as_deref());
     }
     let mut config = net::router_config(&args.listen)?;
-    study.file.deployment.secure_router(&mut config, study.id())?;
+    blendlab_orchestrator::net_security::secure_router(&study.file.deployment, &mut config, study.id())?;
     zenoh::Wait::wait(zenoh::open(config))
         .map_err(|e| anyhow::anyhow!("opening a router on {}: {e}", args.listen.join(", ")))
 }
@@ -267,7 +268,7 @@ pub fn eval(command: EvalCommand) -> anyhow::Result<ExitCode> {
         bail!("--kind k-fold needs --k between 2 and the study's {} subjects", study.subjects.len());
     }
     let spinner = super::spinner(!args.json, "training and evaluating cross-subject agents");
-    let baselines = blendlab_orchestrator::study::run::study_baselines(&study)?;
+    let baselines = blendlab_orchestrator::jobs::run::study_baselines(&study)?;
     let mut reports = Vec::new();
     for (i, job) in jobs.iter().enumerate() {
         reports.push(run_job(&study, job, i, &dir.recordings(), &baselines).map_err(anyhow::Error::msg)?);
@@ -299,9 +300,9 @@ pub fn eval(command: EvalCommand) -> anyhow::Result<ExitCode> {
 pub fn replay(command: ReplayCommand) -> anyhow::Result<ExitCode> {
     let ReplayCommand::Counterfactual(args) = command;
     let dir = StudyDir::new(&args.study);
-    let policy = blendlab_orchestrator::study::counterfactual::load_policy(&args.policy).map_err(anyhow::Error::msg)?;
+    let policy = blendlab_orchestrator::jobs::counterfactual::load_policy(&args.policy).map_err(anyhow::Error::msg)?;
     let spinner = super::spinner(!args.json && args.rerun, "re-flying the session under the new policy");
-    let report = blendlab_orchestrator::study::counterfactual::replay(&dir, &args.session, &policy, args.rerun)
+    let report = blendlab_orchestrator::jobs::counterfactual::replay(&dir, &args.session, &policy, args.rerun)
         .map_err(anyhow::Error::msg)?;
     spinner.finish_and_clear();
     if args.json {

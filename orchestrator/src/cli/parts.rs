@@ -10,11 +10,11 @@ use std::time::Duration;
 use anyhow::{Context as _, bail};
 use clap::Args;
 
+use blendlab_core::study::Study;
+use blendlab_orchestrator::jobs::run::run_stations_durable;
 use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
 use blendlab_orchestrator::net;
-use blendlab_orchestrator::net_security::Credentials;
-use blendlab_orchestrator::study::Study;
-use blendlab_orchestrator::study::run::run_stations_durable;
+use blendlab_orchestrator::net_security::{Credentials, secure_client, secure_router};
 
 #[derive(Debug, Args)]
 pub struct RouterArgs {
@@ -113,7 +113,7 @@ pub fn client(
 ) -> anyhow::Result<zenoh::Session> {
     let mut config = net::client_config(connect, Duration::from_secs(10))?;
     let credentials = credentials.map(Credentials::from_file).transpose()?;
-    study.file.deployment.secure_client(&mut config, credentials.as_ref())?;
+    secure_client(&study.file.deployment, &mut config, credentials.as_ref())?;
     zenoh::Wait::wait(zenoh::open(config))
         .map_err(|e| anyhow::anyhow!("no router answered at {}: {e}", connect.join(", ")))
 }
@@ -122,7 +122,7 @@ pub async fn router(args: RouterArgs) -> anyhow::Result<ExitCode> {
     let mut config = net::router_config(&args.listen)?;
     if let Some(path) = &args.study {
         let study = Study::load(path)?;
-        study.file.deployment.secure_router(&mut config, study.id())?;
+        secure_router(&study.file.deployment, &mut config, study.id())?;
     }
     let session = zenoh::open(config)
         .await
@@ -242,7 +242,7 @@ pub async fn station(args: StationArgs) -> anyhow::Result<ExitCode> {
         let subject = subject.clone();
         let (report, result) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
             let session = client(&args.connect, &study, args.credentials.as_deref())?;
-            let session_id = blendlab_orchestrator::study::run::session_id(&subject);
+            let session_id = blendlab_orchestrator::jobs::run::session_id(&subject);
             let outcome = blendlab_orchestrator::station::human::run_human_session(
                 &session,
                 &study,

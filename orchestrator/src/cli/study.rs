@@ -6,9 +6,9 @@ use std::process::ExitCode;
 use anyhow::Context as _;
 use clap::{Args, Subcommand};
 
-use blendlab_orchestrator::study::Study;
-use blendlab_orchestrator::study::results::StudyResults;
-use blendlab_orchestrator::study::run::{InProcessOptions, run_in_process, write_results};
+use blendlab_core::results::StudyResults;
+use blendlab_core::study::Study;
+use blendlab_orchestrator::jobs::run::{InProcessOptions, run_in_process, write_results};
 
 use super::progress_bar;
 
@@ -97,7 +97,7 @@ pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
         }
         StudyCommand::Bench(args) => {
             let spinner = super::spinner(!args.json, "measuring the study loop over 127.0.0.1");
-            let bench = blendlab_orchestrator::study::bench::run(
+            let bench = blendlab_orchestrator::jobs::bench::run(
                 args.samples,
                 args.decisions,
                 &args.hidden,

@@ -8,9 +8,9 @@ use clap::{Args, Subcommand};
 use tch::Device;
 
 use blendlab_agents::autopilot::builtin_policy;
+use blendlab_core::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines, rescue_rate};
+use blendlab_core::subjects::{SubjectProfile, builtin_profiles, load_profiles};
 use blendlab_env::DisturbanceKind;
-use blendlab_orchestrator::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines, rescue_rate};
-use blendlab_orchestrator::subjects::{SubjectProfile, builtin_profiles, load_profiles};
 use blendlab_perception::separability::face_separability;
 
 use super::progress_bar;
@@ -160,7 +160,7 @@ fn baselines(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
         "face ceiling",
         "rescue"
     );
-    let cell = |e: &blendlab_orchestrator::subjects::baselines::Estimate| format!("{:>8.1} ± {:<7.1}", e.mean, e.ci95);
+    let cell = |e: &blendlab_core::subjects::baselines::Estimate| format!("{:>8.1} ± {:<7.1}", e.mean, e.ci95);
     for (b, r) in out.iter().zip(&rescues) {
         println!(
             "{:<18} {:>6.3} {:>6.3} {:>18} {:>18} {:>18} {:>18} {:>18} {:>18} {:>8.3}",

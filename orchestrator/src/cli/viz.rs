@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context as _;
 use clap::Args;
 
-use blendlab_orchestrator::study::Study;
+use blendlab_core::study::Study;
 use blendlab_orchestrator::telemetry::viz::{VizBridge, save_blueprint};
 
 #[derive(Debug, Args)]

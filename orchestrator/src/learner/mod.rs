@@ -2,5 +2,4 @@
 //! exactly-once ingest, offline phases, checkpoints); `service.rs` serves a study's agents over
 //! Zenoh (transitions in, policy snapshots and status out, the register queryable, commands).
 
-pub mod agent;
 pub mod service;

@@ -13,17 +13,17 @@ use serde::Serialize;
 use zenoh::Wait as _;
 use zenoh::qos::CongestionControl;
 
-use super::agent::{AgentError, AgentForgot, AgentLearner, AgentSettings};
-use crate::latency::{LatencyStats, summarise};
-use crate::station::link::unix_now_s;
 use crate::telemetry::Metrics;
+use blendlab_core::agent::{AgentError, AgentForgot, AgentLearner, AgentSettings};
+use blendlab_core::latency::{LatencyStats, summarise};
+use blendlab_core::time::unix_now_s;
 
 const MAX_LATENCY_SAMPLES: usize = 1_000_000;
-use crate::protocol::{
+use blendlab_core::protocol::{
     self, AckBody, ControlBody, Envelope, LearnerStatusBody, RegisterBody, StationStatusBody, StudyKeys,
     TransitionBody, WireError, limits,
 };
-use crate::study::Study;
+use blendlab_core::study::Study;
 
 #[derive(Debug, thiserror::Error)]
 pub enum LearnerError {

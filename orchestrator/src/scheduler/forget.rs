@@ -10,10 +10,11 @@ use std::time::Duration;
 use zenoh::Wait as _;
 use zenoh::query::{ConsolidationMode, QueryTarget};
 
+use super::OrchestratorError;
 use super::state::{ForgottenSubject, SessionStatus, StudyState};
-use super::{OrchestratorError, StudyDir};
-use crate::protocol::{self, ForgetReply, ForgetRequest, StudyKeys};
-use crate::station::link::unix_now_s;
+use crate::study_dir::StudyDir;
+use blendlab_core::protocol::{self, ForgetReply, ForgetRequest, StudyKeys};
+use blendlab_core::time::unix_now_s;
 
 /// What one `forget` did.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -103,7 +104,7 @@ pub fn forget_subject(
     state.save(&dir.state())?;
     let report_rewritten = state.complete && dir.results().exists();
     if report_rewritten {
-        let study = crate::study::Study::load(&dir.study_file()).map_err(|e| fail(e.to_string()))?;
+        let study = blendlab_core::study::Study::load(&dir.study_file()).map_err(|e| fail(e.to_string()))?;
         crate::report::finish_study(&study, dir, &state).map_err(fail)?;
     }
     Ok(ForgetOutcome {

@@ -10,7 +10,7 @@ pub mod recorder;
 pub mod state;
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -19,9 +19,11 @@ use blendlab_env::rng::Rng;
 use zenoh::Wait as _;
 
 use self::state::{Attempt, AttemptOutcome, SessionState, SessionStatus, StudyState, write_atomically};
-use crate::protocol::{ControlBody, StudyKeys, WorkerCommand, WorkerState, limits};
-use crate::station::link::unix_now_s;
-use crate::study::{SessionOrder, StationLossPolicy, Study};
+use blendlab_core::protocol::{ControlBody, StudyKeys, WorkerCommand, WorkerState, limits};
+use blendlab_core::study::{SessionOrder, StationLossPolicy, Study};
+use blendlab_core::time::unix_now_s;
+
+use crate::study_dir::{StudyDir, StudyDirError};
 
 /// Seeds the counterbalanced session order.
 const ORDER_STREAM: u64 = 0x0DE5;
@@ -36,60 +38,8 @@ pub enum OrchestratorError {
     Zenoh(String),
     #[error("{0}")]
     Finish(String),
-}
-
-/// The study directory's files.
-#[derive(Debug, Clone)]
-pub struct StudyDir {
-    pub root: PathBuf,
-}
-
-impl StudyDir {
-    pub fn new(root: &Path) -> Self {
-        Self { root: root.to_path_buf() }
-    }
-    pub fn state(&self) -> PathBuf {
-        self.root.join("state.json")
-    }
-    pub fn study_file(&self) -> PathBuf {
-        self.root.join("study.toml")
-    }
-    pub fn assignment(&self) -> PathBuf {
-        self.root.join("assignment.json")
-    }
-    pub fn recordings(&self) -> PathBuf {
-        self.root.join("recordings")
-    }
-    pub fn results(&self) -> PathBuf {
-        self.root.join("results.json")
-    }
-    pub fn report(&self) -> PathBuf {
-        self.root.join("report.md")
-    }
-    /// Held by the one process that may change the directory (an orchestrator, `study forget`).
-    pub fn lock(&self) -> Result<std::fs::File, OrchestratorError> {
-        std::fs::create_dir_all(&self.root)
-            .map_err(|e| OrchestratorError::Study(format!("{}: {e}", self.root.display())))?;
-        let path = self.root.join("orchestrator.lock");
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)
-            .map_err(|e| OrchestratorError::Study(format!("{}: {e}", path.display())))?;
-        if file.try_lock().is_err() {
-            return Err(OrchestratorError::Study(format!(
-                "{}: another orchestrator (or `study forget`) is working on this directory",
-                self.root.display()
-            )));
-        }
-        Ok(file)
-    }
-
-    /// The recorded stream `stream` of session `session`.
-    pub fn session_stream(&self, session: &str, stream: &str) -> PathBuf {
-        self.recordings().join("sessions").join(session).join(format!("{stream}.jsonl"))
-    }
+    #[error(transparent)]
+    Dir(#[from] StudyDirError),
 }
 
 /// The order sessions are scheduled in: the file's, or a seeded shuffle.

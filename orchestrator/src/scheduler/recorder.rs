@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use zenoh::Wait as _;
 
-use crate::protocol::{self, StudyKeys, valid_id};
+use blendlab_core::protocol::{self, StudyKeys, valid_id};
 
 /// Files open at once; a flood of made-up session ids cannot exhaust descriptors.
 const MAX_OPEN_FILES: usize = 512;
@@ -55,7 +55,7 @@ impl Recorder {
             .append(true)
             .open(&starts)
             .map_err(|e| format!("{}: {e}", starts.display()))?;
-        let _ = writeln!(log, "{}", serde_json::json!({"t_unix_s": crate::station::link::unix_now_s()}));
+        let _ = writeln!(log, "{}", serde_json::json!({"t_unix_s": blendlab_core::time::unix_now_s()}));
         let (tx, rx) = sync_channel::<Message>(1 << 16);
         let dropped = Arc::new(AtomicU64::new(0));
         let subscriber = {

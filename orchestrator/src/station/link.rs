@@ -13,14 +13,14 @@ use zenoh::qos::CongestionControl;
 
 use super::emotion_slot::EmotionSlot;
 use super::outbox::{Outbox, OutboxSettings};
-use super::session::{StationError, StationLink};
 use crate::clock::{ClockOffset, ClockSync};
-use crate::protocol::{
+use crate::telemetry::Metrics;
+use blendlab_core::protocol::{
     self, DecisionBody, EmotionBody, Envelope, GameStateBody, PolicyHeader, StationStatusBody, StudyKeys,
     TransitionBody,
 };
-use crate::study::{EmotionSource, ResolvedSubject, Study};
-use crate::telemetry::Metrics;
+use blendlab_core::session::{StationError, StationLink};
+use blendlab_core::study::{EmotionSource, ResolvedSubject, Study};
 
 type Frame = (PolicyHeader, Vec<u8>);
 
@@ -274,10 +274,6 @@ fn accept_policy(study: &str, agent: &str, bytes: &[u8]) -> Result<Frame, String
         return Err("wrong_agent".into());
     }
     Ok((header, bytes.to_vec()))
-}
-
-pub fn unix_now_s() -> f64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
 }
 
 /// The outbox of `station` under `dir` (`None`: in memory), with the study's resend settings.

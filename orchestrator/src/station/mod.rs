@@ -8,5 +8,4 @@ pub mod emotion_slot;
 pub mod human;
 pub mod link;
 pub mod outbox;
-pub mod session;
 pub mod worker;

@@ -31,7 +31,7 @@ use zenoh::Wait as _;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
-use crate::protocol::{self, StudyKeys, valid_id};
+use blendlab_core::protocol::{self, StudyKeys, valid_id};
 
 #[derive(Debug, thiserror::Error)]
 pub enum OutboxError {

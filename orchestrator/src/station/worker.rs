@@ -11,10 +11,10 @@ use std::time::Duration;
 use zenoh::Wait as _;
 
 use super::link::{ZenohStationLink, open_outbox};
-use super::session::{FrontEnd, Headless, StationError, StationLink as _, run_session_with};
-use crate::protocol::{self, StudyKeys, WorkerCommand, WorkerState, limits, valid_id};
-use crate::study::Study;
 use crate::telemetry::Metrics;
+use blendlab_core::protocol::{self, StudyKeys, WorkerCommand, WorkerState, limits, valid_id};
+use blendlab_core::session::{FrontEnd, Headless, StationError, StationLink as _, run_session_with};
+use blendlab_core::study::Study;
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
@@ -192,7 +192,7 @@ pub fn run_worker(
                 Some(p) => p,
                 None => &mut headless,
             };
-            let mut record_stage = |stage: &super::session::StageRecord| {
+            let mut record_stage = |stage: &blendlab_core::record::StageRecord| {
                 if let Ok(mut state) = shared.state.lock() {
                     state.stages.push(stage.clone());
                 }

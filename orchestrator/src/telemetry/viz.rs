@@ -22,11 +22,11 @@ use std::sync::mpsc::{Receiver, sync_channel};
 
 use zenoh::Wait as _;
 
-use super::super::protocol::{
+use blendlab_core::protocol::{
     self, DecisionBody, EmotionBody, Envelope, GameStateBody, LearnerStatusBody, StationStatusBody, StudyKeys,
     TransitionBody, limits,
 };
-use crate::study::Study;
+use blendlab_core::study::Study;
 
 #[derive(Debug, thiserror::Error)]
 pub enum VizError {
@@ -299,7 +299,7 @@ impl Logger {
                     return Ok(());
                 }
                 let Ok(l) = serde_json::from_slice::<LearnerStatusBody>(bytes) else { return Ok(()) };
-                let now = hlc_s.unwrap_or_else(crate::station::link::unix_now_s);
+                let now = hlc_s.unwrap_or_else(blendlab_core::time::unix_now_s);
                 self.rec.set_timestamp_secs_since_epoch("time", now);
                 let root = format!("{study}/learner/{}", l.agent);
                 for (name, value) in [

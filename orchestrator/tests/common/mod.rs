@@ -8,9 +8,9 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
+use blendlab_core::study::Study;
 use blendlab_orchestrator::learner::service::{LearnerOptions, LearnerReport, run_learner};
 use blendlab_orchestrator::net;
-use blendlab_orchestrator::study::Study;
 use zenoh::Wait as _;
 
 /// Kills the child when the test ends, however it ends.

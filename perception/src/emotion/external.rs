@@ -10,7 +10,7 @@ use tch::{Device, Tensor};
 
 use super::sidecar::{ModelOutput, Sidecar};
 use super::{EmotionModel, EmotionProbs, ModelInput, to_canonical};
-use crate::{OpencvContext, PerceptionError};
+use crate::error::{OpencvContext, PerceptionError};
 
 /// `model.pt` -> `model.json`, unless a sidecar path is given.
 pub fn sidecar_path(model: &Path, sidecar: Option<&Path>) -> PathBuf {

@@ -7,9 +7,9 @@ use std::path::Path;
 
 use tch::{Device, Kind, Tensor};
 
-use super::sidecar::Normalisation;
+use super::input::Normalisation;
 use super::{EMOTION_CLASSES, EmotionModel, EmotionProbs, ModelInput, to_canonical};
-use crate::PerceptionError;
+use crate::error::PerceptionError;
 
 const BN_EPSILON: f64 = 1e-3;
 

@@ -3,6 +3,7 @@
 //! ONNX model through OpenCV's DNN module (both with a sidecar describing their input).
 
 pub mod external;
+pub mod input;
 pub mod mini_xception;
 pub mod preprocess;
 pub mod sidecar;
@@ -10,7 +11,9 @@ pub mod sidecar;
 use serde::ser::SerializeMap;
 use serde::{Serialize, Serializer};
 
-use crate::PerceptionError;
+pub use input::{ModelInput, Normalisation};
+
+use crate::error::PerceptionError;
 
 /// The canonical class order (fer's `_get_labels`, FER2013's).
 pub const EMOTION_CLASSES: [&str; 7] = ["angry", "disgust", "fear", "happy", "sad", "surprise", "neutral"];
@@ -40,17 +43,6 @@ impl Serialize for EmotionProbs {
         }
         map.end()
     }
-}
-
-/// What a model needs as input, so that the pipeline can crop and scale faces for it.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct ModelInput {
-    pub width: i32,
-    pub height: i32,
-    /// 1 (gray) or 3 (BGR order unless the sidecar says RGB).
-    pub channels: i32,
-    pub normalisation: sidecar::Normalisation,
-    pub rgb: bool,
 }
 
 pub trait EmotionModel {

@@ -7,8 +7,8 @@ use opencv::imgproc;
 use opencv::prelude::*;
 
 use super::ModelInput;
+use crate::error::{OpencvContext, PerceptionError};
 use crate::haar::FaceBox;
-use crate::{OpencvContext, PerceptionError};
 
 pub const PADDING_PX: i32 = 40;
 pub const OFFSET_PX: i32 = 10;

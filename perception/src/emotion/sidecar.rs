@@ -13,33 +13,11 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::{EMOTION_CLASSES, ModelInput};
-use crate::PerceptionError;
+use super::EMOTION_CLASSES;
+use super::input::{ModelInput, Normalisation};
+use crate::error::PerceptionError;
 
 pub const SIDECAR_FORMAT_VERSION: u32 = 1;
-
-/// How pixel values (0..255) become model inputs.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Normalisation {
-    /// fer's `(x / 255 - 0.5) * 2`, into [-1, 1].
-    MinusOneToOne,
-    /// `x / 255`.
-    ZeroToOne,
-    /// `(x / 255 - mean[c]) / std[c]`, one pair per channel.
-    MeanStd { mean: Vec<f32>, std: Vec<f32> },
-}
-
-impl Normalisation {
-    pub fn apply(&self, value_0_255: f32, channel: usize) -> f32 {
-        let x = value_0_255 / 255.0;
-        match self {
-            Self::MinusOneToOne => (x - 0.5) * 2.0,
-            Self::ZeroToOne => x,
-            Self::MeanStd { mean, std } => (x - mean[channel]) / std[channel],
-        }
-    }
-}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -24,9 +24,9 @@ use self::camera::{CameraThread, PerceiverFactory};
 use self::face_record::FaceRecorder;
 use self::keys::{KeyboardPilot, Keys};
 use self::window::{GameWindow, Hud, Screen, ScreenshotPlan, WindowStats};
-use super::session::{FrontEnd, StationError, StepView};
-use crate::protocol::DecisionBody;
-use crate::subjects::trial::{BlendingTrial, Operator};
+use blendlab_core::protocol::DecisionBody;
+use blendlab_core::session::{FrontEnd, StationError, StepView};
+use blendlab_core::subjects::trial::{BlendingTrial, Operator};
 
 /// How a human station (or `play`) runs. Defaults: `blendlab station --help`.
 #[derive(Debug, Clone)]
@@ -59,7 +59,7 @@ pub struct FrameTimes {
 
 impl FrameTimes {
     pub fn of(samples_ms: &[f64]) -> Self {
-        use crate::latency::{nearest_rank, sorted_finite};
+        use blendlab_core::latency::{nearest_rank, sorted_finite};
         let sorted = sorted_finite(samples_ms);
         if sorted.is_empty() {
             return Self::default();
@@ -342,7 +342,7 @@ impl FrontEnd for HumanFrontEnd {
         }
         let face = self.camera.as_ref().and_then(CameraThread::newest_face);
         if let Some(recorder) = &mut self.recorder
-            && let Err(e) = recorder.record(decision, disturbed, face.as_ref(), crate::station::link::unix_now_s())
+            && let Err(e) = recorder.record(decision, disturbed, face.as_ref(), blendlab_core::time::unix_now_s())
         {
             eprintln!("{e}");
         }
@@ -378,7 +378,7 @@ pub fn play(
 ) -> Result<HumanReport, StationError> {
     use blendlab_env::{DisturbanceConfig, DisturbanceKind, ScheduleConfig};
     let fail = |m: String| StationError::Game { station: "play".into(), message: m };
-    let profile = crate::subjects::builtin_profiles().map_err(|e| fail(e.to_string()))?.remove(0);
+    let profile = blendlab_core::subjects::builtin_profiles().map_err(|e| fail(e.to_string()))?.remove(0);
     let disturbance = match &options.fog_intervals_s {
         Some(intervals) => DisturbanceConfig {
             kind: DisturbanceKind::Fog,
@@ -391,7 +391,9 @@ pub fn play(
             seed: options.seed,
             ..DisturbanceConfig::default()
         },
-        None => crate::subjects::trial::default_disturbance(DisturbanceKind::Fog, options.steps_per_s, options.seed),
+        None => {
+            blendlab_core::subjects::trial::default_disturbance(DisturbanceKind::Fog, options.steps_per_s, options.seed)
+        }
     };
     let mut front = HumanFrontEnd::start("practice", "play", human, perceiver, None)?;
     let operator = front.operator().ok_or_else(|| fail("no operator".into()))?;
@@ -402,7 +404,7 @@ pub fn play(
     let steps = (options.duration_s * options.steps_per_s).round() as u64;
     let outcome = (|| {
         front.before_trial("training", 0, 0)?;
-        let mut pacer = super::session::Pacer::real_time(options.steps_per_s);
+        let mut pacer = blendlab_core::session::Pacer::real_time(options.steps_per_s);
         for _ in 0..steps {
             let step = trial.step(false, &autopilot).map_err(|e| fail(e.to_string()))?;
             let view = StepView {
@@ -432,15 +434,15 @@ pub fn play(
 #[allow(clippy::too_many_arguments)]
 pub fn run_human_session(
     session: &zenoh::Session,
-    study: &crate::study::Study,
-    subject: &crate::study::ResolvedSubject,
+    study: &blendlab_core::study::Study,
+    subject: &blendlab_core::study::ResolvedSubject,
     session_id: &str,
     options: HumanOptions,
     perceiver: PerceiverFactory,
     outbox_dir: Option<PathBuf>,
     metrics: Option<Arc<crate::telemetry::Metrics>>,
-) -> Result<(super::session::SessionResult, HumanReport), StationError> {
-    use super::session::StationLink as _;
+) -> Result<(blendlab_core::record::SessionResult, HumanReport), StationError> {
+    use blendlab_core::session::StationLink as _;
     let fail = |m: String| StationError::Link { station: subject.station.clone(), message: m };
     if options.source.is_none() {
         return Err(fail("a human station needs a camera (--source camera:N, video:FILE or images:DIR)".into()));
@@ -454,9 +456,10 @@ pub fn run_human_session(
     let mut front = session_front_end(session, &study, subject, session_id, options, perceiver)?;
     let _forget = serve_forget(session, &study, &subject.station, face_root, front.recording_stopped.clone())
         .map_err(|e| fail(e.to_string()))?;
-    let result = super::session::run_session_with(&study, subject, &autopilot, &mut link, 0, &mut |_| {}, &mut front);
+    let result =
+        blendlab_core::session::run_session_with(&study, subject, &autopilot, &mut link, 0, &mut |_| {}, &mut front);
     if let Err(e) = &result {
-        let mut status = crate::protocol::StationStatusBody::new("failed", &subject.agent);
+        let mut status = blendlab_core::protocol::StationStatusBody::new("failed", &subject.agent);
         status.error = Some(e.to_string());
         let _ = link.publish_status(status);
     }
@@ -468,31 +471,31 @@ pub fn run_human_session(
 /// recording stops, if it is the subject flying now).
 fn serve_forget(
     session: &zenoh::Session,
-    study: &crate::study::Study,
+    study: &blendlab_core::study::Study,
     station: &str,
     face_root: Option<PathBuf>,
     recording_stopped: Arc<std::sync::atomic::AtomicBool>,
 ) -> Result<zenoh::query::Queryable<()>, zenoh::Error> {
     use zenoh::Wait as _;
-    let keys = crate::protocol::StudyKeys::new(study.id()).map_err(|e| e.to_string())?;
+    let keys = blendlab_core::protocol::StudyKeys::new(study.id()).map_err(|e| e.to_string())?;
     let (study_id, machine) = (study.id().to_string(), format!("station/{station}"));
     session
         .declare_queryable(keys.forget())
         .callback(move |query| {
             let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-            let answer = crate::protocol::ForgetRequest::decode(&study_id, &bytes).and_then(|request| {
+            let answer = blendlab_core::protocol::ForgetRequest::decode(&study_id, &bytes).and_then(|request| {
                 recording_stopped.store(true, Ordering::Relaxed);
                 let files = match &face_root {
                     Some(root) => face_record::forget(root, &request.subject).map_err(|e| e.to_string())?,
                     None => 0,
                 };
-                Ok(crate::protocol::ForgetReply {
-                    protocol_version: crate::protocol::PROTOCOL_VERSION,
+                Ok(blendlab_core::protocol::ForgetReply {
+                    protocol_version: blendlab_core::protocol::PROTOCOL_VERSION,
                     study: study_id.clone(),
                     machine: machine.clone(),
                     subject: request.subject,
                     files_removed: files,
-                    ..crate::protocol::ForgetReply::default()
+                    ..blendlab_core::protocol::ForgetReply::default()
                 })
             });
             let _ = match answer {
@@ -522,9 +525,9 @@ impl std::fmt::Debug for HumanWorker {
 impl HumanWorker {
     /// The study as a human station flies it: the person's face comes from the camera,
     /// whatever the study's other stations use.
-    pub fn study(study: &crate::study::Study) -> crate::study::Study {
+    pub fn study(study: &blendlab_core::study::Study) -> blendlab_core::study::Study {
         let mut study = study.clone();
-        study.file.station.emotion_source = crate::study::EmotionSource::External;
+        study.file.station.emotion_source = blendlab_core::study::EmotionSource::External;
         study
     }
 
@@ -532,8 +535,8 @@ impl HumanWorker {
     pub fn front_end(
         &self,
         session: &zenoh::Session,
-        study: &crate::study::Study,
-        subject: &crate::study::ResolvedSubject,
+        study: &blendlab_core::study::Study,
+        subject: &blendlab_core::study::ResolvedSubject,
         session_id: &str,
     ) -> Result<HumanFrontEnd, StationError> {
         session_front_end(session, study, subject, session_id, self.options.clone(), (self.perceiver)())
@@ -544,8 +547,8 @@ impl HumanWorker {
 /// emotion key.
 fn session_front_end(
     session: &zenoh::Session,
-    study: &crate::study::Study,
-    subject: &crate::study::ResolvedSubject,
+    study: &blendlab_core::study::Study,
+    subject: &blendlab_core::study::ResolvedSubject,
     session_id: &str,
     options: HumanOptions,
     perceiver: PerceiverFactory,

@@ -30,12 +30,6 @@
 //!              # worker (orchestrated: pin the sessions to this station worker; default: any)
 //! ```
 
-pub mod bench;
-pub mod counterfactual;
-pub mod cross_subject;
-pub mod results;
-pub mod run;
-
 use std::path::{Path, PathBuf};
 
 use blendlab_agents::sac::ActionSpace;
@@ -49,7 +43,7 @@ use crate::subjects::{SubjectProfile, builtin_profiles, load_profiles};
 
 pub const STUDY_FORMAT_VERSION: u32 = 1;
 /// The paper's protocol with the six built-in subjects: what `blendlab demo` runs.
-pub const PAPER_STUDY: &str = include_str!("../../../studies/paper.toml");
+pub const PAPER_STUDY: &str = include_str!("../../studies/paper.toml");
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -377,7 +371,7 @@ pub struct StudyFile {
     /// TLS, authentication and access control of the study's network (paths relative to the
     /// study file); absent: plain TCP, no authentication (one machine, or a trusted network).
     #[serde(default, skip_serializing_if = "is_default_deployment")]
-    pub deployment: crate::net_security::DeploymentSection,
+    pub deployment: crate::deployment::DeploymentSection,
     #[serde(default)]
     pub orchestrator: OrchestratorSection,
     pub subjects: Vec<SubjectEntry>,
@@ -385,8 +379,8 @@ pub struct StudyFile {
     pub cross_subject: Vec<CrossSubjectJob>,
 }
 
-fn is_default_deployment(d: &crate::net_security::DeploymentSection) -> bool {
-    *d == crate::net_security::DeploymentSection::default()
+fn is_default_deployment(d: &crate::deployment::DeploymentSection) -> bool {
+    *d == crate::deployment::DeploymentSection::default()
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -24,6 +24,7 @@ use serde::Serialize;
 use blendlab_perception::separability::{Logistic, auc};
 
 use super::SubjectProfile;
+use super::error::SubjectError;
 use super::trial::{BlendingTrial, OutcomeCounts};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -118,24 +119,6 @@ pub fn estimate(values: &[f64]) -> Estimate {
     Estimate { mean, ci95: t * (var / n as f64).sqrt(), n }
 }
 
-#[derive(Debug, thiserror::Error)]
-pub enum BaselineError {
-    #[error(transparent)]
-    Env(#[from] blendlab_env::EnvError),
-    #[error(transparent)]
-    Disturbance(#[from] blendlab_env::disturbance::DisturbanceError),
-    #[error(transparent)]
-    Pilot(#[from] blendlab_agents::pilot::PilotError),
-    #[error("autopilot: {0}")]
-    Autopilot(String),
-    #[error("face: {0}")]
-    Face(String),
-    #[error("the hindsight reference needs a synthetic operator: a person's trial cannot be copied")]
-    NotForkable,
-    #[error("the face_ceiling reference needs a face reader (FaceReader::train)")]
-    NoFaceReader,
-}
-
 /// The seed of trial `trial` of a block seeded `seed` (baselines and evaluations share it, so
 /// that they fly the same trials).
 pub fn trial_seed(seed: u64, trial: u32) -> u64 {
@@ -171,7 +154,7 @@ impl FaceReader {
         profile: &SubjectProfile,
         autopilot: &A2cPolicy,
         settings: &TrialSettings,
-    ) -> Result<Self, BaselineError> {
+    ) -> Result<Self, SubjectError> {
         let (mut features, mut labels) = (Vec::new(), Vec::new());
         // The first sample of the second half of the trials (the in-play AUC's held-out part).
         let mut half = 0;
@@ -210,7 +193,7 @@ impl FaceReader {
     }
 }
 
-fn new_trial(profile: &SubjectProfile, settings: &TrialSettings, seed: u64) -> Result<BlendingTrial, BaselineError> {
+fn new_trial(profile: &SubjectProfile, settings: &TrialSettings, seed: u64) -> Result<BlendingTrial, SubjectError> {
     BlendingTrial::with_disturbance(profile, settings.disturbance, settings.steps_per_s, settings.face_rate_hz, seed)
 }
 
@@ -228,7 +211,7 @@ fn oracle_to_end(
     remaining_steps: u32,
     period: u32,
     autopilot: &A2cPolicy,
-) -> Result<f64, BaselineError> {
+) -> Result<f64, SubjectError> {
     let mut total = 0.0;
     for steps in windows(remaining_steps, period) {
         total += play.window(steps, play.operator_lost(), autopilot)?;
@@ -244,10 +227,10 @@ fn hindsight_choice(
     remaining_steps: u32,
     period: u32,
     autopilot: &A2cPolicy,
-) -> Result<bool, BaselineError> {
+) -> Result<bool, SubjectError> {
     let oracle_arm = play.operator_lost();
-    let value = |autopilot_flies: bool| -> Result<f64, BaselineError> {
-        let mut copy = play.fork().ok_or(BaselineError::NotForkable)?;
+    let value = |autopilot_flies: bool| -> Result<f64, SubjectError> {
+        let mut copy = play.fork().ok_or(SubjectError::NotForkable)?;
         let window = copy.window(steps, autopilot_flies, autopilot)?;
         Ok(window + oracle_to_end(&mut copy, remaining_steps - steps, period, autopilot)?)
     };
@@ -263,7 +246,7 @@ pub fn run_trial(
     strategy: Strategy,
     settings: &TrialSettings,
     trial: u32,
-) -> Result<f64, BaselineError> {
+) -> Result<f64, SubjectError> {
     Ok(run_trial_counted(profile, deciders, strategy, settings, trial)?.0)
 }
 
@@ -274,7 +257,7 @@ pub fn run_trial_counted(
     strategy: Strategy,
     settings: &TrialSettings,
     trial: u32,
-) -> Result<(f64, OutcomeCounts), BaselineError> {
+) -> Result<(f64, OutcomeCounts), SubjectError> {
     let trial_seed = trial_seed(settings.seed, trial);
     let mut play = new_trial(profile, settings, trial_seed)?;
     let autopilot = deciders.autopilot;
@@ -290,7 +273,7 @@ pub fn run_trial_counted(
             Strategy::Random => coin.bernoulli(0.5),
             Strategy::Hindsight => hindsight_choice(&play, steps, settings.trial_steps - done, period, autopilot)?,
             Strategy::FaceCeiling => {
-                let reader = deciders.face_reader.ok_or(BaselineError::NoFaceReader)?;
+                let reader = deciders.face_reader.ok_or(SubjectError::NoFaceReader)?;
                 reader.lost_probability(&play.newest_probs()) > 0.5
             }
         };
@@ -317,7 +300,7 @@ pub fn rescue_rate(
     profile: &SubjectProfile,
     autopilot: &A2cPolicy,
     settings: &TrialSettings,
-) -> Result<RescueRate, BaselineError> {
+) -> Result<RescueRate, SubjectError> {
     let (mut handovers, mut rescued) = (0, 0);
     for trial in 0..settings.trials {
         let mut play = new_trial(profile, settings, trial_seed(settings.seed, trial))?;
@@ -326,7 +309,7 @@ pub fn rescue_rate(
             let lost = play.operator_lost();
             // A hand-over: the first window of a loss, from the pilot's own flying.
             if lost && !was_lost {
-                let mut copy = play.fork().ok_or(BaselineError::NotForkable)?;
+                let mut copy = play.fork().ok_or(SubjectError::NotForkable)?;
                 let before = copy.outcomes().crashed;
                 copy.window(RESCUE_STEPS, true, autopilot)?;
                 handovers += 1;
@@ -390,7 +373,7 @@ pub fn profile_baselines(
     autopilot: &A2cPolicy,
     settings: &TrialSettings,
     separability_auc: f64,
-) -> Result<ProfileBaselines, BaselineError> {
+) -> Result<ProfileBaselines, SubjectError> {
     let reader = FaceReader::train(profile, autopilot, settings)?;
     let deciders = Deciders { autopilot, face_reader: Some(&reader) };
     let mut outcomes = std::collections::BTreeMap::new();
@@ -405,7 +388,7 @@ pub fn profile_baselines(
             outcomes.insert(strategy.key().to_string(), OutcomeRates::of(&counts));
             Ok((strategy, rewards))
         })
-        .collect::<Result<_, BaselineError>>()?;
+        .collect::<Result<_, SubjectError>>()?;
     let of =
         |strategy| per_trial.iter().find(|(s, _)| *s == strategy).map_or_else(|| estimate(&[]), |(_, r)| estimate(r));
     Ok(ProfileBaselines {
@@ -490,7 +473,7 @@ mod tests {
         assert!(b.hindsight.mean >= b.oracle.mean, "{b:?}");
         let deciders = Deciders { autopilot: &autopilot, face_reader: None };
         let err = run_trial(&profiles[0], deciders, Strategy::FaceCeiling, &settings, 0).expect_err("no reader");
-        assert!(matches!(err, BaselineError::NoFaceReader), "{err}");
+        assert!(matches!(err, SubjectError::NoFaceReader), "{err}");
     }
 
     #[test]

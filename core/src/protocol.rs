@@ -12,6 +12,10 @@ pub const ROOT: &str = "blendlab";
 /// Version of the message schemas below; bumped on any incompatible change.
 pub const PROTOCOL_VERSION: u32 = 1;
 
+/// Dimensions of the blending task: seven emotion probabilities in, one action out.
+pub const OBS_DIM: usize = 7;
+pub const ACT_DIM: usize = 1;
+
 /// Keys of the connectivity self-check (`blendlab smoke`, `doctor`), one namespace per run so
 /// that two checks on one router never see each other's traffic.
 pub mod selfcheck {
@@ -506,10 +510,10 @@ pub struct WorkerState {
     pub subject: Option<String>,
     /// Stages the session has finished so far (training trial and evaluation block).
     #[serde(default)]
-    pub stages: Vec<crate::station::session::StageRecord>,
+    pub stages: Vec<crate::record::StageRecord>,
     /// On `done`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub result: Option<Box<crate::station::session::SessionResult>>,
+    pub result: Option<Box<crate::record::SessionResult>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }

@@ -8,7 +8,8 @@ use blendlab_agents::snapshot::Policy;
 use serde::Serialize;
 
 use super::SubjectProfile;
-use super::baselines::{BaselineError, TrialSettings, trial_seed};
+use super::baselines::{TrialSettings, trial_seed};
+use super::error::SubjectError;
 use super::trial::BlendingTrial;
 
 /// How a decider's windows split by the truth at the decision instant: what a score alone
@@ -49,9 +50,9 @@ pub fn evaluate_policy(
     policy: &Policy,
     settings: &TrialSettings,
     stale_emotion_s: f64,
-) -> Result<(Vec<f64>, f64), BaselineError> {
-    let decide = |probs: &[f32; 7]| -> Result<bool, BaselineError> {
-        let action = policy.act(probs).map_err(|e| BaselineError::Face(e.to_string()))?;
+) -> Result<(Vec<f64>, f64), SubjectError> {
+    let decide = |probs: &[f32; 7]| -> Result<bool, SubjectError> {
+        let action = policy.act(probs).map_err(|e| SubjectError::Face(e.to_string()))?;
         Ok(action.first().copied().unwrap_or(0.0) > 0.0)
     };
     let (rewards, counts) = evaluate_decider(profile, autopilot, settings, stale_emotion_s, decide)?;
@@ -65,8 +66,8 @@ pub fn evaluate_decider(
     autopilot: &A2cPolicy,
     settings: &TrialSettings,
     stale_emotion_s: f64,
-    mut decide: impl FnMut(&[f32; 7]) -> Result<bool, BaselineError>,
-) -> Result<(Vec<f64>, DecisionCounts), BaselineError> {
+    mut decide: impl FnMut(&[f32; 7]) -> Result<bool, SubjectError>,
+) -> Result<(Vec<f64>, DecisionCounts), SubjectError> {
     let (mut rewards, mut counts) = (Vec::new(), DecisionCounts::default());
     for i in 0..settings.trials {
         let mut trial = BlendingTrial::with_disturbance(

@@ -11,9 +11,10 @@
 //! Every field of `face` and `pilot` is optional and defaults as documented on
 //! `blendlab_perception::synthetic_face::FaceProfile` and `blendlab_agents::pilot::PilotProfile`;
 //! unknown fields are errors. `provenance` maps a field (`pilot.reaction_delay_s`) to where its
-//! value came from. The built-in six are `orchestrator/profiles/subjects.json`.
+//! value came from. The built-in six are `core/profiles/subjects.json`.
 
 pub mod baselines;
+pub mod error;
 pub mod policy_eval;
 pub mod trial;
 

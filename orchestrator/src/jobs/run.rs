@@ -11,22 +11,23 @@ use std::time::Instant;
 use blendlab_agents::autopilot::builtin_policy;
 use blendlab_perception::separability::face_separability;
 
-use super::results::{StudyResults, merge_seeds};
-use super::{ResolvedSubject, Study};
 use crate::learner::service::{LearnerOptions, LearnerReport, run_learner};
 use crate::net;
 use crate::station::link::{ZenohStationLink, open_outbox};
-use crate::station::session::{SessionResult, run_session};
-use crate::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
 use crate::telemetry::Metrics;
 use crate::telemetry::viz::VizBridge;
+use blendlab_core::record::SessionResult;
+use blendlab_core::results::{StudyResults, merge_seeds};
+use blendlab_core::session::run_session;
+use blendlab_core::study::{ResolvedSubject, Study};
+use blendlab_core::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
     #[error("{0}")]
     Net(#[from] net::NetError),
     #[error("{0}")]
-    Station(#[from] crate::station::session::StationError),
+    Station(#[from] blendlab_core::session::StationError),
     #[error("{0}")]
     Learner(#[from] crate::learner::service::LearnerError),
     #[error("baselines of `{subject}`: {message}")]
@@ -102,8 +103,8 @@ pub fn run_stations_durable(
                     )?;
                     let result = run_session(study, subject, &autopilot, &mut link);
                     if let Err(e) = &result {
-                        use crate::station::session::StationLink as _;
-                        let mut status = crate::protocol::StationStatusBody::new("failed", &subject.agent);
+                        use blendlab_core::session::StationLink as _;
+                        let mut status = blendlab_core::protocol::StationStatusBody::new("failed", &subject.agent);
                         status.error = Some(e.to_string());
                         let _ = link.publish_status(status);
                     }

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::station::session::SessionResult;
+use crate::record::SessionResult;
 use crate::subjects::baselines::{Estimate, ProfileBaselines, estimate};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -11,15 +11,14 @@ use blendlab_agents::snapshot::Policy;
 use blendlab_env::Outcome;
 use blendlab_env::rng::Rng;
 use blendlab_perception::synthetic_face::FaceSample;
-use serde::Serialize;
 
 use crate::latency::{LatencyStats, summarise};
-use crate::learner::agent::{ACT_DIM, OBS_DIM};
-use crate::protocol::{DecisionBody, GameStateBody, PolicyHeader, StationStatusBody, TransitionBody};
-use crate::station::link::unix_now_s;
+use crate::protocol::{ACT_DIM, DecisionBody, GameStateBody, OBS_DIM, PolicyHeader, StationStatusBody, TransitionBody};
+use crate::record::{SessionResult, StageRecord, push_stage};
 use crate::study::{EmotionSource, Pace, ResolvedSubject, Study, Timing};
 use crate::subjects::baselines::trial_seed;
 use crate::subjects::trial::BlendingTrial;
+use crate::time::unix_now_s;
 
 /// Random streams of a session, apart from the trials' own.
 const ACTION_STREAM: u64 = 0xAC7;
@@ -116,45 +115,6 @@ pub trait StationLink {
         want: &dyn Fn(&PolicyHeader) -> bool,
         timeout: Duration,
     ) -> Result<Option<(PolicyHeader, Vec<u8>)>, StationError>;
-}
-
-/// What a finished session reports.
-#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
-pub struct SessionResult {
-    pub subject: String,
-    pub profile: String,
-    pub agent: String,
-    pub station: String,
-    /// Mean standard reward per evaluation trial after each training stage.
-    pub stage_means: Vec<f64>,
-    /// Every evaluation trial's reward, per stage.
-    pub stage_trial_rewards: Vec<Vec<f64>>,
-    /// The training stage this session started at: a re-run of an interrupted session starts
-    /// at the interrupted one, and its stage lists begin there.
-    #[serde(default)]
-    pub first_stage: u32,
-    /// Standard reward of each training trial (per 1000 steps).
-    pub training_rewards: Vec<f64>,
-    /// Training decisions that gave the human control.
-    pub human_decisions: u64,
-    pub decisions: u64,
-    pub stale_steps: u64,
-    pub lockstep_timeouts: u64,
-    /// Policy version each evaluation block flew.
-    pub evaluation_policy_versions: Vec<u64>,
-    /// Incoming messages the station refused (see its log for each reason).
-    pub rejected_messages: u64,
-    /// Transitions the learner never acknowledged, however long the station waited at the end
-    /// (0 unless the learner was gone for good).
-    pub unacknowledged_transitions: u64,
-    /// Transitions sent again because no acknowledgement came in time.
-    pub resent_transitions: u64,
-    /// From the policy's output to the game taking it (the stale check in between; the
-    /// decision message goes out after the step).
-    pub decision_to_applied_ms: LatencyStats,
-    /// From the learner's publication of a policy to this station flying it (waits included
-    /// only in lockstep, where the station is blocked on it).
-    pub policy_adoption_ms: LatencyStats,
 }
 
 struct Held {
@@ -354,7 +314,8 @@ fn outcome_name(outcome: Outcome) -> String {
 }
 
 /// Real-time pacing: one step per `1 / steps_per_s` of wall-clock time; nothing when simulated.
-pub(crate) struct Pacer {
+#[derive(Debug)]
+pub struct Pacer {
     period: Option<Duration>,
     next: Instant,
 }
@@ -365,11 +326,11 @@ impl Pacer {
         Self { period, next: Instant::now() }
     }
 
-    pub(crate) fn real_time(steps_per_s: f64) -> Self {
+    pub fn real_time(steps_per_s: f64) -> Self {
         Self::new(Pace::RealTime, steps_per_s)
     }
 
-    pub(crate) fn tick(&mut self) {
+    pub fn tick(&mut self) {
         if let Some(period) = self.period {
             self.next += period;
             let now = Instant::now();
@@ -387,16 +348,6 @@ impl Pacer {
 /// re-running a session's trials elsewhere (counterfactual replay).
 pub fn training_seed_block(subject_seed: u64) -> u64 {
     Rng::derived(subject_seed, TRAINING_STREAM).next_u64()
-}
-
-/// One training stage as a station finished it: its training trial's reward (`None` when the
-/// learner already had the trial, from an interrupted session) and its evaluation block.
-#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
-pub struct StageRecord {
-    pub stage: u32,
-    pub training_reward: Option<f64>,
-    pub evaluation_rewards: Vec<f64>,
-    pub policy_version: u64,
 }
 
 /// Runs `subject`'s whole session: registration, the training trials with their decisions and
@@ -620,17 +571,6 @@ fn session_body<L: StationLink>(
     s.status.stage_means = Some(result.stage_means.clone());
     s.set_state("done")?;
     Ok(result)
-}
-
-/// Adds a finished stage to a session's result lists.
-pub fn push_stage(result: &mut SessionResult, record: &StageRecord) {
-    let rewards = &record.evaluation_rewards;
-    result.stage_means.push(rewards.iter().sum::<f64>() / rewards.len().max(1) as f64);
-    result.stage_trial_rewards.push(rewards.clone());
-    result.evaluation_policy_versions.push(record.policy_version);
-    if let Some(r) = record.training_reward {
-        result.training_rewards.push(r);
-    }
 }
 
 /// The evaluation block after training stage `stage`: the deterministic policy on the study's

@@ -13,14 +13,14 @@ use serde::Serialize;
 use zenoh::Wait as _;
 use zenoh::qos::CongestionControl;
 
-use super::Study;
 use super::run::RunError;
-use crate::latency::{LatencyStats, summarise};
 use crate::learner::service::{LearnerOptions, run_learner};
 use crate::net;
-use crate::protocol::{self, EmotionBody, Envelope, StudyKeys};
 use crate::station::emotion_slot::EmotionSlot;
-use crate::station::link::unix_now_s;
+use blendlab_core::latency::{LatencyStats, summarise};
+use blendlab_core::protocol::{self, EmotionBody, Envelope, StudyKeys};
+use blendlab_core::study::Study;
+use blendlab_core::time::unix_now_s;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct LoopLatency {
@@ -40,7 +40,7 @@ pub struct LoopBench {
     pub latencies: Vec<LoopLatency>,
 }
 
-fn bench_study(hidden: &[i64], decisions: u32) -> Result<Study, super::StudyError> {
+fn bench_study(hidden: &[i64], decisions: u32) -> Result<Study, blendlab_core::study::StudyError> {
     let text = format!(
         "[study]\nid = \"bench\"\nseed = 3\n[protocol]\ntraining_trials = 1\ndecisions_per_trial = {decisions}\n\
          offline_gradient_steps = 1\nevaluation_trials = 1\nevaluation_trial_steps = 50\n[learner]\n\
@@ -116,14 +116,14 @@ pub fn run(samples: usize, decisions: u32, hidden: &[i64], durable_outbox: bool)
     for session in [perception, station, learner_session, router] {
         let _ = session.close().wait();
     }
-    let merge = |pick: &dyn Fn(&crate::station::session::SessionResult) -> &LatencyStats| -> LatencyStats {
+    let merge = |pick: &dyn Fn(&blendlab_core::record::SessionResult) -> &LatencyStats| -> LatencyStats {
         // Sessions report summaries; the bench keeps the worse of the two stations.
         sessions.iter().map(pick).max_by(|a, b| a.p99_ms.total_cmp(&b.p99_ms)).cloned().unwrap_or_default()
     };
     let frame_bytes = {
-        let agent = crate::learner::agent::AgentLearner::new(
+        let agent = blendlab_core::agent::AgentLearner::new(
             "b1",
-            crate::learner::agent::AgentSettings::from_study(&study, "b1"),
+            blendlab_core::agent::AgentSettings::from_study(&study, "b1"),
             tch::Device::Cpu,
         )
         .map_err(|e| RunError::Thread(e.to_string()))?;

@@ -15,12 +15,8 @@ use serde::{Deserialize, Serialize};
 use tch::Device;
 
 pub use crate::protocol::PartialTrial;
-use crate::protocol::{self, LearnerStatusBody, PolicyHeader, TransitionBody};
+use crate::protocol::{self, ACT_DIM, LearnerStatusBody, OBS_DIM, PolicyHeader, TransitionBody};
 use crate::study::{Study, Timing};
-
-/// Dimensions of the blending task: seven emotion probabilities in, one action out.
-pub const OBS_DIM: usize = 7;
-pub const ACT_DIM: usize = 1;
 
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
@@ -169,7 +165,7 @@ pub struct AgentLearner {
 }
 
 fn now_unix_ms() -> u64 {
-    (crate::station::link::unix_now_s() * 1e3) as u64
+    (crate::time::unix_now_s() * 1e3) as u64
 }
 
 impl AgentLearner {
@@ -495,7 +491,7 @@ impl AgentLearner {
             warmup: self.sac.env_steps() < self.settings.sac.learning_starts_steps,
             transitions_ingested: self.progress.ingested,
             gradient_steps: self.sac.gradient_steps(),
-            published_unix_s: crate::station::link::unix_now_s(),
+            published_unix_s: crate::time::unix_now_s(),
             learner_started_unix_ms: self.started_unix_ms,
         }
     }

@@ -10,15 +10,15 @@ use blendlab_agents::sac::Sac;
 use blendlab_agents::snapshot::Policy;
 use serde::Serialize;
 
-use super::Study;
 use super::run::evaluation_settings;
-use crate::learner::agent::{ACT_DIM, OBS_DIM};
-use crate::protocol::{Envelope, TransitionBody};
-use crate::scheduler::StudyDir;
 use crate::scheduler::recorder::read_lines;
-use crate::station::session::training_seed_block;
-use crate::subjects::baselines::TrialSettings;
-use crate::subjects::policy_eval::evaluate_policy;
+use crate::study_dir::StudyDir;
+use blendlab_core::protocol::{ACT_DIM, OBS_DIM};
+use blendlab_core::protocol::{Envelope, TransitionBody};
+use blendlab_core::session::training_seed_block;
+use blendlab_core::study::Study;
+use blendlab_core::subjects::baselines::TrialSettings;
+use blendlab_core::subjects::policy_eval::evaluate_policy;
 
 /// Disagreements listed in a report; the counts cover all of them.
 const MAX_LISTED: usize = 1000;

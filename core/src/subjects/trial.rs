@@ -14,7 +14,7 @@ use blendlab_env::{
 use blendlab_perception::synthetic_face::{LatentState, SyntheticFace};
 
 use super::SubjectProfile;
-use super::baselines::BaselineError;
+use super::error::SubjectError;
 
 /// How long after a landing or a crash the face shows it.
 const AFTERMATH_S: f64 = 2.0;
@@ -119,12 +119,7 @@ pub struct TrialStep {
 
 impl BlendingTrial {
     /// A trial under the default fog schedule.
-    pub fn new(
-        profile: &SubjectProfile,
-        steps_per_s: f64,
-        face_rate_hz: f64,
-        seed: u64,
-    ) -> Result<Self, BaselineError> {
+    pub fn new(profile: &SubjectProfile, steps_per_s: f64, face_rate_hz: f64, seed: u64) -> Result<Self, SubjectError> {
         Self::with_disturbance(profile, DisturbanceKind::Fog, steps_per_s, face_rate_hz, seed)
     }
 
@@ -136,7 +131,7 @@ impl BlendingTrial {
         steps_per_s: f64,
         face_rate_hz: f64,
         seed: u64,
-    ) -> Result<Self, BaselineError> {
+    ) -> Result<Self, SubjectError> {
         let config = default_disturbance(kind, steps_per_s, seed);
         let pilot = Operator::Synthetic(Box::new(SyntheticPilot::new(profile.pilot.clone(), steps_per_s, seed)?));
         Self::with_operator(profile, config, pilot, steps_per_s, face_rate_hz, seed)
@@ -150,11 +145,11 @@ impl BlendingTrial {
         steps_per_s: f64,
         face_rate_hz: f64,
         seed: u64,
-    ) -> Result<Self, BaselineError> {
+    ) -> Result<Self, SubjectError> {
         let schedule = DisturbanceSchedule::new(disturbance)?;
         let lander = LunarLander::with_disturbances(LanderConfig::default(), schedule)?;
         let mut face = SyntheticFace::new(profile.face.clone(), face_rate_hz, 0.0, seed)
-            .map_err(|e| BaselineError::Face(e.to_string()))?;
+            .map_err(|e| SubjectError::Face(e.to_string()))?;
         let first = face.advance(0.0, LatentState::InControl);
         let newest_probs = first.iter().rev().find_map(|s| s.probs).map_or([0.0; 7], |p| p.0);
         Ok(Self {
@@ -254,7 +249,7 @@ impl BlendingTrial {
     }
 
     /// The frame the operator sees now (the visual disturbance applied), into `frame`.
-    pub fn render_into(&self, frame: &mut blendlab_env::render::Frame) {
+    pub fn render_into(&self, frame: &mut blendlab_env::frame::Frame) {
         blendlab_env::render::render_into(self.play.lander(), frame);
     }
 
@@ -264,12 +259,12 @@ impl BlendingTrial {
     }
 
     /// One step with the autopilot or the person flying.
-    pub fn step(&mut self, autopilot_flies: bool, autopilot: &A2cPolicy) -> Result<TrialStep, BaselineError> {
+    pub fn step(&mut self, autopilot_flies: bool, autopilot: &A2cPolicy) -> Result<TrialStep, SubjectError> {
         let obs = self.play.obs();
         // The person keeps watching (and pressing) while the autopilot flies.
         let human = self.pilot.act(&obs, !self.fogged(), self.step);
         let action = if autopilot_flies {
-            let a = discrete_actions(autopilot, &obs).map_err(|e| BaselineError::Autopilot(e.to_string()))?;
+            let a = discrete_actions(autopilot, &obs).map_err(|e| SubjectError::Autopilot(e.to_string()))?;
             Action::Discrete(a.first().copied().unwrap_or(0))
         } else {
             human
@@ -311,7 +306,7 @@ impl BlendingTrial {
     }
 
     /// `steps` steps with the autopilot or the person flying; the summed standard reward.
-    pub fn window(&mut self, steps: u32, autopilot_flies: bool, autopilot: &A2cPolicy) -> Result<f64, BaselineError> {
+    pub fn window(&mut self, steps: u32, autopilot_flies: bool, autopilot: &A2cPolicy) -> Result<f64, SubjectError> {
         let mut total = 0.0;
         for _ in 0..steps {
             total += self.step(autopilot_flies, autopilot)?.reward;

@@ -1,0 +1,3 @@
+fn main() {
+    blendlab_build::link_libtorch();
+}

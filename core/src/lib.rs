@@ -1,0 +1,17 @@
+//! The study's deterministic core, without the network: the wire protocol (`protocol`), the
+//! study file (`study`, `deployment`), the synthetic subjects and their baselines (`subjects`),
+//! a station's session behind its link and front-end traits (`session`), a learner's agent
+//! (`agent`), what sessions produce and how a study scores them (`record`, `results`), latency
+//! statistics and time. It never depends on zenoh, tokio, rerun, prometheus or minifb (a test
+//! over `cargo metadata` checks); `blendlab-orchestrator` wraps it in the network.
+
+pub mod agent;
+pub mod deployment;
+pub mod latency;
+pub mod protocol;
+pub mod record;
+pub mod results;
+pub mod session;
+pub mod study;
+pub mod subjects;
+pub mod time;

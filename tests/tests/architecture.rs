@@ -1,0 +1,140 @@
+//! The workspace's layering, checked: the synchronous core never links the network, and no
+//! crate's modules import each other in a circle.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::process::Command;
+
+use blendlab_tests::modgraph::ModGraph;
+use blendlab_tests::repo_root;
+
+/// Packages the sync core must never depend on, directly or through anything it uses.
+const NETWORK_AND_SHELL: [&str; 5] = ["zenoh", "tokio", "rerun", "prometheus", "minifb"];
+const SYNC_CORE: [&str; 4] = ["blendlab-core", "blendlab-env", "blendlab-agents", "blendlab-perception"];
+
+fn forbidden(name: &str) -> bool {
+    NETWORK_AND_SHELL
+        .iter()
+        .any(|f| name == *f || name.starts_with(&format!("{f}-")) || name.starts_with(&format!("{f}_")))
+}
+
+/// Each package's id to its name and its non-dev dependencies' ids, from `cargo metadata`.
+fn dependency_graph() -> (BTreeMap<String, String>, BTreeMap<String, Vec<String>>) {
+    // Only this platform's dependencies: every platform's would need downloads (and a Windows
+    // or Android crate is not what links here).
+    let rustc = Command::new("rustc").arg("-vV").output().expect("rustc -vV");
+    let host = String::from_utf8_lossy(&rustc.stdout)
+        .lines()
+        .find_map(|l| l.strip_prefix("host: ").map(str::to_string))
+        .expect("rustc names its host");
+    let output = Command::new(env!("CARGO"))
+        .args(["metadata", "--format-version", "1", "--locked", "--offline", "--filter-platform", &host])
+        .current_dir(repo_root())
+        .output()
+        .expect("cargo metadata runs");
+    assert!(output.status.success(), "cargo metadata: {}", String::from_utf8_lossy(&output.stderr));
+    let metadata: serde_json::Value = serde_json::from_slice(&output.stdout).expect("cargo metadata prints JSON");
+    let names = metadata["packages"]
+        .as_array()
+        .expect("packages")
+        .iter()
+        .map(|p| (p["id"].as_str().unwrap_or_default().to_string(), p["name"].as_str().unwrap_or_default().to_string()))
+        .collect();
+    let deps = metadata["resolve"]["nodes"]
+        .as_array()
+        .expect("resolve.nodes")
+        .iter()
+        .map(|node| {
+            let linked = node["deps"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .filter(|d| d["dep_kinds"].as_array().into_iter().flatten().any(|k| k["kind"].as_str() != Some("dev")))
+                .map(|d| d["pkg"].as_str().unwrap_or_default().to_string())
+                .collect();
+            (node["id"].as_str().unwrap_or_default().to_string(), linked)
+        })
+        .collect();
+    (names, deps)
+}
+
+/// Every forbidden package `root` reaches, each with the chain that reaches it.
+fn forbidden_reached(root: &str) -> Vec<String> {
+    let (names, deps) = dependency_graph();
+    let Some(start) = names.iter().find(|(_, n)| n.as_str() == root).map(|(id, _)| id.clone()) else {
+        panic!("no package `{root}` in the workspace");
+    };
+    let mut chains = BTreeMap::from([(start.clone(), vec![root.to_string()])]);
+    let mut queue = vec![start];
+    let mut found = BTreeSet::new();
+    while let Some(id) = queue.pop() {
+        for dep in deps.get(&id).into_iter().flatten() {
+            if chains.contains_key(dep) {
+                continue;
+            }
+            let mut chain = chains[&id].clone();
+            let name = names.get(dep).cloned().unwrap_or_default();
+            chain.push(name.clone());
+            if forbidden(&name) {
+                found.insert(chain.join(" -> "));
+            }
+            chains.insert(dep.clone(), chain);
+            queue.push(dep.clone());
+        }
+    }
+    found.into_iter().collect()
+}
+
+#[test]
+fn the_sync_core_never_depends_on_the_network_or_the_shell() {
+    let offending: Vec<String> = SYNC_CORE.iter().flat_map(|p| forbidden_reached(p)).collect();
+    assert!(offending.is_empty(), "the sync core reaches packages it must not:\n{}", offending.join("\n"));
+}
+
+#[test]
+fn the_shell_does_depend_on_the_network() {
+    // The guard above is only worth something if it sees what it looks for where it is.
+    let reached = forbidden_reached("blendlab-orchestrator");
+    for name in NETWORK_AND_SHELL {
+        assert!(reached.iter().any(|chain| chain.split(" -> ").any(|n| n == name)), "{name} not seen in {reached:?}");
+    }
+}
+
+/// Every crate root of the workspace (the binary's own modules under `cli/` included).
+const CRATE_ROOTS: [&str; 10] = [
+    "rng/src/lib.rs",
+    "env/src/lib.rs",
+    "agents/src/lib.rs",
+    "perception/src/lib.rs",
+    "core/src/lib.rs",
+    "orchestrator/src/lib.rs",
+    "orchestrator/src/main.rs",
+    "build-support/src/lib.rs",
+    "tests/src/lib.rs",
+    "orchestrator/examples/learner_tune.rs",
+];
+
+#[test]
+fn no_crate_has_an_import_cycle_between_its_modules() {
+    let mut report = Vec::new();
+    for root in CRATE_ROOTS {
+        let graph = ModGraph::read(&repo_root().join(root)).expect(root);
+        for cycle in graph.cycles() {
+            let names: Vec<String> =
+                cycle.iter().map(|m| if m.is_empty() { "<root>".into() } else { m.join("::") }).collect();
+            report.push(format!("{root}: {}", names.join(" <-> ")));
+        }
+    }
+    assert!(report.is_empty(), "import cycles (each a set of modules that reach each other):\n{}", report.join("\n"));
+}
+
+#[test]
+fn the_cycle_check_sees_the_modules_and_imports_that_exist() {
+    let graph = ModGraph::read(&repo_root().join("core/src/lib.rs")).expect("core");
+    let m = |s: &str| s.split("::").map(str::to_string).collect::<Vec<_>>();
+    assert!(graph.files.contains_key(&m("subjects::trial")), "{:?}", graph.files.keys());
+    assert!(
+        graph.edges[&m("session")].contains(&m("protocol")),
+        "session names the protocol: {:?}",
+        graph.edges[&m("session")]
+    );
+}
