@@ -8,9 +8,11 @@
 pub mod agent;
 pub mod deployment;
 pub mod latency;
+pub mod memory;
 pub mod protocol;
 pub mod record;
 pub mod results;
+pub mod run;
 pub mod session;
 pub mod study;
 pub mod subjects;

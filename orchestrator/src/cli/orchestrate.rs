@@ -268,7 +268,7 @@ pub fn eval(command: EvalCommand) -> anyhow::Result<ExitCode> {
         bail!("--kind k-fold needs --k between 2 and the study's {} subjects", study.subjects.len());
     }
     let spinner = super::spinner(!args.json, "training and evaluating cross-subject agents");
-    let baselines = blendlab_orchestrator::jobs::run::study_baselines(&study)?;
+    let baselines = blendlab_core::run::study_baselines(&study)?;
     let mut reports = Vec::new();
     for (i, job) in jobs.iter().enumerate() {
         reports.push(run_job(&study, job, i, &dir.recordings(), &baselines).map_err(anyhow::Error::msg)?);

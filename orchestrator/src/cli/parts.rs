@@ -242,7 +242,7 @@ pub async fn station(args: StationArgs) -> anyhow::Result<ExitCode> {
         let subject = subject.clone();
         let (report, result) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
             let session = client(&args.connect, &study, args.credentials.as_deref())?;
-            let session_id = blendlab_orchestrator::jobs::run::session_id(&subject);
+            let session_id = blendlab_core::run::session_id(&subject);
             let outcome = blendlab_orchestrator::station::human::run_human_session(
                 &session,
                 &study,

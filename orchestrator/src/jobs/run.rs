@@ -9,7 +9,6 @@ use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use blendlab_agents::autopilot::builtin_policy;
-use blendlab_perception::separability::face_separability;
 
 use crate::learner::service::{LearnerOptions, LearnerReport, run_learner};
 use crate::net;
@@ -17,10 +16,10 @@ use crate::station::link::{ZenohStationLink, open_outbox};
 use crate::telemetry::Metrics;
 use crate::telemetry::viz::VizBridge;
 use blendlab_core::record::SessionResult;
-use blendlab_core::results::{StudyResults, merge_seeds};
+use blendlab_core::results::StudyResults;
+use blendlab_core::run::{StudyRunError, run_study, session_id};
 use blendlab_core::session::run_session;
 use blendlab_core::study::{ResolvedSubject, Study};
-use blendlab_core::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -30,18 +29,12 @@ pub enum RunError {
     Station(#[from] blendlab_core::session::StationError),
     #[error("{0}")]
     Learner(#[from] crate::learner::service::LearnerError),
-    #[error("baselines of `{subject}`: {message}")]
-    Baselines { subject: String, message: String },
+    #[error("{0}")]
+    Study(#[from] StudyRunError),
     #[error("{path}: {message}")]
     Output { path: String, message: String },
     #[error("{0}")]
     Thread(String),
-}
-
-/// The session id of a subject's (only) session in this studies; the orchestrator
-/// will number re-runs.
-pub fn session_id(subject: &ResolvedSubject) -> String {
-    format!("{}-1", subject.id)
 }
 
 /// Runs the sessions of `subjects` on `session`, one thread per station, and returns their
@@ -130,42 +123,6 @@ pub fn run_stations_durable(
 /// How long the stations' session stays open after their last status.
 const FINAL_STATUS_LINGER: std::time::Duration = std::time::Duration::from_millis(300);
 
-/// The study's evaluation trials: what its stations' evaluation blocks fly.
-pub fn evaluation_settings(study: &Study) -> TrialSettings {
-    let p = &study.file.protocol;
-    TrialSettings {
-        trial_steps: p.evaluation_trial_steps,
-        decision_period_steps: p.decision_period_steps,
-        steps_per_s: p.steps_per_s,
-        trials: p.evaluation_trials,
-        seed: study.evaluation_seed(),
-        tuning_trials: TrialSettings::default().tuning_trials,
-        tuning_seed: study.tuning_seed(),
-        face_rate_hz: study.file.station.face_rate_hz,
-        disturbance: p.evaluation_disturbance().kind(),
-    }
-}
-
-/// Every subject's baselines on the study's evaluation trials (the ones its stations fly).
-pub fn study_baselines(study: &Study) -> Result<Vec<ProfileBaselines>, RunError> {
-    let settings = evaluation_settings(study);
-    let autopilot =
-        builtin_policy(tch::Device::Cpu).map_err(|e| RunError::Thread(format!("loading the autopilot: {e}")))?;
-    study
-        .subjects
-        .iter()
-        .map(|s| {
-            let fail = |message: String| RunError::Baselines { subject: s.id.clone(), message };
-            let auc = face_separability(&s.profile.face, study.file.station.face_rate_hz, 0.0, 20.0, 0)
-                .map_err(|e| fail(e.to_string()))?
-                .auc;
-            profile_baselines(&s.profile, &autopilot, &settings, auc).map_err(|e| fail(e.to_string()))
-        })
-        .collect()
-}
-
-/// The whole study in this process: the learner and every station on one in-process Zenoh
-/// session, the baselines computed beside them.
 /// What an in-process run writes and serves besides its results.
 #[derive(Clone, Default)]
 pub struct InProcessOptions {
@@ -202,8 +159,7 @@ pub fn run_in_process(
 ) -> Result<(StudyResults, LearnerReport), RunError> {
     let started = Instant::now();
     tch::set_num_threads(study.file.learner.torch_threads);
-    let seeds = study.learner_seeds();
-    let several = seeds.len() > 1;
+    let several = study.learner_seeds().len() > 1;
     let seed_options = |i: usize, seed: u64| InProcessOptions {
         checkpoint_dir: options
             .checkpoint_dir
@@ -214,48 +170,11 @@ pub fn run_in_process(
         viz_viewer: if i == 0 { options.viz_viewer.clone() } else { None },
         threads: 1,
     };
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let (runs, baselines) = std::thread::scope(|scope| {
-        let baselines = scope.spawn(|| study_baselines(study));
-        let workers: Vec<_> = (0..options.threads.clamp(1, seeds.len()))
-            .map(|_| {
-                scope.spawn(|| {
-                    let mut done = Vec::new();
-                    loop {
-                        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                        let Some(&seed) = seeds.get(i) else { break done };
-                        done.push((i, run_one_seed(&study.with_learner_seed(seed), &seed_options(i, seed), progress)));
-                    }
-                })
-            })
-            .collect();
-        let mut runs = workers
-            .into_iter()
-            .map(|w| w.join().map_err(|_| RunError::Thread("a seed's thread panicked".into())))
-            .collect::<Result<Vec<_>, _>>()
-            .map(|per_worker| per_worker.into_iter().flatten().collect::<Vec<_>>());
-        if let Ok(runs) = &mut runs {
-            runs.sort_by_key(|(i, _)| *i);
-        }
-        let baselines = baselines.join().map_err(|_| RunError::Thread("the baselines thread panicked".into()));
-        (runs, baselines)
-    });
-    let mut runs = runs?.into_iter().map(|(_, run)| run).collect::<Result<Vec<_>, _>>()?;
-    let baselines = baselines??;
-    let subjects = study
-        .subjects
-        .iter()
-        .enumerate()
-        .map(|(k, subject)| {
-            let by_seed: Vec<(u64, &SessionResult)> =
-                seeds.iter().copied().zip(runs.iter().map(|(s, _)| &s[k])).collect();
-            merge_seeds(&by_seed, &baselines[k], subject.profile.separable)
-        })
-        .collect();
-    let timing = format!("{:?}", study.file.study.timing).to_lowercase();
-    let mut results = StudyResults::new(study.id(), &timing, subjects);
+    let run_seed =
+        |i: usize, seeded: &Study| run_one_seed(seeded, &seed_options(i, seeded.file.learner.seed), progress);
+    let (mut results, mut learners) = run_study(study, options.threads, &run_seed)?;
     results.wall_s = started.elapsed().as_secs_f64();
-    let (_, learner) = runs.swap_remove(0);
+    let learner = learners.swap_remove(0);
     results.learner = serde_json::to_value(&learner.counts).unwrap_or_default();
     Ok((results, learner))
 }

@@ -1,0 +1,127 @@
+//! A whole study's flow, whatever carries its messages: the baselines once on the study's own
+//! evaluation trials, one run per learner seed (`threads` at a time; each seed's numbers depend
+//! on the seeds alone), and the results merged over the seeds. The transport is the caller's:
+//! `blendlab study run` runs each seed over an in-process Zenoh session, [`crate::memory`] over
+//! memory, and the two give the same numbers.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use blendlab_agents::autopilot::builtin_policy;
+use blendlab_perception::separability::face_separability;
+
+use crate::record::SessionResult;
+use crate::results::{StudyResults, merge_seeds};
+use crate::study::{ResolvedSubject, Study};
+use crate::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StudyRunError {
+    #[error("baselines of `{subject}`: {message}")]
+    Baselines { subject: String, message: String },
+    #[error("loading the autopilot: {0}")]
+    Autopilot(String),
+    #[error("{0}")]
+    Thread(String),
+}
+
+/// The session id of a subject's (only) session in a study run; the orchestrator numbers re-runs.
+pub fn session_id(subject: &ResolvedSubject) -> String {
+    format!("{}-1", subject.id)
+}
+
+/// The study's evaluation trials: what its stations' evaluation blocks fly.
+pub fn evaluation_settings(study: &Study) -> TrialSettings {
+    let p = &study.file.protocol;
+    TrialSettings {
+        trial_steps: p.evaluation_trial_steps,
+        decision_period_steps: p.decision_period_steps,
+        steps_per_s: p.steps_per_s,
+        trials: p.evaluation_trials,
+        seed: study.evaluation_seed(),
+        tuning_trials: TrialSettings::default().tuning_trials,
+        tuning_seed: study.tuning_seed(),
+        face_rate_hz: study.file.station.face_rate_hz,
+        disturbance: p.evaluation_disturbance().kind(),
+    }
+}
+
+/// Every subject's baselines on the study's evaluation trials (the ones its stations fly).
+pub fn study_baselines(study: &Study) -> Result<Vec<ProfileBaselines>, StudyRunError> {
+    let settings = evaluation_settings(study);
+    let autopilot = builtin_policy(tch::Device::Cpu).map_err(|e| StudyRunError::Autopilot(e.to_string()))?;
+    study
+        .subjects
+        .iter()
+        .map(|s| {
+            let fail = |message: String| StudyRunError::Baselines { subject: s.id.clone(), message };
+            let auc = face_separability(&s.profile.face, study.file.station.face_rate_hz, 0.0, 20.0, 0)
+                .map_err(|e| fail(e.to_string()))?
+                .auc;
+            profile_baselines(&s.profile, &autopilot, &settings, auc).map_err(|e| fail(e.to_string()))
+        })
+        .collect()
+}
+
+/// One learner seed's run: the seed's index, and the study with that seed as its only one.
+pub type SeedRunner<'a, T, E> = dyn Fn(usize, &Study) -> Result<(Vec<SessionResult>, T), E> + Sync + 'a;
+
+/// Runs the study once per learner seed through `run_seed`, up to `threads` seeds at a time,
+/// with the baselines beside them; returns the merged results and each seed's extra output `T`
+/// in seed order. The results' wall time is the caller's to fill in.
+pub fn run_study<T: Send, E: Send + From<StudyRunError>>(
+    study: &Study,
+    threads: usize,
+    run_seed: &SeedRunner<'_, T, E>,
+) -> Result<(StudyResults, Vec<T>), E> {
+    let seeds = study.learner_seeds();
+    let next = AtomicUsize::new(0);
+    let (runs, baselines) = std::thread::scope(|scope| {
+        let baselines = scope.spawn(|| study_baselines(study));
+        let workers: Vec<_> = (0..threads.clamp(1, seeds.len()))
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut done = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(&seed) = seeds.get(i) else { break done };
+                        done.push((i, run_seed(i, &study.with_learner_seed(seed))));
+                    }
+                })
+            })
+            .collect();
+        let runs = workers
+            .into_iter()
+            .map(|w| w.join().map_err(|_| StudyRunError::Thread("a seed's thread panicked".into())))
+            .collect::<Result<Vec<_>, _>>();
+        let baselines = baselines.join().map_err(|_| StudyRunError::Thread("the baselines thread panicked".into()));
+        (runs, baselines)
+    });
+    let mut runs: Vec<_> = runs?.into_iter().flatten().collect();
+    runs.sort_by_key(|(i, _)| *i);
+    let runs = runs.into_iter().map(|(_, run)| run).collect::<Result<Vec<_>, E>>()?;
+    let baselines = baselines??;
+    let (sessions, extras): (Vec<_>, Vec<_>) = runs.into_iter().unzip();
+    Ok((study_results(study, &seeds, &sessions, &baselines), extras))
+}
+
+/// Each subject's sessions merged over the seeds (`sessions[seed][subject]`, subjects in the
+/// study's order), scored against its baselines.
+pub fn study_results(
+    study: &Study,
+    seeds: &[u64],
+    sessions: &[Vec<SessionResult>],
+    baselines: &[ProfileBaselines],
+) -> StudyResults {
+    let subjects = study
+        .subjects
+        .iter()
+        .enumerate()
+        .map(|(k, subject)| {
+            let by_seed: Vec<(u64, &SessionResult)> =
+                seeds.iter().copied().zip(sessions.iter().map(|s| &s[k])).collect();
+            merge_seeds(&by_seed, &baselines[k], subject.profile.separable)
+        })
+        .collect();
+    let timing = format!("{:?}", study.file.study.timing).to_lowercase();
+    StudyResults::new(study.id(), &timing, subjects)
+}

@@ -1,0 +1,87 @@
+//! A whole lockstep study, stations and learner, without a network: the session logic and the
+//! agent checked at the core's own layer.
+
+use blendlab_core::memory::{MemoryLearner, run_seed, run_study_in_memory};
+use blendlab_core::session::{StationError, run_session};
+use blendlab_core::study::Study;
+
+/// Three subjects, two of them pooled into one agent (the lockstep order matters), two seeds.
+const STUDY: &str = r#"
+[study]
+id = "in-memory"
+seed = 11
+timing = "lockstep"
+
+[protocol]
+training_trials = 2
+decisions_per_trial = 6
+offline_gradient_steps = 10
+evaluation_trials = 2
+evaluation_trial_steps = 100
+
+[learner]
+learning_starts_transitions = 4
+gradient_steps_per_transition = 1
+batch_size = 8
+hidden = [16, 16]
+seeds = [3, 4]
+
+[[subjects]]
+id = "p00"
+profile = "expressive"
+
+[[subjects]]
+id = "p01"
+profile = "smiler"
+agent = "pool"
+
+[[subjects]]
+id = "p02"
+profile = "noisy-detections"
+agent = "pool"
+"#;
+
+fn study() -> Study {
+    Study::parse(STUDY, "in-memory.toml", None).expect("the study parses")
+}
+
+#[test]
+fn a_lockstep_study_runs_without_a_network_and_every_transition_is_learnt_once() {
+    let study = study().with_learner_seed(3);
+    let (sessions, agents) = run_seed(&study).expect("the study runs over memory");
+    assert_eq!(sessions.len(), 3);
+    for s in &sessions {
+        assert_eq!(s.decisions, 12, "{}: two trials of six decisions", s.subject);
+        assert_eq!(s.stage_means.len(), 2);
+        assert!(s.stage_means.iter().all(|m| m.is_finite()), "{:?}", s.stage_means);
+        assert_eq!(s.lockstep_timeouts, 0);
+        // Each evaluation block flew the policy after that stage's offline phase.
+        assert!(s.evaluation_policy_versions.windows(2).all(|w| w[0] < w[1]), "{:?}", s.evaluation_policy_versions);
+    }
+    let by_agent: Vec<(&str, u64)> = agents.iter().map(|a| (a.agent.as_str(), a.transitions_ingested)).collect();
+    assert_eq!(by_agent, vec![("p00", 12), ("pool", 24)]);
+}
+
+#[test]
+fn the_same_file_gives_the_same_numbers_whatever_the_seed_threads() {
+    let one = run_study_in_memory(&study(), 1).expect("one thread");
+    let two = run_study_in_memory(&study(), 2).expect("two threads");
+    let subjects = |r: &blendlab_core::results::StudyResults| serde_json::to_value(&r.subjects).expect("json");
+    assert_eq!(subjects(&one), subjects(&two));
+    assert_eq!(one.subjects.len(), 3);
+    assert_eq!(one.subjects[0].learner_seeds, vec![3, 4]);
+}
+
+#[test]
+fn a_station_whose_subject_feeds_another_agent_is_refused_by_name() {
+    let study = study();
+    let learner = MemoryLearner::new(&study).expect("learner");
+    let mut stranger = study.subjects[1].clone();
+    stranger.agent = "p00".into();
+    let mut link = learner.connect(&stranger, "p01-1").expect("a link even when refused");
+    let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu).expect("autopilot");
+    match run_session(&study, &stranger, &autopilot, &mut link) {
+        Err(StationError::NoPolicy { reason, .. }) => assert!(reason.contains("p01"), "{reason}"),
+        other => panic!("expected a refused registration, got {other:?}"),
+    }
+}
