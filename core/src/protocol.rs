@@ -1,13 +1,12 @@
 //! The wire protocol: every Zenoh key expression and message type blendlab puts on the network.
 //!
-//! This module is the only place a key is spelled. Everything is rooted at [`ROOT`]; messages
-//! are versioned JSON (serde_json). A Python user of Zenoh reads our streams from the table in
-//! `ARCHITECTURE.md`, which this module must match.
+//! The keys are spelled in [`crate::keyspace`] only (re-exported here for the messages' users);
+//! messages are versioned JSON (serde_json). A Python user of Zenoh reads our streams from the
+//! table in `ARCHITECTURE.md`, which a test checks against the key space.
 
 use serde::{Deserialize, Serialize};
 
-/// Root of every key blendlab publishes under.
-pub const ROOT: &str = "blendlab";
+pub use crate::keyspace::{KeyError, ROOT, StudyKeys, limits, selfcheck, valid_id};
 
 /// Version of the message schemas below; bumped on any incompatible change.
 pub const PROTOCOL_VERSION: u32 = 1;
@@ -15,17 +14,6 @@ pub const PROTOCOL_VERSION: u32 = 1;
 /// Dimensions of the blending task: seven emotion probabilities in, one action out.
 pub const OBS_DIM: usize = 7;
 pub const ACT_DIM: usize = 1;
-
-/// Keys of the connectivity self-check (`blendlab smoke`, `doctor`), one namespace per run so
-/// that two checks on one router never see each other's traffic.
-pub mod selfcheck {
-    pub fn message_key(run_id: &str) -> String {
-        format!("{}/_selfcheck/{run_id}/message", super::ROOT)
-    }
-    pub fn echo_key(run_id: &str) -> String {
-        format!("{}/_selfcheck/{run_id}/echo", super::ROOT)
-    }
-}
 
 /// Sent by a client, on [`selfcheck::message_key`] and as the payload of a get on
 /// [`selfcheck::echo_key`].
@@ -46,28 +34,6 @@ pub struct SelfcheckEcho {
     pub served_by: String,
 }
 
-/// Largest payload of each stream, bytes; larger ones are refused before parsing.
-pub mod limits {
-    pub const GAME_STATE: usize = 2 * 1024;
-    pub const EMOTION: usize = 2 * 1024;
-    pub const DECISION: usize = 2 * 1024;
-    pub const TRANSITION: usize = 4 * 1024;
-    pub const STATUS: usize = 8 * 1024;
-    pub const COMMAND: usize = 8 * 1024;
-    pub const CLOCK: usize = 1024;
-    pub const ACK: usize = 1024;
-    /// A worker's state: a finished session's result with every evaluation trial's reward.
-    pub const WORKER_STATE: usize = 256 * 1024;
-    /// A [256, 256] 7 -> 1 actor is about 270 KB; a margin for wider networks.
-    pub const POLICY: usize = 4 * 1024 * 1024;
-}
-
-/// Study, station, agent and subject ids: 1-64 of `[A-Za-z0-9_-]`, so that no id can add a key
-/// level or a wildcard.
-pub fn valid_id(id: &str) -> bool {
-    (1..=64).contains(&id.len()) && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
-}
-
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum WireError {
     #[error("`{0}` is not a valid id (1-64 of A-Z a-z 0-9 _ -)")]
@@ -86,6 +52,14 @@ pub enum WireError {
     BadPolicyFrame(String),
 }
 
+impl From<KeyError> for WireError {
+    fn from(e: KeyError) -> Self {
+        match e {
+            KeyError::BadId(id) => Self::BadId(id),
+        }
+    }
+}
+
 impl WireError {
     /// A stable label for the rejection counter of each reason.
     pub fn reason(&self) -> &'static str {
@@ -99,134 +73,6 @@ impl WireError {
             Self::BadPolicyFrame(_) => "bad_policy_frame",
         }
     }
-}
-
-/// The key-space of one study (see the table in `ARCHITECTURE.md`).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct StudyKeys {
-    study: String,
-}
-
-impl StudyKeys {
-    pub fn new(study: &str) -> Result<Self, WireError> {
-        if !valid_id(study) {
-            return Err(WireError::BadId(study.into()));
-        }
-        Ok(Self { study: study.into() })
-    }
-
-    pub fn study(&self) -> &str {
-        &self.study
-    }
-
-    fn station(&self, station: &str, stream: &str) -> Result<String, WireError> {
-        if !valid_id(station) {
-            return Err(WireError::BadId(station.into()));
-        }
-        Ok(format!("{ROOT}/{}/station/{station}/{stream}", self.study))
-    }
-
-    fn learner(&self, agent: &str, stream: &str) -> Result<String, WireError> {
-        if !valid_id(agent) {
-            return Err(WireError::BadId(agent.into()));
-        }
-        Ok(format!("{ROOT}/{}/learner/{agent}/{stream}", self.study))
-    }
-
-    pub fn game_state(&self, station: &str) -> Result<String, WireError> {
-        self.station(station, "state")
-    }
-    pub fn emotion(&self, station: &str) -> Result<String, WireError> {
-        self.station(station, "emotion")
-    }
-    pub fn decision(&self, station: &str) -> Result<String, WireError> {
-        self.station(station, "decision")
-    }
-    pub fn transition(&self, station: &str) -> Result<String, WireError> {
-        self.station(station, "transition")
-    }
-    pub fn station_status(&self, station: &str) -> Result<String, WireError> {
-        self.station(station, "status")
-    }
-    pub fn policy(&self, agent: &str) -> Result<String, WireError> {
-        self.learner(agent, "policy")
-    }
-    pub fn learner_status(&self, agent: &str) -> Result<String, WireError> {
-        self.learner(agent, "status")
-    }
-    /// Queryable: a station registers and gets the current policy back.
-    pub fn register(&self, agent: &str) -> Result<String, WireError> {
-        self.learner(agent, "register")
-    }
-    pub fn control(&self, target: &str) -> Result<String, WireError> {
-        if !valid_id(target) {
-            return Err(WireError::BadId(target.into()));
-        }
-        Ok(format!("{ROOT}/{}/control/{target}", self.study))
-    }
-    /// Liveliness tokens: `kind` is `station` or `learner`.
-    pub fn alive(&self, kind: &str, id: &str) -> Result<String, WireError> {
-        if !valid_id(kind) || !valid_id(id) {
-            return Err(WireError::BadId(format!("{kind}/{id}")));
-        }
-        Ok(format!("{ROOT}/{}/alive/{kind}/{id}", self.study))
-    }
-    /// Every transition of the study, for a learner's subscriber.
-    pub fn all_transitions(&self) -> String {
-        format!("{ROOT}/{}/station/*/transition", self.study)
-    }
-    /// Queryable of the study's reference clock (clock alignment, see `crate::clock`).
-    pub fn clock(&self) -> String {
-        format!("{ROOT}/{}/clock", self.study)
-    }
-    /// The learner's acknowledgements of a station's transitions.
-    pub fn ack(&self, station: &str) -> Result<String, WireError> {
-        self.station(station, "ack")
-    }
-    /// A station's clock offset to the reference, as it measures it.
-    pub fn station_clock(&self, station: &str) -> Result<String, WireError> {
-        self.station(station, "clock")
-    }
-    /// Every agent's register queryable, for the learner that hosts them.
-    pub fn all_registers(&self) -> String {
-        format!("{ROOT}/{}/learner/*/register", self.study)
-    }
-    /// Every station's status, for learners and orchestrators.
-    pub fn all_station_status(&self) -> String {
-        format!("{ROOT}/{}/station/*/status", self.study)
-    }
-    /// Queryable of a station worker (`blendlab station --worker`): the orchestrator's
-    /// [`WorkerCommand`]s, answered with a [`WorkerState`].
-    pub fn worker_command(&self, worker: &str) -> Result<String, WireError> {
-        if !valid_id(worker) {
-            return Err(WireError::BadId(worker.into()));
-        }
-        Ok(format!("{ROOT}/{}/worker/{worker}/command", self.study))
-    }
-    /// Every station worker's liveliness token (the orchestrator's discovery).
-    pub fn all_workers_alive(&self) -> String {
-        format!("{ROOT}/{}/alive/worker/*", self.study)
-    }
-
-    /// Queryable of every machine that holds a subject's data (the learner, station workers):
-    /// `blendlab study forget` asks with a [`ForgetRequest`]; each answers a [`ForgetReply`].
-    pub fn forget(&self) -> String {
-        format!("{ROOT}/{}/forget", self.study)
-    }
-
-    /// Every learner's liveliness token: a station resends what is waiting when one appears.
-    pub fn all_learners_alive(&self) -> String {
-        format!("{ROOT}/{}/alive/learner/*", self.study)
-    }
-    /// Every key of the study (recorders, viewers).
-    pub fn everything(&self) -> String {
-        format!("{ROOT}/{}/**", self.study)
-    }
-}
-
-/// The id at the station or agent level of a study key (`blendlab/<study>/<kind>/<id>/...`).
-pub fn id_in_key(key: &str) -> Option<&str> {
-    key.split('/').nth(3)
 }
 
 /// What every study message carries, flattened beside its body. Unknown fields are ignored

@@ -145,14 +145,7 @@ impl<L: StationLink> Session<'_, L> {
     }
 
     fn adopt(&mut self, header: PolicyHeader, bytes: &[u8]) -> Result<(), StationError> {
-        let snapshot = &bytes[bytes.len() - header.snapshot_bytes as usize..];
-        let policy = Policy::from_snapshot(snapshot, OBS_DIM, ACT_DIM, tch::Device::Cpu).map_err(|e| {
-            StationError::BadPolicy {
-                station: self.subject.station.clone(),
-                agent: self.subject.agent.clone(),
-                message: e.to_string(),
-            }
-        })?;
+        let policy = policy_from_frame(self.subject, &header, bytes)?;
         self.status.policy_version = header.policy_version;
         if header.published_unix_s > 0.0 && self.adoption_ms.len() < MAX_LATENCY_SAMPLES {
             self.adoption_ms.push((unix_now_s() - header.published_unix_s) * 1e3);
@@ -181,9 +174,11 @@ impl<L: StationLink> Session<'_, L> {
             Some((header, bytes)) => self.adopt(header, &bytes),
             None => {
                 self.status.lockstep_timeouts += 1;
-                eprintln!(
+                tracing::warn!(
                     "station {}: no policy of agent {} arrived within {timeout:?}; going on with version {}",
-                    self.subject.station, self.subject.agent, self.held.header.policy_version
+                    self.subject.station,
+                    self.subject.agent,
+                    self.held.header.policy_version
                 );
                 Ok(())
             }
@@ -391,7 +386,7 @@ pub fn run_session_with<L: StationLink>(
     if let Err(StationError::Aborted { .. }) = &outcome {
         let left = link.settle(Duration::from_secs_f64(study.file.station.final_ack_timeout_s))?;
         if left > 0 {
-            eprintln!(
+            tracing::warn!(
                 "station {}: aborted with {left} transitions unacknowledged (kept in the outbox)",
                 subject.station
             );
@@ -409,7 +404,52 @@ fn session_body<L: StationLink>(
     on_stage: &mut dyn FnMut(&StageRecord),
     front: &mut dyn FrontEnd,
 ) -> Result<SessionResult, StationError> {
-    let p = study.file.protocol.clone();
+    let mut s = register(study, subject, autopilot, link, front)?;
+    let mut actions = match first_stage {
+        0 => Rng::derived(subject.seed, ACTION_STREAM),
+        n => Rng::derived(Rng::derived(subject.seed, ACTION_STREAM).next_u64(), u64::from(n)),
+    };
+    let mut pacer = Pacer::new(study.file.station.pace, study.file.protocol.steps_per_s);
+    let mut result = empty_result(subject, first_stage);
+    for t in first_stage..study.file.protocol.training_trials {
+        s.status.trial = t;
+        let record = if s.held.header.offline_done_trials > t {
+            // The interrupted session finished this trial's training: evaluate only.
+            s.set_state("evaluating")?;
+            let rewards = evaluate(&mut s, &mut pacer, t)?;
+            StageRecord {
+                stage: t,
+                training_reward: None,
+                evaluation_rewards: rewards,
+                policy_version: s.held.header.policy_version,
+            }
+        } else {
+            s.train_stage(t, &mut actions, &mut pacer, &mut result)?
+        };
+        push_stage(&mut result, &record);
+        on_stage(&record);
+    }
+    s.finish(result)
+}
+
+/// The snapshot at the end of a policy frame as a policy this station can fly.
+fn policy_from_frame(subject: &ResolvedSubject, header: &PolicyHeader, bytes: &[u8]) -> Result<Policy, StationError> {
+    let snapshot = &bytes[bytes.len() - header.snapshot_bytes as usize..];
+    Policy::from_snapshot(snapshot, OBS_DIM, ACT_DIM, tch::Device::Cpu).map_err(|e| StationError::BadPolicy {
+        station: subject.station.clone(),
+        agent: subject.agent.clone(),
+        message: e.to_string(),
+    })
+}
+
+/// Registers the session with its agent and holds the policy the learner answers with.
+fn register<'a, L: StationLink>(
+    study: &'a Study,
+    subject: &'a ResolvedSubject,
+    autopilot: &'a A2cPolicy,
+    link: &'a mut L,
+    front: &'a mut dyn FrontEnd,
+) -> Result<Session<'a, L>, StationError> {
     let register_timeout = Duration::from_secs_f64(study.file.station.register_timeout_s);
     let mut status = StationStatusBody::new("registering", &subject.agent);
     front.state("registering");
@@ -421,15 +461,9 @@ fn session_body<L: StationLink>(
         waited: register_timeout,
         reason: link.registration_refused().unwrap_or_else(|| "is the learner running?".into()),
     })?;
-    let snapshot = &bytes[bytes.len() - header.snapshot_bytes as usize..];
-    let policy =
-        Policy::from_snapshot(snapshot, OBS_DIM, ACT_DIM, tch::Device::Cpu).map_err(|e| StationError::BadPolicy {
-            station: subject.station.clone(),
-            agent: subject.agent.clone(),
-            message: e.to_string(),
-        })?;
+    let policy = policy_from_frame(subject, &header, &bytes)?;
     status.policy_version = header.policy_version;
-    let mut s = Session {
+    Ok(Session {
         study,
         subject,
         autopilot,
@@ -442,15 +476,11 @@ fn session_body<L: StationLink>(
         adoption_ms: Vec::new(),
         decided_at: None,
         unpublished_decision: None,
-    };
+    })
+}
 
-    let lockstep = study.file.study.timing == Timing::Lockstep;
-    let mut actions = match first_stage {
-        0 => Rng::derived(subject.seed, ACTION_STREAM),
-        n => Rng::derived(Rng::derived(subject.seed, ACTION_STREAM).next_u64(), u64::from(n)),
-    };
-    let mut pacer = Pacer::new(study.file.station.pace, p.steps_per_s);
-    let mut result = SessionResult {
+fn empty_result(subject: &ResolvedSubject, first_stage: u32) -> SessionResult {
+    SessionResult {
         subject: subject.id.clone(),
         profile: subject.profile.name.clone(),
         agent: subject.agent.clone(),
@@ -469,108 +499,125 @@ fn session_body<L: StationLink>(
         resent_transitions: 0,
         decision_to_applied_ms: LatencyStats::default(),
         policy_adoption_ms: LatencyStats::default(),
-    };
-    let dpt = u64::from(p.decisions_per_trial);
-    for t in first_stage..p.training_trials {
-        s.status.trial = t;
-        if s.held.header.offline_done_trials > t {
-            // The interrupted session finished this trial's training: evaluate only.
-            s.set_state("evaluating")?;
-            let rewards = evaluate(&mut s, &mut pacer, t)?;
-            let record = StageRecord {
-                stage: t,
-                training_reward: None,
-                evaluation_rewards: rewards,
-                policy_version: s.held.header.policy_version,
-            };
-            push_stage(&mut result, &record);
-            on_stage(&record);
-            continue;
-        }
-        s.set_state("training")?;
-        s.front.before_trial("training", t, t)?;
-        let mut trial = s.new_trial(trial_seed(training_seed_block(subject.seed), t), false)?;
+    }
+}
+
+impl<L: StationLink> Session<'_, L> {
+    /// Training trial `t` (a decision and a transition per window), its offline phase, and the
+    /// evaluation block after it.
+    fn train_stage(
+        &mut self,
+        t: u32,
+        actions: &mut Rng,
+        pacer: &mut Pacer,
+        result: &mut SessionResult,
+    ) -> Result<StageRecord, StationError> {
+        let p = self.study.file.protocol.clone();
+        self.set_state("training")?;
+        self.front.before_trial("training", t, t)?;
+        let mut trial = self.new_trial(trial_seed(training_seed_block(self.subject.seed), t), false)?;
         let mut trial_reward = 0.0;
-        for d in 0..dpt {
-            let index = u64::from(t) * dpt + d;
-            if lockstep && index > 0 {
-                s.wait_for(&|h: &PolicyHeader| h.ingested_through.is_some_and(|i| i + 1 >= index))?;
-            } else if !lockstep {
-                s.poll_newer()?;
-            }
-            let (probs, age_s) = s.emotion(&trial);
-            let obs = probs.to_vec();
-            let action = if s.held.header.warmup {
-                vec![actions.uniform(-1.0, 1.0) as f32]
-            } else {
-                s.held.policy.sample(&obs, &mut actions).map_err(|e| s.err(e))?
-            };
-            s.decided_at = Some(Instant::now());
-            let human = action.first().copied().unwrap_or(0.0) > 0.0;
-            let stale_now = age_s > study.file.station.stale_emotion_s;
-            s.status.decision_index = index;
-            s.unpublished_decision = Some(DecisionBody {
-                decision_index: index,
-                game_step: trial.game_step(),
-                action: action.first().copied().unwrap_or(0.0),
-                controller: if human && !stale_now { "human" } else { "autopilot" }.into(),
-                policy_version: s.held.header.policy_version,
-                stale_emotion: stale_now,
-            });
-            if let Some(decision) = &s.unpublished_decision {
-                s.front.decided(decision, trial.disturbed());
-            }
-            result.decisions += 1;
-            result.human_decisions += u64::from(human);
-            let reward =
-                s.window(&mut trial, p.decision_period_steps, !human, "training", t, &mut trial_reward, &mut pacer)?;
-            s.link.publish_transition(TransitionBody {
-                agent: subject.agent.clone(),
-                decision_index: index,
-                obs,
-                action,
-                reward: reward as f32,
-                next_obs: s.emotion(&trial).0.to_vec(),
-                // The blending task never terminates: landers restart inside the trial.
-                terminated: false,
-                truncated: d + 1 == dpt,
-                partial_trial: false,
-            })?;
+        for d in 0..p.decisions_per_trial {
+            self.training_window(&mut trial, t, d, actions, pacer, result, &mut trial_reward)?;
         }
-        let steps = dpt * u64::from(p.decision_period_steps);
+        let steps = u64::from(p.decisions_per_trial) * u64::from(p.decision_period_steps);
         let training_reward = trial_reward * 1000.0 / steps as f64;
 
-        s.set_state("offline_wait")?;
+        self.set_state("offline_wait")?;
         let done = t + 1;
-        s.wait_for(&|h: &PolicyHeader| h.offline_done_trials >= done)?;
-        s.set_state("evaluating")?;
-        let rewards = evaluate(&mut s, &mut pacer, t)?;
-        let record = StageRecord {
+        self.wait_for(&|h: &PolicyHeader| h.offline_done_trials >= done)?;
+        self.set_state("evaluating")?;
+        let rewards = evaluate(self, pacer, t)?;
+        Ok(StageRecord {
             stage: t,
             training_reward: Some(training_reward),
             evaluation_rewards: rewards,
-            policy_version: s.held.header.policy_version,
+            policy_version: self.held.header.policy_version,
+        })
+    }
+
+    /// Decision `d` of training trial `t`: the policy (the one lockstep says, or the newest)
+    /// decides from the emotion sample, the window is flown, its transition sent.
+    #[allow(clippy::too_many_arguments)]
+    fn training_window(
+        &mut self,
+        trial: &mut BlendingTrial,
+        t: u32,
+        d: u32,
+        actions: &mut Rng,
+        pacer: &mut Pacer,
+        result: &mut SessionResult,
+        trial_reward: &mut f64,
+    ) -> Result<(), StationError> {
+        let p = &self.study.file.protocol;
+        let (dpt, period) = (u64::from(p.decisions_per_trial), p.decision_period_steps);
+        let index = u64::from(t) * dpt + u64::from(d);
+        if self.study.file.study.timing == Timing::Lockstep {
+            if index > 0 {
+                self.wait_for(&|h: &PolicyHeader| h.ingested_through.is_some_and(|i| i + 1 >= index))?;
+            }
+        } else {
+            self.poll_newer()?;
+        }
+        let (probs, age_s) = self.emotion(trial);
+        let obs = probs.to_vec();
+        let action = if self.held.header.warmup {
+            vec![actions.uniform(-1.0, 1.0) as f32]
+        } else {
+            self.held.policy.sample(&obs, actions).map_err(|e| self.err(e))?
         };
-        push_stage(&mut result, &record);
-        on_stage(&record);
+        self.decided_at = Some(Instant::now());
+        let human = action.first().copied().unwrap_or(0.0) > 0.0;
+        let stale_now = age_s > self.study.file.station.stale_emotion_s;
+        self.status.decision_index = index;
+        let decision = DecisionBody {
+            decision_index: index,
+            game_step: trial.game_step(),
+            action: action.first().copied().unwrap_or(0.0),
+            controller: if human && !stale_now { "human" } else { "autopilot" }.into(),
+            policy_version: self.held.header.policy_version,
+            stale_emotion: stale_now,
+        };
+        self.front.decided(&decision, trial.disturbed());
+        self.unpublished_decision = Some(decision);
+        result.decisions += 1;
+        result.human_decisions += u64::from(human);
+        let reward = self.window(trial, period, !human, "training", t, trial_reward, pacer)?;
+        self.link.publish_transition(TransitionBody {
+            agent: self.subject.agent.clone(),
+            decision_index: index,
+            obs,
+            action,
+            reward: reward as f32,
+            next_obs: self.emotion(trial).0.to_vec(),
+            // The blending task never terminates: landers restart inside the trial.
+            terminated: false,
+            truncated: u64::from(d) + 1 == dpt,
+            partial_trial: false,
+        })
     }
-    let final_wait = Duration::from_secs_f64(study.file.station.final_ack_timeout_s);
-    result.unacknowledged_transitions = s.link.settle(final_wait)?;
-    if result.unacknowledged_transitions > 0 {
-        eprintln!(
-            "station {}: {} transitions still unacknowledged after {final_wait:?}",
-            subject.station, result.unacknowledged_transitions
-        );
+
+    /// The end of the session: what the learner has not acknowledged, the counts, `done`.
+    fn finish(mut self, mut result: SessionResult) -> Result<SessionResult, StationError> {
+        let final_wait = Duration::from_secs_f64(self.study.file.station.final_ack_timeout_s);
+        result.unacknowledged_transitions = self.link.settle(final_wait)?;
+        if result.unacknowledged_transitions > 0 {
+            tracing::warn!(
+                "station {}: {} transitions still unacknowledged after {final_wait:?}",
+                self.subject.station,
+                result.unacknowledged_transitions
+            );
+        }
+        result.resent_transitions = self.link.resent();
+        result.stale_steps = self.status.stale_steps_total;
+        result.lockstep_timeouts = self.status.lockstep_timeouts;
+        result.rejected_messages = self.link.rejected();
+        result.decision_to_applied_ms = summarise(&self.decision_ms);
+        result.policy_adoption_ms = summarise(&self.adoption_ms);
+        self.status.stage_means = Some(result.stage_means.clone());
+        self.set_state("done")?;
+        Ok(result)
     }
-    result.resent_transitions = s.link.resent();
-    result.stale_steps = s.status.stale_steps_total;
-    result.lockstep_timeouts = s.status.lockstep_timeouts;
-    result.rejected_messages = s.link.rejected();
-    result.decision_to_applied_ms = summarise(&s.decision_ms);
-    result.policy_adoption_ms = summarise(&s.adoption_ms);
-    s.status.stage_means = Some(result.stage_means.clone());
-    s.set_state("done")?;
-    Ok(result)
 }
 
 /// The evaluation block after training stage `stage`: the deterministic policy on the study's

@@ -491,131 +491,170 @@ impl Study {
     /// Parses and checks a study; `source` names it in errors, `base_dir` resolves
     /// `profiles_file`.
     pub fn parse(text: &str, source: &str, base_dir: Option<&Path>) -> Result<Self, StudyError> {
-        let at = |span: Option<std::ops::Range<usize>>, reason: String| StudyError::Invalid {
-            file: source.into(),
-            line: span.map_or(1, |s| line_of(text, s.start)),
-            reason,
-        };
-        let mut file: StudyFile = toml::from_str(text).map_err(|e| at(e.span(), e.message().to_string()))?;
+        let here = Locator { text, source };
+        let mut file: StudyFile = toml::from_str(text).map_err(|e| here.at(e.span(), e.message().to_string()))?;
         if let Some(dir) = base_dir {
-            let d = &mut file.deployment;
-            for path in [
-                &mut d.tls_root_ca_file,
-                &mut d.tls_router_certificate_file,
-                &mut d.tls_router_private_key_file,
-                &mut d.credentials_file,
-            ]
-            .into_iter()
-            .flatten()
-            {
-                if path.is_relative() {
-                    *path = dir.join(&*path);
-                }
-            }
+            resolve_deployment_paths(&mut file.deployment, dir);
         }
-        // Where a field sits, for the checks below that serde cannot do.
-        let line_for = |needle: &str, nth: usize| -> Option<std::ops::Range<usize>> {
-            text.match_indices(needle).nth(nth).map(|(i, _)| i..i)
-        };
-        let s = &file.study;
-        if s.format_version != STUDY_FORMAT_VERSION {
-            return Err(at(
-                line_for("format_version", 0),
-                format!("format_version {} (this build reads {STUDY_FORMAT_VERSION})", s.format_version),
-            ));
-        }
-        if !valid_id(&s.id) {
-            return Err(at(line_for("id", 0), format!("study id `{}` is not 1-64 of A-Z a-z 0-9 _ -", s.id)));
-        }
-        check_numbers(&file).map_err(|(field, reason)| at(line_for(field, 0), format!("`{field}` {reason}")))?;
-
-        let mut profiles = builtin_profiles().map_err(|e| at(None, e.to_string()))?;
-        if let Some(extra) = &file.profiles_file {
-            let path = base_dir.map_or_else(|| extra.clone(), |d| d.join(extra));
-            let loaded = load_profiles(&path).map_err(|e| at(line_for("profiles_file", 0), e.to_string()))?;
-            profiles.retain(|p| !loaded.iter().any(|l| l.name == p.name));
-            profiles.extend(loaded);
-        }
-        if file.subjects.is_empty() {
-            return Err(at(None, "a study needs at least one [[subjects]] entry".into()));
-        }
-        let mut subjects = Vec::new();
-        for (i, entry) in file.subjects.iter().enumerate() {
-            let here = line_for("[[subjects]]", i);
-            let profile = profiles.iter().find(|p| p.name == entry.profile).ok_or_else(|| {
-                let known: Vec<&str> = profiles.iter().map(|p| p.name.as_str()).collect();
-                at(
-                    line_for(&format!("\"{}\"", entry.profile), 0).or(here.clone()),
-                    format!(
-                        "subject `{}`: unknown profile `{}` (known: {})",
-                        entry.id,
-                        entry.profile,
-                        known.join(", ")
-                    ),
-                )
-            })?;
-            let agent = entry.agent.clone().unwrap_or_else(|| entry.id.clone());
-            let station = entry.station.clone().unwrap_or_else(|| format!("st-{}", entry.id));
-            let pin = entry.worker.iter().map(|w| ("worker", w));
-            for (what, id) in
-                [("subject id", &entry.id), ("agent", &agent), ("station", &station)].into_iter().chain(pin)
-            {
-                if !valid_id(id) {
-                    return Err(at(here.clone(), format!("{what} `{id}` is not 1-64 of A-Z a-z 0-9 _ -")));
-                }
-            }
-            if subjects.iter().any(|s: &ResolvedSubject| s.id == entry.id) {
-                return Err(at(here, format!("subject `{}` appears twice", entry.id)));
-            }
-            if subjects.iter().any(|s: &ResolvedSubject| s.station == station) {
-                return Err(at(here, format!("station `{station}` is given two subjects")));
-            }
-            let seed = entry.seed.unwrap_or_else(|| Rng::derived(s.seed, i as u64 + 1).next_u64());
-            let worker = entry.worker.clone();
-            subjects.push(ResolvedSubject {
-                id: entry.id.clone(),
-                profile: profile.clone(),
-                agent,
-                station,
-                seed,
-                worker,
-            });
-        }
-        for (i, job) in file.cross_subject.iter().enumerate() {
-            let here = line_for("[[cross_subject]]", i);
-            for id in job.subjects.iter().flatten() {
-                if !subjects.iter().any(|s| &s.id == id) {
-                    return Err(at(
-                        line_for(&format!("\"{id}\""), 0).or(here.clone()),
-                        format!("cross_subject job {}: no subject `{id}` in this study", i + 1),
-                    ));
-                }
-            }
-            let n = job.subjects.as_ref().map_or(subjects.len(), Vec::len);
-            if n < 2 {
-                return Err(at(here, format!("cross_subject job {}: needs at least 2 subjects, has {n}", i + 1)));
-            }
-            match (job.kind, job.k) {
-                (CrossSubjectKind::KFold, None) => {
-                    return Err(at(here, format!("cross_subject job {}: k_fold needs `k`", i + 1)));
-                }
-                (CrossSubjectKind::KFold, Some(k)) if k < 2 || k as usize > n => {
-                    return Err(at(
-                        line_for("k =", i).or(here),
-                        format!("cross_subject job {}: `k` = {k} must be 2..={n} (its subjects)", i + 1),
-                    ));
-                }
-                (kind, Some(_)) if kind != CrossSubjectKind::KFold => {
-                    return Err(at(here, format!("cross_subject job {}: `k` is for k_fold only", i + 1)));
-                }
-                _ => {}
-            }
-            if job.gradient_steps == Some(0) || job.evaluation_trials == Some(0) {
-                return Err(at(here, format!("cross_subject job {}: counts must be at least 1", i + 1)));
-            }
-        }
+        check_header(&file, &here)?;
+        check_numbers(&file)
+            .map_err(|(field, reason)| here.at(here.line_for(field, 0), format!("`{field}` {reason}")))?;
+        let profiles = profiles_for(&file, base_dir, &here)?;
+        let subjects = resolve_subjects(&file, &profiles, &here)?;
+        check_cross_subject_jobs(&file, &subjects, &here)?;
         Ok(Self { file, subjects, source: source.into() })
     }
+}
+
+/// Where in a study file's text a finding is, for errors that name file and line.
+struct Locator<'a> {
+    text: &'a str,
+    source: &'a str,
+}
+
+impl Locator<'_> {
+    fn at(&self, span: Option<std::ops::Range<usize>>, reason: String) -> StudyError {
+        StudyError::Invalid { file: self.source.into(), line: span.map_or(1, |s| line_of(self.text, s.start)), reason }
+    }
+
+    /// Where a field sits, for the checks that serde cannot do: the `nth` occurrence of `needle`.
+    fn line_for(&self, needle: &str, nth: usize) -> Option<std::ops::Range<usize>> {
+        self.text.match_indices(needle).nth(nth).map(|(i, _)| i..i)
+    }
+}
+
+/// The deployment's files are relative to the study file.
+fn resolve_deployment_paths(d: &mut crate::deployment::DeploymentSection, dir: &Path) {
+    for path in [
+        &mut d.tls_root_ca_file,
+        &mut d.tls_router_certificate_file,
+        &mut d.tls_router_private_key_file,
+        &mut d.credentials_file,
+    ]
+    .into_iter()
+    .flatten()
+    {
+        if path.is_relative() {
+            *path = dir.join(&*path);
+        }
+    }
+}
+
+fn check_header(file: &StudyFile, here: &Locator<'_>) -> Result<(), StudyError> {
+    let s = &file.study;
+    if s.format_version != STUDY_FORMAT_VERSION {
+        return Err(here.at(
+            here.line_for("format_version", 0),
+            format!("format_version {} (this build reads {STUDY_FORMAT_VERSION})", s.format_version),
+        ));
+    }
+    if !valid_id(&s.id) {
+        return Err(here.at(here.line_for("id", 0), format!("study id `{}` is not 1-64 of A-Z a-z 0-9 _ -", s.id)));
+    }
+    Ok(())
+}
+
+/// The built-in profiles, with the file's `profiles_file` replacing or adding to them by name.
+fn profiles_for(
+    file: &StudyFile,
+    base_dir: Option<&Path>,
+    here: &Locator<'_>,
+) -> Result<Vec<SubjectProfile>, StudyError> {
+    let mut profiles = builtin_profiles().map_err(|e| here.at(None, e.to_string()))?;
+    if let Some(extra) = &file.profiles_file {
+        let path = base_dir.map_or_else(|| extra.clone(), |d| d.join(extra));
+        let loaded = load_profiles(&path).map_err(|e| here.at(here.line_for("profiles_file", 0), e.to_string()))?;
+        profiles.retain(|p| !loaded.iter().any(|l| l.name == p.name));
+        profiles.extend(loaded);
+    }
+    Ok(profiles)
+}
+
+/// Every `[[subjects]]` entry with its profile found, its ids checked and its defaults filled.
+fn resolve_subjects(
+    file: &StudyFile,
+    profiles: &[SubjectProfile],
+    here: &Locator<'_>,
+) -> Result<Vec<ResolvedSubject>, StudyError> {
+    if file.subjects.is_empty() {
+        return Err(here.at(None, "a study needs at least one [[subjects]] entry".into()));
+    }
+    let mut subjects: Vec<ResolvedSubject> = Vec::new();
+    for (i, entry) in file.subjects.iter().enumerate() {
+        let at_entry = here.line_for("[[subjects]]", i);
+        let profile = profiles.iter().find(|p| p.name == entry.profile).ok_or_else(|| {
+            let known: Vec<&str> = profiles.iter().map(|p| p.name.as_str()).collect();
+            here.at(
+                here.line_for(&format!("\"{}\"", entry.profile), 0).or(at_entry.clone()),
+                format!("subject `{}`: unknown profile `{}` (known: {})", entry.id, entry.profile, known.join(", ")),
+            )
+        })?;
+        let agent = entry.agent.clone().unwrap_or_else(|| entry.id.clone());
+        let station = entry.station.clone().unwrap_or_else(|| format!("st-{}", entry.id));
+        let pin = entry.worker.iter().map(|w| ("worker", w));
+        for (what, id) in [("subject id", &entry.id), ("agent", &agent), ("station", &station)].into_iter().chain(pin) {
+            if !valid_id(id) {
+                return Err(here.at(at_entry.clone(), format!("{what} `{id}` is not 1-64 of A-Z a-z 0-9 _ -")));
+            }
+        }
+        if subjects.iter().any(|s| s.id == entry.id) {
+            return Err(here.at(at_entry, format!("subject `{}` appears twice", entry.id)));
+        }
+        if subjects.iter().any(|s| s.station == station) {
+            return Err(here.at(at_entry, format!("station `{station}` is given two subjects")));
+        }
+        let seed = entry.seed.unwrap_or_else(|| Rng::derived(file.study.seed, i as u64 + 1).next_u64());
+        subjects.push(ResolvedSubject {
+            id: entry.id.clone(),
+            profile: profile.clone(),
+            agent,
+            station,
+            seed,
+            worker: entry.worker.clone(),
+        });
+    }
+    Ok(subjects)
+}
+
+fn check_cross_subject_jobs(
+    file: &StudyFile,
+    subjects: &[ResolvedSubject],
+    here: &Locator<'_>,
+) -> Result<(), StudyError> {
+    for (i, job) in file.cross_subject.iter().enumerate() {
+        let at_job = here.line_for("[[cross_subject]]", i);
+        for id in job.subjects.iter().flatten() {
+            if !subjects.iter().any(|s| &s.id == id) {
+                return Err(here.at(
+                    here.line_for(&format!("\"{id}\""), 0).or(at_job.clone()),
+                    format!("cross_subject job {}: no subject `{id}` in this study", i + 1),
+                ));
+            }
+        }
+        let n = job.subjects.as_ref().map_or(subjects.len(), Vec::len);
+        if n < 2 {
+            return Err(here.at(at_job, format!("cross_subject job {}: needs at least 2 subjects, has {n}", i + 1)));
+        }
+        match (job.kind, job.k) {
+            (CrossSubjectKind::KFold, None) => {
+                return Err(here.at(at_job, format!("cross_subject job {}: k_fold needs `k`", i + 1)));
+            }
+            (CrossSubjectKind::KFold, Some(k)) if k < 2 || k as usize > n => {
+                return Err(here.at(
+                    here.line_for("k =", i).or(at_job),
+                    format!("cross_subject job {}: `k` = {k} must be 2..={n} (its subjects)", i + 1),
+                ));
+            }
+            (kind, Some(_)) if kind != CrossSubjectKind::KFold => {
+                return Err(here.at(at_job, format!("cross_subject job {}: `k` is for k_fold only", i + 1)));
+            }
+            _ => {}
+        }
+        if job.gradient_steps == Some(0) || job.evaluation_trials == Some(0) {
+            return Err(here.at(at_job, format!("cross_subject job {}: counts must be at least 1", i + 1)));
+        }
+    }
+    Ok(())
 }
 
 fn line_of(text: &str, offset: usize) -> usize {

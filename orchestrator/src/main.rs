@@ -68,30 +68,36 @@ enum Command {
     Viz(cli::viz::VizArgs),
 }
 
-#[tokio::main]
-async fn main() -> ExitCode {
+/// The services (learner, stations, orchestrator, router, viewer bridge) are threads blocking on
+/// Zenoh's `.wait()`: Zenoh runs its own runtime inside, and the learner's and stations' work is
+/// CPU-bound libtorch and physics. tokio serves what is asynchronous by nature: signals, and the
+/// self-checks written against Zenoh's async API. So a runtime is built only for the commands
+/// that await something.
+fn main() -> ExitCode {
     blendlab_agents::torch_runtime::keep_tensor_memory_mapped();
+    let quiet = std::env::args().any(|a| a == "--json");
+    cli::logging::init(quiet);
     let parsed = Cli::parse();
     let result = match parsed.command {
-        Command::Doctor(args) => cli::checks::run_doctor(args).await,
-        Command::Smoke(args) => cli::checks::run_smoke(args).await,
+        Command::Doctor(args) => with_runtime(cli::checks::run_doctor(args)),
+        Command::Smoke(args) => with_runtime(cli::checks::run_smoke(args)),
         Command::Lander(command) => cli::lander::run(command),
         Command::Autopilot(command) => cli::autopilot::run(command),
         Command::Agents(command) => cli::agents::run(command),
-        Command::Perceive(args) => tokio::task::block_in_place(|| cli::perceive::run_perceive(*args)),
+        Command::Perceive(args) => cli::perceive::run_perceive(*args),
         Command::Subjects(command) => cli::subjects::run(command),
-        Command::Demo(args) => tokio::task::block_in_place(|| cli::study::demo(args)),
-        Command::Study(command) => tokio::task::block_in_place(|| cli::study::run(command)),
-        Command::Router(args) => cli::parts::router(args).await,
-        Command::Play(args) => tokio::task::block_in_place(|| cli::human::run_play(*args)),
+        Command::Demo(args) => cli::study::demo(args),
+        Command::Study(command) => cli::study::run(command),
+        Command::Router(args) => with_runtime(cli::parts::router(args)),
+        Command::Play(args) => cli::human::run_play(*args),
         Command::Faces(command) => cli::human::faces(command),
-        Command::Learner(args) => cli::parts::learner(args).await,
-        Command::Station(args) => cli::parts::station(*args).await,
-        Command::Viz(args) => cli::viz::run(args).await,
-        Command::Orchestrator(args) => cli::orchestrate::orchestrator(args).await,
-        Command::Replay(command) => tokio::task::block_in_place(|| cli::orchestrate::replay(command)),
-        Command::Eval(command) => tokio::task::block_in_place(|| cli::orchestrate::eval(command)),
-        Command::Clock(args) => tokio::task::block_in_place(|| cli::clock::run(args)),
+        Command::Learner(args) => with_runtime(cli::parts::learner(args)),
+        Command::Station(args) => with_runtime(cli::parts::station(*args)),
+        Command::Viz(args) => with_runtime(cli::viz::run(args)),
+        Command::Orchestrator(args) => with_runtime(cli::orchestrate::orchestrator(args)),
+        Command::Replay(command) => cli::orchestrate::replay(command),
+        Command::Eval(command) => cli::orchestrate::eval(command),
+        Command::Clock(args) => cli::clock::run(args),
     };
     match result {
         Ok(code) => code,
@@ -100,4 +106,8 @@ async fn main() -> ExitCode {
             ExitCode::from(2)
         }
     }
+}
+
+fn with_runtime(command: impl std::future::Future<Output = anyhow::Result<ExitCode>>) -> anyhow::Result<ExitCode> {
+    tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(command)
 }

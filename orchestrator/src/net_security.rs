@@ -13,6 +13,7 @@ use std::path::Path;
 use crate::net::NetError;
 
 use blendlab_core::deployment::DeploymentSection;
+use blendlab_core::keyspace::{Stream, StudyKeys};
 
 /// A client's credentials, read from a file of one `user:password` line.
 #[derive(Clone, PartialEq, Eq)]
@@ -88,7 +89,6 @@ pub fn secure_router(deployment: &DeploymentSection, config: &mut zenoh::Config,
     {
         return Ok(());
     }
-    let root = format!("{}/{study}", blendlab_core::protocol::ROOT);
     let all: Vec<String> = d
         .station_users
         .iter()
@@ -119,44 +119,14 @@ pub fn secure_router(deployment: &DeploymentSection, config: &mut zenoh::Config,
     // Default deny; each role gets what its process does and nothing else; receiving
     // (egress) is granted apart from publishing (ingress).
     let users = |u: &[String]| serde_json::to_string(u).unwrap_or_default();
+    let keys = StudyKeys::new(study).map_err(|e| NetError::Config { key: "study".into(), message: e.to_string() })?;
+    let rules = access_rules(&keys).iter().map(AccessRule::json5).collect::<Vec<_>>().join(",\n    ");
     let acl = format!(
         r#"{{
   enabled: true,
   default_permission: "deny",
   rules: [
-    {{ id: "watch", permission: "allow", flows: ["ingress", "egress"],
-       messages: ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
-       key_exprs: ["{root}/station/*/state", "{root}/station/*/decision", "{root}/station/*/status", "{root}/station/*/clock",
-                   "{root}/learner/*/status", "{root}/alive/**", "{root}/clock"] }},
-    {{ id: "watch_receive", permission: "allow", flows: ["egress"],
-       messages: ["put", "delete", "reply", "liveliness_token"],
-       key_exprs: ["{root}/station/*/state", "{root}/station/*/decision", "{root}/station/*/status", "{root}/station/*/clock",
-                   "{root}/learner/*/status", "{root}/alive/**", "{root}/clock"] }},
-    {{ id: "station", permission: "allow", flows: ["ingress", "egress"],
-       messages: ["put", "declare_subscriber", "query", "reply", "liveliness_token"],
-       key_exprs: ["{root}/station/**", "{root}/learner/*/policy", "{root}/learner/*/register", "{root}/clock", "{root}/alive/station/*"] }},
-    {{ id: "station_worker", permission: "allow", flows: ["ingress", "egress"],
-       messages: ["declare_queryable", "reply", "liveliness_token"],
-       key_exprs: ["{root}/worker/*/command", "{root}/forget", "{root}/alive/worker/*"] }},
-    {{ id: "answer_commands", permission: "allow", flows: ["egress"], messages: ["query"],
-       key_exprs: ["{root}/worker/*/command", "{root}/forget"] }},
-    {{ id: "learner_forget", permission: "allow", flows: ["ingress", "egress"],
-       messages: ["declare_queryable", "reply"], key_exprs: ["{root}/forget"] }},
-    {{ id: "station_watch", permission: "allow", flows: ["ingress", "egress"],
-       messages: ["declare_liveliness_subscriber"], key_exprs: ["{root}/alive/learner/*"] }},
-    {{ id: "learner", permission: "allow", flows: ["ingress", "egress"],
-       messages: ["put", "declare_subscriber", "declare_queryable", "query", "reply", "liveliness_token"],
-       key_exprs: ["{root}/station/*/transition", "{root}/station/*/status", "{root}/station/*/ack", "{root}/learner/**",
-                   "{root}/control/learner", "{root}/clock", "{root}/alive/learner/*"] }},
-    {{ id: "orchestrator_read", permission: "allow", flows: ["ingress", "egress"],
-       messages: ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
-       key_exprs: ["{root}/station/**", "{root}/learner/**", "{root}/alive/**"] }},
-    {{ id: "orchestrator_receive", permission: "allow", flows: ["egress"],
-       messages: ["put", "delete", "reply", "liveliness_token"],
-       key_exprs: ["{root}/station/**", "{root}/learner/**", "{root}/alive/**"] }},
-    {{ id: "orchestrator_command", permission: "allow", flows: ["ingress", "egress"],
-       messages: ["put", "query", "reply"],
-       key_exprs: ["{root}/worker/*/command", "{root}/forget", "{root}/control/learner", "{root}/clock"] }},
+    {rules},
   ],
   subjects: [{subjects}],
   policies: [{policies}],
@@ -187,4 +157,109 @@ pub fn secure_client(
         set(config, "transport/auth/usrpwd/password", &serde_json::to_string(&c.password).unwrap_or_default())?;
     }
     Ok(())
+}
+
+/// One access-control rule: which messages, in which direction, on which keys.
+struct AccessRule {
+    id: &'static str,
+    flows: &'static [&'static str],
+    messages: &'static [&'static str],
+    keys: Vec<String>,
+}
+
+impl AccessRule {
+    fn json5(&self) -> String {
+        let list = |items: &[&str]| serde_json::to_string(items).unwrap_or_default();
+        let keys: Vec<&str> = self.keys.iter().map(String::as_str).collect();
+        format!(
+            "{{ id: \"{}\", permission: \"allow\", flows: {}, messages: {}, key_exprs: {} }}",
+            self.id,
+            list(self.flows),
+            list(self.messages),
+            list(&keys)
+        )
+    }
+}
+
+/// The rules every role is built from, their keys taken from the key space (`Stream`), so that
+/// a new stream is either in a rule or denied, never spelt twice.
+fn access_rules(keys: &StudyKeys) -> Vec<AccessRule> {
+    let all = |streams: &[Stream]| streams.iter().map(|s| keys.all(*s)).collect::<Vec<_>>();
+    let station_streams: Vec<Stream> = Stream::station_streams().collect();
+    let learner_streams = [Stream::Policy, Stream::LearnerStatus, Stream::Register];
+    let alive = [Stream::StationAlive, Stream::LearnerAlive, Stream::WorkerAlive];
+    let control_learner = keys.control("learner").unwrap_or_default();
+    // Viewers see the game, the decisions and the learner, never a face (emotion) or the
+    // training data (transitions).
+    let mut watched = all(&[Stream::GameState, Stream::Decision, Stream::StationStatus, Stream::StationClock]);
+    watched.extend(all(&[Stream::LearnerStatus]));
+    watched.extend(all(&alive));
+    watched.push(keys.clock());
+    let mut station = all(&station_streams);
+    station.extend(all(&[Stream::Policy, Stream::Register]));
+    station.push(keys.clock());
+    station.extend(all(&[Stream::StationAlive]));
+    let mut learner = all(&[Stream::Transition, Stream::StationStatus, Stream::Ack]);
+    learner.extend(all(&learner_streams));
+    learner.extend([control_learner.clone(), keys.clock()]);
+    learner.extend(all(&[Stream::LearnerAlive]));
+    let mut everything = all(&station_streams);
+    everything.extend(all(&learner_streams));
+    everything.extend(all(&alive));
+    let commands = vec![keys.all(Stream::WorkerCommand), keys.forget()];
+    let mut orchestrator_command = commands.clone();
+    orchestrator_command.extend([control_learner, keys.clock()]);
+    let mut worker = commands.clone();
+    worker.extend(all(&[Stream::WorkerAlive]));
+    let both: &'static [&'static str] = &["ingress", "egress"];
+    let receive: &'static [&'static str] = &["put", "delete", "reply", "liveliness_token"];
+    let read: &'static [&'static str] = &["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"];
+    vec![
+        AccessRule {
+            id: "watch",
+            flows: both,
+            messages: &["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
+            keys: watched.clone(),
+        },
+        AccessRule { id: "watch_receive", flows: &["egress"], messages: receive, keys: watched },
+        AccessRule {
+            id: "station",
+            flows: both,
+            messages: &["put", "declare_subscriber", "query", "reply", "liveliness_token"],
+            keys: station,
+        },
+        AccessRule {
+            id: "station_worker",
+            flows: both,
+            messages: &["declare_queryable", "reply", "liveliness_token"],
+            keys: worker,
+        },
+        AccessRule { id: "answer_commands", flows: &["egress"], messages: &["query"], keys: commands },
+        AccessRule {
+            id: "learner_forget",
+            flows: both,
+            messages: &["declare_queryable", "reply"],
+            keys: vec![keys.forget()],
+        },
+        AccessRule {
+            id: "station_watch",
+            flows: both,
+            messages: &["declare_liveliness_subscriber"],
+            keys: all(&[Stream::LearnerAlive]),
+        },
+        AccessRule {
+            id: "learner",
+            flows: both,
+            messages: &["put", "declare_subscriber", "declare_queryable", "query", "reply", "liveliness_token"],
+            keys: learner,
+        },
+        AccessRule { id: "orchestrator_read", flows: both, messages: read, keys: everything.clone() },
+        AccessRule { id: "orchestrator_receive", flows: &["egress"], messages: receive, keys: everything },
+        AccessRule {
+            id: "orchestrator_command",
+            flows: both,
+            messages: &["put", "query", "reply"],
+            keys: orchestrator_command,
+        },
+    ]
 }

@@ -87,7 +87,7 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
         write(&plots.join(format!("cross_subject_{}.svg", i + 1)), matrix_svg(job).as_bytes())?;
     }
     write(&dir.report(), report_markdown(study, &all).as_bytes())?;
-    eprintln!("orchestrator: results and report written in {:.1} s", started.elapsed().as_secs_f64());
+    tracing::info!("orchestrator: results and report written in {:.1} s", started.elapsed().as_secs_f64());
     Ok(())
 }
 

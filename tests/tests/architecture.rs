@@ -138,3 +138,45 @@ fn the_cycle_check_sees_the_modules_and_imports_that_exist() {
         graph.edges[&m("session")]
     );
 }
+
+/// `2 KiB`, `4 MiB`, `-`.
+fn size_bytes(text: &str) -> Option<usize> {
+    let (n, unit) = text.trim().split_once(' ')?;
+    let n: usize = n.parse().ok()?;
+    match unit {
+        "KiB" => Some(n * 1024),
+        "MiB" => Some(n * 1024 * 1024),
+        _ => None,
+    }
+}
+
+#[test]
+fn the_key_table_in_architecture_md_is_the_key_space() {
+    use blendlab_core::keyspace::{Stream, limits, selfcheck};
+    let text = std::fs::read_to_string(repo_root().join("ARCHITECTURE.md")).expect("ARCHITECTURE.md");
+    // key -> (first payload type named, max size)
+    let table: BTreeMap<String, (String, Option<usize>)> = text
+        .lines()
+        .filter(|l| l.starts_with("| `blendlab/"))
+        .map(|line| {
+            let cells: Vec<&str> = line.trim_matches('|').split(" | ").map(str::trim).collect();
+            assert_eq!(cells.len(), 4, "a key row has four cells: {line}");
+            let key = cells[0].trim_matches('`').to_string();
+            let payload = cells[2].split('`').nth(1).unwrap_or(cells[2]).to_string();
+            (key, (payload, size_bytes(cells[3])))
+        })
+        .collect();
+    let mut expected: BTreeMap<String, (String, Option<usize>)> = Stream::ALL
+        .into_iter()
+        .map(|s| (s.template(), (s.spec().payload.to_string(), s.spec().max_bytes)))
+        .collect();
+    for key in [selfcheck::MESSAGE, selfcheck::ECHO] {
+        expected.insert(key.to_string(), ("SelfcheckPing".into(), Some(limits::CLOCK)));
+    }
+    let missing: Vec<&String> = expected.keys().filter(|k| !table.contains_key(*k)).collect();
+    let extra: Vec<&String> = table.keys().filter(|k| !expected.contains_key(*k)).collect();
+    assert!(missing.is_empty() && extra.is_empty(), "not in the table: {missing:?}; not in the key space: {extra:?}");
+    for (key, want) in &expected {
+        assert_eq!(&table[key], want, "{key}: (payload, max size) in ARCHITECTURE.md against the key space");
+    }
+}

@@ -6,6 +6,7 @@ pub mod checks;
 pub mod clock;
 pub mod human;
 pub mod lander;
+pub mod logging;
 pub mod orchestrate;
 pub mod parts;
 pub mod perceive;

@@ -81,9 +81,11 @@ pub fn run_stations_durable(
                     let dir = outbox_root.map(|root| root.join(&subject.station));
                     let outbox = open_outbox(session, study, &subject.station, dir)?;
                     for r in outbox.recovered() {
-                        eprintln!(
+                        tracing::info!(
                             "station {}: resending {} unacknowledged transitions of session {} from its outbox",
-                            subject.station, r.transitions, r.session
+                            subject.station,
+                            r.transitions,
+                            r.session
                         );
                     }
                     let mut link = ZenohStationLink::open_with_outbox(

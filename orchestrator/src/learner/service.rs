@@ -105,7 +105,7 @@ impl Shared {
         let n = counts.rejected.entry(reason.into()).or_default();
         *n += 1;
         if *n <= 10 || n.is_multiple_of(1000) {
-            eprintln!("learner: rejected a message on {key} ({reason}: {detail}); {n} so far");
+            tracing::warn!("learner: rejected a message on {key} ({reason}: {detail}); {n} so far");
         }
     }
 
@@ -393,7 +393,7 @@ pub fn run_learner(
         };
         let agent = match restored {
             Some(agent) => {
-                eprintln!(
+                tracing::info!(
                     "learner: agent {name} resumed from {}",
                     options.checkpoint_dir.as_ref().map_or(String::new(), |d| d.display().to_string())
                 );
@@ -423,11 +423,13 @@ pub fn run_learner(
     }
 
     let register_key = keys.all_registers();
-    let (frames, routes, study_id) = (shared.clone(), inboxes.clone(), study.id().to_string());
+    let (frames, routes, study_id, register_keys) =
+        (shared.clone(), inboxes.clone(), study.id().to_string(), keys.clone());
     let queryable = session
         .declare_queryable(&register_key)
         .callback(move |query| {
-            let agent = protocol::id_in_key(query.key_expr().as_str()).unwrap_or_default().to_string();
+            let agent =
+                register_keys.parse(query.key_expr().as_str()).and_then(|k| k.id).unwrap_or_default().to_string();
             let register = query.payload().map(|p| p.to_bytes()).filter(|b| !b.is_empty()).map(|bytes| {
                 if bytes.len() > limits::COMMAND {
                     return Err("oversized registration".to_string());
@@ -510,7 +512,7 @@ pub fn run_learner(
                 }
                 match protocol::decode::<TransitionBody>(&study_id, &bytes, limits::TRANSITION) {
                     Err(e) => shared.reject(e.reason(), &key, &e.to_string()),
-                    Ok(envelope) if protocol::id_in_key(&key) != Some(envelope.station.as_str()) => {
+                    Ok(envelope) if keys.parse(&key).and_then(|k| k.id) != Some(envelope.station.as_str()) => {
                         let e = WireError::Schema(format!("station `{}` on another station's key", envelope.station));
                         shared.reject("key_mismatch", &key, &e.to_string());
                     }

@@ -146,7 +146,9 @@ impl Orchestrator<'_> {
         let mut alive = BTreeSet::new();
         while let Ok(reply) = replies.recv() {
             if let Ok(sample) = reply.result()
-                && let Some(id) = sample.key_expr().as_str().rsplit('/').next()
+                && let Some(key) = self.keys.parse(sample.key_expr().as_str())
+                && key.stream == blendlab_core::keyspace::Stream::WorkerAlive
+                && let Some(id) = key.id
             {
                 alive.insert(id.to_string());
             }

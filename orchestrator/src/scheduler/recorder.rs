@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 
 use zenoh::Wait as _;
 
+use blendlab_core::keyspace::Stream;
 use blendlab_core::protocol::{self, StudyKeys, valid_id};
 
 /// Files open at once; a flood of made-up session ids cannot exhaust descriptors.
@@ -92,31 +93,25 @@ impl Recorder {
 /// Where a message on `key` is recorded, and the line to write; `None` for what is not a
 /// study stream (or is malformed: a recorder records, it does not judge).
 fn route(dir: &Path, study: &str, key: &str, payload: &[u8]) -> Option<(PathBuf, Vec<u8>)> {
-    let parts: Vec<&str> = key.split('/').collect();
-    let (kind, id, stream) = match parts.as_slice() {
-        [_, _, kind, id, stream] => (*kind, *id, *stream),
-        _ => return None,
-    };
-    if !valid_id(id) || !valid_id(stream) {
-        return None;
-    }
-    match kind {
-        "station" => {
-            if payload.len() > MAX_LINE_BYTES {
-                return None;
-            }
-            let value: serde_json::Value = serde_json::from_slice(payload).ok()?;
-            let session = value.get("session")?.as_str().filter(|s| valid_id(s))?;
-            let line = serde_json::to_vec(&value).ok()?;
-            Some((dir.join("sessions").join(session).join(format!("{stream}.jsonl")), line))
+    let parsed = StudyKeys::new(study).ok()?.parse(key)?;
+    let (id, leaf) = (parsed.id?, parsed.stream.leaf());
+    if Stream::station_streams().any(|s| s == parsed.stream) {
+        if payload.len() > MAX_LINE_BYTES {
+            return None;
         }
-        "learner" if stream == "policy" => {
+        let value: serde_json::Value = serde_json::from_slice(payload).ok()?;
+        let session = value.get("session")?.as_str().filter(|s| valid_id(s))?;
+        let line = serde_json::to_vec(&value).ok()?;
+        return Some((dir.join("sessions").join(session).join(format!("{leaf}.jsonl")), line));
+    }
+    match parsed.stream {
+        Stream::Policy => {
             let (header, _) = protocol::decode_policy(study, payload).ok()?;
             Some((dir.join("learner").join(id).join("policy.jsonl"), serde_json::to_vec(&header).ok()?))
         }
-        "learner" if payload.len() <= MAX_LINE_BYTES => {
+        Stream::LearnerStatus | Stream::Register if payload.len() <= MAX_LINE_BYTES => {
             let value: serde_json::Value = serde_json::from_slice(payload).ok()?;
-            Some((dir.join("learner").join(id).join(format!("{stream}.jsonl")), serde_json::to_vec(&value).ok()?))
+            Some((dir.join("learner").join(id).join(format!("{leaf}.jsonl")), serde_json::to_vec(&value).ok()?))
         }
         _ => None,
     }
@@ -145,7 +140,7 @@ fn write_loop(dir: &Path, study: &str, rx: &Receiver<Message>, dropped: &AtomicU
                             files.insert(path.clone(), std::io::BufWriter::new(f));
                         }
                         Err(e) => {
-                            eprintln!("recorder: {}: {e}", path.display());
+                            tracing::warn!("recorder: {}: {e}", path.display());
                             dropped.fetch_add(1, Ordering::Relaxed);
                             continue;
                         }

@@ -73,7 +73,7 @@ impl EmotionSlot {
                     Err(reason) => {
                         let n = sink.rejected.fetch_add(1, Ordering::Relaxed) + 1;
                         if n <= 10 || n.is_multiple_of(1000) {
-                            eprintln!("emotion slot {label}: rejected a sample ({reason}); {n} so far");
+                            tracing::warn!("emotion slot {label}: rejected a sample ({reason}); {n} so far");
                         }
                     }
                 }
@@ -138,7 +138,7 @@ impl EmotionPublisher {
         subject: &str,
         session_id: &str,
     ) -> Result<Self, PublishError> {
-        let keys = StudyKeys::new(study)?;
+        let keys = StudyKeys::new(study).map_err(protocol::WireError::from)?;
         for id in [subject, session_id] {
             if !protocol::valid_id(id) {
                 return Err(protocol::WireError::BadId(id.into()).into());
@@ -154,7 +154,7 @@ impl EmotionPublisher {
             t_unix_s: 0.0,
             body: (),
         };
-        Ok(Self { session: session.clone(), key: keys.emotion(station)?, envelope })
+        Ok(Self { session: session.clone(), key: keys.emotion(station).map_err(protocol::WireError::from)?, envelope })
     }
 
     /// Publishes one sample (`None`: no face in the frame) taken at `captured_at_s`.

@@ -136,7 +136,10 @@ impl ZenohStationLink {
                         Err(reason) => {
                             let n = rejected.fetch_add(1, Ordering::Relaxed);
                             if n < 10 || n % 1000 == 0 {
-                                eprintln!("station {station}: rejected a policy frame ({reason}); {} so far", n + 1);
+                                tracing::warn!(
+                                    "station {station}: rejected a policy frame ({reason}); {} so far",
+                                    n + 1
+                                );
                             }
                         }
                     }

@@ -372,7 +372,7 @@ impl Shared {
                     append(queue, path, &Record::Acked(through), false)
                 };
                 if let Err(e) = result {
-                    eprintln!("{e}");
+                    tracing::warn!("{e}");
                 }
             }
             if empty && queue.recovered {
@@ -441,7 +441,7 @@ impl Shared {
         while !self.stop.load(Ordering::Relaxed) {
             for (key, payload) in self.take_due() {
                 if let Err(e) = session.put(&key, payload).congestion_control(CongestionControl::Block).wait() {
-                    eprintln!("outbox: resending on {key}: {e}");
+                    tracing::warn!("outbox: resending on {key}: {e}");
                 }
             }
             std::thread::sleep(Duration::from_millis(50));

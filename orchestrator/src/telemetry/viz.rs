@@ -22,6 +22,7 @@ use std::sync::mpsc::{Receiver, sync_channel};
 
 use zenoh::Wait as _;
 
+use blendlab_core::keyspace::Stream;
 use blendlab_core::protocol::{
     self, DecisionBody, EmotionBody, Envelope, GameStateBody, LearnerStatusBody, StationStatusBody, StudyKeys,
     TransitionBody, limits,
@@ -179,7 +180,7 @@ impl Logger {
     fn run(mut self, inbox: Receiver<(String, Vec<u8>, Option<f64>)>) {
         while let Ok((key, bytes, hlc_s)) = inbox.recv() {
             if let Err(e) = self.log(&key, &bytes, hlc_s) {
-                eprintln!("viz: {key}: {e}");
+                tracing::warn!("viz: {key}: {e}");
             }
         }
     }
@@ -198,130 +199,151 @@ impl Logger {
 
     fn log(&mut self, key: &str, bytes: &[u8], hlc_s: Option<f64>) -> Result<(), rerun::RecordingStreamError> {
         let study = self.study.clone();
-        let stream = key.rsplit('/').next().unwrap_or_default();
-        let is_station = key.split('/').nth(2) == Some("station");
-        let is_learner = key.split('/').nth(2) == Some("learner");
-        match (is_station, is_learner, stream) {
-            (true, _, "emotion") => {
-                let Ok(e) = protocol::decode::<EmotionBody>(&study, bytes, limits::EMOTION) else { return Ok(()) };
-                self.rec.set_timestamp_secs_since_epoch("time", e.t_unix_s);
-                let root = self.at(&e);
-                if let Some(probs) = &e.body.probs {
-                    let values: Vec<f64> = blendlab_perception::emotion::EMOTION_CLASSES
-                        .iter()
-                        .map(|class| f64::from(probs.get(*class).copied().unwrap_or(0.0)))
-                        .collect();
-                    let trace = self.trace(&root);
-                    let first = trace.emotion_samples == 0;
-                    trace.emotion_samples += 1;
-                    let bars_due = trace.emotion_samples % EMOTION_BAR_EVERY == 1;
-                    if first {
-                        let names = blendlab_perception::emotion::EMOTION_CLASSES;
-                        self.rec.log_static(format!("{root}/emotion"), &rerun::SeriesLines::new().with_names(names))?;
-                    }
-                    self.rec.log(format!("{root}/emotion"), &rerun::Scalars::new(values.clone()))?;
-                    if bars_due {
-                        self.rec.log(format!("{root}/emotion/bars"), &rerun::BarChart::new(values))?;
-                    }
-                }
+        let Some(parsed) = StudyKeys::new(&study).ok().and_then(|keys| keys.parse(key).map(|k| k.stream)) else {
+            return Ok(());
+        };
+        match parsed {
+            Stream::Emotion => self.log_emotion(&study, bytes),
+            Stream::GameState => self.log_game_state(&study, bytes),
+            Stream::Decision => self.log_decision(&study, bytes),
+            Stream::Transition => self.log_transition(&study, bytes),
+            Stream::StationStatus => self.log_station_status(&study, bytes),
+            Stream::LearnerStatus => self.log_learner_status(&study, bytes, hlc_s),
+            _ => Ok(()),
+        }
+    }
+
+    fn log_emotion(&mut self, study: &str, bytes: &[u8]) -> Result<(), rerun::RecordingStreamError> {
+        let Ok(e) = protocol::decode::<EmotionBody>(study, bytes, limits::EMOTION) else { return Ok(()) };
+        self.rec.set_timestamp_secs_since_epoch("time", e.t_unix_s);
+        let root = self.at(&e);
+        if let Some(probs) = &e.body.probs {
+            let values: Vec<f64> = blendlab_perception::emotion::EMOTION_CLASSES
+                .iter()
+                .map(|class| f64::from(probs.get(*class).copied().unwrap_or(0.0)))
+                .collect();
+            let trace = self.trace(&root);
+            let first = trace.emotion_samples == 0;
+            trace.emotion_samples += 1;
+            let bars_due = trace.emotion_samples % EMOTION_BAR_EVERY == 1;
+            if first {
+                let names = blendlab_perception::emotion::EMOTION_CLASSES;
+                self.rec.log_static(format!("{root}/emotion"), &rerun::SeriesLines::new().with_names(names))?;
             }
-            (true, _, "state") => {
-                let Ok(g) = protocol::decode::<GameStateBody>(&study, bytes, limits::GAME_STATE) else { return Ok(()) };
-                self.rec.set_timestamp_secs_since_epoch("time", g.t_unix_s);
-                self.rec.set_time_sequence("game_step", g.body.game_step as i64);
-                let root = self.at(&g);
-                let (x, y) =
-                    (g.body.lander.first().copied().unwrap_or(0.0), g.body.lander.get(1).copied().unwrap_or(0.0));
-                self.rec.log(format!("{root}/lander"), &rerun::Points2D::new([(x, -y)]).with_radii([0.02]))?;
-                let human = g.body.controller == "human";
-                let trace = self.trace(&root);
-                trace.trajectory.push_back([x, -y]);
-                if trace.trajectory.len() > TRAJECTORY_POINTS {
-                    trace.trajectory.pop_front();
-                }
-                trace.states += 1;
-                let tenth = trace.states.is_multiple_of(10);
-                let changed = trace.control != Some((g.body.disturbed, human));
-                trace.control = Some((g.body.disturbed, human));
-                let strip: Option<Vec<[f32; 2]>> = tenth.then(|| trace.trajectory.iter().copied().collect());
-                if let Some(strip) = strip {
-                    self.rec.log(format!("{root}/lander/trajectory"), &rerun::LineStrips2D::new([strip]))?;
-                    self.scalar(format!("{root}/trial_reward"), g.body.trial_reward)?;
-                }
-                if changed || tenth {
-                    self.scalar(format!("{root}/disturbed"), f64::from(u8::from(g.body.disturbed)))?;
-                    self.scalar(format!("{root}/human_in_control"), f64::from(u8::from(human)))?;
-                }
-                if let Some(outcome) = &g.body.outcome {
-                    let level = if outcome == "landed" { rerun::TextLogLevel::INFO } else { rerun::TextLogLevel::WARN };
-                    let text = format!("{} trial {}: {outcome}", g.body.phase, g.body.trial);
-                    self.rec.log(format!("{root}/events"), &rerun::TextLog::new(text).with_level(level))?;
-                }
+            self.rec.log(format!("{root}/emotion"), &rerun::Scalars::new(values.clone()))?;
+            if bars_due {
+                self.rec.log(format!("{root}/emotion/bars"), &rerun::BarChart::new(values))?;
             }
-            (true, _, "decision") => {
-                let Ok(d) = protocol::decode::<DecisionBody>(&study, bytes, limits::DECISION) else { return Ok(()) };
-                self.rec.set_timestamp_secs_since_epoch("time", d.t_unix_s);
-                self.rec.set_time_sequence("decision", d.body.decision_index as i64);
-                self.rec.set_time_sequence("game_step", d.body.game_step as i64);
-                self.scalar(format!("{}/action", self.at(&d)), f64::from(d.body.action))?;
+        }
+        Ok(())
+    }
+
+    fn log_game_state(&mut self, study: &str, bytes: &[u8]) -> Result<(), rerun::RecordingStreamError> {
+        let Ok(g) = protocol::decode::<GameStateBody>(study, bytes, limits::GAME_STATE) else { return Ok(()) };
+        self.rec.set_timestamp_secs_since_epoch("time", g.t_unix_s);
+        self.rec.set_time_sequence("game_step", g.body.game_step as i64);
+        let root = self.at(&g);
+        let (x, y) = (g.body.lander.first().copied().unwrap_or(0.0), g.body.lander.get(1).copied().unwrap_or(0.0));
+        self.rec.log(format!("{root}/lander"), &rerun::Points2D::new([(x, -y)]).with_radii([0.02]))?;
+        let human = g.body.controller == "human";
+        let trace = self.trace(&root);
+        trace.trajectory.push_back([x, -y]);
+        if trace.trajectory.len() > TRAJECTORY_POINTS {
+            trace.trajectory.pop_front();
+        }
+        trace.states += 1;
+        let tenth = trace.states.is_multiple_of(10);
+        let changed = trace.control != Some((g.body.disturbed, human));
+        trace.control = Some((g.body.disturbed, human));
+        let strip: Option<Vec<[f32; 2]>> = tenth.then(|| trace.trajectory.iter().copied().collect());
+        if let Some(strip) = strip {
+            self.rec.log(format!("{root}/lander/trajectory"), &rerun::LineStrips2D::new([strip]))?;
+            self.scalar(format!("{root}/trial_reward"), g.body.trial_reward)?;
+        }
+        if changed || tenth {
+            self.scalar(format!("{root}/disturbed"), f64::from(u8::from(g.body.disturbed)))?;
+            self.scalar(format!("{root}/human_in_control"), f64::from(u8::from(human)))?;
+        }
+        if let Some(outcome) = &g.body.outcome {
+            let level = if outcome == "landed" { rerun::TextLogLevel::INFO } else { rerun::TextLogLevel::WARN };
+            let text = format!("{} trial {}: {outcome}", g.body.phase, g.body.trial);
+            self.rec.log(format!("{root}/events"), &rerun::TextLog::new(text).with_level(level))?;
+        }
+        Ok(())
+    }
+
+    fn log_decision(&mut self, study: &str, bytes: &[u8]) -> Result<(), rerun::RecordingStreamError> {
+        let Ok(d) = protocol::decode::<DecisionBody>(study, bytes, limits::DECISION) else { return Ok(()) };
+        self.rec.set_timestamp_secs_since_epoch("time", d.t_unix_s);
+        self.rec.set_time_sequence("decision", d.body.decision_index as i64);
+        self.rec.set_time_sequence("game_step", d.body.game_step as i64);
+        self.scalar(format!("{}/action", self.at(&d)), f64::from(d.body.action))?;
+        Ok(())
+    }
+
+    fn log_transition(&mut self, study: &str, bytes: &[u8]) -> Result<(), rerun::RecordingStreamError> {
+        let Ok(t) = protocol::decode::<TransitionBody>(study, bytes, limits::TRANSITION) else {
+            return Ok(());
+        };
+        self.rec.set_timestamp_secs_since_epoch("time", t.t_unix_s);
+        self.rec.set_time_sequence("decision", t.body.decision_index as i64);
+        self.scalar(format!("{}/window_reward", self.at(&t)), f64::from(t.body.reward))?;
+        Ok(())
+    }
+
+    fn log_station_status(&mut self, study: &str, bytes: &[u8]) -> Result<(), rerun::RecordingStreamError> {
+        let Ok(s) = protocol::decode::<StationStatusBody>(study, bytes, limits::STATUS) else { return Ok(()) };
+        self.rec.set_timestamp_secs_since_epoch("time", s.t_unix_s);
+        let root = self.at(&s);
+        let trace = self.trace(&root);
+        if trace.last_state != s.body.state {
+            trace.last_state = s.body.state.clone();
+            let text = format!(
+                "{} ({}): {} trial {} decision {} policy v{}{}",
+                s.subject,
+                s.station,
+                s.body.state,
+                s.body.trial,
+                s.body.decision_index,
+                s.body.policy_version,
+                s.body.stage_means.as_ref().map_or(String::new(), |m| format!(", stage means {m:.1?}"))
+            );
+            self.rec.log(format!("{root}/events"), &rerun::TextLog::new(text.clone()))?;
+            self.rec.log(format!("{study}/progress"), &rerun::TextLog::new(text))?;
+        }
+        Ok(())
+    }
+
+    fn log_learner_status(
+        &mut self,
+        study: &str,
+        bytes: &[u8],
+        hlc_s: Option<f64>,
+    ) -> Result<(), rerun::RecordingStreamError> {
+        if bytes.len() > limits::STATUS {
+            return Ok(());
+        }
+        let Ok(l) = serde_json::from_slice::<LearnerStatusBody>(bytes) else { return Ok(()) };
+        let now = hlc_s.unwrap_or_else(blendlab_core::time::unix_now_s);
+        self.rec.set_timestamp_secs_since_epoch("time", now);
+        let root = format!("{study}/learner/{}", l.agent);
+        for (name, value) in [
+            ("critic_loss", l.critic_loss),
+            ("actor_loss", l.actor_loss),
+            ("alpha", Some(l.alpha)),
+            ("replay_size", Some(l.replay_size as f64)),
+            ("policy_version", Some(l.policy_version as f64)),
+            ("transitions", Some(l.transitions_ingested as f64)),
+        ] {
+            if let Some(v) = value {
+                self.scalar(format!("{root}/{name}"), v)?;
             }
-            (true, _, "transition") => {
-                let Ok(t) = protocol::decode::<TransitionBody>(&study, bytes, limits::TRANSITION) else {
-                    return Ok(());
-                };
-                self.rec.set_timestamp_secs_since_epoch("time", t.t_unix_s);
-                self.rec.set_time_sequence("decision", t.body.decision_index as i64);
-                self.scalar(format!("{}/window_reward", self.at(&t)), f64::from(t.body.reward))?;
-            }
-            (true, _, "status") => {
-                let Ok(s) = protocol::decode::<StationStatusBody>(&study, bytes, limits::STATUS) else { return Ok(()) };
-                self.rec.set_timestamp_secs_since_epoch("time", s.t_unix_s);
-                let root = self.at(&s);
-                let trace = self.trace(&root);
-                if trace.last_state != s.body.state {
-                    trace.last_state = s.body.state.clone();
-                    let text = format!(
-                        "{} ({}): {} trial {} decision {} policy v{}{}",
-                        s.subject,
-                        s.station,
-                        s.body.state,
-                        s.body.trial,
-                        s.body.decision_index,
-                        s.body.policy_version,
-                        s.body.stage_means.as_ref().map_or(String::new(), |m| format!(", stage means {m:.1?}"))
-                    );
-                    self.rec.log(format!("{root}/events"), &rerun::TextLog::new(text.clone()))?;
-                    self.rec.log(format!("{study}/progress"), &rerun::TextLog::new(text))?;
-                }
-            }
-            (_, true, "status") => {
-                if bytes.len() > limits::STATUS {
-                    return Ok(());
-                }
-                let Ok(l) = serde_json::from_slice::<LearnerStatusBody>(bytes) else { return Ok(()) };
-                let now = hlc_s.unwrap_or_else(blendlab_core::time::unix_now_s);
-                self.rec.set_timestamp_secs_since_epoch("time", now);
-                let root = format!("{study}/learner/{}", l.agent);
-                for (name, value) in [
-                    ("critic_loss", l.critic_loss),
-                    ("actor_loss", l.actor_loss),
-                    ("alpha", Some(l.alpha)),
-                    ("replay_size", Some(l.replay_size as f64)),
-                    ("policy_version", Some(l.policy_version as f64)),
-                    ("transitions", Some(l.transitions_ingested as f64)),
-                ] {
-                    if let Some(v) = value {
-                        self.scalar(format!("{root}/{name}"), v)?;
-                    }
-                }
-                if let Some((then, steps)) = self.learners.insert(l.agent.clone(), (now, l.gradient_steps))
-                    && now > then
-                {
-                    let rate = l.gradient_steps.saturating_sub(steps) as f64 / (now - then);
-                    self.scalar(format!("{root}/updates_per_s"), rate)?;
-                }
-            }
-            _ => {}
+        }
+        if let Some((then, steps)) = self.learners.insert(l.agent.clone(), (now, l.gradient_steps))
+            && now > then
+        {
+            let rate = l.gradient_steps.saturating_sub(steps) as f64 / (now - then);
+            self.scalar(format!("{root}/updates_per_s"), rate)?;
         }
         Ok(())
     }

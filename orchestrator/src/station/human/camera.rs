@@ -71,14 +71,16 @@ impl CameraThread {
                     // One core at most, and the game's and the window's threads first: a late
                     // camera frame only ages a sample, a late game frame is seen.
                     if let Err(e) = thread_priority::set_current_thread_priority(thread_priority::ThreadPriority::Min) {
-                        eprintln!("camera: could not lower its thread's priority ({e:?}); frame pacing may suffer");
+                        tracing::warn!(
+                            "camera: could not lower its thread's priority ({e:?}); frame pacing may suffer"
+                        );
                     }
                     tch::set_num_threads(1);
                     let _ = blendlab_perception::set_opencv_threads(1);
                     let outcome =
                         read_loop(&spec, settings, perceiver, publisher.as_mut(), corner.as_deref(), &shared, &stop);
                     if let Err(e) = outcome {
-                        eprintln!("camera {spec:?}: {e}; the station flies on stale samples (the autopilot)");
+                        tracing::warn!("camera {spec:?}: {e}; the station flies on stale samples (the autopilot)");
                         if let Ok(mut failed) = shared.failed.lock() {
                             *failed = Some(e);
                         }

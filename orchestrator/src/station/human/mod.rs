@@ -344,7 +344,7 @@ impl FrontEnd for HumanFrontEnd {
         if let Some(recorder) = &mut self.recorder
             && let Err(e) = recorder.record(decision, disturbed, face.as_ref(), blendlab_core::time::unix_now_s())
         {
-            eprintln!("{e}");
+            tracing::warn!("{e}");
         }
     }
 
