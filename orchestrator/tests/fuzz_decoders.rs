@@ -119,6 +119,7 @@ fn reason(e: protocol::WireError) -> String {
 }
 
 #[test]
+#[allow(clippy::too_many_lines)] // one scenario, read top to bottom
 fn no_input_makes_a_decoder_panic() {
     let mut tried = 0;
     let probs = blendlab_perception::emotion::EMOTION_CLASSES.iter().map(|c| ((*c).to_string(), 1.0 / 7.0)).collect();

@@ -155,6 +155,7 @@ fn face_video(dir: &Path) -> PathBuf {
 }
 
 #[test]
+#[allow(clippy::too_many_lines)] // one scenario, read top to bottom
 fn under_xvfb_keys_fly_the_lander_fog_reaches_the_window_and_transitions_reach_the_learner() {
     if !(have("Xvfb") && have("xdotool")) {
         assert!(std::env::var_os("CI").is_none(), "CI must have Xvfb and xdotool (scripts/setup.sh installs them)");

@@ -289,6 +289,7 @@ fn a_station_killed_mid_session_has_the_session_rescheduled_on_another() {
 /// the session is re-run elsewhere per the study's policy, and every transition the killed
 /// session made reaches the learner exactly once. Then the subject withdraws (`study forget`).
 #[test]
+#[allow(clippy::too_many_lines)] // one scenario, read top to bottom
 fn async_a_station_killed_while_the_learner_is_down_loses_nothing_and_its_subject_can_be_forgotten() {
     const DECISIONS: u64 = 8;
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());

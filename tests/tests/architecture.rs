@@ -166,10 +166,8 @@ fn the_key_table_in_architecture_md_is_the_key_space() {
             (key, (payload, size_bytes(cells[3])))
         })
         .collect();
-    let mut expected: BTreeMap<String, (String, Option<usize>)> = Stream::ALL
-        .into_iter()
-        .map(|s| (s.template(), (s.spec().payload.to_string(), s.spec().max_bytes)))
-        .collect();
+    let mut expected: BTreeMap<String, (String, Option<usize>)> =
+        Stream::ALL.into_iter().map(|s| (s.template(), (s.spec().payload.to_string(), s.spec().max_bytes))).collect();
     for key in [selfcheck::MESSAGE, selfcheck::ECHO] {
         expected.insert(key.to_string(), ("SelfcheckPing".into(), Some(limits::CLOCK)));
     }

@@ -343,6 +343,10 @@ impl Worker {
     }
 }
 
+type Inboxes = HashMap<String, SyncSender<Work>>;
+/// An agent's worker thread; it ends with the agent's final status.
+type AgentThread = std::thread::JoinHandle<Result<LearnerStatusBody, LearnerError>>;
+
 /// Serves `study`'s agents on `session` until `stop` is set (or, with `until_done`, until the
 /// study's training is over and its stations have said so).
 pub fn run_learner(
@@ -351,10 +355,6 @@ pub fn run_learner(
     options: &LearnerOptions,
     stop: Arc<AtomicBool>,
 ) -> Result<LearnerReport, LearnerError> {
-    let zerr = |what: &str| {
-        let what = what.to_string();
-        move |e: zenoh::Error| LearnerError::Zenoh(format!("{what}: {e}"))
-    };
     let keys = StudyKeys::new(study.id()).map_err(|e| LearnerError::Zenoh(e.to_string()))?;
     let device = parse_device(&study.file.learner.device)?;
     let shared = Arc::new(Shared { metrics: options.metrics.clone(), ..Shared::default() });
@@ -367,23 +367,80 @@ pub fn run_learner(
                 let _ = tx.send(wrap(sample.key_expr().to_string(), sample.payload().to_bytes().into_owned()));
             })
             .wait()
+            .map_err(zerr("subscribing"))
     };
-    let _transitions = subscribe(keys.all_transitions(), Inbound::Transition).map_err(zerr("subscribing"))?;
-    let control_key = keys.control("learner").map_err(|e| LearnerError::Zenoh(e.to_string()))?;
-    let _control = subscribe(control_key, Inbound::Control).map_err(zerr("subscribing"))?;
-    let _statuses = subscribe(keys.all_station_status(), Inbound::Status).map_err(zerr("subscribing"))?;
+    let _transitions = subscribe(keys.all_transitions(), Inbound::Transition)?;
+    let _control =
+        subscribe(keys.control("learner").map_err(|e| LearnerError::Zenoh(e.to_string()))?, Inbound::Control)?;
+    let _statuses = subscribe(keys.all_station_status(), Inbound::Status)?;
     drop(inbound_tx);
-
     let _alive = session
         .liveliness()
         .declare_token(keys.alive("learner", "learner").map_err(|e| LearnerError::Zenoh(e.to_string()))?)
         .wait()
         .map_err(zerr("liveliness"))?;
-
     // The study's reference clock, until an orchestrator process serves it.
     let _clock = crate::clock::serve(session, study.id()).map_err(zerr("declaring the clock queryable"))?;
 
-    let mut inboxes: HashMap<String, SyncSender<Work>> = HashMap::new();
+    let (inboxes, handles) = start_agents(session, study, options, &keys, &shared, device)?;
+    let queryable = declare_register(session, &keys, study, &shared, &inboxes)?;
+    let forget_queryable = declare_forget(session, &keys, study, &inboxes)?;
+    let mut dispatcher = Dispatcher {
+        shared: shared.clone(),
+        keys: keys.clone(),
+        study_id: study.id().to_string(),
+        inboxes,
+        ended_subjects: BTreeSet::new(),
+    };
+    // A subject's session may be re-run on another station: the study ends by subject.
+    let expected_subjects: BTreeSet<String> = study.subjects.iter().map(|s| s.id.clone()).collect();
+    while !stop.load(Ordering::Relaxed) {
+        if options.until_done {
+            let finished = shared.finished.lock().map(|f| f.len()).unwrap_or(0);
+            if finished == dispatcher.inboxes.len() && dispatcher.ended_subjects.is_superset(&expected_subjects) {
+                break;
+            }
+        }
+        let message = match inbound.recv_timeout(Duration::from_millis(50)) {
+            Ok(m) => m,
+            Err(RecvTimeoutError::Timeout) => continue,
+            Err(RecvTimeoutError::Disconnected) => break,
+        };
+        if dispatcher.dispatch(message) == Flow::Shutdown {
+            break;
+        }
+    }
+    // The queryables hold senders to the workers: they go first, so that they see the end.
+    let _ = queryable.undeclare().wait();
+    let _ = forget_queryable.undeclare().wait();
+    drop(dispatcher);
+    let mut agents = Vec::new();
+    for handle in handles {
+        match handle.join() {
+            Ok(result) => agents.push(result?),
+            Err(_) => return Err(LearnerError::Zenoh("an agent's thread panicked".into())),
+        }
+    }
+    let counts = shared.counts.lock().map(|c| c.clone()).unwrap_or_default();
+    let transition_to_ingest_ms = summarise(&shared.ingest_ms.lock().map(|s| s.clone()).unwrap_or_default());
+    Ok(LearnerReport { counts, transition_to_ingest_ms, agents })
+}
+
+fn zerr(what: &str) -> impl Fn(zenoh::Error) -> LearnerError {
+    let what = what.to_string();
+    move |e: zenoh::Error| LearnerError::Zenoh(format!("{what}: {e}"))
+}
+
+/// One worker thread per agent, each restored from the checkpoint directory when it has one.
+fn start_agents(
+    session: &zenoh::Session,
+    study: &Study,
+    options: &LearnerOptions,
+    keys: &StudyKeys,
+    shared: &Arc<Shared>,
+    device: tch::Device,
+) -> Result<(Inboxes, Vec<AgentThread>), LearnerError> {
+    let mut inboxes: Inboxes = HashMap::new();
     let mut handles = Vec::new();
     for name in study.agents() {
         let settings = AgentSettings::from_study(study, &name);
@@ -421,11 +478,22 @@ pub fn run_learner(
                 .map_err(|e| LearnerError::Zenoh(e.to_string()))?,
         );
     }
+    Ok((inboxes, handles))
+}
 
+/// The register queryable: a registration goes to its agent's worker (which answers with the
+/// policy); a plain get is answered with the agent's newest frame.
+fn declare_register(
+    session: &zenoh::Session,
+    keys: &StudyKeys,
+    study: &Study,
+    shared: &Arc<Shared>,
+    inboxes: &Inboxes,
+) -> Result<zenoh::query::Queryable<()>, LearnerError> {
     let register_key = keys.all_registers();
     let (frames, routes, study_id, register_keys) =
         (shared.clone(), inboxes.clone(), study.id().to_string(), keys.clone());
-    let queryable = session
+    session
         .declare_queryable(&register_key)
         .callback(move |query| {
             let agent =
@@ -461,115 +529,120 @@ pub fn run_learner(
             }
         })
         .wait()
-        .map_err(zerr("declaring the register queryable"))?;
+        .map_err(zerr("declaring the register queryable"))
+}
 
-    let forget_queryable = {
-        let (routes, study_id) = (inboxes.clone(), study.id().to_string());
-        session
-            .declare_queryable(keys.forget())
-            .callback(move |query| {
-                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                let request = protocol::ForgetRequest::decode(&study_id, &bytes);
-                let routes = routes.clone();
-                // The agents answer from their own threads; this one must not wait for them.
-                std::thread::spawn(move || {
-                    let answer = request.map(|r| forget_everywhere(&routes, &r));
-                    let _ = match answer {
-                        Ok(reply) => {
-                            query.reply(query.key_expr().clone(), serde_json::to_vec(&reply).unwrap_or_default()).wait()
-                        }
-                        Err(reason) => query.reply_err(reason).wait(),
-                    };
-                });
-            })
-            .wait()
-            .map_err(zerr("declaring the forget queryable"))?
-    };
+/// The forget queryable: every agent removes the subject's entries and the answers are summed.
+fn declare_forget(
+    session: &zenoh::Session,
+    keys: &StudyKeys,
+    study: &Study,
+    inboxes: &Inboxes,
+) -> Result<zenoh::query::Queryable<()>, LearnerError> {
+    let (routes, study_id) = (inboxes.clone(), study.id().to_string());
+    session
+        .declare_queryable(keys.forget())
+        .callback(move |query| {
+            let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let request = protocol::ForgetRequest::decode(&study_id, &bytes);
+            let routes = routes.clone();
+            // The agents answer from their own threads; this one must not wait for them.
+            std::thread::spawn(move || {
+                let answer = request.map(|r| forget_everywhere(&routes, &r));
+                let _ = match answer {
+                    Ok(reply) => {
+                        query.reply(query.key_expr().clone(), serde_json::to_vec(&reply).unwrap_or_default()).wait()
+                    }
+                    Err(reason) => query.reply_err(reason).wait(),
+                };
+            });
+        })
+        .wait()
+        .map_err(zerr("declaring the forget queryable"))
+}
 
-    // A subject's session may be re-run on another station: the study ends by subject.
-    let expected_subjects: BTreeSet<String> = study.subjects.iter().map(|s| s.id.clone()).collect();
-    let mut ended_subjects = BTreeSet::new();
-    let study_id = study.id().to_string();
-    while !stop.load(Ordering::Relaxed) {
-        if options.until_done {
-            let finished = shared.finished.lock().map(|f| f.len()).unwrap_or(0);
-            if finished == inboxes.len() && ended_subjects.is_superset(&expected_subjects) {
-                break;
-            }
-        }
-        let message = match inbound.recv_timeout(Duration::from_millis(50)) {
-            Ok(m) => m,
-            Err(RecvTimeoutError::Timeout) => continue,
-            Err(RecvTimeoutError::Disconnected) => break,
-        };
+#[derive(Debug, PartialEq, Eq)]
+enum Flow {
+    Continue,
+    Shutdown,
+}
+
+/// Decodes and checks what arrives on the subscribers and routes it to the agents.
+struct Dispatcher {
+    shared: Arc<Shared>,
+    keys: StudyKeys,
+    study_id: String,
+    inboxes: Inboxes,
+    /// Subjects whose station said `done` or `failed`.
+    ended_subjects: BTreeSet<String>,
+}
+
+impl Dispatcher {
+    fn dispatch(&mut self, message: Inbound) -> Flow {
         match message {
-            Inbound::Transition(key, bytes) => {
-                if let Ok(mut counts) = shared.counts.lock() {
-                    counts.received += 1;
-                }
-                if let Some(m) = &shared.metrics {
-                    m.learner.transitions_received.inc();
-                }
-                match protocol::decode::<TransitionBody>(&study_id, &bytes, limits::TRANSITION) {
-                    Err(e) => shared.reject(e.reason(), &key, &e.to_string()),
-                    Ok(envelope) if keys.parse(&key).and_then(|k| k.id) != Some(envelope.station.as_str()) => {
-                        let e = WireError::Schema(format!("station `{}` on another station's key", envelope.station));
-                        shared.reject("key_mismatch", &key, &e.to_string());
-                    }
-                    Ok(envelope) => match inboxes.get(&envelope.body.agent) {
-                        Some(inbox) => {
-                            let _ = inbox.send(Work::Transition(Box::new(envelope)));
-                        }
-                        None => shared.reject("unknown_agent", &key, &format!("no agent `{}`", envelope.body.agent)),
-                    },
-                }
+            Inbound::Transition(key, bytes) => self.transition(&key, &bytes),
+            Inbound::Control(key, bytes) => return self.control(&key, &bytes),
+            Inbound::Status(key, bytes) => self.status(&key, &bytes),
+        }
+        Flow::Continue
+    }
+
+    fn transition(&mut self, key: &str, bytes: &[u8]) {
+        let shared = &self.shared;
+        if let Ok(mut counts) = shared.counts.lock() {
+            counts.received += 1;
+        }
+        if let Some(m) = &shared.metrics {
+            m.learner.transitions_received.inc();
+        }
+        match protocol::decode::<TransitionBody>(&self.study_id, bytes, limits::TRANSITION) {
+            Err(e) => shared.reject(e.reason(), key, &e.to_string()),
+            Ok(envelope) if self.keys.parse(key).and_then(|k| k.id) != Some(envelope.station.as_str()) => {
+                let e = WireError::Schema(format!("station `{}` on another station's key", envelope.station));
+                shared.reject("key_mismatch", key, &e.to_string());
             }
-            Inbound::Control(key, bytes) => {
-                if bytes.len() > limits::COMMAND {
-                    shared.reject("oversized", &key, "command");
-                    continue;
+            Ok(envelope) => match self.inboxes.get(&envelope.body.agent) {
+                Some(inbox) => {
+                    let _ = inbox.send(Work::Transition(Box::new(envelope)));
                 }
-                match serde_json::from_slice::<ControlBody>(&bytes) {
-                    Ok(ControlBody::OfflineUpdate { agent, gradient_steps }) => match inboxes.get(&agent) {
-                        Some(inbox) => {
-                            let _ = inbox.send(Work::Extra(gradient_steps));
-                        }
-                        None => shared.reject("unknown_agent", &key, &agent),
-                    },
-                    Ok(ControlBody::Checkpoint) => {
-                        for inbox in inboxes.values() {
-                            let _ = inbox.send(Work::Checkpoint);
-                        }
-                    }
-                    Ok(ControlBody::Shutdown) => break,
-                    Err(e) => shared.reject("schema", &key, &e.to_string()),
-                }
-            }
-            Inbound::Status(key, bytes) => {
-                match protocol::decode::<StationStatusBody>(&study_id, &bytes, limits::STATUS) {
-                    Ok(envelope) if matches!(envelope.body.state.as_str(), "done" | "failed") => {
-                        ended_subjects.insert(envelope.subject);
-                    }
-                    Ok(_) => {}
-                    Err(e) => shared.reject(e.reason(), &key, &e.to_string()),
-                }
-            }
+                None => shared.reject("unknown_agent", key, &format!("no agent `{}`", envelope.body.agent)),
+            },
         }
     }
-    // The queryables hold senders to the workers: they go first, so that they see the end.
-    let _ = queryable.undeclare().wait();
-    let _ = forget_queryable.undeclare().wait();
-    drop(inboxes);
-    let mut agents = Vec::new();
-    for handle in handles {
-        match handle.join() {
-            Ok(result) => agents.push(result?),
-            Err(_) => return Err(LearnerError::Zenoh("an agent's thread panicked".into())),
+
+    fn control(&mut self, key: &str, bytes: &[u8]) -> Flow {
+        let shared = &self.shared;
+        if bytes.len() > limits::COMMAND {
+            shared.reject("oversized", key, "command");
+            return Flow::Continue;
+        }
+        match serde_json::from_slice::<ControlBody>(bytes) {
+            Ok(ControlBody::OfflineUpdate { agent, gradient_steps }) => match self.inboxes.get(&agent) {
+                Some(inbox) => {
+                    let _ = inbox.send(Work::Extra(gradient_steps));
+                }
+                None => shared.reject("unknown_agent", key, &agent),
+            },
+            Ok(ControlBody::Checkpoint) => {
+                for inbox in self.inboxes.values() {
+                    let _ = inbox.send(Work::Checkpoint);
+                }
+            }
+            Ok(ControlBody::Shutdown) => return Flow::Shutdown,
+            Err(e) => shared.reject("schema", key, &e.to_string()),
+        }
+        Flow::Continue
+    }
+
+    fn status(&mut self, key: &str, bytes: &[u8]) {
+        match protocol::decode::<StationStatusBody>(&self.study_id, bytes, limits::STATUS) {
+            Ok(envelope) if matches!(envelope.body.state.as_str(), "done" | "failed") => {
+                self.ended_subjects.insert(envelope.subject);
+            }
+            Ok(_) => {}
+            Err(e) => self.shared.reject(e.reason(), key, &e.to_string()),
         }
     }
-    let counts = shared.counts.lock().map(|c| c.clone()).unwrap_or_default();
-    let transition_to_ingest_ms = summarise(&shared.ingest_ms.lock().map(|s| s.clone()).unwrap_or_default());
-    Ok(LearnerReport { counts, transition_to_ingest_ms, agents })
 }
 
 /// Asks every agent to forget the subject and adds up their answers.

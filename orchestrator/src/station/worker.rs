@@ -36,6 +36,9 @@ pub struct WorkerOptions {
     pub human: Option<super::human::HumanWorker>,
 }
 
+/// A session the orchestrator assigned: its id, its subject, the stage it starts at.
+type Assignment = (String, String, u32);
+
 /// Serves as worker `worker` of `study` until `stop` is set (between sessions: a running one
 /// is finished first unless the process is killed).
 pub fn run_worker(
@@ -63,97 +66,10 @@ pub fn run_worker(
         ));
     }
     let shared = Arc::new(Shared { state: Mutex::new(idle(study.id(), worker)) });
-    let (assign_tx, assignments) = std::sync::mpsc::channel::<(String, String, u32)>();
-    let queryable = {
-        let (shared, study_id, worker) = (shared.clone(), study.id().to_string(), worker.to_string());
-        let subjects: Vec<String> = study.subjects.iter().map(|s| s.id.clone()).collect();
-        session
-            .declare_queryable(keys.worker_command(worker.as_str()).map_err(|e| fail(e.to_string()))?)
-            .callback(move |query| {
-                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                let command = if bytes.len() > limits::COMMAND {
-                    Err("oversized command".to_string())
-                } else {
-                    serde_json::from_slice::<WorkerCommand>(&bytes).map_err(|e| format!("command: {e}"))
-                };
-                let Ok(mut state) = shared.state.lock() else { return };
-                let answer = match command {
-                    Err(e) => Err(e),
-                    Ok(WorkerCommand::State) => Ok(()),
-                    Ok(WorkerCommand::Assign { session, subject, first_stage }) => {
-                        if state.session.as_deref() == Some(session.as_str()) {
-                            Ok(())
-                        } else if state.state != "idle" {
-                            Err(format!(
-                                "worker `{worker}` is {} with session {}",
-                                state.state,
-                                state.session.as_deref().unwrap_or("-")
-                            ))
-                        } else if !subjects.contains(&subject) || !valid_id(&session) {
-                            Err(format!("no subject `{subject}` in study `{study_id}`, or a bad session id"))
-                        } else {
-                            *state = WorkerState {
-                                state: "running".into(),
-                                session: Some(session.clone()),
-                                subject: Some(subject.clone()),
-                                ..idle(&study_id, &worker)
-                            };
-                            let _ = assign_tx.send((session, subject, first_stage));
-                            Ok(())
-                        }
-                    }
-                    Ok(WorkerCommand::Release { session }) => {
-                        if state.session.as_deref() == Some(session.as_str()) && state.state != "running" {
-                            *state = idle(&study_id, &worker);
-                        }
-                        Ok(())
-                    }
-                };
-                let _ = match answer {
-                    Ok(()) => {
-                        query.reply(query.key_expr().clone(), serde_json::to_vec(&*state).unwrap_or_default()).wait()
-                    }
-                    Err(e) => query.reply_err(e).wait(),
-                };
-            })
-            .wait()
-            .map_err(|e| fail(format!("declaring the command queryable: {e}")))?
-    };
+    let (assign_tx, assignments) = std::sync::mpsc::channel::<Assignment>();
+    let queryable = declare_commands(session, &keys, study, worker, shared.clone(), assign_tx).map_err(fail)?;
     let face_root = human.as_ref().and_then(|h| h.options.face_record_dir.clone());
-    let _forget = {
-        let (outbox, study_id, machine) = (outbox.clone(), study.id().to_string(), format!("worker/{worker}"));
-        session
-            .declare_queryable(keys.forget())
-            .callback(move |query| {
-                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                let answer = protocol::ForgetRequest::decode(&study_id, &bytes).and_then(|request| {
-                    let gone = outbox.forget_subject(&request.subject).map_err(|e| e.to_string())?;
-                    let faces = match &face_root {
-                        Some(root) => {
-                            super::human::face_record::forget(root, &request.subject).map_err(|e| e.to_string())?
-                        }
-                        None => 0,
-                    };
-                    Ok(protocol::ForgetReply {
-                        protocol_version: protocol::PROTOCOL_VERSION,
-                        study: study_id.clone(),
-                        machine: machine.clone(),
-                        subject: request.subject,
-                        outbox_removed: gone.transitions,
-                        files_removed: gone.files + faces,
-                        ..protocol::ForgetReply::default()
-                    })
-                });
-                let _ = match answer {
-                    Ok(reply) => {
-                        query.reply(query.key_expr().clone(), serde_json::to_vec(&reply).unwrap_or_default()).wait()
-                    }
-                    Err(reason) => query.reply_err(reason).wait(),
-                };
-            })
-            .wait()
-            .map_err(|e| fail(format!("declaring the forget queryable: {e}")))?
-    };
+    let _forget = declare_forget(session, &keys, worker, outbox.clone(), face_root).map_err(fail)?;
     let _alive = session
         .liveliness()
         .declare_token(keys.alive("worker", worker).map_err(|e| fail(e.to_string()))?)
@@ -162,6 +78,7 @@ pub fn run_worker(
     let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu)
         .map_err(|e| fail(format!("loading the autopilot: {e}")))?;
     on_event(&format!("worker {worker} of study {} ready", study.id()));
+    let flight = Flight { session, study, worker, metrics, outbox, human, autopilot, shared: shared.clone(), on_event };
     while !stop.load(Ordering::Relaxed) {
         let (session_id, subject_id, first_stage) = match assignments.recv_timeout(Duration::from_millis(200)) {
             Ok(a) => a,
@@ -172,47 +89,7 @@ pub fn run_worker(
         // The session flies under this worker's station id; the learner keys by subject.
         subject.station = worker.to_string();
         on_event(&format!("worker {worker}: session {session_id} of {subject_id} from stage {first_stage}"));
-        let outcome = (|| -> Result<_, StationError> {
-            let flown = match &human {
-                Some(_) => super::human::HumanWorker::study(study),
-                None => study.clone(),
-            };
-            let mut link = ZenohStationLink::open_with_outbox(
-                session,
-                &flown,
-                &subject,
-                &session_id,
-                metrics.clone(),
-                outbox.clone(),
-            )?
-            .starting_at_trial(first_stage);
-            let mut person = human.as_ref().map(|h| h.front_end(session, &flown, &subject, &session_id)).transpose()?;
-            let mut headless = Headless;
-            let front: &mut dyn FrontEnd = match person.as_mut() {
-                Some(p) => p,
-                None => &mut headless,
-            };
-            let mut record_stage = |stage: &blendlab_core::record::StageRecord| {
-                if let Ok(mut state) = shared.state.lock() {
-                    state.stages.push(stage.clone());
-                }
-            };
-            let result =
-                run_session_with(&flown, &subject, &autopilot, &mut link, first_stage, &mut record_stage, front);
-            if let Some(person) = person {
-                let r = person.finish();
-                on_event(&format!(
-                    "worker {worker}: {} frames shown ({} in fog), frame time p99 {:.1} ms, {} face records",
-                    r.window.frames_presented, r.window.fog_frames_presented, r.frame_times.p99_ms, r.face_records
-                ));
-            }
-            if let Err(e) = &result {
-                let mut status = protocol::StationStatusBody::new("failed", &subject.agent);
-                status.error = Some(e.to_string());
-                let _ = link.publish_status(status);
-            }
-            result
-        })();
+        let outcome = flight.fly(&subject, &session_id, first_stage);
         if let Ok(mut state) = shared.state.lock() {
             match outcome {
                 Ok(result) => {
@@ -231,6 +108,192 @@ pub fn run_worker(
     Ok(())
 }
 
+/// The worker's command queryable: each command answered with the worker's state.
+fn declare_commands(
+    session: &zenoh::Session,
+    keys: &StudyKeys,
+    study: &Study,
+    worker: &str,
+    shared: Arc<Shared>,
+    assign: std::sync::mpsc::Sender<Assignment>,
+) -> Result<zenoh::query::Queryable<()>, String> {
+    let (study_id, worker) = (study.id().to_string(), worker.to_string());
+    let subjects: Vec<String> = study.subjects.iter().map(|s| s.id.clone()).collect();
+    session
+        .declare_queryable(keys.worker_command(worker.as_str()).map_err(|e| e.to_string())?)
+        .callback(move |query| {
+            let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let command = if bytes.len() > limits::COMMAND {
+                Err("oversized command".to_string())
+            } else {
+                serde_json::from_slice::<WorkerCommand>(&bytes).map_err(|e| format!("command: {e}"))
+            };
+            let Ok(mut state) = shared.state.lock() else { return };
+            let answer = command.and_then(|c| answer_command(&mut state, c, &study_id, &worker, &subjects));
+            let _ = match answer {
+                Ok(assigned) => {
+                    if let Some(assignment) = assigned {
+                        let _ = assign.send(assignment);
+                    }
+                    query.reply(query.key_expr().clone(), serde_json::to_vec(&*state).unwrap_or_default()).wait()
+                }
+                Err(e) => query.reply_err(e).wait(),
+            };
+        })
+        .wait()
+        .map_err(|e| format!("declaring the command queryable: {e}"))
+}
+
+/// What one command does to the worker's state; the session to fly when it assigns one.
+fn answer_command(
+    state: &mut WorkerState,
+    command: WorkerCommand,
+    study_id: &str,
+    worker: &str,
+    subjects: &[String],
+) -> Result<Option<Assignment>, String> {
+    match command {
+        WorkerCommand::State => Ok(None),
+        WorkerCommand::Assign { session, subject, first_stage } => {
+            if state.session.as_deref() == Some(session.as_str()) {
+                Ok(None)
+            } else if state.state != "idle" {
+                Err(format!(
+                    "worker `{worker}` is {} with session {}",
+                    state.state,
+                    state.session.as_deref().unwrap_or("-")
+                ))
+            } else if !subjects.contains(&subject) || !valid_id(&session) {
+                Err(format!("no subject `{subject}` in study `{study_id}`, or a bad session id"))
+            } else {
+                *state = WorkerState {
+                    state: "running".into(),
+                    session: Some(session.clone()),
+                    subject: Some(subject.clone()),
+                    ..idle(study_id, worker)
+                };
+                Ok(Some((session, subject, first_stage)))
+            }
+        }
+        WorkerCommand::Release { session } => {
+            if state.session.as_deref() == Some(session.as_str()) && state.state != "running" {
+                *state = idle(study_id, worker);
+            }
+            Ok(None)
+        }
+    }
+}
+
+/// The worker's part of `study forget`: its outbox's and face records' entries of the subject.
+fn declare_forget(
+    session: &zenoh::Session,
+    keys: &StudyKeys,
+    worker: &str,
+    outbox: Arc<super::outbox::Outbox>,
+    face_root: Option<std::path::PathBuf>,
+) -> Result<zenoh::query::Queryable<()>, String> {
+    let (study_id, machine) = (keys.study().to_string(), format!("worker/{worker}"));
+    session
+        .declare_queryable(keys.forget())
+        .callback(move |query| {
+            let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let answer = protocol::ForgetRequest::decode(&study_id, &bytes).and_then(|request| {
+                let gone = outbox.forget_subject(&request.subject).map_err(|e| e.to_string())?;
+                let faces = match &face_root {
+                    Some(root) => {
+                        super::human::face_record::forget(root, &request.subject).map_err(|e| e.to_string())?
+                    }
+                    None => 0,
+                };
+                Ok(protocol::ForgetReply {
+                    protocol_version: protocol::PROTOCOL_VERSION,
+                    study: study_id.clone(),
+                    machine: machine.clone(),
+                    subject: request.subject,
+                    outbox_removed: gone.transitions,
+                    files_removed: gone.files + faces,
+                    ..protocol::ForgetReply::default()
+                })
+            });
+            let _ = match answer {
+                Ok(reply) => {
+                    query.reply(query.key_expr().clone(), serde_json::to_vec(&reply).unwrap_or_default()).wait()
+                }
+                Err(reason) => query.reply_err(reason).wait(),
+            };
+        })
+        .wait()
+        .map_err(|e| format!("declaring the forget queryable: {e}"))
+}
+
+/// What flying an assigned session needs, set up once per worker.
+struct Flight<'a> {
+    session: &'a zenoh::Session,
+    study: &'a Study,
+    worker: &'a str,
+    metrics: Option<Arc<Metrics>>,
+    outbox: Arc<super::outbox::Outbox>,
+    human: Option<super::human::HumanWorker>,
+    autopilot: blendlab_agents::a2c::A2cPolicy,
+    shared: Arc<Shared>,
+    on_event: &'a (dyn Fn(&str) + Sync),
+}
+
+impl Flight<'_> {
+    /// One assigned session, its stages recorded in the worker's state as they finish.
+    fn fly(
+        &self,
+        subject: &blendlab_core::study::ResolvedSubject,
+        session_id: &str,
+        first_stage: u32,
+    ) -> Result<blendlab_core::record::SessionResult, StationError> {
+        let flown = match &self.human {
+            Some(_) => super::human::HumanWorker::study(self.study),
+            None => self.study.clone(),
+        };
+        let mut link = ZenohStationLink::open_with_outbox(
+            self.session,
+            &flown,
+            subject,
+            session_id,
+            self.metrics.clone(),
+            self.outbox.clone(),
+        )?
+        .starting_at_trial(first_stage);
+        let mut person =
+            self.human.as_ref().map(|h| h.front_end(self.session, &flown, subject, session_id)).transpose()?;
+        let mut headless = Headless;
+        let front: &mut dyn FrontEnd = match person.as_mut() {
+            Some(p) => p,
+            None => &mut headless,
+        };
+        let mut record_stage = |stage: &blendlab_core::record::StageRecord| {
+            if let Ok(mut state) = self.shared.state.lock() {
+                state.stages.push(stage.clone());
+            }
+        };
+        let result =
+            run_session_with(&flown, subject, &self.autopilot, &mut link, first_stage, &mut record_stage, front);
+        if let Some(person) = person {
+            let r = person.finish();
+            (self.on_event)(&format!(
+                "worker {}: {} frames shown ({} in fog), frame time p99 {:.1} ms, {} face records",
+                self.worker,
+                r.window.frames_presented,
+                r.window.fog_frames_presented,
+                r.frame_times.p99_ms,
+                r.face_records
+            ));
+        }
+        if let Err(e) = &result {
+            let mut status = protocol::StationStatusBody::new("failed", &subject.agent);
+            status.error = Some(e.to_string());
+            let _ = link.publish_status(status);
+        }
+        result
+    }
+}
+
 fn idle(study: &str, worker: &str) -> WorkerState {
     WorkerState {
         protocol_version: protocol::PROTOCOL_VERSION,
@@ -242,5 +305,35 @@ fn idle(study: &str, worker: &str) -> WorkerState {
         stages: Vec::new(),
         result: None,
         error: None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn assign(session: &str, subject: &str) -> WorkerCommand {
+        WorkerCommand::Assign { session: session.into(), subject: subject.into(), first_stage: 0 }
+    }
+
+    #[test]
+    fn a_worker_takes_one_session_at_a_time_and_keeps_it_until_released() {
+        let subjects = vec!["s01".to_string()];
+        let mut state = idle("fog", "w1");
+        let answer = |state: &mut WorkerState, c| answer_command(state, c, "fog", "w1", &subjects);
+        assert_eq!(answer(&mut state, assign("s01-1", "s01")), Ok(Some(("s01-1".into(), "s01".into(), 0))));
+        assert_eq!(state.state, "running");
+        // The same assignment again (the orchestrator retrying) is no new session.
+        assert_eq!(answer(&mut state, assign("s01-1", "s01")), Ok(None));
+        let busy = answer(&mut state, assign("s01-2", "s01")).expect_err("busy");
+        assert!(busy.contains("running with session s01-1"), "{busy}");
+        // A running session is not released; a finished one is.
+        assert_eq!(answer(&mut state, WorkerCommand::Release { session: "s01-1".into() }), Ok(None));
+        assert_eq!(state.state, "running");
+        state.state = "done".into();
+        assert_eq!(answer(&mut state, WorkerCommand::Release { session: "s01-1".into() }), Ok(None));
+        assert_eq!(state.state, "idle");
+        let unknown = answer(&mut state, assign("x-1", "nobody")).expect_err("unknown subject");
+        assert!(unknown.contains("no subject `nobody`"), "{unknown}");
     }
 }
