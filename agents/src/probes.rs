@@ -1,4 +1,4 @@
-//! Probe tasks that public RL libraries test their algorithms on (`shared/reference/agents.md`).
+//! Probe tasks that public RL libraries test their algorithms on (`docs/agents.md`).
 
 use blendlab_env::rng::Rng;
 

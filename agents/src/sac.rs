@@ -1,4 +1,4 @@
-//! Soft Actor-Critic with automatic temperature, as SB3's SAC (`shared/reference/agents.md`):
+//! Soft Actor-Critic with automatic temperature, as SB3's SAC (`docs/agents.md`):
 //! squashed-Gaussian actor, twin critics with target copies under Polyak averaging, log-alpha
 //! optimised towards entropy -dim(A), terminated and truncated kept apart, uniform random actions
 //! before `learning_starts`, `update(n)` for offline phases. Every random draw (initial weights,

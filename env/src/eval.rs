@@ -1,5 +1,5 @@
 //! Evaluating a fixed policy over seeded episodes, in the columns of the reference table
-//! (`shared/reference/lunar-lander.md` §2), so that results compare with Gymnasium by script.
+//! (`docs/lunar-lander.md` §2), so that results compare with Gymnasium by script.
 
 use std::collections::BTreeMap;
 

@@ -1,6 +1,6 @@
 //! Face detection with OpenCV's Haar cascade, with the parameters of the `fer` package
 //! (scale factor 1.1, 5 neighbours, faces of at least 50x50, `CASCADE_SCALE_IMAGE`), which the
-//! reference results in `shared/reference/perception.md` were measured with.
+//! reference results in `docs/perception.md` were measured with.
 
 use std::path::{Path, PathBuf};
 

@@ -4,7 +4,7 @@ The perception tests compare the tch model with this on real face crops:
     python fer_reference.py MODEL.hdf5 CROPS.f32 N
 CROPS.f32 holds N preprocessed 64x64 crops (little-endian float32, values in [-1, 1], row-major);
 prints a JSON list of N seven-class probability lists (angry, disgust, fear, happy, sad, surprise,
-neutral). Layout and padding follow shared/reference/perception.md; NHWC throughout, as Keras ran it.
+neutral). Layout and padding follow docs/perception.md; NHWC throughout, as Keras ran it.
 """
 import json
 import sys

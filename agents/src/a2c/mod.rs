@@ -1,4 +1,4 @@
-//! A2C with SB3's semantics (`shared/reference/agents.md`): n-step returns (GAE, lambda 1 by
+//! A2C with SB3's semantics (`docs/agents.md`): n-step returns (GAE, lambda 1 by
 //! default), one gradient step per rollout on policy loss + `vf_coef` value loss - `ent_coef`
 //! entropy, RMSprop(alpha 0.99, eps 1e-5), global-norm clipping at 0.5, separate [64, 64] Tanh
 //! networks with orthogonal init, truncated episodes bootstrapped from V(last observation).

@@ -1,4 +1,4 @@
-//! Gymnasium LunarLander-v3's constants (`shared/reference/lunar-lander.md` §1.1), in its units:
+//! Gymnasium LunarLander-v3's constants (`docs/lunar-lander.md` §1.1), in its units:
 //! pixel constants are divided by [`SCALE`] where they are used, as the original does.
 
 pub const FPS: f64 = 50.0;

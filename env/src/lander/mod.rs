@@ -1,4 +1,4 @@
-//! Gymnasium's LunarLander-v3 on rapier2d (`shared/reference/lunar-lander.md`): the same
+//! Gymnasium's LunarLander-v3 on rapier2d (`docs/lunar-lander.md`): the same
 //! constants, observation, shaping reward, fuel costs, terminals and spaces, with the time limit
 //! of `gym.make` kept apart from termination, and the study's additions: a `hover` reward
 //! channel, scheduled disturbances, and rendering without a window.
