@@ -157,3 +157,108 @@ fn prometheus_scrapes_a_running_station_and_learner() {
     }
     assert!(station.0.wait().expect("status").success());
 }
+
+/// Idle sockets that stay idle: each replaced before the endpoint's head timeout closes it, so
+/// that `count` are open at every moment until `stop`.
+fn hold_idle_connections(addr: String, count: usize, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) {
+    let mut held: Vec<(TcpStream, Instant)> = Vec::new();
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        held.retain(|(_, opened)| opened.elapsed() < Duration::from_secs(3));
+        while held.len() < count {
+            match TcpStream::connect(&addr) {
+                Ok(s) => held.push((s, Instant::now())),
+                Err(_) => break,
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// A stream of what a hostile or broken client sends: oversized heads, garbage, and heads that
+/// never finish.
+fn send_garbage(addr: String, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> u64 {
+    let requests: [Vec<u8>; 4] = [
+        format!("GET /metrics HTTP/1.1\r\nHost: x\r\nX-Big: {}\r\n\r\n", "a".repeat(64 * 1024)).into_bytes(),
+        b"NOT HTTP AT ALL\r\n\r\n".to_vec(),
+        b"GET /metrics HTTP/1.1\r\nHost: x\r\nX-Slow: ".to_vec(),
+        b"POST /metrics HTTP/1.1\r\nHost: x\r\nContent-Length: 1000000\r\n\r\nxxxx".to_vec(),
+    ];
+    let mut sent = 0u64;
+    let mut slow = Vec::new();
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        for request in &requests {
+            if let Ok(mut s) = TcpStream::connect(&addr) {
+                let _ = s.write_all(request);
+                sent += 1;
+                slow.push(s);
+            }
+        }
+        slow.truncate(64);
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    sent
+}
+
+#[test]
+fn every_scrape_succeeds_within_a_second_through_idle_connections_and_garbage() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let study = "[study]\nid = \"besieged\"\n[[subjects]]\nid = \"p00\"\nprofile = \"expressive\"\n";
+    let file = dir.path().join("study.toml");
+    std::fs::write(&file, study).expect("write");
+    let file = file.to_str().expect("utf8");
+    let port = || net::free_local_port().expect("port");
+    let endpoint = net::tcp_endpoint(port());
+    let (metrics_addr, prometheus_addr) = (format!("127.0.0.1:{}", port()), format!("127.0.0.1:{}", port()));
+    let _router = blendlab(&["router", "--listen", &endpoint], false);
+    // A learner with no station: it serves its metrics and waits.
+    let _learner = blendlab(&["learner", "--study", file, "--connect", &endpoint, "--metrics", &metrics_addr], false);
+    wait_for("the learner's /metrics", Duration::from_secs(30), || {
+        http_get(&metrics_addr, "/metrics").is_some_and(|(status, _)| status == 200)
+    });
+
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let holder = {
+        let (addr, stop) = (metrics_addr.clone(), stop.clone());
+        std::thread::spawn(move || hold_idle_connections(addr, 200, stop))
+    };
+    let garbage = {
+        let (addr, stop) = (metrics_addr.clone(), stop.clone());
+        std::thread::spawn(move || send_garbage(addr, stop))
+    };
+    // Scrapes every second that fail past one second.
+    let config = format!(
+        "global:\n  scrape_interval: 1s\n  scrape_timeout: 1s\nscrape_configs:\n  - job_name: besieged\n    \
+         static_configs:\n      - targets: ['{metrics_addr}']\n"
+    );
+    let config_path = dir.path().join("prometheus.yml");
+    std::fs::write(&config_path, &config).expect("config");
+    let _prometheus = Reaped(
+        Command::new(tool("prometheus"))
+            .arg(format!("--config.file={}", config_path.display()))
+            .arg(format!("--storage.tsdb.path={}", dir.path().join("tsdb").display()))
+            .arg(format!("--web.listen-address={prometheus_addr}"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("prometheus"),
+    );
+    wait_for("Prometheus's first scrape", Duration::from_secs(60), || {
+        !promql(&prometheus_addr, "up{job=\"besieged\"}").is_empty()
+    });
+    std::thread::sleep(Duration::from_secs(20));
+    let number = |query: &str| -> f64 {
+        let result = promql(&prometheus_addr, query);
+        result.first().and_then(|r| r["value"][1].as_str()).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN)
+    };
+    let scrapes = number("count_over_time(up{job=\"besieged\"}[20s])");
+    let worst_up = number("min_over_time(up{job=\"besieged\"}[20s])");
+    let slowest_s = number("max_over_time(scrape_duration_seconds{job=\"besieged\"}[20s])");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let _ = holder.join();
+    let sent = garbage.join().expect("garbage thread");
+    assert!(sent > 100, "the endpoint was sent garbage ({sent} requests)");
+    assert!(scrapes >= 15.0, "Prometheus scraped {scrapes} times in 20 s at 1 s intervals");
+    assert_eq!(worst_up, 1.0, "a scrape failed or passed its 1 s timeout");
+    assert!(slowest_s < 1.0, "the slowest scrape took {slowest_s} s");
+    assert!(http_get(&metrics_addr, "/healthz").is_some_and(|(status, body)| status == 200 && body == "ok\n"));
+}
