@@ -102,11 +102,11 @@ pub struct Estimate {
     pub n: usize,
 }
 
-/// Two-sided 95% quantiles of Student's t for 1..=30 degrees of freedom.
-const T95: [f64; 30] = [
-    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120,
-    2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
-];
+/// The two-sided 95% quantile of Student's t with `dof` degrees of freedom.
+pub fn t95(dof: usize) -> f64 {
+    use statrs::distribution::{ContinuousCDF as _, StudentsT};
+    StudentsT::new(0.0, 1.0, dof.max(1) as f64).map_or(f64::NAN, |t| t.inverse_cdf(0.975))
+}
 
 pub fn estimate(values: &[f64]) -> Estimate {
     let n = values.len();
@@ -115,7 +115,7 @@ pub fn estimate(values: &[f64]) -> Estimate {
         return Estimate { mean, ci95: f64::INFINITY, n };
     }
     let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-    let t = T95.get(n - 2).copied().unwrap_or(1.96);
+    let t = t95(n - 1);
     Estimate { mean, ci95: t * (var / n as f64).sqrt(), n }
 }
 
@@ -438,8 +438,12 @@ mod tests {
     fn intervals_use_student_t() {
         let e = estimate(&[1.0, 2.0, 3.0]);
         assert!((e.mean - 2.0).abs() < 1e-12);
-        assert!((e.ci95 - 4.303 * (1.0 / 3.0_f64).sqrt()).abs() < 1e-9, "{e:?}");
+        assert!((e.ci95 - t95(2) * (1.0 / 3.0_f64).sqrt()).abs() < 1e-12, "{e:?}");
         assert!(estimate(&[5.0]).ci95.is_infinite());
+        // The printed tables' values, and past 30 degrees of freedom where a table stops.
+        for (dof, table) in [(1, 12.706), (2, 4.303), (10, 2.228), (30, 2.042), (39, 2.023), (120, 1.980)] {
+            assert!((t95(dof) - table).abs() < 5e-4, "t95({dof}) = {} against {table}", t95(dof));
+        }
     }
 
     #[test]
