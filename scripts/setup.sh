@@ -19,7 +19,8 @@ cpu_wheels=(torch==$torch_version nvidia-cuda-runtime==13.0.96 nvidia-cuda-cupti
 # in a container; on a systemd machine it listens on :9090, stop it with `systemctl disable --now prometheus`).
 # libx11-6 and libxcursor1: the human station's window (minifb loads Xlib at run time); xvfb and
 # xdotool: its test, a window driven by synthetic key events on a virtual X server.
-debian_packages=(pkg-config clang libclang-dev libopencv-dev opencv-data prometheus libx11-6 libxcursor1 xvfb xdotool)
+# fonts-dejavu-core: the report plots' lettering; chromium: the test that opens report.html headless.
+debian_packages=(pkg-config clang libclang-dev libopencv-dev opencv-data prometheus libx11-6 libxcursor1 xvfb xdotool fonts-dejavu-core chromium)
 
 did_something=0
 step() { # step NAME COMMAND...: run one step, report its duration

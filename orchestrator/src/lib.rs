@@ -9,6 +9,7 @@ pub mod jobs;
 pub mod learner;
 pub mod net;
 pub mod net_security;
+pub mod plots;
 pub mod report;
 pub mod scheduler;
 pub mod selfcheck;

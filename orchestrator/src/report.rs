@@ -15,6 +15,8 @@ use blendlab_core::results::{StudyResults, subject_result};
 use blendlab_core::run::study_baselines;
 use blendlab_core::study::Study;
 
+use crate::plots::{CrossSubjectMap, LearningCurves, ScoreVsAuc, write_plot};
+
 #[derive(Debug, Clone, Serialize)]
 pub struct SessionSummary {
     pub subject: String,
@@ -82,11 +84,22 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
     write(&dir.results(), &serde_json::to_vec_pretty(&all).unwrap_or_default())?;
     let plots = dir.root.join("plots");
     std::fs::create_dir_all(&plots).map_err(|e| format!("{}: {e}", plots.display()))?;
-    write(&plots.join("learning_curves.svg"), learning_curves_svg(&all.results).as_bytes())?;
+    let mut svgs = vec![
+        ("learning_curves".to_string(), write_plot(&LearningCurves(&all.results), &plots, "learning_curves")),
+        ("score_vs_auc".to_string(), write_plot(&ScoreVsAuc(&all.results), &plots, "score_vs_auc")),
+    ];
     for (i, job) in all.cross_subject.iter().enumerate() {
-        write(&plots.join(format!("cross_subject_{}.svg", i + 1)), matrix_svg(job).as_bytes())?;
+        let name = format!("cross_subject_{}", i + 1);
+        let svg = write_plot(&CrossSubjectMap(job), &plots, &name);
+        svgs.push((name, svg));
     }
-    write(&dir.report(), report_markdown(study, &all).as_bytes())?;
+    let svgs: Vec<(String, String)> = svgs
+        .into_iter()
+        .map(|(name, svg)| svg.map(|s| (name, s)).map_err(|e| e.to_string()))
+        .collect::<Result<_, _>>()?;
+    let markdown = report_markdown(study, &all);
+    write(&dir.report(), markdown.as_bytes())?;
+    write(&dir.root.join("report.html"), report_html(&all.results.study, &markdown, &svgs).as_bytes())?;
     tracing::info!("orchestrator: results and report written in {:.1} s", started.elapsed().as_secs_f64());
     Ok(())
 }
@@ -146,7 +159,12 @@ fn report_markdown(study: &Study, all: &OrchestratedResults) -> String {
         r.median_normalised_score.map_or_else(|| "n/a".into(), |v| format!("{v:.2}")),
         r.subjects_without_headroom
     );
-    let _ = writeln!(md, "![learning curves](plots/learning_curves.svg)\n");
+    let _ = writeln!(
+        md,
+        "![learning curves](plots/learning_curves.svg)\n\nLearning curves: the learner's mean over seeds with its \
+         95% interval as a band, every reference as a line (PNG beside each SVG in `plots/`).\n"
+    );
+    let _ = writeln!(md, "![normalised score against separability AUC](plots/score_vs_auc.svg)\n");
     let _ =
         writeln!(md, "## Sessions\n\n| subject | status | attempts | interrupted | stations |\n|---|---|---|---|---|");
     for s in &all.sessions {
@@ -227,132 +245,26 @@ fn escape(text: &str) -> String {
     text.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
 }
 
-const PALETTE: [&str; 8] = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f"];
-
-/// Stage means per subject (solid) with the subject's oracle (dashed) and better floor (dotted).
-fn learning_curves_svg(r: &StudyResults) -> String {
-    let (w, h, left, right, top, bottom) = (640.0, 400.0, 60.0, 150.0, 30.0, 40.0);
-    let stages = r.median_stage_means.len().max(1);
-    let values: Vec<f64> = r
-        .subjects
-        .iter()
-        .flat_map(|s| {
-            s.stage_means.iter().copied().chain([s.oracle.mean, s.always_human.mean.max(s.always_autopilot.mean)])
-        })
-        .filter(|v| v.is_finite())
-        .collect();
-    let (lo, hi) = values.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
-    let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (lo.min(0.0) - 1.0, hi.max(0.0) + 1.0) };
-    let x = |i: usize| left + (w - left - right) * if stages > 1 { i as f64 / (stages - 1) as f64 } else { 0.5 };
-    let y = |v: f64| top + (h - top - bottom) * (hi - v) / (hi - lo);
-    let mut svg = format!(
-        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"11\">\n\
-         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n\
-         <text x=\"{left}\" y=\"18\" font-size=\"13\">Mean evaluation reward after each stage (dashed: oracle, dotted: better floor)</text>\n"
-    );
-    for v in [lo, (lo + hi) / 2.0, hi] {
-        let yy = y(v);
-        let _ = writeln!(
-            svg,
-            "<line x1=\"{left}\" x2=\"{}\" y1=\"{yy:.1}\" y2=\"{yy:.1}\" stroke=\"#ddd\"/><text x=\"4\" y=\"{:.1}\">{v:.0}</text>",
-            w - right,
-            yy + 4.0
-        );
-    }
-    for i in 0..stages {
-        let _ =
-            writeln!(svg, "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">stage {}</text>", x(i), h - 15.0, i + 1);
-    }
-    for (k, s) in r.subjects.iter().enumerate() {
-        let colour = PALETTE[k % PALETTE.len()];
-        let points: Vec<String> =
-            s.stage_means.iter().enumerate().map(|(i, v)| format!("{:.1},{:.1}", x(i), y(*v))).collect();
-        let _ = writeln!(
-            svg,
-            "<polyline fill=\"none\" stroke=\"{colour}\" stroke-width=\"2\" points=\"{}\"/>",
-            points.join(" ")
-        );
-        for (value, dash) in [(s.oracle.mean, "6,3"), (s.always_human.mean.max(s.always_autopilot.mean), "2,3")] {
-            let _ = writeln!(
-                svg,
-                "<line x1=\"{left}\" x2=\"{}\" y1=\"{:.1}\" y2=\"{:.1}\" stroke=\"{colour}\" stroke-dasharray=\"{dash}\" opacity=\"0.6\"/>",
-                w - right,
-                y(value),
-                y(value)
-            );
-        }
-        let _ = writeln!(
-            svg,
-            "<text x=\"{}\" y=\"{}\" fill=\"{colour}\">{} ({})</text>",
-            w - right + 8.0,
-            top + 14.0 * k as f64 + 10.0,
-            escape(&s.subject),
-            escape(&s.name)
-        );
-    }
-    svg.push_str("</svg>\n");
-    svg
-}
-
-/// The job's cells as a heat map of normalised scores (grey: no score), means written in.
-fn matrix_svg(job: &JobReport) -> String {
-    let tests: Vec<&str> = job.cells.iter().map(|c| c.test.as_str()).fold(Vec::new(), |mut v, t| {
-        if !v.contains(&t) {
-            v.push(t);
-        }
-        v
-    });
-    let rows: Vec<&Vec<String>> = job.cells.iter().map(|c| &c.train).fold(Vec::new(), |mut v, t| {
-        if !v.contains(&t) {
-            v.push(t);
-        }
-        v
-    });
-    let (cell_w, cell_h, left, top) = (80.0, 28.0, 160.0, 50.0);
-    let (w, h) = (left + cell_w * tests.len() as f64 + 10.0, top + cell_h * rows.len() as f64 + 10.0);
-    let mut svg = format!(
-        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"11\">\n\
-         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"4\" y=\"16\" font-size=\"13\">{:?}: rows trained on, columns tested on</text>\n",
-        job.kind
-    );
-    for (j, t) in tests.iter().enumerate() {
-        let _ = writeln!(
-            svg,
-            "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{}</text>",
-            left + cell_w * (j as f64 + 0.5),
-            top - 8.0,
-            escape(t)
-        );
-    }
-    for (i, row) in rows.iter().enumerate() {
-        let label = if row.len() > 3 { format!("all but the tested ({})", row.len()) } else { row.join(", ") };
-        let yy = top + cell_h * i as f64;
-        let _ = writeln!(svg, "<text x=\"4\" y=\"{:.1}\">{}</text>", yy + cell_h * 0.6, escape(&label));
-        for (j, t) in tests.iter().enumerate() {
-            let Some(c) = job.cells.iter().find(|c| &c.train == *row && c.test == *t) else { continue };
-            let fill = c.normalised_score.map_or_else(
-                || "#cccccc".to_string(),
-                |s| {
-                    let v = s.clamp(0.0, 1.0);
-                    format!(
-                        "rgb({},{},{})",
-                        (255.0 * (1.0 - v)) as u8,
-                        (120.0 + 100.0 * v) as u8,
-                        (255.0 * (1.0 - v)) as u8
-                    )
-                },
-            );
-            let xx = left + cell_w * j as f64;
-            let _ = writeln!(
-                svg,
-                "<rect x=\"{xx:.1}\" y=\"{yy:.1}\" width=\"{cell_w}\" height=\"{cell_h}\" fill=\"{fill}\" stroke=\"white\"/>\
-                 <text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\">{:.0}</text>",
-                xx + cell_w / 2.0,
-                yy + cell_h * 0.62,
-                c.mean
-            );
+/// `report.md` as one self-contained page: the same text, its plots inline.
+fn report_html(study: &str, markdown: &str, svgs: &[(String, String)]) -> String {
+    let parser = pulldown_cmark::Parser::new_ext(markdown, pulldown_cmark::Options::ENABLE_TABLES);
+    let mut body = String::new();
+    pulldown_cmark::html::push_html(&mut body, parser);
+    for (name, svg) in svgs {
+        let svg = svg.trim_start_matches(|c| c != '<');
+        let svg = svg.strip_prefix("<?xml").map_or(svg, |rest| rest.split_once("?>").map_or(rest, |(_, after)| after));
+        let pattern = format!("src=\"plots/{name}.svg\"");
+        if let Some(at) = body.find(&pattern) {
+            let start = body[..at].rfind("<img").unwrap_or(at);
+            let end = body[at..].find("/>").map_or(body.len(), |e| at + e + 2);
+            body.replace_range(start..end, &format!("<figure class=\"plot\" id=\"{name}\">{svg}</figure>"));
         }
     }
-    svg.push_str("</svg>\n");
-    svg
+    format!(
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>Study {}</title>\n<style>\
+         body{{font-family:sans-serif;max-width:1400px;margin:2em auto;padding:0 1em}}\
+         table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #ccc;padding:2px 6px;text-align:right}}\
+         figure.plot svg{{max-width:100%;height:auto}}</style></head>\n<body>\n{body}</body></html>\n",
+        escape(study)
+    )
 }

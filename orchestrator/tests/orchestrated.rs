@@ -111,6 +111,33 @@ impl Cluster {
     }
 }
 
+/// Opens `report.html` in a real headless browser (Debian's chromium) and finds every plot,
+/// inline, and every table of `report.md` in the page it built.
+fn check_report_in_a_browser(dir: &Path, markdown: &str, plots: &[&str]) {
+    let html = dir.join("report.html");
+    assert!(html.is_file(), "report.html beside report.md");
+    let chromium = "/usr/bin/chromium";
+    assert!(Path::new(chromium).exists(), "{chromium} is missing: scripts/setup.sh installs Debian's chromium");
+    let profile = tempfile::tempdir().expect("browser profile");
+    let out = std::process::Command::new(chromium)
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--allow-file-access-from-files"])
+        .arg(format!("--user-data-dir={}", profile.path().display()))
+        .arg("--dump-dom")
+        .arg(format!("file://{}", html.display()))
+        .output()
+        .expect("chromium runs");
+    assert!(out.status.success(), "chromium: {}", String::from_utf8_lossy(&out.stderr));
+    let dom = String::from_utf8_lossy(&out.stdout);
+    for plot in plots {
+        let figure = format!("<figure class=\"plot\" id=\"{plot}\"><svg");
+        assert!(dom.contains(&figure), "{plot} is drawn inline in the page");
+    }
+    let tables = markdown.lines().filter(|l| l.starts_with("|---")).count();
+    assert!(tables >= 3, "report.md has its tables");
+    assert_eq!(dom.matches("<table>").count(), tables, "every table of report.md is a table in the page");
+    assert!(dom.contains("<h2>Table 1"), "the page has report.md's sections");
+}
+
 fn study() -> Study {
     Study::load(Path::new(STUDY)).expect("the shipped six-subject study")
 }
@@ -139,10 +166,17 @@ fn check_complete(cluster: &mut Cluster, study: &Study) -> (StudyState, serde_js
     assert!(report.contains("Cross-subject job 1: LeaveOneOut"), "{report}");
     let loso = &results["cross_subject"][0];
     assert_eq!(loso["cells"].as_array().expect("cells").len(), 6, "one held-out cell per subject");
-    for plot in ["learning_curves.svg", "cross_subject_1.svg", "cross_subject_2.svg"] {
-        let svg = std::fs::read_to_string(cluster.study_dir().join("plots").join(plot)).expect("plot");
+    let plots = ["learning_curves", "score_vs_auc", "cross_subject_1", "cross_subject_2"];
+    for plot in plots {
+        let dir = cluster.study_dir().join("plots");
+        let svg = std::fs::read_to_string(dir.join(format!("{plot}.svg"))).expect("plot");
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"), "{plot}");
+        let png = std::fs::read(dir.join(format!("{plot}.png"))).expect("a PNG beside the SVG");
+        assert!(png.starts_with(b"\x89PNG"), "{plot}.png");
     }
+    let curves = std::fs::read_to_string(cluster.study_dir().join("plots/learning_curves.svg")).expect("curves");
+    assert_eq!(curves.matches("<polygon").count(), 6, "an interval band per subject");
+    check_report_in_a_browser(&cluster.study_dir(), &report, &plots);
     let learner = cluster.learner_report();
     let per_subject = study.total_decisions();
     for agent in learner["agents"].as_array().expect("agents") {

@@ -1,0 +1,452 @@
+//! The report's plots, drawn with plotters: each one as SVG (for `report.md` and
+//! `report.html`) and as PNG beside it (for places that do not render SVG). Text is drawn with
+//! Debian's DejaVu Sans (`fonts-dejavu-core`, which `scripts/setup.sh` installs).
+//!
+//! - learning curves: per subject, the mean evaluation reward after each training stage with its
+//!   95% interval over seeds as a band, and every reference as a labelled line;
+//! - the normalised score against the face's separability AUC, one point per subject with its
+//!   interval, the face ceiling's score beside it;
+//! - each cross-subject job as an annotated heat map of normalised scores with a colour scale.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::jobs::cross_subject::JobReport;
+use blendlab_core::results::{StudyResults, SubjectResult};
+use blendlab_core::subjects::baselines::Estimate;
+
+/// Where Debian's `fonts-dejavu-core` puts the face the plots are lettered in.
+pub const FONT_FILE: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
+
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error("the plots' font {FONT_FILE}: {0} (Debian's fonts-dejavu-core; scripts/setup.sh installs it)")]
+    Font(String),
+    #[error("plot {path}: {message}")]
+    Draw { path: String, message: String },
+}
+
+fn register_font() -> Result<(), PlotError> {
+    static REGISTERED: OnceLock<Result<(), String>> = OnceLock::new();
+    REGISTERED
+        .get_or_init(|| {
+            let bytes = std::fs::read(FONT_FILE).map_err(|e| e.to_string())?;
+            // plotters keeps a registered face for the process's life.
+            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+            plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).map_err(|_| "not a font".to_string())
+        })
+        .clone()
+        .map_err(PlotError::Font)
+}
+
+/// A plot that can be drawn on any backend.
+pub trait Plot {
+    fn size_px(&self) -> (u32, u32);
+    fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<(), String>;
+}
+
+/// Writes `plot` as `<dir>/<name>.svg` and `<dir>/<name>.png`; returns the SVG's text.
+pub fn write_plot(plot: &impl Plot, dir: &Path, name: &str) -> Result<String, PlotError> {
+    register_font()?;
+    let fail = |path: &Path, message: String| PlotError::Draw { path: path.display().to_string(), message };
+    let svg_path = dir.join(format!("{name}.svg"));
+    let mut svg = String::new();
+    {
+        let area = SVGBackend::with_string(&mut svg, plot.size_px()).into_drawing_area();
+        plot.draw(&area).map_err(|e| fail(&svg_path, e))?;
+        area.present().map_err(|e| fail(&svg_path, e.to_string()))?;
+    }
+    std::fs::write(&svg_path, &svg).map_err(|e| fail(&svg_path, e.to_string()))?;
+    let png_path: PathBuf = dir.join(format!("{name}.png"));
+    {
+        let area = BitMapBackend::new(&png_path, plot.size_px()).into_drawing_area();
+        plot.draw(&area).map_err(|e| fail(&png_path, e))?;
+        area.present().map_err(|e| fail(&png_path, e.to_string()))?;
+    }
+    Ok(svg)
+}
+
+fn text(size: u32) -> TextStyle<'static> {
+    ("sans-serif", size).into_font().color(&BLACK)
+}
+
+/// The references, their colours and their names in the legend.
+fn references(s: &SubjectResult) -> Vec<(&'static str, RGBColor, Estimate)> {
+    let mut refs = vec![
+        ("oracle", RGBColor(0, 130, 0), s.oracle.clone()),
+        ("always human", RGBColor(200, 120, 0), s.always_human.clone()),
+        ("always autopilot", RGBColor(0, 90, 200), s.always_autopilot.clone()),
+        ("random", RGBColor(130, 130, 130), s.random.clone()),
+    ];
+    if let Some(face) = s.face_ceiling.clone() {
+        refs.push(("face ceiling", RGBColor(170, 0, 170), face));
+    }
+    refs
+}
+
+/// Learning curves with 95% bands, one panel per subject.
+#[derive(Debug)]
+pub struct LearningCurves<'a>(pub &'a StudyResults);
+
+const PANEL_PX: (u32, u32) = (420, 300);
+
+impl LearningCurves<'_> {
+    fn columns(&self) -> usize {
+        self.0.subjects.len().clamp(1, 3)
+    }
+}
+
+impl Plot for LearningCurves<'_> {
+    fn size_px(&self) -> (u32, u32) {
+        let rows = self.0.subjects.len().div_ceil(self.columns()).max(1);
+        (PANEL_PX.0 * self.columns() as u32, PANEL_PX.1 * rows as u32)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<(), String> {
+        area.fill(&WHITE).map_err(|e| e.to_string())?;
+        let rows = self.0.subjects.len().div_ceil(self.columns()).max(1);
+        let panels = area.split_evenly((rows, self.columns()));
+        for (subject, panel) in self.0.subjects.iter().zip(panels.iter()) {
+            draw_curve(subject, panel).map_err(|e| format!("{}: {e}", subject.subject))?;
+        }
+        Ok(())
+    }
+}
+
+fn draw_curve<DB: DrawingBackend>(s: &SubjectResult, area: &DrawingArea<DB, Shift>) -> Result<(), String> {
+    let stages = s.stages.len().max(1);
+    let finite = |e: &Estimate| e.ci95.is_finite();
+    let mut values: Vec<f64> =
+        s.stages.iter().flat_map(|e| [e.mean - e.ci95, e.mean + e.ci95]).filter(|v| v.is_finite()).collect();
+    values.extend(s.stages.iter().map(|e| e.mean));
+    values.extend(references(s).iter().map(|(_, _, e)| e.mean));
+    let (lo, hi) = values.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
+    let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (lo.min(0.0) - 1.0, hi.max(0.0) + 1.0) };
+    let pad = (hi - lo) * 0.08;
+    let mut chart = ChartBuilder::on(area)
+        .caption(format!("{} ({}), AUC {:.2}", s.subject, s.name, s.separability_auc), text(14))
+        .margin(8)
+        .x_label_area_size(28)
+        .y_label_area_size(48)
+        .build_cartesian_2d(0.5..stages as f64 + 0.5, (lo - pad)..(hi + pad))
+        .map_err(|e| e.to_string())?;
+    chart
+        .configure_mesh()
+        .x_labels(stages.min(10))
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .light_line_style(RGBColor(238, 238, 238))
+        .x_desc("training stage")
+        .y_desc("reward per 1000 steps")
+        .label_style(text(10))
+        .draw()
+        .map_err(|e| e.to_string())?;
+    let x = |i: usize| i as f64 + 1.0;
+    let band: Vec<(f64, f64)> = s
+        .stages
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| finite(e))
+        .map(|(i, e)| (x(i), e.mean + e.ci95))
+        .chain(s.stages.iter().enumerate().rev().filter(|(_, e)| finite(e)).map(|(i, e)| (x(i), e.mean - e.ci95)))
+        .collect();
+    let learner = RGBColor(200, 30, 30);
+    if band.len() >= 4 {
+        chart.draw_series(std::iter::once(Polygon::new(band, learner.mix(0.2)))).map_err(|e| e.to_string())?;
+    }
+    for (name, colour, e) in references(s) {
+        chart
+            .draw_series(LineSeries::new([(0.5, e.mean), (stages as f64 + 0.5, e.mean)], colour.stroke_width(1)))
+            .map_err(|e| e.to_string())?
+            .label(name)
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour));
+    }
+    chart
+        .draw_series(LineSeries::new(s.stages.iter().enumerate().map(|(i, e)| (x(i), e.mean)), learner.stroke_width(2)))
+        .map_err(|e| e.to_string())?
+        .label("learner (95% band over seeds)")
+        .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], learner.stroke_width(2)));
+    chart
+        .draw_series(s.stages.iter().enumerate().map(|(i, e)| Circle::new((x(i), e.mean), 3, learner.filled())))
+        .map_err(|e| e.to_string())?;
+    chart
+        .configure_series_labels()
+        .label_font(text(9))
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK.mix(0.3))
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(|e| e.to_string())
+}
+
+/// Normalised score against separability AUC, one point per subject.
+#[derive(Debug)]
+pub struct ScoreVsAuc<'a>(pub &'a StudyResults);
+
+impl Plot for ScoreVsAuc<'_> {
+    fn size_px(&self) -> (u32, u32) {
+        (640, 440)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<(), String> {
+        area.fill(&WHITE).map_err(|e| e.to_string())?;
+        let scores: Vec<f64> = self
+            .0
+            .subjects
+            .iter()
+            .flat_map(|s| {
+                let ci = s.normalised_score_ci95.filter(|c| c.is_finite()).unwrap_or(0.0);
+                s.normalised_score.map(|v| [v - ci, v + ci]).into_iter().flatten().chain(s.face_ceiling_score)
+            })
+            .collect();
+        let lo = scores.iter().copied().fold(-0.2, f64::min) - 0.05;
+        let hi = scores.iter().copied().fold(1.1, f64::max) + 0.05;
+        let mut chart = ChartBuilder::on(area)
+            .caption("normalised score against the face's separability", text(15))
+            .margin(10)
+            .x_label_area_size(36)
+            .y_label_area_size(48)
+            .build_cartesian_2d(0.45..1.08, lo..hi)
+            .map_err(|e| e.to_string())?;
+        chart
+            .configure_mesh()
+            .light_line_style(RGBColor(238, 238, 238))
+            .x_desc("separability AUC (fog against clear, held out)")
+            .y_desc("normalised score (0: better floor, 1: oracle)")
+            .label_style(text(10))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        for level in [0.0, 1.0] {
+            chart
+                .draw_series(LineSeries::new([(0.45, level), (1.08, level)], BLACK.mix(0.4)))
+                .map_err(|e| e.to_string())?;
+        }
+        let learner = RGBColor(200, 30, 30);
+        let ceiling = RGBColor(170, 0, 170);
+        let mut labelled = (false, false);
+        for s in &self.0.subjects {
+            let x = s.separability_auc;
+            if let Some(score) = s.normalised_score {
+                let ci = s.normalised_score_ci95.filter(|c| c.is_finite()).unwrap_or(0.0);
+                chart
+                    .draw_series(std::iter::once(ErrorBar::new_vertical(
+                        x,
+                        score - ci,
+                        score,
+                        score + ci,
+                        learner.filled(),
+                        8,
+                    )))
+                    .map_err(|e| e.to_string())?;
+                let points = chart
+                    .draw_series(std::iter::once(Circle::new((x, score), 4, learner.filled())))
+                    .map_err(|e| e.to_string())?;
+                if !labelled.0 {
+                    labelled.0 = true;
+                    points
+                        .label("learner (95% interval over seeds)")
+                        .legend(move |(x, y)| Circle::new((x + 8, y), 4, learner.filled()));
+                }
+                chart
+                    .draw_series(std::iter::once(Text::new(s.name.clone(), (x + 0.005, score), text(10))))
+                    .map_err(|e| e.to_string())?;
+            }
+            if let Some(face) = s.face_ceiling_score {
+                let points = chart
+                    .draw_series(std::iter::once(Circle::new((x, face), 4, ceiling.stroke_width(1))))
+                    .map_err(|e| e.to_string())?;
+                if !labelled.1 {
+                    labelled.1 = true;
+                    points
+                        .label("face ceiling")
+                        .legend(move |(x, y)| Circle::new((x + 8, y), 4, ceiling.stroke_width(1)));
+                }
+            }
+        }
+        chart
+            .configure_series_labels()
+            .label_font(text(10))
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK.mix(0.3))
+            .position(SeriesLabelPosition::UpperLeft)
+            .draw()
+            .map_err(|e| e.to_string())
+    }
+}
+
+/// A cross-subject job as a heat map: rows trained on, columns tested on.
+#[derive(Debug)]
+pub struct CrossSubjectMap<'a>(pub &'a JobReport);
+
+impl CrossSubjectMap<'_> {
+    fn axes(&self) -> (Vec<&str>, Vec<&Vec<String>>) {
+        let mut tests: Vec<&str> = Vec::new();
+        let mut rows: Vec<&Vec<String>> = Vec::new();
+        for c in &self.0.cells {
+            if !tests.contains(&c.test.as_str()) {
+                tests.push(&c.test);
+            }
+            if !rows.contains(&&c.train) {
+                rows.push(&c.train);
+            }
+        }
+        (tests, rows)
+    }
+}
+
+/// White at 0 (the better floor) to green at 1 (the oracle); grey where there is no score.
+fn score_colour(score: Option<f64>) -> RGBColor {
+    score.map_or(RGBColor(204, 204, 204), |s| {
+        let v = s.clamp(0.0, 1.0);
+        RGBColor((255.0 * (1.0 - v)) as u8, (255.0 - 85.0 * v) as u8, (255.0 * (1.0 - v)) as u8)
+    })
+}
+
+impl Plot for CrossSubjectMap<'_> {
+    fn size_px(&self) -> (u32, u32) {
+        let (tests, rows) = self.axes();
+        (260 + 90 * tests.len() as u32 + 90, 80 + 40 * rows.len() as u32 + 40)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<(), String> {
+        area.fill(&WHITE).map_err(|e| e.to_string())?;
+        let (tests, rows) = self.axes();
+        let (width, _) = self.size_px();
+        let (map, scale) = area.split_horizontally(width - 90);
+        let row_label = |row: &Vec<String>| {
+            if row.len() > 3 { format!("all but the tested ({})", row.len()) } else { row.join(", ") }
+        };
+        let mut chart = ChartBuilder::on(&map)
+            .caption(format!("{:?}: trained on (rows), tested on (columns)", self.0.kind), text(14))
+            .margin(10)
+            .x_label_area_size(30)
+            .y_label_area_size(170)
+            .build_cartesian_2d(0..tests.len(), 0..rows.len())
+            .map_err(|e| e.to_string())?;
+        let labels_x: Vec<String> = tests.iter().map(|t| (*t).to_string()).collect();
+        let labels_y: Vec<String> = rows.iter().map(|r| row_label(r)).collect();
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_labels(tests.len() + 1)
+            .y_labels(rows.len() + 1)
+            .x_label_formatter(&|i| labels_x.get(*i).cloned().unwrap_or_default())
+            .y_label_formatter(&|i| labels_y.get(*i).cloned().unwrap_or_default())
+            .label_style(text(10))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        for (i, row) in rows.iter().enumerate() {
+            for (j, test) in tests.iter().enumerate() {
+                let Some(c) = self.0.cells.iter().find(|c| &c.train == *row && c.test == *test) else { continue };
+                chart
+                    .draw_series(std::iter::once(Rectangle::new(
+                        [(j, i), (j + 1, i + 1)],
+                        score_colour(c.normalised_score).filled(),
+                    )))
+                    .map_err(|e| e.to_string())?;
+                let score = c.normalised_score.map_or("no headroom".to_string(), |s| format!("{s:.2}"));
+                let label = format!("{:.0} ({score})", c.mean);
+                let (x, y) = chart.backend_coord(&(j, i + 1));
+                let (x2, y2) = chart.backend_coord(&(j + 1, i));
+                map.draw(&Text::new(label, ((x + x2) / 2 - 30, (y + y2) / 2 - 5), text(10)))
+                    .map_err(|e| e.to_string())?;
+            }
+        }
+        draw_scale(&scale)
+    }
+}
+
+/// The colour scale beside a heat map: normalised score 0 to 1.
+fn draw_scale<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>) -> Result<(), String> {
+    let mut chart = ChartBuilder::on(area)
+        .margin_top(40)
+        .margin_bottom(40)
+        .margin_right(40)
+        .y_label_area_size(30)
+        .build_cartesian_2d(0.0..1.0, 0.0..1.0)
+        .map_err(|e| e.to_string())?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .disable_x_axis()
+        .y_labels(6)
+        .y_desc("score")
+        .label_style(text(9))
+        .draw()
+        .map_err(|e| e.to_string())?;
+    let steps = 50;
+    chart
+        .draw_series((0..steps).map(|k| {
+            let (a, b) = (k as f64 / steps as f64, (k + 1) as f64 / steps as f64);
+            Rectangle::new([(0.0, a), (1.0, b)], score_colour(Some((a + b) / 2.0)).filled())
+        }))
+        .map_err(|e| e.to_string())?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::jobs::cross_subject::Cell;
+
+    fn demo_results() -> StudyResults {
+        let text = include_str!("../tests/fixtures/demo-results-two-subjects.json");
+        serde_json::from_str(text).expect("a demo's results.json")
+    }
+
+    fn is_png(path: &Path) -> bool {
+        std::fs::read(path).is_ok_and(|b| b.len() > 2000 && b.starts_with(b"\x89PNG\r\n\x1a\n"))
+    }
+
+    #[test]
+    fn learning_curves_carry_bands_and_labelled_references_in_svg_and_png() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let results = demo_results();
+        let svg = write_plot(&LearningCurves(&results), dir.path(), "curves").expect("plot");
+        for name in ["oracle", "always human", "always autopilot", "random", "face ceiling", "learner (95% band"] {
+            assert!(svg.contains(name), "legend names {name}");
+        }
+        // One translucent band per subject: the interval over seeds.
+        assert_eq!(svg.matches("<polygon").count(), results.subjects.len(), "{svg:.400}");
+        assert!(svg.contains("opacity=\"0.2\""), "the band is translucent");
+        assert!(is_png(&dir.path().join("curves.png")));
+    }
+
+    #[test]
+    fn the_score_against_auc_has_a_point_and_an_interval_per_scored_subject() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let results = demo_results();
+        let svg = write_plot(&ScoreVsAuc(&results), dir.path(), "score").expect("plot");
+        for s in results.subjects.iter().filter(|s| s.normalised_score.is_some()) {
+            assert!(svg.contains(&s.name), "{} is labelled", s.name);
+        }
+        assert!(is_png(&dir.path().join("score.png")));
+    }
+
+    #[test]
+    fn a_cross_subject_map_writes_every_cell_and_a_colour_scale() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let cell = |train: &str, test: &str, mean: f64, score: Option<f64>| Cell {
+            train: vec![train.into()],
+            test: test.into(),
+            mean,
+            ci95: 1.0,
+            trial_rewards: vec![mean],
+            normalised_score: score,
+            human_window_fraction: 0.5,
+        };
+        let job = JobReport {
+            kind: blendlab_core::study::CrossSubjectKind::Matrix,
+            gradient_steps: 10,
+            evaluation_trials: 1,
+            transitions: Default::default(),
+            cells: vec![cell("s01", "s02", 123.0, Some(0.25)), cell("s02", "s01", -45.0, None)],
+        };
+        let svg = write_plot(&CrossSubjectMap(&job), dir.path(), "map").expect("plot");
+        assert!(svg.contains("123 (0.25)") && svg.contains("-45 (no headroom)"), "{svg:.300}");
+        assert!(svg.contains("score"), "the colour scale is labelled");
+        assert!(is_png(&dir.path().join("map.png")));
+    }
+}
