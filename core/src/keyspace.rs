@@ -21,7 +21,8 @@ pub enum KeyError {
 
 /// Largest payload of each stream, bytes; larger ones are refused before parsing.
 pub mod limits {
-    pub const GAME_STATE: usize = 2 * 1024;
+    /// A state with its scene (terrain on a lander's first) is about 1.4 KB.
+    pub const GAME_STATE: usize = 4 * 1024;
     pub const EMOTION: usize = 2 * 1024;
     pub const DECISION: usize = 2 * 1024;
     pub const TRANSITION: usize = 4 * 1024;

@@ -149,6 +149,31 @@ pub struct GameStateBody {
     /// Set on the step a flight ended: `landed`, `crash` or `out_of_bounds`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub outcome: Option<String>,
+    /// What a viewer draws the game from (absent from senders before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene: Option<SceneBody>,
+}
+
+/// The version of [`SceneBody`]'s meaning; bumped on any incompatible change of it.
+pub const SCENE_VERSION: u32 = 1;
+
+/// The game as drawn: world metres, y up, rounded to the millimetre.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SceneBody {
+    pub scene_version: u32,
+    /// The trial's lander (0-based): each new one flies over new terrain.
+    pub episode: u64,
+    /// The terrain's points, on a lander's first state only (it does not change in flight).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub terrain: Option<Vec<[f64; 2]>>,
+    /// The hull's polygon.
+    pub hull: Vec<[f64; 2]>,
+    /// Each leg's polygon (legs[0] on the right, legs[1] on the left).
+    pub legs: [Vec<[f64; 2]>; 2],
+    /// Throttles this step: main engine, side engine (0: off) and its direction (-1 left, +1 right).
+    pub main_power: f64,
+    pub side_power: f64,
+    pub side_direction: i8,
 }
 
 /// A station's state, on every change and at the end with its results.

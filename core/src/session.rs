@@ -137,6 +137,8 @@ struct Session<'a, L: StationLink> {
     decided_at: Option<Instant>,
     /// Published once the decision is applied, so that the message never delays the game.
     unpublished_decision: Option<DecisionBody>,
+    /// The lander of this trial the last published scene showed: a new one gets its terrain.
+    scene_episode: Option<u64>,
 }
 
 impl<L: StationLink> Session<'_, L> {
@@ -252,6 +254,8 @@ impl<L: StationLink> Session<'_, L> {
             self.front.after_step(trial, &view)?;
             self.link.publish_emotion(&trial.take_face_samples())?;
             if trial.game_step().is_multiple_of(state_period) || step.outcome.is_some() {
+                let new_lander = self.scene_episode != Some(trial.episode());
+                self.scene_episode = Some(trial.episode());
                 self.link.publish_state(GameStateBody {
                     phase: phase.into(),
                     trial: trial_index,
@@ -261,6 +265,7 @@ impl<L: StationLink> Session<'_, L> {
                     controller: if autopilot { "autopilot" } else { "human" }.into(),
                     trial_reward: *trial_reward,
                     outcome: step.outcome.map(outcome_name),
+                    scene: trial.scene(new_lander),
                 })?;
             }
             pacer.tick();
@@ -278,6 +283,7 @@ impl<L: StationLink> Session<'_, L> {
     }
 
     fn new_trial(&mut self, seed: u64, evaluation: bool) -> Result<BlendingTrial, StationError> {
+        self.scene_episode = None;
         let p = &self.study.file.protocol;
         let disturbance = if evaluation { p.evaluation_disturbance() } else { p.disturbance };
         let rate = self.study.file.station.face_rate_hz;
@@ -476,6 +482,7 @@ fn register<'a, L: StationLink>(
         adoption_ms: Vec::new(),
         decided_at: None,
         unpublished_decision: None,
+        scene_episode: None,
     })
 }
 

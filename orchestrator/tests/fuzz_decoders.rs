@@ -161,6 +161,16 @@ fn no_input_makes_a_decoder_panic() {
         controller: "autopilot".into(),
         trial_reward: -3.0,
         outcome: Some("crash".into()),
+        scene: Some(blendlab_core::protocol::SceneBody {
+            scene_version: blendlab_core::protocol::SCENE_VERSION,
+            episode: 2,
+            terrain: Some(vec![[0.0, 2.0], [2.0, 2.1], [4.0, 3.3]]),
+            hull: vec![[9.5, 4.0], [10.5, 4.0], [10.4, 4.5]],
+            legs: [vec![[10.6, 3.8], [10.7, 3.8]], vec![[9.3, 3.8], [9.4, 3.8]]],
+            main_power: 0.75,
+            side_power: 0.0,
+            side_direction: 1,
+        }),
     }));
     tried += fuzz("state", &state, 4, |b| {
         protocol::decode::<GameStateBody>("fuzz", b, limits::GAME_STATE).map(|_| ()).map_err(reason)

@@ -258,6 +258,32 @@ impl BlendingTrial {
         self.play.obs()
     }
 
+    /// The game as a viewer draws it; the terrain only with `with_terrain` (a lander's first state).
+    pub fn scene(&self, with_terrain: bool) -> Option<crate::protocol::SceneBody> {
+        let scene = self.play.lander().scene()?;
+        let mm = |v: f64| (v * 1000.0).round() / 1000.0;
+        let points = |p: &[(f64, f64)]| p.iter().map(|(x, y)| [mm(*x), mm(*y)]).collect::<Vec<_>>();
+        let [hull, right, left] = &scene.polygons;
+        let t = &scene.terrain;
+        let terrain =
+            with_terrain.then(|| t.chunk_x_m.iter().zip(&t.smooth_y_m).map(|(x, y)| [mm(*x), mm(*y)]).collect());
+        Some(crate::protocol::SceneBody {
+            scene_version: crate::protocol::SCENE_VERSION,
+            episode: self.play.episode(),
+            terrain,
+            hull: points(hull),
+            legs: [points(right), points(left)],
+            main_power: mm(scene.main_power),
+            side_power: mm(scene.side_power),
+            side_direction: scene.side_direction,
+        })
+    }
+
+    /// The trial's lander (0-based): continuous play restarts one when a flight ends.
+    pub fn episode(&self) -> u64 {
+        self.play.episode()
+    }
+
     /// One step with the autopilot or the person flying.
     pub fn step(&mut self, autopilot_flies: bool, autopilot: &A2cPolicy) -> Result<TrialStep, SubjectError> {
         let obs = self.play.obs();

@@ -131,9 +131,10 @@ pub struct ResetInfo {
     pub disturbance: DisturbanceState,
 }
 
-/// What the renderer needs to draw the last state.
+/// What the renderer (and a viewer) needs to draw the last state, in world metres: the terrain,
+/// the hull's and the legs' polygons (hull, legs[0], legs[1]) and the engines' throttles.
 #[derive(Debug, Clone)]
-pub(crate) struct Scene {
+pub struct Scene {
     pub terrain: Terrain,
     pub polygons: [Vec<(f64, f64)>; 3],
     pub hull_origin: (f64, f64),
@@ -392,7 +393,7 @@ impl LunarLander {
         self.physics.as_ref().map(Physics::joint_anchor_errors_m)
     }
 
-    pub(crate) fn scene(&self) -> Option<Scene> {
+    pub fn scene(&self) -> Option<Scene> {
         let physics = self.physics.as_ref()?;
         Some(Scene {
             terrain: self.terrain.clone()?,

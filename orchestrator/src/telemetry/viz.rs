@@ -7,7 +7,10 @@
 //! - `.../action` (the blending action), `.../human_in_control` (1 human, 0 autopilot) and
 //!   `.../disturbed` (the true disturbance, 0/1) on every change and every tenth state,
 //!   `.../lander` (position) and
-//!   `.../lander/trajectory` (the last 100 positions), `.../window_reward` (reward per
+//!   `.../lander/trajectory` (the last 100 positions), the scene in world metres (y down):
+//!   `.../lander/{terrain, pad, flags}` once per lander, `.../lander/body` (hull and legs, orange
+//!   while a person flies, blue for the autopilot), `.../lander/flames`, `.../lander/fog` (an
+//!   overlay while the disturbance is on), `.../window_reward` (reward per
 //!   decision window), `.../trial_reward`, `.../events` (landings, crashes, state changes);
 //! - `<study>/learner/<agent>/{critic_loss, actor_loss, alpha, replay_size, policy_version,
 //!   updates_per_s, transitions}`;
@@ -243,9 +246,20 @@ impl Logger {
         self.rec.set_timestamp_secs_since_epoch("time", g.t_unix_s);
         self.rec.set_time_sequence("game_step", g.body.game_step as i64);
         let root = self.at(&g);
-        let (x, y) = (g.body.lander.first().copied().unwrap_or(0.0), g.body.lander.get(1).copied().unwrap_or(0.0));
-        self.rec.log(format!("{root}/lander"), &rerun::Points2D::new([(x, -y)]).with_radii([0.02]))?;
         let human = g.body.controller == "human";
+        // In world metres (y down, as the viewer draws) with a scene; in observation units without.
+        let (x, y, radius) = match &g.body.scene {
+            Some(scene) => {
+                let (cx, cy) = centroid(&scene.hull);
+                (cx as f32, cy as f32, 0.08)
+            }
+            None => (g.body.lander.first().copied().unwrap_or(0.0), g.body.lander.get(1).copied().unwrap_or(0.0), 0.02),
+        };
+        self.rec.log(format!("{root}/lander"), &rerun::Points2D::new([(x, -y)]).with_radii([radius]))?;
+        let fog_changed = self.trace(&root).control.is_none_or(|(disturbed, _)| disturbed != g.body.disturbed);
+        if let Some(scene) = &g.body.scene {
+            log_scene(&self.rec, &root, scene, human, g.body.disturbed, fog_changed)?;
+        }
         let trace = self.trace(&root);
         trace.trajectory.push_back([x, -y]);
         if trace.trajectory.len() > TRAJECTORY_POINTS {
@@ -355,4 +369,132 @@ pub fn save_blueprint(study: &Study, path: &Path) -> Result<(), VizError> {
     blueprint(study).send(&rec, rerun::blueprint::BlueprintActivation { make_active: true, make_default: true })?;
     rec.flush_blocking().map_err(|e| VizError::Viewer { url: path.display().to_string(), message: e.to_string() })?;
     Ok(())
+}
+
+fn centroid(points: &[[f64; 2]]) -> (f64, f64) {
+    let n = points.len().max(1) as f64;
+    let (x, y) = points.iter().fold((0.0, 0.0), |(x, y), p| (x + p[0], y + p[1]));
+    (x / n, y / n)
+}
+
+/// World metres (y up) to the viewer's 2D space (y down).
+fn view(points: &[[f64; 2]]) -> Vec<[f32; 2]> {
+    points.iter().map(|p| [p[0] as f32, -p[1] as f32]).collect()
+}
+
+fn closed(points: &[[f64; 2]]) -> Vec<[f32; 2]> {
+    let mut strip = view(points);
+    if let Some(first) = strip.first().copied() {
+        strip.push(first);
+    }
+    strip
+}
+
+/// RGB of the hull when a person flies, when the autopilot does, and of the engines' flames.
+const HUMAN_RGB: [u8; 3] = [255, 150, 30];
+const AUTOPILOT_RGB: [u8; 3] = [80, 160, 255];
+const FLAME_RGB: [u8; 3] = [255, 110, 40];
+
+fn rgb([r, g, b]: [u8; 3]) -> rerun::Color {
+    rerun::Color::from_rgb(r, g, b)
+}
+
+/// The game as the operator saw it, in world coordinates: the terrain, pad and flags once per
+/// lander, the hull and legs at their poses in the controller's colour, the engines' flames,
+/// and the fog as an overlay while the disturbance is on.
+fn log_scene(
+    rec: &rerun::RecordingStream,
+    root: &str,
+    scene: &blendlab_core::protocol::SceneBody,
+    human: bool,
+    disturbed: bool,
+    fog_changed: bool,
+) -> Result<(), rerun::RecordingStreamError> {
+    use blendlab_env::lander::constants::{
+        HELIPAD_X1_M, HELIPAD_X2_M, HELIPAD_Y_M, SCALE, VIEWPORT_H_PX, VIEWPORT_W_PX,
+    };
+    let (world_w, world_h) = (VIEWPORT_W_PX as f64 / SCALE, VIEWPORT_H_PX as f64 / SCALE);
+    if let Some(terrain) = &scene.terrain {
+        let ground = rerun::LineStrips2D::new([view(terrain)])
+            .with_colors([rerun::Color::from_rgb(220, 220, 220)])
+            .with_radii([0.04]);
+        rec.log(format!("{root}/lander/terrain"), &ground)?;
+        let pad_y = terrain.get(CHUNK_OF_PAD).map_or(HELIPAD_Y_M, |p| p[1]);
+        let pad = rerun::LineStrips2D::new([view(&[[HELIPAD_X1_M, pad_y], [HELIPAD_X2_M, pad_y]])])
+            .with_colors([rerun::Color::from_rgb(204, 204, 0)])
+            .with_radii([0.05]);
+        rec.log(format!("{root}/lander/pad"), &pad)?;
+        let (pole, flag_h, flag_w) = (50.0 / SCALE, 10.0 / SCALE, 25.0 / SCALE);
+        let flags: Vec<Vec<[f32; 2]>> = [HELIPAD_X1_M, HELIPAD_X2_M]
+            .iter()
+            .flat_map(|&x| {
+                let top = HELIPAD_Y_M + pole;
+                [
+                    view(&[[x, HELIPAD_Y_M], [x, top]]),
+                    closed(&[[x, top], [x, top - flag_h], [x + flag_w, top - flag_h / 2.0]]),
+                ]
+            })
+            .collect();
+        rec.log(
+            format!("{root}/lander/flags"),
+            &rerun::LineStrips2D::new(flags).with_colors([rerun::Color::from_rgb(204, 204, 0)]).with_radii([0.02]),
+        )?;
+    }
+    let colour = rgb(if human { HUMAN_RGB } else { AUTOPILOT_RGB });
+    let body = [closed(&scene.hull), closed(&scene.legs[0]), closed(&scene.legs[1])];
+    rec.log(
+        format!("{root}/lander/body"),
+        &rerun::LineStrips2D::new(body).with_colors([colour]).with_radii([0.03]).with_draw_order(10.0),
+    )?;
+    rec.log(
+        format!("{root}/lander/flames"),
+        &rerun::LineStrips2D::new(flames(scene)).with_colors([rgb(FLAME_RGB)]).with_radii([0.06]).with_draw_order(9.0),
+    )?;
+    if fog_changed {
+        if disturbed {
+            // Translucent bands a metre apart, each a metre thick: the whole world fogged.
+            let bands: Vec<Vec<[f32; 2]>> = (0..world_h.ceil() as usize)
+                .map(|i| view(&[[0.0, i as f64 + 0.5], [world_w, i as f64 + 0.5]]))
+                .collect();
+            let fog = rerun::LineStrips2D::new(bands)
+                .with_colors([rerun::Color::from_unmultiplied_rgba(160, 160, 170, 150)])
+                .with_radii([0.5])
+                .with_draw_order(100.0);
+            rec.log(format!("{root}/lander/fog"), &fog)?;
+        } else {
+            rec.log(format!("{root}/lander/fog"), &rerun::Clear::flat())?;
+        }
+    }
+    Ok(())
+}
+
+/// The terrain point at the pad's middle (the pad spans chunks 4 to 6 of 11).
+const CHUNK_OF_PAD: usize = 5;
+
+/// The main engine's flame out of the hull's bottom, a side engine's out of its side, each as
+/// long as its throttle.
+fn flames(scene: &blendlab_core::protocol::SceneBody) -> Vec<Vec<[f32; 2]>> {
+    // The hull polygon is Gymnasium's LANDER_POLY: top-left, left, bottom-left, bottom-right, right, top-right.
+    let h = &scene.hull;
+    if h.len() != 6 {
+        return Vec::new();
+    }
+    let mid = |a: [f64; 2], b: [f64; 2]| [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0];
+    let (top, bottom) = (mid(h[0], h[5]), mid(h[2], h[3]));
+    let down = [bottom[0] - top[0], bottom[1] - top[1]];
+    let norm = (down[0].hypot(down[1])).max(1e-9);
+    let down = [down[0] / norm, down[1] / norm];
+    let mut out = Vec::new();
+    if scene.main_power > 0.0 {
+        let len = 0.8 * scene.main_power;
+        out.push(view(&[bottom, [bottom[0] + down[0] * len, bottom[1] + down[1] * len]]));
+    }
+    if scene.side_power > 0.0 {
+        // -1: the left engine fires, its flame out of the hull's left side.
+        let (side, outward) = if scene.side_direction < 0 { (h[1], -1.0) } else { (h[4], 1.0) };
+        let across = [-down[1] * outward, down[0] * outward];
+        let len = 0.5 * scene.side_power;
+        out.push(view(&[side, [side[0] + across[0] * len, side[1] + across[1] * len]]));
+    }
+    out
 }
