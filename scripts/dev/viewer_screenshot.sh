@@ -1,23 +1,22 @@
 #!/usr/bin/env bash
-# The README's viewer screenshot: a recording opened in the Rerun viewer on an Xvfb of its own,
-# rendered with Mesa's software Vulkan (`apt-get install mesa-vulkan-drivers x11-apps`), the
-# screen captured with xwd and converted to PNG by xwd_to_png.py (no ImageMagick needed).
+# A headless screenshot of a recording in the Rerun viewer (the README's viewer image): the
+# viewer on an Xvfb of its own, rendered with Mesa's software Vulkan (`apt-get install
+# mesa-vulkan-drivers`), saved by the viewer itself (`--screenshot-to`). The viewer takes it as
+# soon as it has drawn, so a small recording (a short study with --viz) shows its data best;
+# xwd of the window gives black frames under llvmpipe.
 #
-#   scripts/dev/viewer_screenshot.sh runs/paper-fog/paper-fog.rrd docs/viewer-demo.png [wait_s]
+#   scripts/dev/viewer_screenshot.sh RECORDING.rrd OUT.png [WIDTHxHEIGHT]
 set -euo pipefail
 rrd=$1
 out=$2
-wait_s=${3:-40}
+size=${3:-1600x1000}
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 display=:$((90 + RANDOM % 100))
-Xvfb "$display" -screen 0 1600x1000x24 -nolisten tcp &
+Xvfb "$display" -screen 0 "${size}x24" -nolisten tcp &
 xvfb=$!
-trap 'kill $viewer $xvfb 2>/dev/null || true' EXIT
+trap 'kill $xvfb 2>/dev/null || true' EXIT
 for _ in $(seq 50); do xdpyinfo -display "$display" >/dev/null 2>&1 && break; sleep 0.1; done
-DISPLAY=$display WGPU_BACKEND=vulkan "$repo/.fixtures/tools/rerun" "$rrd" >/dev/null 2>&1 &
-viewer=$!
-sleep "$wait_s"
-xwd -root -silent -display "$display" > "$out.xwd"
-python3 "$repo/scripts/dev/xwd_to_png.py" "$out.xwd" "$out"
-rm -f "$out.xwd"
+# A port of its own, so that a viewer already running elsewhere is not handed the recording.
+DISPLAY=$display XDG_RUNTIME_DIR=${XDG_RUNTIME_DIR:-/tmp} "$repo/.fixtures/tools/rerun" --port $((20000 + RANDOM % 20000)) \
+  "$rrd" --window-size "$size" --screenshot-to "$out" >/dev/null 2>&1 || test -s "$out"
 echo "$out"
