@@ -18,6 +18,16 @@ pub use crate::protocol::PartialTrial;
 use crate::protocol::{self, ACT_DIM, LearnerStatusBody, OBS_DIM, PolicyHeader, TransitionBody};
 use crate::study::{Study, Timing};
 
+/// Why writing a checkpoint failed, whatever the step.
+#[derive(Debug)]
+struct SaveError(String);
+
+impl From<std::io::Error> for SaveError {
+    fn from(e: std::io::Error) -> Self {
+        Self(e.to_string())
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
     #[error("agent `{agent}`: {source}")]
@@ -528,15 +538,19 @@ impl AgentLearner {
             path: dir.display().to_string(),
             reason,
         };
-        self.sac.save_checkpoint(dir).map_err(|e| fail(e.to_string()))?;
-        let mut progress = self.progress.clone();
-        progress.pending = self.pending.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        progress.seen = self.seen.entries();
-        progress.trial_counts = self.trial_counts.iter().map(|(k, v)| (k.clone(), *v)).collect();
-        let text = serde_json::to_string(&progress).map_err(|e| fail(e.to_string()))?;
-        let tmp = dir.join("learner.json.tmp");
-        std::fs::write(&tmp, text).map_err(|e| fail(e.to_string()))?;
-        std::fs::rename(&tmp, dir.join("learner.json")).map_err(|e| fail(e.to_string()))
+        // Weights, replay, sidecar and progress from the same moment, or the previous
+        // checkpoint whole: a learner killed mid-save must restart from one of them.
+        crate::durable::replace_dir(dir, |staging| -> Result<(), SaveError> {
+            self.sac.save_checkpoint(staging).map_err(|e| SaveError(e.to_string()))?;
+            let mut progress = self.progress.clone();
+            progress.pending = self.pending.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+            progress.seen = self.seen.entries();
+            progress.trial_counts = self.trial_counts.iter().map(|(k, v)| (k.clone(), *v)).collect();
+            let text = serde_json::to_string(&progress).map_err(|e| SaveError(e.to_string()))?;
+            std::fs::write(staging.join("learner.json"), text)?;
+            Ok(())
+        })
+        .map_err(|e| fail(e.0))
     }
 
     /// Restores an agent saved by [`save`](Self::save); `None` when `dir` holds none.
@@ -546,12 +560,13 @@ impl AgentLearner {
         dir: &Path,
         device: Device,
     ) -> Result<Option<Self>, AgentError> {
+        let fail =
+            |reason: String| AgentError::Checkpoint { agent: name.into(), path: dir.display().to_string(), reason };
+        crate::durable::recover(dir).map_err(|e| fail(format!("recovering an interrupted save: {e}")))?;
         let progress_path = dir.join("learner.json");
         if !progress_path.exists() {
             return Ok(None);
         }
-        let fail =
-            |reason: String| AgentError::Checkpoint { agent: name.into(), path: dir.display().to_string(), reason };
         let sac = Sac::load_checkpoint(dir, OBS_DIM, ACT_DIM, device).map_err(|e| fail(e.to_string()))?;
         let text = std::fs::read_to_string(&progress_path).map_err(|e| fail(e.to_string()))?;
         let mut progress: Progress = serde_json::from_str(&text).map_err(|e| fail(e.to_string()))?;

@@ -7,6 +7,7 @@
 
 pub mod agent;
 pub mod deployment;
+pub mod durable;
 pub mod keyspace;
 pub mod latency;
 pub mod memory;
