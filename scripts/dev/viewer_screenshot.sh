@@ -16,7 +16,10 @@ Xvfb "$display" -screen 0 "${size}x24" -nolisten tcp &
 xvfb=$!
 trap 'kill $xvfb 2>/dev/null || true' EXIT
 for _ in $(seq 50); do xdpyinfo -display "$display" >/dev/null 2>&1 && break; sleep 0.1; done
+# The pointer starts mid-screen, where the viewer would draw its hover tooltip into the shot.
+DISPLAY=$display xdotool mousemove 0 0 || true
 # A port of its own, so that a viewer already running elsewhere is not handed the recording.
-DISPLAY=$display XDG_RUNTIME_DIR=${XDG_RUNTIME_DIR:-/tmp} "$repo/.fixtures/tools/rerun" --port $((20000 + RANDOM % 20000)) \
+# RUST_LOG=error: no start-up notices (container, software renderer) drawn over the views.
+DISPLAY=$display XDG_RUNTIME_DIR=${XDG_RUNTIME_DIR:-/tmp} RUST_LOG=error "$repo/.fixtures/tools/rerun" --port $((20000 + RANDOM % 20000)) \
   "$rrd" --window-size "$size" --screenshot-to "$out" >/dev/null 2>&1 || test -s "$out"
 echo "$out"

@@ -9,8 +9,8 @@
 //!   `.../lander` (position) and
 //!   `.../lander/trajectory` (the last 100 positions), the scene in world metres (y down):
 //!   `.../lander/{terrain, pad, flags}` once per lander, `.../lander/body` (hull and legs, orange
-//!   while a person flies, blue for the autopilot), `.../lander/flames`, `.../lander/fog` (an
-//!   overlay while the disturbance is on), `.../window_reward` (reward per
+//!   while a person flies, blue for the autopilot), `.../lander/flames`, `.../lander/fog` (a
+//!   translucent image over the world while the disturbance is on), `.../window_reward` (reward per
 //!   decision window), `.../trial_reward`, `.../events` (landings, crashes, state changes);
 //! - `<study>/learner/<agent>/{critic_loss, actor_loss, alpha, replay_size, policy_version,
 //!   updates_per_s, transitions}`;
@@ -402,7 +402,7 @@ fn rgb([r, g, b]: [u8; 3]) -> rerun::Color {
 /// The game as the operator saw it, in world coordinates: the terrain, pad and flags once per
 /// lander, the hull and legs at their poses in the controller's colour, the engines' flames,
 /// and the fog as an overlay while the disturbance is on.
-fn log_scene(
+pub fn log_scene(
     rec: &rerun::RecordingStream,
     root: &str,
     scene: &blendlab_core::protocol::SceneBody,
@@ -452,14 +452,15 @@ fn log_scene(
     )?;
     if fog_changed {
         if disturbed {
-            // Translucent bands a metre apart, each a metre thick: the whole world fogged.
-            let bands: Vec<Vec<[f32; 2]>> = (0..world_h.ceil() as usize)
-                .map(|i| view(&[[0.0, i as f64 + 0.5], [world_w, i as f64 + 0.5]]))
-                .collect();
-            let fog = rerun::LineStrips2D::new(bands)
-                .with_colors([rerun::Color::from_unmultiplied_rgba(160, 160, 170, 150)])
-                .with_radii([0.5])
-                .with_draw_order(100.0);
+            // A grey sheet over the whole world at half opacity: half-metre pixels, placed by a
+            // transform (an image's pixels are the view's units), drawn above everything.
+            let (w, h) = ((world_w * 2.0).ceil() as u32, (world_h * 2.0).ceil() as u32);
+            let sheet = [170u8, 170, 180, 255].repeat((w * h) as usize);
+            rec.log(
+                format!("{root}/lander/fog"),
+                &rerun::Transform3D::from_translation([0.0, -world_h as f32, 0.0]).with_scale(0.5),
+            )?;
+            let fog = rerun::Image::from_rgba32(sheet, [w, h]).with_opacity(0.55).with_draw_order(100.0);
             rec.log(format!("{root}/lander/fog"), &fog)?;
         } else {
             rec.log(format!("{root}/lander/fog"), &rerun::Clear::flat())?;
