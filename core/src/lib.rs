@@ -6,6 +6,7 @@
 //! over `cargo metadata` checks); `blendlab-orchestrator` wraps it in the network.
 
 pub mod agent;
+pub mod cross_subject;
 pub mod deployment;
 pub mod durable;
 pub mod keyspace;
@@ -13,6 +14,7 @@ pub mod latency;
 pub mod memory;
 pub mod protocol;
 pub mod record;
+pub mod recordings;
 pub mod results;
 pub mod run;
 pub mod session;

@@ -14,7 +14,7 @@ use std::sync::OnceLock;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::jobs::cross_subject::JobReport;
+use blendlab_core::cross_subject::JobReport;
 use blendlab_core::results::{StudyResults, SubjectResult};
 use blendlab_core::subjects::baselines::Estimate;
 
@@ -389,7 +389,7 @@ fn draw_scale<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>) -> Result<(), S
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::jobs::cross_subject::Cell;
+    use blendlab_core::cross_subject::Cell;
 
     fn demo_results() -> StudyResults {
         let text = include_str!("../tests/fixtures/demo-results-two-subjects.json");

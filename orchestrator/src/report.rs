@@ -8,9 +8,9 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use crate::jobs::cross_subject::{JobReport, run_job};
 use crate::scheduler::state::{AttemptOutcome, SessionStatus, StudyState};
 use crate::study_dir::StudyDir;
+use blendlab_core::cross_subject::{JobReport, run_job};
 use blendlab_core::results::{StudyResults, subject_result};
 use blendlab_core::run::study_baselines;
 use blendlab_core::study::Study;

@@ -9,8 +9,8 @@ use std::sync::atomic::AtomicBool;
 use anyhow::{Context as _, bail};
 use clap::{Args, Subcommand};
 
+use blendlab_core::cross_subject::run_job;
 use blendlab_core::study::{CrossSubjectJob, CrossSubjectKind, Study};
-use blendlab_orchestrator::jobs::cross_subject::run_job;
 use blendlab_orchestrator::net;
 use blendlab_orchestrator::scheduler::state::{SessionStatus, StudyState};
 use blendlab_orchestrator::scheduler::{Progress, run_orchestrator};

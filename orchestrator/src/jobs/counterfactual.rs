@@ -10,10 +10,10 @@ use blendlab_agents::sac::Sac;
 use blendlab_agents::snapshot::Policy;
 use serde::Serialize;
 
-use crate::scheduler::recorder::read_lines;
 use crate::study_dir::StudyDir;
 use blendlab_core::protocol::{ACT_DIM, OBS_DIM};
 use blendlab_core::protocol::{Envelope, TransitionBody};
+use blendlab_core::recordings::read_lines;
 use blendlab_core::run::evaluation_settings;
 use blendlab_core::session::training_seed_block;
 use blendlab_core::study::Study;

@@ -1,8 +1,7 @@
 //! The study's jobs on the network: a whole study in one process (`run.rs`), the loop's
-//! latency bench (`bench.rs`), cross-subject evaluation (`cross_subject.rs`) and counterfactual
-//! replay of recorded sessions (`counterfactual.rs`).
+//! latency bench (`bench.rs`), and counterfactual replay of recorded
+//! sessions (`counterfactual.rs`); cross-subject evaluation needs no network and is the core's.
 
 pub mod bench;
 pub mod counterfactual;
-pub mod cross_subject;
 pub mod run;

@@ -15,15 +15,15 @@ use blendlab_agents::snapshot::Policy;
 use blendlab_env::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::scheduler::recorder::read_lines;
-use blendlab_core::agent::AgentSettings;
-use blendlab_core::protocol::{ACT_DIM, OBS_DIM};
-use blendlab_core::protocol::{Envelope, TransitionBody};
-use blendlab_core::results::normalised;
-use blendlab_core::run::evaluation_settings;
-use blendlab_core::study::{CrossSubjectJob, CrossSubjectKind, Study};
-use blendlab_core::subjects::baselines::{ProfileBaselines, estimate};
-use blendlab_core::subjects::policy_eval::evaluate_policy;
+use crate::agent::AgentSettings;
+use crate::protocol::{ACT_DIM, OBS_DIM};
+use crate::protocol::{Envelope, TransitionBody};
+use crate::recordings::read_lines;
+use crate::results::normalised;
+use crate::run::evaluation_settings;
+use crate::study::{CrossSubjectJob, CrossSubjectKind, Study};
+use crate::subjects::baselines::{ProfileBaselines, estimate};
+use crate::subjects::policy_eval::evaluate_policy;
 
 const FOLD_STREAM: u64 = 0xF01D;
 
