@@ -178,3 +178,33 @@ fn the_key_table_in_architecture_md_is_the_key_space() {
         assert_eq!(&table[key], want, "{key}: (payload, max size) in ARCHITECTURE.md against the key space");
     }
 }
+
+/// Lines of a crate's sources outside their `#[cfg(test)] mod tests` (at the end of a file).
+fn lines_outside_tests(dir: &std::path::Path) -> usize {
+    let mut total = 0;
+    let mut pending = vec![dir.to_path_buf()];
+    while let Some(dir) = pending.pop() {
+        for entry in std::fs::read_dir(&dir).expect("sources").flatten() {
+            let path = entry.path();
+            if path.is_dir() {
+                pending.push(path);
+            } else if path.extension().is_some_and(|e| e == "rs") {
+                let text = std::fs::read_to_string(&path).expect("source");
+                let code = text.find("#[cfg(test)]\nmod tests").map_or(text.as_str(), |at| &text[..at]);
+                total += code.lines().count();
+            }
+        }
+    }
+    total
+}
+
+#[test]
+fn the_shell_stays_a_shell() {
+    // Issue 18's bar: what needs no network belongs in the core (14.4k lines here before it).
+    let lines = lines_outside_tests(&repo_root().join("orchestrator/src"));
+    assert!(lines > 5_000, "orchestrator/src read: {lines} lines");
+    assert!(
+        lines < 11_000,
+        "orchestrator/src has {lines} lines outside tests (bar: 11,000): move what needs no network to core/"
+    );
+}
