@@ -92,8 +92,9 @@ impl Recorder {
 
 /// Where a message on `key` is recorded, and the line to write; `None` for what is not a
 /// study stream (or is malformed: a recorder records, it does not judge).
-fn route(dir: &Path, study: &str, key: &str, payload: &[u8]) -> Option<(PathBuf, Vec<u8>)> {
-    let parsed = StudyKeys::new(study).ok()?.parse(key)?;
+fn route(dir: &Path, keys: &StudyKeys, key: &str, payload: &[u8]) -> Option<(PathBuf, Vec<u8>)> {
+    let study = keys.study();
+    let parsed = keys.parse(key)?;
     let (id, leaf) = (parsed.id?, parsed.stream.leaf());
     if Stream::station_streams().any(|s| s == parsed.stream) {
         if payload.len() > MAX_LINE_BYTES {
@@ -118,13 +119,15 @@ fn route(dir: &Path, study: &str, key: &str, payload: &[u8]) -> Option<(PathBuf,
 }
 
 fn write_loop(dir: &Path, study: &str, rx: &Receiver<Message>, dropped: &AtomicU64) {
+    // A study without a valid id has no keys to record (its sessions never start).
+    let Ok(keys) = StudyKeys::new(study) else { return };
     let mut files: HashMap<PathBuf, std::io::BufWriter<std::fs::File>> = HashMap::new();
     let mut last_flush = Instant::now();
     loop {
         let message = rx.recv_timeout(Duration::from_millis(100));
         match message {
             Ok(Message::Sample(key, payload)) => {
-                let Some((path, mut line)) = route(dir, study, &key, &payload) else { continue };
+                let Some((path, mut line)) = route(dir, &keys, &key, &payload) else { continue };
                 if !files.contains_key(&path) {
                     if files.len() >= MAX_OPEN_FILES {
                         dropped.fetch_add(1, Ordering::Relaxed);
@@ -165,7 +168,7 @@ fn write_loop(dir: &Path, study: &str, rx: &Receiver<Message>, dropped: &AtomicU
     }
     // What arrived before the stop is still in the channel.
     while let Ok(Message::Sample(key, payload)) = rx.try_recv() {
-        if let Some((path, mut line)) = route(dir, study, &key, &payload)
+        if let Some((path, mut line)) = route(dir, &keys, &key, &payload)
             && let Some(f) = files.get_mut(&path)
         {
             line.push(b'\n');
@@ -206,11 +209,12 @@ mod tests {
     fn messages_go_to_their_session_and_hostile_ids_nowhere() {
         let dir = Path::new("/rec");
         let body = br#"{"session":"s01-a1","seq":3}"#;
-        let (path, _) = route(dir, "x", "blendlab/x/station/st-a/transition", body).expect("routed");
+        let keys = StudyKeys::new("x").expect("keys");
+        let (path, _) = route(dir, &keys, "blendlab/x/station/st-a/transition", body).expect("routed");
         assert_eq!(path, dir.join("sessions/s01-a1/transition.jsonl"));
-        assert!(route(dir, "x", "blendlab/x/station/st-a/transition", br#"{"session":"../../etc"}"#).is_none());
-        assert!(route(dir, "x", "blendlab/x/station/st-a/transition", b"not json").is_none());
-        assert!(route(dir, "x", "blendlab/x/station/st-a", body).is_none());
+        assert!(route(dir, &keys, "blendlab/x/station/st-a/transition", br#"{"session":"../../etc"}"#).is_none());
+        assert!(route(dir, &keys, "blendlab/x/station/st-a/transition", b"not json").is_none());
+        assert!(route(dir, &keys, "blendlab/x/station/st-a", body).is_none());
     }
 
     #[test]

@@ -93,7 +93,7 @@ impl VizBridge {
             .wait()
             .map_err(|e| VizError::Subscribe { key: key.clone(), message: e.to_string() })?;
         let logger =
-            Logger { rec: rec.clone(), study: study.id().into(), stations: HashMap::new(), learners: HashMap::new() };
+            Logger { rec: rec.clone(), keys: keys.clone(), stations: HashMap::new(), learners: HashMap::new() };
         let thread = std::thread::Builder::new()
             .name("viz".into())
             .spawn(move || logger.run(rx))
@@ -173,7 +173,7 @@ struct StationTrace {
 
 struct Logger {
     rec: rerun::RecordingStream,
-    study: String,
+    keys: StudyKeys,
     stations: HashMap<String, StationTrace>,
     /// Per agent: (time, gradient steps) of its last status, for updates per second.
     learners: HashMap<String, (f64, u64)>,
@@ -193,7 +193,7 @@ impl Logger {
     }
 
     fn at<T>(&self, envelope: &Envelope<T>) -> String {
-        format!("{}/{}/{}", self.study, envelope.subject, envelope.station)
+        format!("{}/{}/{}", self.keys.study(), envelope.subject, envelope.station)
     }
 
     fn scalar(&self, path: String, value: f64) -> Result<(), rerun::RecordingStreamError> {
@@ -201,10 +201,8 @@ impl Logger {
     }
 
     fn log(&mut self, key: &str, bytes: &[u8], hlc_s: Option<f64>) -> Result<(), rerun::RecordingStreamError> {
-        let study = self.study.clone();
-        let Some(parsed) = StudyKeys::new(&study).ok().and_then(|keys| keys.parse(key).map(|k| k.stream)) else {
-            return Ok(());
-        };
+        let study = self.keys.study().to_string();
+        let Some(parsed) = self.keys.parse(key).map(|k| k.stream) else { return Ok(()) };
         match parsed {
             Stream::Emotion => self.log_emotion(&study, bytes),
             Stream::GameState => self.log_game_state(&study, bytes),
