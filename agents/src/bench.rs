@@ -26,6 +26,51 @@ pub struct SacRate {
     /// The work of SB3's step for the same shape (it also back-propagates the actor's loss into
     /// the critics' weights), for comparing like with like.
     pub sb3_gflop_per_step: f64,
+    /// What plain matrix products of the step's layer shapes reach on this machine, measured in
+    /// the same run on the same threads: the ceiling for this step's arithmetic.
+    pub matmul_gflop_per_s: f64,
+    /// `achieved_gflop_per_s / matmul_gflop_per_s`: how much of the step is arithmetic.
+    pub fraction_of_matmul_peak: f64,
+}
+
+/// GFLOP/s of the forward products `[batch, in] x [in, out]` of every layer of the actor and
+/// the critics (stacked as the step stacks them), one after another, for about `duration`.
+pub fn matmul_gflop_per_s(config: &SacConfig, duration: Duration) -> f64 {
+    let batch = config.batch_size as i64;
+    let (obs, act) = (config.obs_dim as i64, config.act_dim as i64);
+    let widths = |first: i64, last: i64| {
+        let mut w = vec![first];
+        w.extend_from_slice(&config.hidden);
+        w.push(last);
+        w
+    };
+    let critics = config.critics as i64;
+    let shapes: Vec<(i64, i64, i64)> = widths(obs, 2 * act)
+        .windows(2)
+        .map(|w| (batch, w[0], w[1]))
+        .chain(widths(obs + act, 1).windows(2).map(|w| (batch * critics, w[0], w[1])))
+        .collect();
+    let _guard = tch::no_grad_guard();
+    let operands: Vec<(tch::Tensor, tch::Tensor)> = shapes
+        .iter()
+        .map(|&(m, k, n)| {
+            let opts = (tch::Kind::Float, Device::Cpu);
+            (tch::Tensor::ones([m, k], opts), tch::Tensor::ones([k, n], opts))
+        })
+        .collect();
+    let flops: f64 = shapes.iter().map(|&(m, k, n)| 2.0 * (m * k * n) as f64).sum();
+    let round = || {
+        for (a, b) in &operands {
+            let _ = a.mm(b);
+        }
+    };
+    round();
+    let (started, mut rounds) = (Instant::now(), 0_u64);
+    while started.elapsed() < duration {
+        round();
+        rounds += 1;
+    }
+    rounds as f64 * flops / started.elapsed().as_secs_f64() / 1e9
 }
 
 /// Forward FLOPs of one MLP over `batch` rows.
@@ -80,6 +125,8 @@ pub fn sac_rate(config: SacConfig, threads: usize, duration: Duration) -> Result
     }
     let rate = steps as f64 / started.elapsed().as_secs_f64();
     let (ours, sb3) = sac_step_flops(&config);
+    let matmul = matmul_gflop_per_s(&config, duration / 5);
+    let achieved = rate * ours / 1e9;
     Ok(SacRate {
         hidden: config.hidden,
         batch_size: config.batch_size,
@@ -87,8 +134,10 @@ pub fn sac_rate(config: SacConfig, threads: usize, duration: Duration) -> Result
         gradient_steps: steps,
         gradient_steps_per_s: rate,
         gflop_per_step: ours / 1e9,
-        achieved_gflop_per_s: rate * ours / 1e9,
+        achieved_gflop_per_s: achieved,
         sb3_gflop_per_step: sb3 / 1e9,
+        matmul_gflop_per_s: matmul,
+        fraction_of_matmul_peak: if matmul > 0.0 { achieved / matmul } else { 0.0 },
     })
 }
 
@@ -103,7 +152,7 @@ pub struct A2cRate {
 /// Env steps per second of A2C (SB3's defaults) training on the hover task with `num_envs`
 /// landers: rollouts, env stepping and updates all counted.
 pub fn a2c_rate(num_envs: usize, threads: usize, duration: Duration) -> Result<A2cRate, A2cError> {
-    tch::set_num_threads(threads as i32);
+    tch::set_num_threads(crate::a2c::TORCH_THREADS);
     let lander = LanderConfig::default();
     let mut env = HoverTrainEnv::new(&lander, StartMix::default(), num_envs, 0, threads)
         .map_err(|e| A2cError::Env(Box::new(e)))?;

@@ -422,14 +422,22 @@ impl Sac {
 
     /// [`observe`](Self::observe), the replay remembering that it came from `source`.
     pub fn observe_from(&mut self, transition: Transition<'_>, source: u32) -> Result<Vec<SacLosses>, SacError> {
+        let owed = self.store_from(transition, source)?;
+        self.update(owed)
+    }
+
+    /// [`Self::observe_from`] without the training: stores the transition, counts the env step,
+    /// and returns the gradient steps it calls for (0 before learning starts), for a caller
+    /// that trains apart from taking data in.
+    pub fn store_from(&mut self, transition: Transition<'_>, source: u32) -> Result<usize, SacError> {
         let decided = self.binary_choice(transition.action);
         let transition = decided.as_ref().map_or(transition, |d| Transition { action: d, ..transition });
         self.replay.push_from(transition, source)?;
         self.env_steps += 1;
         if self.env_steps < self.config.learning_starts_steps {
-            return Ok(Vec::new());
+            return Ok(0);
         }
-        self.update(self.config.gradient_steps_per_env_step)
+        Ok(self.config.gradient_steps_per_env_step)
     }
 
     /// Stores a transition without counting an env step or training (restoring recorded

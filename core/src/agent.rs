@@ -133,6 +133,14 @@ struct Progress {
     /// Subjects withdrawn after the agent learnt from them; refused from then on.
     #[serde(default)]
     forgotten: BTreeSet<String>,
+    /// Async: gradient steps the ingested transitions call for and not yet taken (the agent
+    /// takes data in at once and trains when its worker has the time, `pay_gradient_steps`).
+    #[serde(default)]
+    owed_gradient_steps: u64,
+    /// Async: for each offline phase queued behind the owed steps, how many of them are still
+    /// to be taken before it is complete (its steps included).
+    #[serde(default)]
+    offline_due: Vec<u64>,
 }
 
 /// What forgetting a subject did to an agent.
@@ -257,12 +265,12 @@ impl AgentLearner {
             }
             Timing::Async => {
                 let ended = body.truncated;
-                self.ingest(&body, subject, session)?;
+                self.store(&body, subject, session)?;
                 if ended {
                     let ends = self.progress.trial_ends.entry(trial).or_default();
                     ends.insert(subject.into());
                     if ends.len() == self.settings.contributors.len() {
-                        self.offline_phase()?;
+                        self.queue_offline_phase();
                     }
                 }
                 self.progress.version += 1;
@@ -345,7 +353,21 @@ impl AgentLearner {
         }
     }
 
+    /// Takes a transition and trains on it at once (lockstep: the round's policy includes it).
     fn ingest(&mut self, body: &TransitionBody, subject: &str, session: &str) -> Result<(), AgentError> {
+        let owed = self.take(body, subject, session)?;
+        self.train(owed as u64)
+    }
+
+    /// Takes a transition and owes its gradient steps (async).
+    fn store(&mut self, body: &TransitionBody, subject: &str, session: &str) -> Result<(), AgentError> {
+        let owed = self.take(body, subject, session)?;
+        self.progress.owed_gradient_steps += owed as u64;
+        Ok(())
+    }
+
+    /// Into the replay; returns the gradient steps the transition calls for.
+    fn take(&mut self, body: &TransitionBody, subject: &str, session: &str) -> Result<usize, AgentError> {
         let trial = (body.decision_index / self.settings.decisions_per_trial) as u32;
         *self.trial_counts.entry((subject.into(), session.into(), trial)).or_default() += 1;
         let transition = Transition {
@@ -356,15 +378,70 @@ impl AgentLearner {
             terminated: body.terminated,
             truncated: body.truncated,
         };
-        let losses = self
+        let owed = self
             .sac
-            .observe_from(transition, self.source_of(subject))
+            .store_from(transition, self.source_of(subject))
             .map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
+        self.progress.ingested += 1;
+        Ok(owed)
+    }
+
+    fn train(&mut self, steps: u64) -> Result<(), AgentError> {
+        if steps == 0 {
+            return Ok(());
+        }
+        let losses =
+            self.sac.update(steps as usize).map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
         if let Some(last) = losses.last() {
             self.last_losses = Some(*last);
         }
-        self.progress.ingested += 1;
         Ok(())
+    }
+
+    /// The update-to-data ratio: gradient steps per ingested transition.
+    pub fn gradient_steps_per_transition(&self) -> u32 {
+        self.settings.sac.gradient_steps_per_env_step as u32
+    }
+
+    /// Gradient steps the async agent owes for what it took in.
+    pub fn owed_gradient_steps(&self) -> u64 {
+        self.progress.owed_gradient_steps
+    }
+
+    /// Takes up to `max` of the owed gradient steps (a queued offline phase is complete once its
+    /// own are taken); returns how many it took.
+    pub fn pay_gradient_steps(&mut self, max: u64) -> Result<u64, AgentError> {
+        let steps = max.min(self.progress.owed_gradient_steps);
+        self.train(steps)?;
+        self.progress.owed_gradient_steps -= steps;
+        for due in &mut self.progress.offline_due {
+            *due = due.saturating_sub(steps);
+        }
+        self.complete_offline_phases();
+        if steps > 0 {
+            self.progress.version += 1;
+        }
+        Ok(steps)
+    }
+
+    /// Async: the offline phase after a trial goes behind the owed online steps, so that the
+    /// agent's worker keeps taking data in while it runs (the stations wait for it).
+    fn queue_offline_phase(&mut self) {
+        if self.sac.replay().is_empty() {
+            // Nothing to learn from, as `extra_updates` finds: the phase is over at once.
+            self.progress.offline_done += 1;
+            return;
+        }
+        self.progress.owed_gradient_steps += u64::from(self.settings.offline_gradient_steps);
+        self.progress.offline_due.push(self.progress.owed_gradient_steps);
+        self.complete_offline_phases();
+    }
+
+    fn complete_offline_phases(&mut self) {
+        while self.progress.offline_due.first() == Some(&0) {
+            self.progress.offline_due.remove(0);
+            self.progress.offline_done += 1;
+        }
     }
 
     /// The replay's source number of a contributor: its place among them, from 1 (0 is unknown).

@@ -83,6 +83,17 @@ pub enum Use {
     Liveliness,
 }
 
+/// Which messages go first when a link is busy: the study loop's own (a transition, a policy, an
+/// acknowledgement, a registration) before control, and control before what only viewers and
+/// recorders read (a station's 50 Hz game state, its decisions), so that the loop's latency does
+/// not grow with the viewers' traffic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lane {
+    Loop,
+    Control,
+    View,
+}
+
 /// One row of the key table.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StreamSpec {
@@ -93,6 +104,7 @@ pub struct StreamSpec {
     /// Largest payload, bytes (none for liveliness tokens).
     pub max_bytes: Option<usize>,
     pub used: Use,
+    pub lane: Lane,
 }
 
 impl Stream {
@@ -139,7 +151,12 @@ impl Stream {
             Self::LearnerAlive => ("alive/learner/<agent>", "none", None, Use::Liveliness),
             Self::WorkerAlive => ("alive/worker/<worker>", "none", None, Use::Liveliness),
         };
-        StreamSpec { template, payload, max_bytes, used }
+        let lane = match self {
+            Self::Transition | Self::Policy | Self::Ack | Self::Register => Lane::Loop,
+            Self::GameState | Self::Decision | Self::LearnerStatus | Self::StationClock => Lane::View,
+            _ => Lane::Control,
+        };
+        StreamSpec { template, payload, max_bytes, used, lane }
     }
 
     /// The key's levels below `blendlab/<study>/`, the placeholder as `None`.

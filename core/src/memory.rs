@@ -146,6 +146,9 @@ impl StationLink for MemoryStationLink {
         served.agent.check(&self.station, &self.subject, &self.session, &body).map_err(|r| self.fail(r))?;
         let changed =
             served.agent.offer(&self.station, &self.subject, &self.session, seq, body).map_err(|e| self.fail(e))?;
+        // Nothing else wants this thread: an async agent's learning is done before it goes on.
+        let owed = served.agent.owed_gradient_steps();
+        served.agent.pay_gradient_steps(owed).map_err(|e| self.fail(e))?;
         if changed {
             publish(&self.learner.study_id, &mut served).map_err(|e| self.fail(e))?;
             end.published.notify_all();

@@ -43,6 +43,11 @@ pub struct SessionResult {
     /// From the learner's publication of a policy to this station flying it (waits included
     /// only in lockstep, where the station is blocked on it).
     pub policy_adoption_ms: LatencyStats,
+    /// From the learner's publication of each policy to its arrival at this station, decoded
+    /// and ready for the next decision (the network's part of adoption; async stations then
+    /// wait for their next decision to fly it). Empty where the link does not measure it.
+    #[serde(default)]
+    pub policy_delivery_ms: LatencyStats,
 }
 
 /// One training stage as a station finished it: its training trial's reward (`None` when the

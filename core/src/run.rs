@@ -1,6 +1,7 @@
 //! A whole study's flow, whatever carries its messages: the baselines once on the study's own
-//! evaluation trials, one run per learner seed (`threads` at a time; each seed's numbers depend
-//! on the seeds alone), and the results merged over the seeds. The transport is the caller's:
+//! evaluation trials, one run per learner seed (seeds and each subject's baselines `threads`
+//! jobs at a time; each seed's numbers depend on the seeds alone), and the results merged over
+//! the seeds. The transport is the caller's:
 //! `blendlab study run` runs each seed over an in-process Zenoh session, [`crate::memory`] over
 //! memory, and the two give the same numbers.
 
@@ -47,59 +48,80 @@ pub fn evaluation_settings(study: &Study) -> TrialSettings {
 
 /// Every subject's baselines on the study's evaluation trials (the ones its stations fly).
 pub fn study_baselines(study: &Study) -> Result<Vec<ProfileBaselines>, StudyRunError> {
+    (0..study.subjects.len()).map(|k| subject_baselines(study, k)).collect()
+}
+
+/// Subject `k`'s baselines: independent of every other subject's, so they are a job of their own.
+fn subject_baselines(study: &Study, k: usize) -> Result<ProfileBaselines, StudyRunError> {
+    let s = &study.subjects[k];
     let settings = evaluation_settings(study);
     let autopilot = builtin_policy(tch::Device::Cpu).map_err(|e| StudyRunError::Autopilot(e.to_string()))?;
-    study
-        .subjects
-        .iter()
-        .map(|s| {
-            let fail = |message: String| StudyRunError::Baselines { subject: s.id.clone(), message };
-            let auc = face_separability(&s.profile.face, study.file.station.face_rate_hz, 0.0, 20.0, 0)
-                .map_err(|e| fail(e.to_string()))?
-                .auc;
-            profile_baselines(&s.profile, &autopilot, &settings, auc).map_err(|e| fail(e.to_string()))
-        })
-        .collect()
+    let fail = |message: String| StudyRunError::Baselines { subject: s.id.clone(), message };
+    let auc = face_separability(&s.profile.face, study.file.station.face_rate_hz, 0.0, 20.0, 0)
+        .map_err(|e| fail(e.to_string()))?
+        .auc;
+    profile_baselines(&s.profile, &autopilot, &settings, auc).map_err(|e| fail(e.to_string()))
 }
 
 /// One learner seed's run: the seed's index, and the study with that seed as its only one.
 pub type SeedRunner<'a, T, E> = dyn Fn(usize, &Study) -> Result<(Vec<SessionResult>, T), E> + Sync + 'a;
 
-/// Runs the study once per learner seed through `run_seed`, up to `threads` seeds at a time,
-/// with the baselines beside them; returns the merged results and each seed's extra output `T`
-/// in seed order. The results' wall time is the caller's to fill in.
+/// The independent parts of a study run, in the order the workers take them: the seeds first
+/// (the longest), then each subject's baselines.
+enum Job {
+    Seed(usize),
+    Baselines(usize),
+}
+
+enum Done<T, E> {
+    Seed(usize, Result<(Vec<SessionResult>, T), E>),
+    Baselines(usize, Box<Result<ProfileBaselines, StudyRunError>>),
+}
+
+/// Runs the study once per learner seed through `run_seed` and every subject's baselines,
+/// `threads` jobs at a time (one thread: one after another); returns the merged results and
+/// each seed's extra output `T` in seed order. The numbers do not depend on `threads`. The
+/// results' wall time is the caller's to fill in.
 pub fn run_study<T: Send, E: Send + From<StudyRunError>>(
     study: &Study,
     threads: usize,
     run_seed: &SeedRunner<'_, T, E>,
 ) -> Result<(StudyResults, Vec<T>), E> {
     let seeds = study.learner_seeds();
+    let jobs: Vec<Job> = (0..seeds.len()).map(Job::Seed).chain((0..study.subjects.len()).map(Job::Baselines)).collect();
     let next = AtomicUsize::new(0);
-    let (runs, baselines) = std::thread::scope(|scope| {
-        let baselines = scope.spawn(|| study_baselines(study));
-        let workers: Vec<_> = (0..threads.clamp(1, seeds.len()))
+    let done: Vec<Done<T, E>> = std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..threads.clamp(1, jobs.len().max(1)))
             .map(|_| {
                 scope.spawn(|| {
                     let mut done = Vec::new();
-                    loop {
-                        let i = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(&seed) = seeds.get(i) else { break done };
-                        done.push((i, run_seed(i, &study.with_learner_seed(seed))));
+                    while let Some(job) = jobs.get(next.fetch_add(1, Ordering::Relaxed)) {
+                        done.push(match *job {
+                            Job::Seed(i) => Done::Seed(i, run_seed(i, &study.with_learner_seed(seeds[i]))),
+                            Job::Baselines(k) => Done::Baselines(k, Box::new(subject_baselines(study, k))),
+                        });
                     }
+                    done
                 })
             })
             .collect();
-        let runs = workers
+        workers
             .into_iter()
-            .map(|w| w.join().map_err(|_| StudyRunError::Thread("a seed's thread panicked".into())))
-            .collect::<Result<Vec<_>, _>>();
-        let baselines = baselines.join().map_err(|_| StudyRunError::Thread("the baselines thread panicked".into()));
-        (runs, baselines)
-    });
-    let mut runs: Vec<_> = runs?.into_iter().flatten().collect();
+            .map(|w| w.join().map_err(|_| StudyRunError::Thread("a study job's thread panicked".into())))
+            .collect::<Result<Vec<_>, _>>()
+            .map(|done| done.into_iter().flatten().collect())
+    })?;
+    let (mut runs, mut baselines) = (Vec::new(), Vec::new());
+    for job in done {
+        match job {
+            Done::Seed(i, run) => runs.push((i, run)),
+            Done::Baselines(k, b) => baselines.push((k, b)),
+        }
+    }
     runs.sort_by_key(|(i, _)| *i);
+    baselines.sort_by_key(|(k, _)| *k);
     let runs = runs.into_iter().map(|(_, run)| run).collect::<Result<Vec<_>, E>>()?;
-    let baselines = baselines??;
+    let baselines = baselines.into_iter().map(|(_, b)| *b).collect::<Result<Vec<_>, _>>()?;
     let (sessions, extras): (Vec<_>, Vec<_>) = runs.into_iter().unzip();
     Ok((study_results(study, &seeds, &sessions, &baselines), extras))
 }

@@ -105,6 +105,10 @@ pub trait StationLink {
     fn unacknowledged(&self) -> u64;
     /// Transitions sent again for want of an acknowledgement, so far.
     fn resent(&self) -> u64;
+    /// Each policy's delivery so far: from its publication to its arrival here, in ms.
+    fn policy_delivery_ms(&self) -> Vec<f64> {
+        Vec::new()
+    }
     /// Waits up to `timeout` for the learner to acknowledge everything, resending what is
     /// overdue; returns what is still unacknowledged.
     fn settle(&mut self, timeout: Duration) -> Result<u64, StationError>;
@@ -506,6 +510,7 @@ fn empty_result(subject: &ResolvedSubject, first_stage: u32) -> SessionResult {
         resent_transitions: 0,
         decision_to_applied_ms: LatencyStats::default(),
         policy_adoption_ms: LatencyStats::default(),
+        policy_delivery_ms: LatencyStats::default(),
     }
 }
 
@@ -621,6 +626,7 @@ impl<L: StationLink> Session<'_, L> {
         result.rejected_messages = self.link.rejected();
         result.decision_to_applied_ms = summarise(&self.decision_ms);
         result.policy_adoption_ms = summarise(&self.adoption_ms);
+        result.policy_delivery_ms = summarise(&self.link.policy_delivery_ms());
         self.status.stage_means = Some(result.stage_means.clone());
         self.set_state("done")?;
         Ok(result)

@@ -40,6 +40,10 @@ impl VecLander {
         for action in actions {
             check_action(*action, continuous)?;
         }
-        crate::parallel::map_mut(&mut self.envs, self.threads, |i, env| env.step(actions[i])).into_iter().collect()
+        crate::parallel::map_mut_grain(&mut self.envs, self.threads, crate::parallel::LANDER_STEP_GRAIN, |i, env| {
+            env.step(actions[i])
+        })
+        .into_iter()
+        .collect()
     }
 }

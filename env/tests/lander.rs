@@ -323,7 +323,8 @@ fn continuous_play_starts_a_new_lander_at_once() {
 #[test]
 fn vectorised_stepping_is_deterministic_per_env_whatever_the_threads() {
     let config = LanderConfig::default();
-    let seeds = [1, 2, 3, 4, 5];
+    // Enough landers that two and three threads each get their grain's worth.
+    let seeds: Vec<u64> = (1..=3 * blendlab_env::parallel::LANDER_STEP_GRAIN as u64).collect();
     let run = |threads| {
         let mut v = VecLander::new(&config, &seeds, threads).expect("config");
         let mut log = Vec::new();
@@ -338,8 +339,8 @@ fn vectorised_stepping_is_deterministic_per_env_whatever_the_threads() {
     assert_eq!(single, run(3));
     let mut v = VecLander::new(&config, &seeds, 2).expect("config");
     let before = v.observations();
-    let mut actions = [Action::Discrete(0); 5];
-    actions[3] = Action::Discrete(7);
+    let mut actions = vec![Action::Discrete(0); seeds.len()];
+    actions[70] = Action::Discrete(7);
     assert_eq!(v.step(&actions).map(|_| ()), Err(EnvError::ActionOutOfRange(7)));
     assert_eq!(v.observations(), before, "one bad action moves no env");
 }

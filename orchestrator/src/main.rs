@@ -66,6 +66,9 @@ enum Command {
     Faces(cli::human::FacesCommand),
     /// Record a running study's signals in Rerun (an .rrd, and a live viewer), or write its blueprint.
     Viz(cli::viz::VizArgs),
+    /// Every benchmark with its peer (lander, agents, perception, study loop) in one object
+    /// with every ratio; `--table FILE` prints the README's performance table from one.
+    Bench(cli::bench::BenchArgs),
 }
 
 /// The services (learner, stations, orchestrator, router, viewer bridge) are threads blocking on
@@ -98,6 +101,7 @@ fn main() -> ExitCode {
         Command::Replay(command) => cli::orchestrate::replay(command),
         Command::Eval(command) => cli::orchestrate::eval(command),
         Command::Clock(args) => cli::clock::run(args),
+        Command::Bench(args) => cli::bench::run(args),
     };
     match result {
         Ok(code) => code,

@@ -75,6 +75,16 @@ pub fn local_config() -> Result<zenoh::Config, NetError> {
 
 /// A TCP port on 127.0.0.1 that was free a moment ago. Another process may take it before we
 /// bind it again; callers that can retry should.
+/// The Zenoh priority of a stream's puts, from its lane in the key table.
+pub fn priority(stream: blendlab_core::keyspace::Stream) -> zenoh::qos::Priority {
+    use blendlab_core::keyspace::Lane;
+    match stream.spec().lane {
+        Lane::Loop => zenoh::qos::Priority::DataHigh,
+        Lane::Control => zenoh::qos::Priority::Data,
+        Lane::View => zenoh::qos::Priority::DataLow,
+    }
+}
+
 pub fn free_local_port() -> Result<u16, NetError> {
     let listener = TcpListener::bind((Ipv4Addr::LOCALHOST, 0)).map_err(NetError::NoFreePort)?;
     Ok(listener.local_addr().map_err(NetError::NoFreePort)?.port())

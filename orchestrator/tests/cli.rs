@@ -337,4 +337,52 @@ fn agents_bench_measures_both_learners() {
     assert!(report["sac"][0]["blendlab"]["gradient_steps_per_s"].as_f64().unwrap_or(0.0) > 0.0, "{report}");
     assert!(report["a2c"][0]["blendlab"]["env_steps_per_s"].as_f64().unwrap_or(0.0) > 0.0, "{report}");
     assert!(report["sac"][0]["sb3"].is_null(), "no SB3 unless asked");
+    let fraction = report["sac"][0]["blendlab"]["fraction_of_matmul_peak"].as_f64().unwrap_or(0.0);
+    assert!(fraction > 0.0 && fraction.is_finite(), "the step against plain matmuls: {report}");
+}
+
+/// Real stations against a real learner over a real router: every transition sent arrives
+/// once, and every figure the scale bench promises is a number.
+#[test]
+fn study_bench_with_stations_loses_nothing_and_reports_every_figure() {
+    let rows = json_of(&["study", "bench", "--stations", "2,4", "--decisions", "4", "--json"]);
+    let rows = rows.as_array().unwrap_or_else(|| panic!("several counts give a list: {rows}"));
+    assert_eq!(rows.len(), 2);
+    for (row, stations) in rows.iter().zip([2, 4]) {
+        assert_eq!(row["stations"], stations, "{row}");
+        assert_eq!(row["sent"], stations * 4, "one transition per decision: {row}");
+        assert_eq!(row["ingested"], row["sent"], "{row}");
+        assert_eq!(row["lost"], 0, "{row}");
+        for key in ["ingest_p99_ms", "adoption_p99_ms", "learner_cpu_cores", "process_cpu_cores"] {
+            let v = row[key].as_f64().unwrap_or_else(|| panic!("{key} is a number: {row}"));
+            assert!(v.is_finite() && v > 0.0, "{key}: {row}");
+        }
+        assert_eq!(row["game_state_hz_per_station"], 50.0, "{row}");
+    }
+    let one = json_of(&["study", "bench", "--stations", "1", "--decisions", "2", "--json"]);
+    assert_eq!(one["stations"], 1, "one count gives one object: {one}");
+    let (out, text) = run(&mut blendlab(&["study", "bench", "--stations", "0"]));
+    assert_eq!(out.status.code(), Some(2), "{text}");
+    assert!(text.contains("--stations"), "{text}");
+}
+
+#[test]
+fn bench_table_renders_a_saved_report_and_says_what_was_not_measured() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let file = dir.path().join("bench.json");
+    let report = serde_json::json!({
+        "build_profile": "release", "cores": 2, "cpu": "test cpu", "load_average_before": [0.1, 0.2, 0.3],
+        "load_average_after": [1.0, 0.5, 0.4],
+        "ratios": { "lander_vs_gymnasium": 6.5, "sac_256x256_1_thread_vs_sb3": null, "study_lost": 0, "study_stations": 64 },
+    });
+    std::fs::write(&file, report.to_string()).expect("write");
+    let (out, text) = run(&mut blendlab(&["bench", "--table", file.to_str().expect("utf8")]));
+    assert!(out.status.success(), "{text}");
+    assert!(text.contains("| 6.50x | >= 10x |"), "{text}");
+    assert!(text.contains("not measured"), "{text}");
+    assert!(text.contains("release build, 2 cores, test cpu"), "{text}");
+    std::fs::write(&file, "{}").expect("write");
+    let (out, text) = run(&mut blendlab(&["bench", "--table", file.to_str().expect("utf8")]));
+    assert_eq!(out.status.code(), Some(2), "{text}");
+    assert!(text.contains("ratios"), "names what is missing: {text}");
 }

@@ -8,8 +8,8 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use blendlab_core::study::Study;
+use blendlab_core::study_state::{AttemptOutcome, SessionStatus, StudyState};
 use blendlab_orchestrator::net;
-use blendlab_orchestrator::scheduler::state::{AttemptOutcome, SessionStatus, StudyState};
 use zenoh::Wait as _;
 
 mod common;

@@ -22,6 +22,13 @@ pub use vec_env::{ActionSpace, Actions, EnvStep, VecEnv};
 
 pub const A2C_SNAPSHOT_KIND: &str = "a2c-policy";
 
+/// libtorch's intra-op threads while A2C trains or flies: one. Its networks (two hidden layers
+/// of 64, a few dozen rows) are below libtorch's parallel grain, so more threads compute
+/// nothing in parallel and only spin in OpenMP's wait, on the cores the landers are stepped on
+/// (measured: 16 landers on 2 threads ran at 0.84x of 1 with torch on 2, see `agents bench`).
+/// The threads a caller gives go to the landers (`env::parallel`).
+pub const TORCH_THREADS: i32 = 1;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum LearningRateSchedule {

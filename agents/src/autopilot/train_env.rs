@@ -117,7 +117,8 @@ impl VecEnv for HoverTrainEnv {
             return Err(EnvError::WrongActionKind { given: "continuous", expected: "discrete" });
         };
         let (config, mix) = (&self.config, &self.mix);
-        blendlab_env::parallel::map_mut(&mut self.slots, self.threads, |i, slot| {
+        let grain = blendlab_env::parallel::LANDER_STEP_GRAIN;
+        blendlab_env::parallel::map_mut_grain(&mut self.slots, self.threads, grain, |i, slot| {
             let step = slot.lander.step(Action::Discrete(actions[i]))?;
             let done = step.terminated || step.truncated;
             if done {
@@ -143,10 +144,12 @@ mod tests {
 
     fn rollout(threads: usize) -> Vec<(u32, bool, bool, Option<Vec<f32>>)> {
         let config = LanderConfig { max_episode_steps: 30, ..Default::default() };
-        let mut env = HoverTrainEnv::new(&config, StartMix::default(), 3, 9, threads).expect("env");
+        // Two threads' grain of landers, so that two threads do split them.
+        let landers = 2 * blendlab_env::parallel::LANDER_STEP_GRAIN;
+        let mut env = HoverTrainEnv::new(&config, StartMix::default(), landers, 9, threads).expect("env");
         let mut out = Vec::new();
         for t in 0..100_i64 {
-            let actions = [t % 4, 2, 0];
+            let actions: Vec<i64> = (0..landers as i64).map(|k| [t % 4, 2, 0][(k % 3) as usize]).collect();
             for s in env.step(Actions::Discrete(&actions)).expect("step") {
                 out.push((s.reward.to_bits(), s.terminated, s.truncated, s.final_obs));
             }

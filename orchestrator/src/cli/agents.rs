@@ -164,13 +164,16 @@ fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
     for row in &sac_rows {
         let r = &row.blendlab;
         println!(
-            "  SAC {:?} batch {} on {} thread(s): {:>8.1} gradient steps/s, {:.3} GFLOP/step, {:>5.1} GFLOP/s{}",
+            "  SAC {:?} batch {} on {} thread(s): {:>8.1} gradient steps/s, {:.3} GFLOP/step, {:>5.1} GFLOP/s \
+             ({:.0}% of plain matmuls' {:.1}){}",
             r.hidden,
             r.batch_size,
             r.threads,
             r.gradient_steps_per_s,
             r.gflop_per_step,
             r.achieved_gflop_per_s,
+            100.0 * r.fraction_of_matmul_peak,
+            r.matmul_gflop_per_s,
             vs(row.sb3, row.ratio_vs_sb3)
         );
     }

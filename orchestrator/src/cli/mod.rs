@@ -2,6 +2,7 @@
 
 pub mod agents;
 pub mod autopilot;
+pub mod bench;
 pub mod checks;
 pub mod clock;
 pub mod human;

@@ -11,10 +11,10 @@ use clap::{Args, Subcommand};
 
 use blendlab_core::cross_subject::run_job;
 use blendlab_core::study::{CrossSubjectJob, CrossSubjectKind, Study};
+use blendlab_core::study_dir::StudyDir;
+use blendlab_core::study_state::{SessionStatus, StudyState};
 use blendlab_orchestrator::net;
-use blendlab_orchestrator::scheduler::state::{SessionStatus, StudyState};
 use blendlab_orchestrator::scheduler::{Progress, run_orchestrator};
-use blendlab_orchestrator::study_dir::StudyDir;
 
 #[derive(Debug, Args)]
 pub struct OrchestratorArgs {
@@ -162,7 +162,7 @@ pub async fn orchestrator(args: OrchestratorArgs) -> anyhow::Result<ExitCode> {
             }
             Progress::Stage { subject, stage } => say(format!("{subject}: stage {} recorded", stage + 1)),
             Progress::Ended { subject, session, outcome, reason } => {
-                if matches!(outcome, blendlab_orchestrator::scheduler::state::AttemptOutcome::Done) {
+                if matches!(outcome, blendlab_core::study_state::AttemptOutcome::Done) {
                     bar.inc(1);
                 }
                 say(format!(

@@ -33,16 +33,31 @@ pub struct StudyBenchArgs {
     /// Emotion samples sent through the router.
     #[arg(long, default_value_t = 2000)]
     samples: usize,
-    /// Decisions per station in the lockstep run (two stations).
-    #[arg(long, default_value_t = 300)]
-    decisions: u32,
-    /// Hidden layers of the SAC networks (the policy frame's size follows): [256, 256] is SB3's.
-    #[arg(long, value_delimiter = ',', default_values_t = [256, 256])]
-    hidden: Vec<i64>,
+    /// Decisions per station (default: 300 in the two-station lockstep run; with --stations,
+    /// 20, one a second).
+    #[arg(long)]
+    decisions: Option<u32>,
+    /// Hidden layers of the SAC networks (the policy frame's size follows); default [256, 256]
+    /// (SB3's) in the lockstep run, the paper study's [64, 64] with --stations.
+    #[arg(long, value_delimiter = ',')]
+    hidden: Option<Vec<i64>>,
     /// Keep the stations' outbox in memory (default: on disk, written ahead and fsynced, as a
     /// deployed station keeps it), to see what writing ahead costs.
     #[arg(long)]
     memory_outbox: bool,
+    /// How the loop scales instead: this many asynchronous real-time stations (50 Hz game
+    /// state each) against one learner; several counts (`8,16,32`) run one after another.
+    #[arg(long, value_delimiter = ',', value_name = "N")]
+    stations: Vec<usize>,
+    /// With --stations: stations per Zenoh client session (one station machine).
+    #[arg(long, value_name = "N")]
+    stations_per_session: Option<usize>,
+    /// With --stations: the learner's update ratio (default: the paper study's 20).
+    #[arg(long)]
+    gradient_steps_per_transition: Option<u32>,
+    /// With --stations: the learner's batch (default: the paper study's 128).
+    #[arg(long)]
+    batch_size: Option<u32>,
     #[arg(long)]
     json: bool,
 }
@@ -78,7 +93,9 @@ pub struct OutputArgs {
     /// With --viz, stream to this live viewer too (e.g. rerun+http://127.0.0.1:9876/proxy).
     #[arg(long, value_name = "URL", requires = "viz")]
     viz_viewer: Option<String>,
-    /// Learner seeds run at once (default: the machine's cores); the numbers do not depend on it.
+    /// The study's independent jobs run at once: learner seeds and each subject's baselines
+    /// (default: the machine's cores; 1 runs them one after another); the numbers do not
+    /// depend on it.
     #[arg(long, value_name = "N")]
     threads: Option<usize>,
 }
@@ -95,12 +112,13 @@ pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
             let study = Study::load(&args.file)?;
             run_study(&study, &args.output)
         }
+        StudyCommand::Bench(args) if !args.stations.is_empty() => scale_bench(&args),
         StudyCommand::Bench(args) => {
             let spinner = super::spinner(!args.json, "measuring the study loop over 127.0.0.1");
             let bench = blendlab_orchestrator::jobs::bench::run(
                 args.samples,
-                args.decisions,
-                &args.hidden,
+                args.decisions.unwrap_or(300),
+                args.hidden.as_deref().unwrap_or(&[256, 256]),
                 !args.memory_outbox,
             )?;
             spinner.finish_and_clear();
@@ -134,6 +152,71 @@ pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// Where ingest p99 counts as past the knee.
+const KNEE_MS: f64 = 50.0;
+
+fn scale_bench(args: &StudyBenchArgs) -> anyhow::Result<ExitCode> {
+    use blendlab_orchestrator::jobs::scale::{self, ScaleSettings};
+    let defaults = ScaleSettings::default();
+    let settings = ScaleSettings {
+        decisions: args.decisions.unwrap_or(defaults.decisions),
+        stations_per_session: args.stations_per_session.unwrap_or(defaults.stations_per_session),
+        hidden: args.hidden.clone().unwrap_or(defaults.hidden),
+        gradient_steps_per_transition: args
+            .gradient_steps_per_transition
+            .unwrap_or(defaults.gradient_steps_per_transition),
+        batch_size: args.batch_size.unwrap_or(defaults.batch_size),
+        durable_outbox: !args.memory_outbox,
+    };
+    if let Some(bad) = args.stations.iter().find(|&&n| n == 0) {
+        anyhow::bail!("--stations: {bad} stations cannot run a study; give counts of at least 1");
+    }
+    let bar = progress_bar(!args.json, args.stations.len() as u64, "station counts");
+    let mut rows = Vec::new();
+    for &n in &args.stations {
+        bar.set_message(format!("{n} stations, {} s of flight each", settings.decisions));
+        rows.push(scale::run(n, &settings)?);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if args.json {
+        let json = if rows.len() == 1 { serde_json::to_string(&rows[0])? } else { serde_json::to_string(&rows)? };
+        println!("{json}");
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "{:>8} {:>6} {:>8} {:>5} {:>11} {:>11} {:>14} {:>11} {:>11}",
+        "stations",
+        "sent",
+        "ingested",
+        "lost",
+        "ingest p50",
+        "ingest p99",
+        "delivery p99",
+        "learner cpu",
+        "process cpu"
+    );
+    for r in &rows {
+        println!(
+            "{:>8} {:>6} {:>8} {:>5} {:>8.2} ms {:>8.2} ms {:>11.2} ms {:>11.2} {:>11.2}",
+            r.stations,
+            r.sent,
+            r.ingested,
+            r.lost,
+            r.ingest_p50_ms,
+            r.ingest_p99_ms,
+            r.adoption_p99_ms,
+            r.learner_cpu_cores,
+            r.process_cpu_cores
+        );
+    }
+    match scale::knee(&rows, KNEE_MS) {
+        Some(n) => println!("knee: ingest p99 passes {KNEE_MS} ms at {n} stations"),
+        None => println!("knee: ingest p99 stayed under {KNEE_MS} ms at every count measured"),
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 pub fn demo(args: DemoArgs) -> anyhow::Result<ExitCode> {

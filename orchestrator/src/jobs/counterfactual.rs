@@ -10,13 +10,13 @@ use blendlab_agents::sac::Sac;
 use blendlab_agents::snapshot::Policy;
 use serde::Serialize;
 
-use crate::study_dir::StudyDir;
 use blendlab_core::protocol::{ACT_DIM, OBS_DIM};
 use blendlab_core::protocol::{Envelope, TransitionBody};
 use blendlab_core::recordings::read_lines;
 use blendlab_core::run::evaluation_settings;
 use blendlab_core::session::training_seed_block;
 use blendlab_core::study::Study;
+use blendlab_core::study_dir::StudyDir;
 use blendlab_core::subjects::baselines::TrialSettings;
 use blendlab_core::subjects::policy_eval::evaluate_policy;
 
@@ -126,7 +126,7 @@ fn rerun_session(study: &Study, dir: &StudyDir, subject: &str, policy: &Policy) 
         evaluate_policy(&s.profile, &autopilot, policy, &training, stale).map_err(|e| e.to_string())?;
     let (evaluation_rewards, _) = evaluate_policy(&s.profile, &autopilot, policy, &evaluation_settings(study), stale)
         .map_err(|e| e.to_string())?;
-    let recorded_last_stage_rewards = crate::scheduler::state::StudyState::load(&dir.state())
+    let recorded_last_stage_rewards = blendlab_core::study_state::StudyState::load(&dir.state())
         .ok()
         .flatten()
         .and_then(|state| state.sessions.into_iter().find(|x| x.subject == subject))

@@ -134,7 +134,8 @@ pub struct InProcessOptions {
     pub viz_rrd: Option<PathBuf>,
     /// ... and stream it to this viewer too (`rerun+http://127.0.0.1:9876/proxy`).
     pub viz_viewer: Option<String>,
-    /// Learner seeds run at once (each seed is a whole study run; 0 or 1: one at a time).
+    /// Jobs run at once: learner seeds (each a whole study run) and each subject's baselines
+    /// (0 or 1: one after another).
     pub threads: usize,
 }
 
@@ -149,7 +150,7 @@ impl std::fmt::Debug for InProcessOptions {
 }
 
 /// The whole study in this process, once per learner seed (`Study::learner_seeds`), up to
-/// `options.threads` seeds at a time; the baselines computed once beside them. Each seed is a
+/// `options.threads` jobs (seeds, each subject's baselines) at a time. Each seed is a
 /// lockstep run of its own (its own in-process Zenoh session, learner and stations), so the
 /// numbers depend on the seeds alone, whatever the thread count. The recording, the metrics and
 /// the learner report are the first seed's; checkpoints go to `seed-<seed>/` under the

@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TryRecvError, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -61,6 +61,8 @@ pub struct LearnerReport {
     pub counts: LearnerCounts,
     /// From a station's publication (its envelope's clock) to the agent taking the transition.
     pub transition_to_ingest_ms: LatencyStats,
+    /// The network's part of it: from the publication to the learner's dispatcher.
+    pub transition_to_dispatch_ms: LatencyStats,
     pub agents: Vec<LearnerStatusBody>,
 }
 
@@ -94,6 +96,7 @@ struct Shared {
     frames: Mutex<HashMap<String, Vec<u8>>>,
     finished: Mutex<BTreeSet<String>>,
     ingest_ms: Mutex<Vec<f64>>,
+    dispatch_ms: Mutex<Vec<f64>>,
 }
 
 impl Shared {
@@ -142,6 +145,10 @@ struct Worker {
     last_checkpoint: std::time::Instant,
     /// What each (station, session) stream was last acknowledged through.
     acked: HashMap<(String, String), u64>,
+    /// Offline phases the metrics have counted.
+    offline_done: u32,
+    /// Owed gradient steps taken since the policy was last published.
+    paid_since_publish: u64,
 }
 
 impl Worker {
@@ -152,6 +159,7 @@ impl Worker {
         self.session
             .put(&key, frame.clone())
             .congestion_control(CongestionControl::Block)
+            .priority(crate::net::priority(blendlab_core::keyspace::Stream::Policy))
             .wait()
             .map_err(|e| LearnerError::Zenoh(format!("put on {key}: {e}")))?;
         if let Ok(mut frames) = self.shared.frames.lock() {
@@ -163,7 +171,11 @@ impl Worker {
             m.learner.replay_transitions.with_label_values(&[name.as_str()]).set(status.replay_size as i64);
         }
         let key = self.keys.learner_status(&name).map_err(|e| LearnerError::Zenoh(e.to_string()))?;
-        let _ = self.session.put(&key, serde_json::to_vec(&status).unwrap_or_default()).wait();
+        let _ = self
+            .session
+            .put(&key, serde_json::to_vec(&status).unwrap_or_default())
+            .priority(crate::net::priority(blendlab_core::keyspace::Stream::LearnerStatus))
+            .wait();
         if self.agent.finished()
             && let Ok(mut finished) = self.shared.finished.lock()
         {
@@ -214,7 +226,11 @@ impl Worker {
                 session,
                 acked_through: through,
             };
-            if self.session.put(&key, serde_json::to_vec(&ack).unwrap_or_default()).wait().is_ok() {
+            let put = self
+                .session
+                .put(&key, serde_json::to_vec(&ack).unwrap_or_default())
+                .priority(crate::net::priority(blendlab_core::keyspace::Stream::Ack));
+            if put.wait().is_ok() {
                 self.acked.insert(stream, through);
             }
         }
@@ -235,16 +251,50 @@ impl Worker {
         Ok(())
     }
 
-    fn run(mut self, inbox: Receiver<Work>) -> Result<LearnerStatusBody, LearnerError> {
-        self.publish()?;
-        let mut offline_done = self.agent.offline_done_trials();
-        loop {
-            self.settle()?;
-            let work = match inbox.recv_timeout(Duration::from_millis(100)) {
-                Ok(work) => work,
-                Err(RecvTimeoutError::Timeout) => continue,
-                Err(RecvTimeoutError::Disconnected) => break,
-            };
+    /// One owed gradient step (async), publishing the policy once it has learnt what one
+    /// transition calls for, or all it owed. `false` when nothing was owed.
+    fn train_a_little(&mut self) -> Result<bool, LearnerError> {
+        if self.agent.owed_gradient_steps() == 0 {
+            return Ok(false);
+        }
+        let (steps_before, started) = (self.agent.gradient_steps(), std::time::Instant::now());
+        self.paid_since_publish += self.agent.pay_gradient_steps(1)?;
+        self.count_updates(steps_before, started);
+        self.dirty = true;
+        let offline_done = self.note_offline_phases()?;
+        let per_transition = u64::from(self.agent.gradient_steps_per_transition().max(1));
+        if offline_done || self.agent.owed_gradient_steps() == 0 || self.paid_since_publish >= per_transition {
+            self.paid_since_publish = 0;
+            self.publish()?;
+        }
+        Ok(true)
+    }
+
+    /// Counts the offline phases finished since last asked, checkpointing after them; whether
+    /// any finished.
+    fn note_offline_phases(&mut self) -> Result<bool, LearnerError> {
+        let now_done = self.agent.offline_done_trials();
+        if now_done <= self.offline_done {
+            return Ok(false);
+        }
+        if let Some(m) = &self.shared.metrics {
+            m.learner
+                .offline_phases
+                .with_label_values(&[self.agent.name()])
+                .inc_by(u64::from(now_done - self.offline_done));
+        }
+        self.offline_done = now_done;
+        self.checkpoint()?;
+        Ok(true)
+    }
+
+    fn finish(mut self) -> Result<LearnerStatusBody, LearnerError> {
+        self.checkpoint()?;
+        Ok(self.agent.status(self.shared.rejected()))
+    }
+
+    fn handle(&mut self, work: Work) -> Result<(), LearnerError> {
+        {
             match work {
                 Work::Transition(envelope) => {
                     let envelope = *envelope;
@@ -256,7 +306,7 @@ impl Worker {
                     let (station, subject) = (envelope.station.clone(), envelope.subject.clone());
                     if let Err(refusal) = self.agent.check(&station, &subject, &envelope.session, &envelope.body) {
                         self.shared.reject(refusal.reason(), &station, &refusal.to_string());
-                        continue;
+                        return Ok(());
                     }
                     let duplicates = self.agent.duplicates;
                     let steps_before = self.agent.gradient_steps();
@@ -283,18 +333,11 @@ impl Worker {
                         family.with_label_values(&[self.agent.name()]).inc();
                     }
                     if changed {
-                        let now_done = self.agent.offline_done_trials();
-                        if now_done > offline_done {
-                            if let Some(m) = &self.shared.metrics {
-                                m.learner
-                                    .offline_phases
-                                    .with_label_values(&[self.agent.name()])
-                                    .inc_by(u64::from(now_done - offline_done));
-                            }
-                            offline_done = now_done;
-                            self.checkpoint()?;
+                        self.note_offline_phases()?;
+                        // What it owes is published as it is learnt (`train_a_little`).
+                        if self.agent.owed_gradient_steps() == 0 {
+                            self.publish()?;
                         }
-                        self.publish()?;
                     }
                 }
                 Work::Extra(steps) => {
@@ -338,14 +381,65 @@ impl Worker {
                 }
             }
         }
-        self.checkpoint()?;
-        Ok(self.agent.status(self.shared.rejected()))
+        Ok(())
     }
 }
 
-type Inboxes = HashMap<String, SyncSender<Work>>;
-/// An agent's worker thread; it ends with the agent's final status.
-type AgentThread = std::thread::JoinHandle<Result<LearnerStatusBody, LearnerError>>;
+/// Serves `workers` (several agents) on one thread: whatever waits in the inbox first, so
+/// that taking data in never waits behind more than one gradient step, then one owed gradient
+/// step of the next agent that owes any, round robin. One such thread per core serves every
+/// agent: the training of many async agents shares the cores instead of crowding them with a
+/// runnable thread each, and a transition is taken within one step whatever the backlog.
+fn serve(mut workers: Vec<(usize, Worker)>, inbox: Receiver<(usize, Work)>) -> AgentStatuses {
+    for (_, worker) in &mut workers {
+        worker.publish()?;
+    }
+    let mut next = 0;
+    'serve: loop {
+        for (_, worker) in &mut workers {
+            worker.settle()?;
+        }
+        loop {
+            match inbox.try_recv() {
+                Ok((i, work)) => workers[i].1.handle(work)?,
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => break 'serve,
+            }
+        }
+        let n = workers.len();
+        let owing = (0..n).map(|k| (next + k) % n).find(|&i| workers[i].1.agent.owed_gradient_steps() > 0);
+        if let Some(i) = owing {
+            workers[i].1.train_a_little()?;
+            next = i + 1;
+            continue;
+        }
+        match inbox.recv_timeout(Duration::from_millis(100)) {
+            Ok((i, work)) => workers[i].1.handle(work)?,
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    workers.into_iter().map(|(place, worker)| Ok((place, worker.finish()?))).collect()
+}
+
+/// Where an agent's work goes: the thread that serves it, and the agent's place there.
+#[derive(Clone)]
+struct Inbox {
+    thread: SyncSender<(usize, Work)>,
+    place: usize,
+}
+
+impl Inbox {
+    fn send(&self, work: Work) -> Result<(), ()> {
+        self.thread.send((self.place, work)).map_err(|_| ())
+    }
+}
+
+type Inboxes = HashMap<String, Inbox>;
+/// Each agent's final status, with its place among the study's agents.
+type AgentStatuses = Result<Vec<(usize, LearnerStatusBody)>, LearnerError>;
+/// A thread serving agents; it ends with their final statuses.
+type AgentThread = std::thread::JoinHandle<AgentStatuses>;
 
 /// Serves `study`'s agents on `session` until `stop` is set (or, with `until_done`, until the
 /// study's training is over and its stations have said so).
@@ -417,13 +511,17 @@ pub fn run_learner(
     let mut agents = Vec::new();
     for handle in handles {
         match handle.join() {
-            Ok(result) => agents.push(result?),
+            Ok(result) => agents.extend(result?),
             Err(_) => return Err(LearnerError::Zenoh("an agent's thread panicked".into())),
         }
     }
+    agents.sort_by_key(|(place, _)| *place);
+    let agents = agents.into_iter().map(|(_, status)| status).collect();
     let counts = shared.counts.lock().map(|c| c.clone()).unwrap_or_default();
-    let transition_to_ingest_ms = summarise(&shared.ingest_ms.lock().map(|s| s.clone()).unwrap_or_default());
-    Ok(LearnerReport { counts, transition_to_ingest_ms, agents })
+    let summary = |samples: &Mutex<Vec<f64>>| summarise(&samples.lock().map(|s| s.clone()).unwrap_or_default());
+    let (transition_to_ingest_ms, transition_to_dispatch_ms) =
+        (summary(&shared.ingest_ms), summary(&shared.dispatch_ms));
+    Ok(LearnerReport { counts, transition_to_ingest_ms, transition_to_dispatch_ms, agents })
 }
 
 fn zerr(what: &str) -> impl Fn(zenoh::Error) -> LearnerError {
@@ -431,7 +529,8 @@ fn zerr(what: &str) -> impl Fn(zenoh::Error) -> LearnerError {
     move |e: zenoh::Error| LearnerError::Zenoh(format!("{what}: {e}"))
 }
 
-/// One worker thread per agent, each restored from the checkpoint directory when it has one.
+/// Every agent, restored from the checkpoint directory when it has one, served by one thread
+/// per core (at most one per agent).
 fn start_agents(
     session: &zenoh::Session,
     study: &Study,
@@ -440,25 +539,16 @@ fn start_agents(
     shared: &Arc<Shared>,
     device: tch::Device,
 ) -> Result<(Inboxes, Vec<AgentThread>), LearnerError> {
+    let names = study.agents();
+    let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
+    let threads = cores.min(names.len()).max(1);
+    let mut groups: Vec<Vec<(usize, Worker)>> = (0..threads).map(|_| Vec::new()).collect();
+    let channels: Vec<_> = (0..threads).map(|_| sync_channel::<(usize, Work)>(1 << 14)).collect();
     let mut inboxes: Inboxes = HashMap::new();
-    let mut handles = Vec::new();
-    for name in study.agents() {
-        let settings = AgentSettings::from_study(study, &name);
-        let restored = match &options.checkpoint_dir {
-            Some(dir) => AgentLearner::restore(&name, settings.clone(), &dir.join(&name), device)?,
-            None => None,
-        };
-        let agent = match restored {
-            Some(agent) => {
-                tracing::info!(
-                    "learner: agent {name} resumed from {}",
-                    options.checkpoint_dir.as_ref().map_or(String::new(), |d| d.display().to_string())
-                );
-                agent
-            }
-            None => AgentLearner::new(&name, settings, device)?,
-        };
+    for (place, name) in names.iter().enumerate() {
+        let agent = open_agent(study, options, name, device)?;
         let worker = Worker {
+            offline_done: agent.offline_done_trials(),
             agent,
             session: session.clone(),
             keys: keys.clone(),
@@ -468,17 +558,46 @@ fn start_agents(
             dirty: false,
             last_checkpoint: std::time::Instant::now(),
             acked: HashMap::new(),
+            paid_since_publish: 0,
         };
-        let (tx, rx) = sync_channel(1 << 14);
-        inboxes.insert(name.clone(), tx);
+        let thread = place % threads;
+        let inbox = Inbox { thread: channels[thread].0.clone(), place: groups[thread].len() };
+        inboxes.insert(name.clone(), inbox);
+        groups[thread].push((place, worker));
+    }
+    let mut handles = Vec::new();
+    for (k, (group, (_, rx))) in groups.into_iter().zip(channels).enumerate() {
         handles.push(
             std::thread::Builder::new()
-                .name(format!("learner-{name}"))
-                .spawn(move || worker.run(rx))
+                .name(format!("learner-{k}"))
+                .spawn(move || serve(group, rx))
                 .map_err(|e| LearnerError::Zenoh(e.to_string()))?,
         );
     }
     Ok((inboxes, handles))
+}
+
+fn open_agent(
+    study: &Study,
+    options: &LearnerOptions,
+    name: &str,
+    device: tch::Device,
+) -> Result<AgentLearner, LearnerError> {
+    let settings = AgentSettings::from_study(study, name);
+    let restored = match &options.checkpoint_dir {
+        Some(dir) => AgentLearner::restore(name, settings.clone(), &dir.join(name), device)?,
+        None => None,
+    };
+    Ok(match restored {
+        Some(agent) => {
+            tracing::info!(
+                "learner: agent {name} resumed from {}",
+                options.checkpoint_dir.as_ref().map_or(String::new(), |d| d.display().to_string())
+            );
+            agent
+        }
+        None => AgentLearner::new(name, settings, device)?,
+    })
 }
 
 /// The register queryable: a registration goes to its agent's worker (which answers with the
@@ -603,6 +722,11 @@ impl Dispatcher {
             }
             Ok(envelope) => match self.inboxes.get(&envelope.body.agent) {
                 Some(inbox) => {
+                    if let Ok(mut samples) = shared.dispatch_ms.lock()
+                        && samples.len() < MAX_LATENCY_SAMPLES
+                    {
+                        samples.push((unix_now_s() - envelope.t_unix_s) * 1e3);
+                    }
                     let _ = inbox.send(Work::Transition(Box::new(envelope)));
                 }
                 None => shared.reject("unknown_agent", key, &format!("no agent `{}`", envelope.body.agent)),
@@ -646,10 +770,7 @@ impl Dispatcher {
 }
 
 /// Asks every agent to forget the subject and adds up their answers.
-fn forget_everywhere(
-    routes: &HashMap<String, SyncSender<Work>>,
-    request: &protocol::ForgetRequest,
-) -> protocol::ForgetReply {
+fn forget_everywhere(routes: &Inboxes, request: &protocol::ForgetRequest) -> protocol::ForgetReply {
     let (tx, rx) = std::sync::mpsc::channel();
     let asked =
         routes.values().filter(|inbox| inbox.send(Work::Forget(request.subject.clone(), tx.clone())).is_ok()).count();

@@ -3,11 +3,10 @@
 //! session whose station disappears (from its interrupted trial, per the study's policy), and
 //! persists everything in the study directory so that a restarted orchestrator resumes the
 //! study without losing or repeating a session. `state.rs` is what it persists, `recorder.rs`
-//! records every stream; at the end it writes the results and the report (`crate::report`).
+//! records every stream; at the end it writes the results and the report (`blendlab_core::report`).
 
 pub mod forget;
 pub mod recorder;
-pub mod state;
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::Path;
@@ -18,12 +17,12 @@ use std::time::{Duration, Instant};
 use blendlab_env::rng::Rng;
 use zenoh::Wait as _;
 
-use self::state::{Attempt, AttemptOutcome, SessionState, SessionStatus, StudyState, write_atomically};
 use blendlab_core::protocol::{ControlBody, StudyKeys, WorkerCommand, WorkerState, limits};
 use blendlab_core::study::{SessionOrder, StationLossPolicy, Study};
+use blendlab_core::study_state::{Attempt, AttemptOutcome, SessionState, SessionStatus, StudyState, write_atomically};
 use blendlab_core::time::unix_now_s;
 
-use crate::study_dir::{StudyDir, StudyDirError};
+use blendlab_core::study_dir::{StudyDir, StudyDirError};
 
 /// Seeds the counterbalanced session order.
 const ORDER_STREAM: u64 = 0x0DE5;
@@ -33,7 +32,7 @@ pub enum OrchestratorError {
     #[error("{0}")]
     Study(String),
     #[error(transparent)]
-    State(#[from] state::StateError),
+    State(#[from] blendlab_core::study_state::StateError),
     #[error("orchestrator: {0}")]
     Zenoh(String),
     #[error("{0}")]
@@ -98,7 +97,7 @@ pub fn open_state(study: &Study, dir: &StudyDir) -> Result<StudyState, Orchestra
         })
         .collect();
     let state = StudyState {
-        format_version: state::STATE_FORMAT_VERSION,
+        format_version: blendlab_core::study_state::STATE_FORMAT_VERSION,
         study: study.id().into(),
         started_unix_s: unix_now_s(),
         orchestrator_starts: 1,
@@ -366,7 +365,7 @@ pub fn run_orchestrator(
     }
     recorder.finish();
     if o.state.remaining() == 0 {
-        crate::report::finish_study(study, &o.dir, &o.state).map_err(OrchestratorError::Finish)?;
+        blendlab_core::report::finish_study(study, &o.dir, &o.state).map_err(OrchestratorError::Finish)?;
         o.state.complete = true;
         o.save()?;
         if study.file.orchestrator.shutdown_learner_at_end
@@ -400,7 +399,7 @@ mod tests {
                     [[subjects]]\nid = \"b\"\nprofile = \"stoic\"\n";
         let study = Study::parse(text, "pins.toml", None).expect("study");
         let mut state = StudyState {
-            format_version: state::STATE_FORMAT_VERSION,
+            format_version: blendlab_core::study_state::STATE_FORMAT_VERSION,
             study: "pins".into(),
             started_unix_s: 0.0,
             orchestrator_starts: 1,

@@ -14,13 +14,16 @@ use zenoh::qos::CongestionControl;
 use super::emotion_slot::EmotionSlot;
 use super::outbox::{Outbox, OutboxSettings};
 use crate::clock::{ClockOffset, ClockSync};
+use crate::net;
 use crate::telemetry::Metrics;
+use blendlab_core::keyspace::Stream as Wire;
 use blendlab_core::protocol::{
     self, DecisionBody, EmotionBody, Envelope, GameStateBody, PolicyHeader, StationStatusBody, StudyKeys,
     TransitionBody,
 };
 use blendlab_core::session::{StationError, StationLink};
 use blendlab_core::study::{EmotionSource, ResolvedSubject, Study};
+use blendlab_core::time::unix_now_s;
 
 type Frame = (PolicyHeader, Vec<u8>);
 
@@ -28,9 +31,25 @@ type Frame = (PolicyHeader, Vec<u8>);
 struct PolicySlot {
     newest: Mutex<Option<Frame>>,
     arrived: Condvar,
+    delivery_ms: Mutex<Vec<f64>>,
 }
 
+/// Delivery samples a slot keeps (a 50 Hz learner for a day), so that memory stays bounded.
+const MAX_DELIVERY_SAMPLES: usize = 1 << 22;
+
 impl PolicySlot {
+    /// Notes how long `header`'s frame took from its publication to here.
+    fn delivered(&self, header: &PolicyHeader) {
+        if header.published_unix_s <= 0.0 {
+            return;
+        }
+        if let Ok(mut samples) = self.delivery_ms.lock()
+            && samples.len() < MAX_DELIVERY_SAMPLES
+        {
+            samples.push((unix_now_s() - header.published_unix_s) * 1e3);
+        }
+    }
+
     /// Keeps `frame` if it is newer than what the slot holds.
     fn offer(&self, frame: Frame) {
         let Ok(mut newest) = self.newest.lock() else { return };
@@ -48,6 +67,18 @@ enum Stream {
     Transition,
     State,
     Status,
+}
+
+impl Stream {
+    fn wire(self) -> Wire {
+        match self {
+            Self::Emotion => Wire::Emotion,
+            Self::Decision => Wire::Decision,
+            Self::Transition => Wire::Transition,
+            Self::State => Wire::GameState,
+            Self::Status => Wire::StationStatus,
+        }
+    }
 }
 
 pub struct ZenohStationLink {
@@ -132,7 +163,10 @@ impl ZenohStationLink {
                 .callback(move |sample| {
                     let bytes = sample.payload().to_bytes();
                     match accept_policy(&study_id, &agent, &bytes) {
-                        Ok(frame) => slot.offer(frame),
+                        Ok(frame) => {
+                            slot.delivered(&frame.0);
+                            slot.offer(frame);
+                        }
                         Err(reason) => {
                             let n = rejected.fetch_add(1, Ordering::Relaxed);
                             if n < 10 || n % 1000 == 0 {
@@ -223,6 +257,7 @@ impl ZenohStationLink {
         self.session
             .put(&key, bytes)
             .congestion_control(congestion)
+            .priority(net::priority(stream.wire()))
             .wait()
             .map_err(|e| self.fail(format!("put on {key}: {e}")))
     }
@@ -300,6 +335,10 @@ impl StationLink for ZenohStationLink {
 
     fn resent(&self) -> u64 {
         self.outbox.resent(&self.session_id)
+    }
+
+    fn policy_delivery_ms(&self) -> Vec<f64> {
+        self.slot.delivery_ms.lock().map(|s| s.clone()).unwrap_or_default()
     }
 
     fn settle(&mut self, timeout: Duration) -> Result<u64, StationError> {
@@ -394,7 +433,7 @@ impl StationLink for ZenohStationLink {
             self.published_offset = offset;
             let key = self.keys.station_clock(&self.station).map_err(|e| self.fail(e.to_string()))?;
             let bytes = serde_json::to_vec(&offset).unwrap_or_default();
-            let _ = self.session.put(&key, bytes).wait();
+            let _ = self.session.put(&key, bytes).priority(net::priority(Wire::StationClock)).wait();
         }
         if let Some(m) = &self.metrics {
             let st = [self.station.as_str()];

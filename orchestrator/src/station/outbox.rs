@@ -18,6 +18,7 @@
 //! cut off when the directory is opened again; any other unreadable line is an error naming
 //! the file and line, never skipped.
 
+use blendlab_core::keyspace::Stream;
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
 use std::io::Write as _;
@@ -263,6 +264,7 @@ impl Outbox {
         session
             .put(key, payload)
             .congestion_control(CongestionControl::Block)
+            .priority(crate::net::priority(Stream::Transition))
             .wait()
             .map_err(|e| OutboxError::Zenoh(format!("put on {key}: {e}")))
     }
@@ -440,7 +442,12 @@ impl Shared {
     fn resend_loop(&self, session: &zenoh::Session) {
         while !self.stop.load(Ordering::Relaxed) {
             for (key, payload) in self.take_due() {
-                if let Err(e) = session.put(&key, payload).congestion_control(CongestionControl::Block).wait() {
+                if let Err(e) = session
+                    .put(&key, payload)
+                    .congestion_control(CongestionControl::Block)
+                    .priority(crate::net::priority(Stream::Transition))
+                    .wait()
+                {
                     tracing::warn!("outbox: resending on {key}: {e}");
                 }
             }

@@ -14,9 +14,9 @@ use std::sync::OnceLock;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use blendlab_core::cross_subject::JobReport;
-use blendlab_core::results::{StudyResults, SubjectResult};
-use blendlab_core::subjects::baselines::Estimate;
+use crate::cross_subject::JobReport;
+use crate::results::{StudyResults, SubjectResult};
+use crate::subjects::baselines::Estimate;
 
 /// Where Debian's `fonts-dejavu-core` puts the face the plots are lettered in.
 pub const FONT_FILE: &str = "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf";
@@ -389,7 +389,7 @@ fn draw_scale<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>) -> Result<(), S
 #[cfg(test)]
 mod tests {
     use super::*;
-    use blendlab_core::cross_subject::Cell;
+    use crate::cross_subject::Cell;
 
     fn demo_results() -> StudyResults {
         let text = include_str!("../tests/fixtures/demo-results-two-subjects.json");
@@ -438,7 +438,7 @@ mod tests {
             human_window_fraction: 0.5,
         };
         let job = JobReport {
-            kind: blendlab_core::study::CrossSubjectKind::Matrix,
+            kind: crate::study::CrossSubjectKind::Matrix,
             gradient_steps: 10,
             evaluation_trials: 1,
             transitions: Default::default(),

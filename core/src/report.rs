@@ -8,12 +8,12 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use crate::scheduler::state::{AttemptOutcome, SessionStatus, StudyState};
+use crate::cross_subject::{JobReport, run_job};
+use crate::results::{StudyResults, subject_result};
+use crate::run::study_baselines;
+use crate::study::Study;
 use crate::study_dir::StudyDir;
-use blendlab_core::cross_subject::{JobReport, run_job};
-use blendlab_core::results::{StudyResults, subject_result};
-use blendlab_core::run::study_baselines;
-use blendlab_core::study::Study;
+use crate::study_state::{AttemptOutcome, SessionStatus, StudyState};
 
 use crate::plots::{CrossSubjectMap, LearningCurves, ScoreVsAuc, write_plot};
 
@@ -53,7 +53,7 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
     }
     let timing = format!("{:?}", study.file.study.timing).to_lowercase();
     let mut results = StudyResults::new(study.id(), &timing, subjects);
-    results.wall_s = blendlab_core::time::unix_now_s() - state.started_unix_s;
+    results.wall_s = crate::time::unix_now_s() - state.started_unix_s;
     results.out_dir = Some(dir.root.display().to_string());
     let mut cross_subject = Vec::new();
     let withdrawn: Vec<&str> = state.forgotten.iter().map(|f| f.subject.as_str()).collect();
