@@ -1,6 +1,6 @@
-//! The learner process's Zenoh side: one dispatcher that decodes and checks every message, one
-//! worker thread per agent (its own SAC, replay and policy key), the register queryable, and
-//! the counters a researcher reads in the learner's status.
+//! The learner process's Zenoh side: one dispatcher that decodes and checks every message, the
+//! agents (each its own SAC, replay and policy key) served by one thread per core, the register
+//! queryable, and the counters a researcher reads in the learner's status.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::PathBuf;
@@ -252,10 +252,10 @@ impl Worker {
     }
 
     /// One owed gradient step (async), publishing the policy once it has learnt what one
-    /// transition calls for, or all it owed. `false` when nothing was owed.
-    fn train_a_little(&mut self) -> Result<bool, LearnerError> {
+    /// transition calls for, or all it owed, or finished an offline phase.
+    fn train_a_little(&mut self) -> Result<(), LearnerError> {
         if self.agent.owed_gradient_steps() == 0 {
-            return Ok(false);
+            return Ok(());
         }
         let (steps_before, started) = (self.agent.gradient_steps(), std::time::Instant::now());
         self.paid_since_publish += self.agent.pay_gradient_steps(1)?;
@@ -267,7 +267,7 @@ impl Worker {
             self.paid_since_publish = 0;
             self.publish()?;
         }
-        Ok(true)
+        Ok(())
     }
 
     /// Counts the offline phases finished since last asked, checkpointing after them; whether
@@ -294,89 +294,81 @@ impl Worker {
     }
 
     fn handle(&mut self, work: Work) -> Result<(), LearnerError> {
-        {
-            match work {
-                Work::Transition(envelope) => {
-                    let envelope = *envelope;
-                    if let Ok(mut samples) = self.shared.ingest_ms.lock()
-                        && samples.len() < MAX_LATENCY_SAMPLES
-                    {
-                        samples.push((unix_now_s() - envelope.t_unix_s) * 1e3);
-                    }
-                    let (station, subject) = (envelope.station.clone(), envelope.subject.clone());
-                    if let Err(refusal) = self.agent.check(&station, &subject, &envelope.session, &envelope.body) {
-                        self.shared.reject(refusal.reason(), &station, &refusal.to_string());
-                        return Ok(());
-                    }
-                    let duplicates = self.agent.duplicates;
-                    let steps_before = self.agent.gradient_steps();
-                    let started = std::time::Instant::now();
-                    let changed =
-                        self.agent.offer(&station, &subject, &envelope.session, envelope.seq, envelope.body)?;
-                    self.count_updates(steps_before, started);
-                    let duplicate = self.agent.duplicates > duplicates;
-                    self.dirty = true;
+        match work {
+            Work::Transition(envelope) => {
+                let envelope = *envelope;
+                if let Ok(mut samples) = self.shared.ingest_ms.lock()
+                    && samples.len() < MAX_LATENCY_SAMPLES
+                {
+                    samples.push((unix_now_s() - envelope.t_unix_s) * 1e3);
+                }
+                let (station, subject) = (envelope.station.clone(), envelope.subject.clone());
+                if let Err(refusal) = self.agent.check(&station, &subject, &envelope.session, &envelope.body) {
+                    self.shared.reject(refusal.reason(), &station, &refusal.to_string());
+                    return Ok(());
+                }
+                let duplicates = self.agent.duplicates;
+                let steps_before = self.agent.gradient_steps();
+                let started = std::time::Instant::now();
+                let changed = self.agent.offer(&station, &subject, &envelope.session, envelope.seq, envelope.body)?;
+                self.count_updates(steps_before, started);
+                let duplicate = self.agent.duplicates > duplicates;
+                self.dirty = true;
+                if duplicate {
+                    // A repeat means the station has not heard our acknowledgement.
+                    self.acked.remove(&(station.clone(), envelope.session.clone()));
+                }
+                if let Ok(mut counts) = self.shared.counts.lock() {
                     if duplicate {
-                        // A repeat means the station has not heard our acknowledgement.
-                        self.acked.remove(&(station.clone(), envelope.session.clone()));
-                    }
-                    if let Ok(mut counts) = self.shared.counts.lock() {
-                        if duplicate {
-                            counts.duplicates += 1;
-                        } else {
-                            counts.accepted += 1;
-                        }
-                    }
-                    if let Some(m) = &self.shared.metrics {
-                        let family =
-                            if duplicate { &m.learner.transitions_duplicated } else { &m.learner.transitions_accepted };
-                        family.with_label_values(&[self.agent.name()]).inc();
-                    }
-                    if changed {
-                        self.note_offline_phases()?;
-                        // What it owes is published as it is learnt (`train_a_little`).
-                        if self.agent.owed_gradient_steps() == 0 {
-                            self.publish()?;
-                        }
+                        counts.duplicates += 1;
+                    } else {
+                        counts.accepted += 1;
                     }
                 }
-                Work::Extra(steps) => {
-                    let (steps_before, started) = (self.agent.gradient_steps(), std::time::Instant::now());
-                    self.agent.extra_updates(steps)?;
-                    self.count_updates(steps_before, started);
-                    self.agent.bump_version();
-                    self.publish()?;
+                if let Some(m) = &self.shared.metrics {
+                    let family =
+                        if duplicate { &m.learner.transitions_duplicated } else { &m.learner.transitions_accepted };
+                    family.with_label_values(&[self.agent.name()]).inc();
                 }
-                Work::Checkpoint => self.checkpoint()?,
-                Work::Forget(subject, reply) => {
-                    let forgot = self.agent.forget(&subject);
-                    if forgot.is_some() {
-                        // On disk at once: a restart must not bring the entries back.
-                        self.checkpoint()?;
+                if changed {
+                    self.note_offline_phases()?;
+                    // What it owes is published as it is learnt (`train_a_little`).
+                    if self.agent.owed_gradient_steps() == 0 {
                         self.publish()?;
                     }
-                    let _ = reply.send((self.agent.name().to_string(), forgot));
                 }
-                Work::Resume(resume) => {
-                    let (register, query) = *resume;
-                    match self.agent.resume(
-                        &register.station,
-                        &register.subject,
-                        &register.session,
-                        register.first_trial,
-                    ) {
-                        Ok(changed) => {
-                            if changed {
-                                self.dirty = true;
-                                self.publish()?;
-                            }
-                            let frame = self.agent.policy_frame(self.keys.study());
-                            let _ = query.reply(query.key_expr().clone(), frame).wait();
+            }
+            Work::Extra(steps) => {
+                let (steps_before, started) = (self.agent.gradient_steps(), std::time::Instant::now());
+                self.agent.extra_updates(steps)?;
+                self.count_updates(steps_before, started);
+                self.agent.bump_version();
+                self.publish()?;
+            }
+            Work::Checkpoint => self.checkpoint()?,
+            Work::Forget(subject, reply) => {
+                let forgot = self.agent.forget(&subject);
+                if forgot.is_some() {
+                    // On disk at once: a restart must not bring the entries back.
+                    self.checkpoint()?;
+                    self.publish()?;
+                }
+                let _ = reply.send((self.agent.name().to_string(), forgot));
+            }
+            Work::Resume(resume) => {
+                let (register, query) = *resume;
+                match self.agent.resume(&register.station, &register.subject, &register.session, register.first_trial) {
+                    Ok(changed) => {
+                        if changed {
+                            self.dirty = true;
+                            self.publish()?;
                         }
-                        Err(e) => {
-                            self.shared.reject("resume", &register.session, &e.to_string());
-                            let _ = query.reply_err(e.to_string()).wait();
-                        }
+                        let frame = self.agent.policy_frame(self.keys.study());
+                        let _ = query.reply(query.key_expr().clone(), frame).wait();
+                    }
+                    Err(e) => {
+                        self.shared.reject("resume", &register.session, &e.to_string());
+                        let _ = query.reply_err(e.to_string()).wait();
                     }
                 }
             }
