@@ -23,7 +23,7 @@ use blendlab_core::protocol::{
     self, AckBody, ControlBody, Envelope, LearnerStatusBody, RegisterBody, StationStatusBody, StudyKeys,
     TransitionBody, WireError, limits,
 };
-use blendlab_core::study::Study;
+use blendlab_core::study::{Study, Timing};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LearnerError {
@@ -522,7 +522,7 @@ fn zerr(what: &str) -> impl Fn(zenoh::Error) -> LearnerError {
 }
 
 /// Every agent, restored from the checkpoint directory when it has one, served by one thread
-/// per core (at most one per agent).
+/// per core (async) or per agent (lockstep), never more threads than agents.
 fn start_agents(
     session: &zenoh::Session,
     study: &Study,
@@ -532,8 +532,15 @@ fn start_agents(
     device: tch::Device,
 ) -> Result<(Inboxes, Vec<AgentThread>), LearnerError> {
     let names = study.agents();
-    let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
-    let threads = cores.min(names.len()).max(1);
+    // Async agents train apart from taking data in and share the cores; lockstep agents train
+    // as they ingest, each on a thread of its own, so that one agent's offline phase never
+    // holds another's acknowledgements (which would have its stations resend).
+    let threads = match study.file.study.timing {
+        Timing::Async => std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
+        Timing::Lockstep => names.len(),
+    }
+    .min(names.len())
+    .max(1);
     let mut groups: Vec<Vec<(usize, Worker)>> = (0..threads).map(|_| Vec::new()).collect();
     let channels: Vec<_> = (0..threads).map(|_| sync_channel::<(usize, Work)>(1 << 14)).collect();
     let mut inboxes: Inboxes = HashMap::new();
