@@ -47,7 +47,8 @@ impl Default for ScaleSettings {
     }
 }
 
-/// One run with `stations` stations. The keys up to `adoption_p99_ms` are the command's contract.
+/// One run with `stations` stations. `stations`, `sent`, `ingested`, `lost`, `ingest_p99_ms` and
+/// `adoption_p99_ms` are the command's contract; the others extend it.
 #[derive(Debug, Clone, Serialize)]
 pub struct ScaleRow {
     pub stations: usize,
