@@ -50,9 +50,19 @@ fn bench_study(hidden: &[i64], decisions: u32) -> Result<Study, blendlab_core::s
     Study::parse(&text, "bench study (built in)", None)
 }
 
-fn client(endpoint: &str) -> Result<zenoh::Session, RunError> {
+/// A client session of the router at `endpoint`.
+pub(super) fn client(endpoint: &str) -> Result<zenoh::Session, RunError> {
     let config = net::client_config(&[endpoint.to_string()], Duration::from_secs(5))?;
     Ok(zenoh::open(config).wait().map_err(net::zenoh_err(format!("a client of {endpoint}")))?)
+}
+
+/// A router on a free port of 127.0.0.1, and its endpoint.
+pub(super) fn loopback_router() -> Result<(zenoh::Session, String), RunError> {
+    let endpoint = net::tcp_endpoint(net::free_local_port()?);
+    let router = zenoh::open(net::router_config(std::slice::from_ref(&endpoint))?)
+        .wait()
+        .map_err(net::zenoh_err(format!("a router on {endpoint}")))?;
+    Ok((router, endpoint))
 }
 
 /// Measures every stage with `samples` emotion samples and `decisions` decisions per station.
@@ -60,10 +70,7 @@ fn client(endpoint: &str) -> Result<zenoh::Session, RunError> {
 /// (a temporary directory) as deployed stations do.
 pub fn run(samples: usize, decisions: u32, hidden: &[i64], durable_outbox: bool) -> Result<LoopBench, RunError> {
     let study = bench_study(hidden, decisions).map_err(|e| RunError::Thread(e.to_string()))?;
-    let endpoint = net::tcp_endpoint(net::free_local_port()?);
-    let router = zenoh::open(net::router_config(std::slice::from_ref(&endpoint))?)
-        .wait()
-        .map_err(net::zenoh_err(format!("a router on {endpoint}")))?;
+    let (router, endpoint) = loopback_router()?;
     let (perception, station, learner_session) = (client(&endpoint)?, client(&endpoint)?, client(&endpoint)?);
 
     let keys = StudyKeys::new(study.id()).map_err(|e| RunError::Thread(e.to_string()))?;

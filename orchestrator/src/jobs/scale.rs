@@ -13,9 +13,9 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use zenoh::Wait as _;
 
+use super::bench::{client, loopback_router};
 use super::run::{RunError, run_stations_durable};
 use crate::learner::service::{LearnerOptions, run_learner};
-use crate::net;
 use blendlab_core::study::Study;
 use blendlab_core::subjects::builtin_profiles;
 
@@ -101,17 +101,11 @@ fn scale_study(stations: usize, s: &ScaleSettings) -> Result<Study, RunError> {
 /// Runs `stations` stations against one learner and measures the loop.
 pub fn run(stations: usize, settings: &ScaleSettings) -> Result<ScaleRow, RunError> {
     let study = scale_study(stations, settings)?;
-    let endpoint = net::tcp_endpoint(net::free_local_port()?);
-    let router = zenoh::open(net::router_config(std::slice::from_ref(&endpoint))?)
-        .wait()
-        .map_err(net::zenoh_err(format!("a router on {endpoint}")))?;
-    let client = || -> Result<zenoh::Session, RunError> {
-        let config = net::client_config(std::slice::from_ref(&endpoint), Duration::from_secs(5))?;
-        Ok(zenoh::open(config).wait().map_err(net::zenoh_err(format!("a client of {endpoint}")))?)
-    };
-    let learner_session = client()?;
-    let machines: Vec<zenoh::Session> =
-        (0..stations.div_ceil(settings.stations_per_session.max(1))).map(|_| client()).collect::<Result<_, _>>()?;
+    let (router, endpoint) = loopback_router()?;
+    let learner_session = client(&endpoint)?;
+    let machines: Vec<zenoh::Session> = (0..stations.div_ceil(settings.stations_per_session.max(1)))
+        .map(|_| client(&endpoint))
+        .collect::<Result<_, _>>()?;
     let outbox = tempfile::tempdir().map_err(|e| RunError::Thread(format!("a temporary outbox: {e}")))?;
     let root = settings.durable_outbox.then_some(outbox.path());
     let stop = Arc::new(AtomicBool::new(false));
@@ -180,14 +174,14 @@ pub fn run(stations: usize, settings: &ScaleSettings) -> Result<ScaleRow, RunErr
     })
 }
 
-/// The smallest station count whose ingest p99 passes `limit_ms`, if any did.
-pub fn knee(rows: &[ScaleRow], limit_ms: f64) -> Option<usize> {
-    rows.iter().filter(|r| r.ingest_p99_ms > limit_ms).map(|r| r.stations).min()
-}
-
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     values.get(values.len() / 2).copied().unwrap_or(0.0)
+}
+
+/// The smallest station count whose ingest p99 passes `limit_ms`, if any did.
+pub fn knee(rows: &[ScaleRow], limit_ms: f64) -> Option<usize> {
+    rows.iter().filter(|r| r.ingest_p99_ms > limit_ms).map(|r| r.stations).min()
 }
 
 fn process_cpu_s() -> f64 {

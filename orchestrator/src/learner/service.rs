@@ -99,6 +99,15 @@ struct Shared {
     dispatch_ms: Mutex<Vec<f64>>,
 }
 
+/// Keeps how long ago `t_unix_s` was, in ms, while `samples` has room.
+fn note_latency(samples: &Mutex<Vec<f64>>, t_unix_s: f64) {
+    if let Ok(mut samples) = samples.lock()
+        && samples.len() < MAX_LATENCY_SAMPLES
+    {
+        samples.push((unix_now_s() - t_unix_s) * 1e3);
+    }
+}
+
 impl Shared {
     fn reject(&self, reason: &str, key: &str, detail: &str) {
         if let Some(m) = &self.metrics {
@@ -297,11 +306,7 @@ impl Worker {
         match work {
             Work::Transition(envelope) => {
                 let envelope = *envelope;
-                if let Ok(mut samples) = self.shared.ingest_ms.lock()
-                    && samples.len() < MAX_LATENCY_SAMPLES
-                {
-                    samples.push((unix_now_s() - envelope.t_unix_s) * 1e3);
-                }
+                note_latency(&self.shared.ingest_ms, envelope.t_unix_s);
                 let (station, subject) = (envelope.station.clone(), envelope.subject.clone());
                 if let Err(refusal) = self.agent.check(&station, &subject, &envelope.session, &envelope.body) {
                     self.shared.reject(refusal.reason(), &station, &refusal.to_string());
@@ -721,11 +726,7 @@ impl Dispatcher {
             }
             Ok(envelope) => match self.inboxes.get(&envelope.body.agent) {
                 Some(inbox) => {
-                    if let Ok(mut samples) = shared.dispatch_ms.lock()
-                        && samples.len() < MAX_LATENCY_SAMPLES
-                    {
-                        samples.push((unix_now_s() - envelope.t_unix_s) * 1e3);
-                    }
+                    note_latency(&shared.dispatch_ms, envelope.t_unix_s);
                     let _ = inbox.send(Work::Transition(Box::new(envelope)));
                 }
                 None => shared.reject("unknown_agent", key, &format!("no agent `{}`", envelope.body.agent)),
