@@ -7,6 +7,7 @@ pub mod autopilot;
 pub mod bench;
 pub mod checkpoint;
 pub mod determinism;
+pub mod flat_params;
 pub mod nets;
 pub mod optim;
 pub mod pilot;

@@ -6,6 +6,8 @@
 
 use tch::{Kind, Tensor};
 
+use crate::flat_params::FlatParams;
+
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum OptimError {
     #[error("optimiser state: {0}")]
@@ -27,10 +29,53 @@ impl Default for AdamConfig {
     }
 }
 
+/// What an optimiser updates: each parameter with its own `.grad()`, or one flat buffer.
+#[derive(Debug)]
+enum Params {
+    Each(Vec<Tensor>),
+    Flat(FlatParams),
+}
+
+impl Params {
+    /// (value, gradient) of every buffer the step updates, in state order; a gradient not
+    /// defined yet is undefined here too.
+    fn with_grads(&self) -> Vec<(Tensor, Tensor)> {
+        match self {
+            Params::Each(params) => params.iter().map(|p| (p.shallow_clone(), p.grad())).collect(),
+            Params::Flat(flat) => {
+                flat.grads().map(|g| (flat.values().shallow_clone(), g.shallow_clone())).into_iter().collect()
+            }
+        }
+    }
+
+    /// Zeroed state buffers, one per buffer the step updates.
+    fn zeroed_state(&self) -> Vec<Tensor> {
+        match self {
+            Params::Each(params) => zeros_like_all(params),
+            Params::Flat(flat) => zeros_like_all(std::slice::from_ref(flat.values())),
+        }
+    }
+
+    /// A state buffer list seen parameter by parameter, as checkpoints name it.
+    fn per_parameter(&self, state: &[Tensor]) -> Vec<Tensor> {
+        match self {
+            Params::Each(_) => state.iter().map(Tensor::shallow_clone).collect(),
+            Params::Flat(flat) => state.first().map(|buffer| flat.views_of(buffer)).unwrap_or_default(),
+        }
+    }
+
+    fn zero_grad(&mut self) {
+        match self {
+            Params::Each(params) => zero_grad(params),
+            Params::Flat(flat) => flat.zero_grad(),
+        }
+    }
+}
+
 #[derive(Debug)]
 pub struct Adam {
     pub config: AdamConfig,
-    params: Vec<Tensor>,
+    params: Params,
     exp_avg: Vec<Tensor>,
     exp_avg_sq: Vec<Tensor>,
     steps: i64,
@@ -101,8 +146,18 @@ fn saved_scalar(prefix: &str, saved: &[(String, Tensor)]) -> Result<i64, OptimEr
 
 impl Adam {
     pub fn new(params: Vec<Tensor>, config: AdamConfig) -> Self {
-        let exp_avg = zeros_like_all(&params);
-        let exp_avg_sq = zeros_like_all(&params);
+        Self::over(Params::Each(params), config)
+    }
+
+    /// Adam over parameters adopted into one buffer (with their gradients): a step is a few
+    /// whole-buffer operations, and its result is each parameter's Adam update.
+    pub fn flat(params: FlatParams, config: AdamConfig) -> Self {
+        Self::over(Params::Flat(params), config)
+    }
+
+    fn over(params: Params, config: AdamConfig) -> Self {
+        let exp_avg = params.zeroed_state();
+        let exp_avg_sq = params.zeroed_state();
         Self { config, params, exp_avg, exp_avg_sq, steps: 0 }
     }
 
@@ -111,7 +166,7 @@ impl Adam {
     }
 
     pub fn zero_grad(&mut self) {
-        zero_grad(&mut self.params);
+        self.params.zero_grad();
     }
 
     /// Zeroes the gradients, back-propagates `loss`, and takes a step.
@@ -127,41 +182,111 @@ impl Adam {
         let bias_correction1 = 1.0 - beta1.powi(self.steps as i32);
         let bias_correction2_sqrt = (1.0 - beta2.powi(self.steps as i32)).sqrt();
         let step_size = lr / bias_correction1;
+        let with_grads = self.params.with_grads();
+        let coefficients = AdamCoefficients {
+            one_minus_beta1: 1.0 - beta1,
+            beta2,
+            one_minus_beta2: 1.0 - beta2,
+            bias_correction2_sqrt,
+            eps,
+            step_size,
+        };
         tch::no_grad(|| {
-            for ((p, m), v) in self.params.iter().zip(&mut self.exp_avg).zip(&mut self.exp_avg_sq) {
-                let grad = p.grad();
-                if !grad.defined() {
-                    continue;
+            for ((p, grad), (m, v)) in with_grads.into_iter().zip(self.exp_avg.iter_mut().zip(&mut self.exp_avg_sq)) {
+                if grad.defined() && !fused_cpu_step(&p, &grad, m, v, &coefficients) {
+                    op_by_op_step(p, &grad, m, v, &coefficients);
                 }
-                // PyTorch's single-tensor Adam, op for op, in place where it is.
-                let _ = m.lerp_(&grad, 1.0 - beta1);
-                *v *= beta2;
-                let _ = v.addcmul_(&(&grad * (1.0 - beta2)), &grad);
-                let mut denom = v.sqrt();
-                denom /= bias_correction2_sqrt;
-                denom += eps;
-                let mut update = &*m / &denom;
-                update *= step_size;
-                let mut p = p.shallow_clone();
-                p -= update;
             }
         });
     }
 
-    /// The state a checkpoint must carry: `adam.exp_avg.i`, `adam.exp_avg_sq.i`, `adam.steps`.
+    /// The state a checkpoint must carry: `adam.exp_avg.i`, `adam.exp_avg_sq.i` (i counts the
+    /// parameters, flat or not), `adam.steps`.
     pub fn state(&self) -> Vec<(String, Tensor)> {
-        let mut out = named("adam.exp_avg", &self.exp_avg);
-        out.extend(named("adam.exp_avg_sq", &self.exp_avg_sq));
+        let mut out = named("adam.exp_avg", &self.params.per_parameter(&self.exp_avg));
+        out.extend(named("adam.exp_avg_sq", &self.params.per_parameter(&self.exp_avg_sq)));
         out.push(("adam.steps".into(), Tensor::from(self.steps)));
         out
     }
 
     pub fn load_state(&mut self, saved: &[(String, Tensor)]) -> Result<(), OptimError> {
-        restore("adam.exp_avg", saved, &mut self.exp_avg)?;
-        restore("adam.exp_avg_sq", saved, &mut self.exp_avg_sq)?;
+        restore("adam.exp_avg", saved, &mut self.params.per_parameter(&self.exp_avg))?;
+        restore("adam.exp_avg_sq", saved, &mut self.params.per_parameter(&self.exp_avg_sq))?;
         self.steps = saved_scalar("adam.steps", saved)?;
         Ok(())
     }
+}
+
+/// One Adam step's scalars.
+struct AdamCoefficients {
+    one_minus_beta1: f64,
+    beta2: f64,
+    one_minus_beta2: f64,
+    bias_correction2_sqrt: f64,
+    eps: f64,
+    step_size: f64,
+}
+
+/// PyTorch's single-tensor Adam, op for op, in place where it is: the step wherever the fused
+/// one does not apply.
+fn op_by_op_step(p: Tensor, grad: &Tensor, m: &mut Tensor, v: &mut Tensor, c: &AdamCoefficients) {
+    let _ = m.lerp_(grad, c.one_minus_beta1);
+    *v *= c.beta2;
+    let _ = v.addcmul_(&(grad * c.one_minus_beta2), grad);
+    let mut denom = v.sqrt();
+    denom /= c.bias_correction2_sqrt;
+    denom += c.eps;
+    let mut update = &*m / &denom;
+    update *= c.step_size;
+    let mut p = p;
+    p -= update;
+}
+
+/// Adam's step over contiguous f32 CPU buffers in one pass over memory instead of ten: on the
+/// blending shape's 205k parameters the op-by-op step cost 0.95 ms of a 6.8 ms SAC gradient
+/// step, almost all of it memory traffic and temporaries. Returns false, touching nothing, where
+/// the buffers are not all contiguous f32 on the CPU of one length in distinct allocations (CUDA
+/// takes the op-by-op path). The elements agree with the op path up to libtorch's use of fused
+/// multiply-adds in its vector loops.
+// The workspace denies unsafe code; this exception reads tensors' memory as slices, after the
+// checks below establish what the slices require.
+#[allow(unsafe_code)]
+fn fused_cpu_step(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, c: &AdamCoefficients) -> bool {
+    let buffers = [p, g, m, v];
+    let len = p.numel();
+    let eligible = buffers
+        .iter()
+        .all(|t| t.device() == tch::Device::Cpu && t.kind() == Kind::Float && t.is_contiguous() && t.numel() == len);
+    let starts: Vec<usize> = buffers.iter().map(|t| t.data_ptr() as usize).collect();
+    let bytes = len * std::mem::size_of::<f32>();
+    let disjoint = starts.iter().enumerate().all(|(i, a)| starts[i + 1..].iter().all(|b| a.abs_diff(*b) >= bytes));
+    if !eligible || !disjoint || len == 0 || starts.iter().any(|&s| s % std::mem::align_of::<f32>() != 0) {
+        return false;
+    }
+    // SAFETY: each tensor is a contiguous CPU f32 buffer of `len` elements starting at its
+    // data pointer (checked above, aligned and non-null since `len > 0`), the four do not
+    // overlap, and this optimiser owns them for the duration of the step: no other reference
+    // reads or writes them while the slices live (the step runs outside any autograd pass).
+    let (p, g, m, v) = unsafe {
+        (
+            std::slice::from_raw_parts_mut(starts[0] as *mut f32, len),
+            std::slice::from_raw_parts(starts[1] as *const f32, len),
+            std::slice::from_raw_parts_mut(starts[2] as *mut f32, len),
+            std::slice::from_raw_parts_mut(starts[3] as *mut f32, len),
+        )
+    };
+    // The scalars in the buffers' precision, as libtorch's kernels take them.
+    let (one_minus_beta1, beta2, one_minus_beta2) =
+        (c.one_minus_beta1 as f32, c.beta2 as f32, c.one_minus_beta2 as f32);
+    let (bias_correction2_sqrt, eps, step_size) = (c.bias_correction2_sqrt as f32, c.eps as f32, c.step_size as f32);
+    // The op path's arithmetic for one element, in its order.
+    for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+        *m += one_minus_beta1 * (g - *m);
+        *v = *v * beta2 + (g * one_minus_beta2) * g;
+        let denom = v.sqrt() / bias_correction2_sqrt + eps;
+        *p -= (*m / denom) * step_size;
+    }
+    true
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -305,6 +430,84 @@ mod tests {
             |vs| nn::RmsProp { eps: 1e-5, ..Default::default() }.build(vs, 1e-2).expect("rmsprop"),
         );
         assert!(diff < 1e-5, "outputs differ by {diff}");
+    }
+
+    #[test]
+    fn flat_adam_takes_each_parameter_s_adam_step() {
+        let diff = compare(
+            50,
+            |params| {
+                let mut adam =
+                    Adam::flat(FlatParams::adopt_with_grads(&params), AdamConfig { lr: 1e-2, ..Default::default() });
+                Box::new(move |loss: &Tensor| adam.backward_step(loss))
+            },
+            |vs| nn::Adam::default().build(vs, 1e-2).expect("adam"),
+        );
+        assert!(diff < 1e-5, "outputs differ by {diff}");
+        // Against our own per-tensor Adam the arithmetic is the same element by element.
+        with_torch_seed(5, || {
+            let (x, y) = problem();
+            let each_vs = nn::VarStore::new(Device::Cpu);
+            let each_net = net(&each_vs);
+            let mut flat_vs = nn::VarStore::new(Device::Cpu);
+            let flat_net = net(&flat_vs);
+            flat_vs.copy(&each_vs).expect("same layout");
+            let config = AdamConfig { lr: 1e-2, ..Default::default() };
+            let mut each = Adam::new(each_vs.trainable_variables(), config);
+            let mut flat = Adam::flat(FlatParams::adopt_with_grads(&flat_vs.trainable_variables()), config);
+            for _ in 0..30 {
+                each.backward_step(&each_net.forward(&x).mse_loss(&y, tch::Reduction::Mean));
+                flat.backward_step(&flat_net.forward(&x).mse_loss(&y, tch::Reduction::Mean));
+            }
+            let (a, b) = tch::no_grad(|| (each_net.forward(&x), flat_net.forward(&x)));
+            assert!(a.equal(&b), "flat and per-tensor Adam part: {}", (a - b).abs().max().double_value(&[]));
+            let (each_state, flat_state) = (each.state(), flat.state());
+            assert_eq!(each_state.len(), flat_state.len());
+            for ((name_a, a), (name_b, b)) in each_state.iter().zip(&flat_state) {
+                assert_eq!(name_a, name_b);
+                assert!(a.equal(b), "{name_a} differs");
+            }
+        });
+    }
+
+    #[test]
+    fn the_fused_cpu_step_agrees_with_the_op_by_op_step_and_refuses_what_it_cannot_take() {
+        with_torch_seed(9, || {
+            // Not a multiple of any vector width, so that the loops' tails are exercised too.
+            let n = 1031;
+            let opts = (Kind::Float, Device::Cpu);
+            let grad = Tensor::randn([n], opts) * 1e-2;
+            let (p, m, v) = (Tensor::randn([n], opts), Tensor::randn([n], opts) * 1e-3, Tensor::rand([n], opts) * 1e-4);
+            let c = AdamCoefficients {
+                one_minus_beta1: 0.1,
+                beta2: 0.999,
+                one_minus_beta2: 1.0 - 0.999,
+                bias_correction2_sqrt: (1.0_f64 - 0.999_f64.powi(3)).sqrt(),
+                eps: 1e-8,
+                step_size: 3e-4 / (1.0 - 0.9_f64.powi(3)),
+            };
+            let (fused_p, fused_m, fused_v) = (p.copy(), m.copy(), v.copy());
+            assert!(fused_cpu_step(&fused_p, &grad, &fused_m, &fused_v, &c));
+            let (op_p, mut op_m, mut op_v) = (p.copy(), m.copy(), v.copy());
+            op_by_op_step(op_p.shallow_clone(), &grad, &mut op_m, &mut op_v, &c);
+            for (name, fused, op, before) in
+                [("param", &fused_p, &op_p, &p), ("exp_avg", &fused_m, &op_m, &m), ("exp_avg_sq", &fused_v, &op_v, &v)]
+            {
+                let moved = (op - before).abs().max().double_value(&[]);
+                let apart = (fused - op).abs().max().double_value(&[]);
+                assert!(moved > 0.0, "{name} did not move");
+                assert!(
+                    apart <= 1e-6 * moved,
+                    "{name}: fused and op-by-op differ by {apart} (the step moved it {moved})"
+                );
+            }
+            let strided = Tensor::zeros([n, 2], opts).select(1, 0);
+            assert!(!fused_cpu_step(&strided, &grad, &fused_m, &fused_v, &c), "a strided parameter");
+            assert!(!fused_cpu_step(&fused_p, &grad, &fused_p, &fused_v, &c), "a moment that is the parameter");
+            let doubles = fused_p.to_kind(Kind::Double);
+            assert!(!fused_cpu_step(&doubles, &grad, &fused_m, &fused_v, &c), "another kind");
+            assert!(!fused_cpu_step(&fused_p.narrow(0, 0, 10), &grad, &fused_m, &fused_v, &c), "another length");
+        });
     }
 
     #[test]

@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
+use crate::flat_params::FlatParams;
 use crate::nets::{Mlp, init_like_pytorch, normal};
 use crate::optim::{Adam, AdamConfig};
 use crate::replay::{ReplayBuffer, ReplayError, Transition};
@@ -224,6 +225,12 @@ impl CriticEnsemble {
         Self { weights, biases }
     }
 
+    /// Every weight and bias, layer by layer: the order the `VarStore` created them in, which
+    /// is the order the optimiser's checkpointed state is numbered in.
+    fn parameters(&self) -> Vec<Tensor> {
+        self.weights.iter().zip(&self.biases).flat_map(|(w, b)| [w.shallow_clone(), b.shallow_clone()]).collect()
+    }
+
     /// Q of every critic, `[N, B, 1]`. With `detached_weights` the graph reaches the inputs
     /// only: the actor's loss needs dQ/da, not gradients for the critics' weights.
     fn all(&self, obs: &Tensor, action: &Tensor, detached_weights: bool) -> Tensor {
@@ -232,8 +239,13 @@ impl CriticEnsemble {
         for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
             let (w, b) =
                 if detached_weights { (w.detach(), b.detach()) } else { (w.shallow_clone(), b.shallow_clone()) };
-            // [B, in] x [N, in, out] broadcasts to [N, B, out] for the first layer.
-            h = if i == 0 { h.matmul(&w) + b } else { b.baddbmm(&h, &w, 1.0, 1.0) };
+            if i == 0 {
+                // The input, shared by every critic, as a stride-0 batch: `matmul`'s broadcast
+                // would fold it and copy the output and its gradient back into shape.
+                let n = w.size()[0];
+                h = h.unsqueeze(0).expand([n, -1, -1], false);
+            }
+            h = b.baddbmm(&h, &w, 1.0, 1.0);
             if i < last {
                 // In place: ReLU's backward needs only its output.
                 let _ = h.relu_();
@@ -279,6 +291,10 @@ pub struct Sac {
     critics: CriticEnsemble,
     target_vs: nn::VarStore,
     target: CriticEnsemble,
+    /// The critics' and the targets' parameters, each set one flat buffer of the same layout,
+    /// so that the Polyak step is one operation.
+    critic_values: Tensor,
+    target_values: Tensor,
     log_alpha: Tensor,
     actor_opt: Adam,
     critic_opt: Adam,
@@ -325,9 +341,14 @@ impl Sac {
         target_vs.freeze();
         let log_alpha = Tensor::from(config.initial_alpha.ln() as f32).to_device(device).set_requires_grad(true);
         let adam = AdamConfig { lr: config.learning_rate, ..Default::default() };
+        let actor_flat = FlatParams::adopt_with_grads(&actor_vs.trainable_variables());
+        let critic_flat = FlatParams::adopt_with_grads(&critics.parameters());
+        let target_flat = FlatParams::adopt(&target.parameters());
+        let (critic_values, target_values) =
+            (critic_flat.values().shallow_clone(), target_flat.values().shallow_clone());
         Ok(Self {
-            actor_opt: Adam::new(actor_vs.trainable_variables(), adam),
-            critic_opt: Adam::new(critic_vs.trainable_variables(), adam),
+            actor_opt: Adam::flat(actor_flat, adam),
+            critic_opt: Adam::flat(critic_flat, adam),
             alpha_opt: Adam::new(vec![log_alpha.shallow_clone()], adam),
             replay: ReplayBuffer::new(config.obs_dim + config.privileged_dim, config.act_dim, config.buffer_capacity)?,
             config,
@@ -338,6 +359,8 @@ impl Sac {
             critics,
             target_vs,
             target,
+            critic_values,
+            target_values,
             log_alpha,
             rng,
             env_steps: 0,
@@ -603,15 +626,8 @@ impl Sac {
     }
 
     fn polyak(&mut self) {
-        let tau = self.config.tau;
         tch::no_grad(|| {
-            let source = self.critic_vs.variables();
-            for (name, target) in self.target_vs.variables() {
-                if let Some(s) = source.get(&name) {
-                    let mut t = target.shallow_clone();
-                    let _ = t.lerp_(s, tau);
-                }
-            }
+            let _ = self.target_values.lerp_(&self.critic_values, self.config.tau);
         });
     }
 

@@ -570,11 +570,19 @@ fn start_agents(
         groups[thread].push((place, worker));
     }
     let mut handles = Vec::new();
+    let torch_threads = study.file.learner.torch_threads;
     for (k, (group, (_, rx))) in groups.into_iter().zip(channels).enumerate() {
         handles.push(
             std::thread::Builder::new()
                 .name(format!("learner-{k}"))
-                .spawn(move || serve(group, rx))
+                .spawn(move || {
+                    // libtorch's thread count is per thread, and a new thread's MKL takes one
+                    // per core until an operation large enough to go parallel initialises it:
+                    // the small networks' GEMMs never are, so each ran on every core, spinning
+                    // (a fifth of the demo's CPU was the kernel switching between them).
+                    tch::set_num_threads(torch_threads);
+                    serve(group, rx)
+                })
                 .map_err(|e| LearnerError::Zenoh(e.to_string()))?,
         );
     }
