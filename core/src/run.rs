@@ -94,6 +94,9 @@ pub fn run_study<T: Send, E: Send + From<StudyRunError>>(
         let workers: Vec<_> = (0..threads.clamp(1, jobs.len().max(1)))
             .map(|_| {
                 scope.spawn(|| {
+                    // Per thread in libtorch: without it a job's small GEMMs (the autopilot's,
+                    // every step of a baseline) run on every core, MKL's default.
+                    tch::set_num_threads(study.file.learner.torch_threads);
                     let mut done = Vec::new();
                     while let Some(job) = jobs.get(next.fetch_add(1, Ordering::Relaxed)) {
                         done.push(match *job {

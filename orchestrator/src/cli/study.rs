@@ -41,8 +41,8 @@ pub struct StudyBenchArgs {
     /// (SB3's) in the lockstep run, the paper study's [64, 64] with --stations.
     #[arg(long, value_delimiter = ',')]
     hidden: Option<Vec<i64>>,
-    /// Keep the stations' outbox in memory (default: on disk, written ahead and fsynced, as a
-    /// deployed station keeps it), to see what writing ahead costs.
+    /// Keep the stations' outbox in memory (default: on disk, each transition written as it is
+    /// sent and fsynced within 50 ms, as a deployed station keeps it), to see what the disk costs.
     #[arg(long)]
     memory_outbox: bool,
     /// How the loop scales instead: this many asynchronous real-time stations (50 Hz game

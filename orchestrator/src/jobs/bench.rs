@@ -34,8 +34,8 @@ pub struct LoopLatency {
 pub struct LoopBench {
     pub endpoint: String,
     pub policy_frame_bytes: usize,
-    /// Where the stations' outbox was: `disk` (written ahead and fsynced, as deployed stations
-    /// run) or `memory`.
+    /// Where the stations' outbox was: `disk` (each transition written as it is sent and
+    /// fsynced within 50 ms, as deployed stations run) or `memory`.
     pub outbox: String,
     pub latencies: Vec<LoopLatency>,
 }

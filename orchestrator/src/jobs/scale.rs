@@ -30,7 +30,7 @@ pub struct ScaleSettings {
     pub hidden: Vec<i64>,
     pub gradient_steps_per_transition: u32,
     pub batch_size: u32,
-    /// Each transition written ahead to disk and fsynced before it is sent, as deployed.
+    /// Each transition written to disk as it is sent and fsynced within 50 ms, as deployed.
     pub durable_outbox: bool,
 }
 
