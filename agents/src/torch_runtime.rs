@@ -67,7 +67,8 @@ pub fn version_of_libtorch_tree(lib_dir: &Path) -> Option<String> {
 /// allocates dozens of 256x256 f32 tensors (256-512 KB, above glibc's mmap threshold): each was
 /// an mmap, 64-128 page faults and an munmap, about a quarter of a CPU gradient step (measured:
 /// 66 -> 84 gradient steps/s on one thread). Process-wide, so binaries call it once at start.
-// The workspace denies unsafe code; this is its one exception, a libc call with no pointers.
+// The workspace denies unsafe code; this is one of its two exceptions (the other is the fused
+// Adam step in `optim.rs`), a libc call with no pointers.
 #[allow(unsafe_code)]
 pub fn keep_tensor_memory_mapped() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
