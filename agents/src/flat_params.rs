@@ -1,8 +1,7 @@
 //! A network's parameters moved into one contiguous buffer, each parameter a view of it, and
 //! their gradients views of a second buffer. An optimiser step or a Polyak average is then a
-//! handful of whole-buffer operations instead of a handful per tensor: in the SAC step of the
-//! blending shape, libtorch's per-operation overhead, not the arithmetic, was what the 14
-//! tensors' updates cost.
+//! handful of whole-buffer operations instead of a handful per tensor (the 14 tensors of the
+//! blending shape's actor and critics), and one pass over memory where the step is fused.
 //!
 //! The parameters keep their identity (`set_data` repoints each one's storage), so the
 //! `VarStore` that owns them, the layers that hold them, checkpoints and `copy_` all see the
@@ -45,7 +44,8 @@ impl FlatParams {
         flat
     }
 
-    /// As `adopt`, and the gradients of `params` become views of a zeroed gradient buffer.
+    /// As `adopt`, and the gradients of `params` (all trainable: each must require a gradient)
+    /// become views of a zeroed gradient buffer.
     pub fn adopt_with_grads(params: &[Tensor]) -> Self {
         let mut flat = Self::adopt(params);
         let grads = flat.values.zeros_like();
@@ -78,10 +78,6 @@ impl FlatParams {
         if let Some(grads) = &mut self.grads {
             let _ = grads.zero_();
         }
-    }
-
-    pub fn shapes(&self) -> &[Vec<i64>] {
-        &self.shapes
     }
 
     /// `buffer` (as long as the values) cut into one view per parameter, shaped like it.
