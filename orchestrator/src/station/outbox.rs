@@ -148,8 +148,17 @@ struct Shared {
     inner: Mutex<Inner>,
     settings: OutboxSettings,
     stop: AtomicBool,
-    /// Files written since their last fsync, flushed on the resender's next tick.
-    unflushed: Mutex<Vec<(PathBuf, File)>>,
+    /// Files written since their last fsync, flushed on the resender's next tick (with their
+    /// directory where the file is new to this process: its entry must reach the disk too).
+    unflushed: Mutex<Vec<Written>>,
+}
+
+/// A session file written since its last fsync.
+#[derive(Debug)]
+struct Written {
+    path: PathBuf,
+    file: File,
+    opened_now: bool,
 }
 
 /// One station's outbox (one station id; a worker keeps one across its sessions).
@@ -395,20 +404,22 @@ impl Shared {
     /// outside the lock, which `settle` and the resender take.
     fn persist(&self, session_id: &str, seq: u64, line: &[u8]) -> Result<(), OutboxError> {
         let Some(path) = self.file_of(session_id) else { return Ok(()) };
-        let file = self.with(|inner| -> Result<Option<File>, OutboxError> {
+        let file = self.with(|inner| -> Result<Option<(File, bool)>, OutboxError> {
             let Some(queue) = inner.queues.get_mut(session_id).filter(|q| q.held.contains_key(&seq)) else {
                 return Ok(None);
             };
+            let opened_now = queue.file.is_none();
             let file = open_for_append(queue, &path)?.try_clone().map_err(|e| disk(&path, e))?;
             queue.lines += 1;
-            Ok(Some(file))
+            Ok(Some((file, opened_now)))
         })?;
         match file {
             // One write on an append-only descriptor: it cannot interleave with an
             // acknowledgement's line.
-            Some(mut file) => {
+            Some((mut file, opened_now)) => {
                 file.write_all(line).map_err(|e| disk(&path, e))?;
-                self.unflushed.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push((path, file));
+                let written = Written { path, file, opened_now };
+                self.unflushed.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(written);
                 Ok(())
             }
             None => Ok(()),
@@ -504,10 +515,16 @@ impl Shared {
     /// fsyncs every file written since the last call: the group commit of what was sent.
     fn flush_written(&self) -> usize {
         let written = std::mem::take(&mut *self.unflushed.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
-        for (path, file) in &written {
-            if let Err(e) = file.sync_data() {
-                tracing::warn!("{}", disk(path, e));
+        for w in &written {
+            if let Err(e) = w.file.sync_data() {
+                tracing::warn!("{}", disk(&w.path, e));
             }
+        }
+        if written.iter().any(|w| w.opened_now)
+            && let Some(dir) = &self.settings.dir
+            && let Err(e) = sync_dir(dir)
+        {
+            tracing::warn!("{}", disk(dir, e));
         }
         written.len()
     }
@@ -641,7 +658,15 @@ fn rewrite(queue: &mut Queue, path: &Path) -> Result<(), OutboxError> {
     queue.file = None;
     std::fs::rename(&tmp, path).map_err(|e| disk(path, e))?;
     queue.lines = queue.held.len();
+    if let Some(dir) = path.parent() {
+        sync_dir(dir).map_err(|e| disk(dir, e))?;
+    }
     Ok(())
+}
+
+/// fsyncs a directory, so that files created or renamed in it survive a machine crash.
+fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    File::open(dir)?.sync_all()
 }
 
 /// What an outbox directory holds, read as a restarted station reads it (torn last lines cut
