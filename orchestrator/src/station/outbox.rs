@@ -11,7 +11,8 @@
 //! a machine crash loses the transition either way (ahead, it was never sent; behind, it was
 //! sent and the learner most likely has it), and once it is done it is safe either way. What it
 //! cost was the flush on every transition's path and on its station's thread: with 64 stations
-//! on one disk, ingest p99 38 ms against 12 ms without the fsync. Acknowledgements are applied
+//! on one disk, ingest p99 38 ms with it, 22 to 35 ms with this group commit, 12 to 21 ms with
+//! no fsync at all. Acknowledgements are applied
 //! on the resender's thread too, never on Zenoh's delivery thread, which must not wait for a
 //! disk.
 //!
