@@ -34,8 +34,7 @@ impl FlatParams {
         let values = Tensor::zeros([flat_len(&shapes)], options);
         let flat = Self { values, grads: None, shapes };
         tch::no_grad(|| {
-            for (param, view) in params.iter().zip(flat.views_of(&flat.values)) {
-                let mut view = view;
+            for (param, mut view) in params.iter().zip(flat.views_of(&flat.values)) {
                 view.copy_(param);
                 let mut param = param.shallow_clone();
                 param.set_data(&view);

@@ -229,7 +229,7 @@ struct AdamCoefficients {
 
 /// PyTorch's single-tensor Adam, op for op, in place where it is: the step wherever the fused
 /// one does not apply.
-fn op_by_op_step(p: Tensor, grad: &Tensor, m: &mut Tensor, v: &mut Tensor, c: &AdamCoefficients) {
+fn op_by_op_step(mut p: Tensor, grad: &Tensor, m: &mut Tensor, v: &mut Tensor, c: &AdamCoefficients) {
     let _ = m.lerp_(grad, c.one_minus_beta1);
     *v *= c.beta2;
     let _ = v.addcmul_(&(grad * c.one_minus_beta2), grad);
@@ -238,7 +238,6 @@ fn op_by_op_step(p: Tensor, grad: &Tensor, m: &mut Tensor, v: &mut Tensor, c: &A
     denom += c.eps;
     let mut update = &*m / &denom;
     update *= c.step_size;
-    let mut p = p;
     p -= update;
 }
 
