@@ -1,5 +1,6 @@
 //! SAC gradient steps per second for the blending agent's shape (7 -> 1, [256, 256], batch 256):
-//! `cargo run --release -p blendlab-agents --example sac_speed -- THREADS SECONDS`.
+//! `cargo run --release -p blendlab-agents --example sac_speed -- THREADS SECONDS [autograd]`
+//! (`autograd`: the reference step instead of the fused one).
 
 use std::time::{Duration, Instant};
 
@@ -15,6 +16,10 @@ fn main() {
     tch::set_num_threads(threads);
     blendlab_agents::torch_runtime::keep_tensor_memory_mapped();
     let mut agent = Sac::new(SacConfig::default(), Device::Cpu).expect("agent");
+    let autograd = args.get(3).is_some_and(|a| a == "autograd");
+    if autograd {
+        agent.use_autograd_step();
+    }
     let mut rng = Rng::new(0);
     for _ in 0..1000 {
         let obs: Vec<f32> = (0..7).map(|_| rng.uniform(0.0, 1.0) as f32).collect();
@@ -38,5 +43,6 @@ fn main() {
         steps += 10;
     }
     let rate = steps as f64 / started.elapsed().as_secs_f64();
-    println!("{threads} thread(s): {rate:.1} gradient steps/s ({steps} steps)");
+    let step = if autograd { "autograd" } else { "fused" };
+    println!("{threads} thread(s), {step} step: {rate:.1} gradient steps/s ({steps} steps)");
 }

@@ -96,8 +96,15 @@ pub fn sac_step_flops(config: &SacConfig) -> (f64, f64) {
     (common + critics, common + 2.0 * critics)
 }
 
-/// Gradient steps per second on a buffer of 1000 random transitions.
-pub fn sac_rate(config: SacConfig, threads: usize, duration: Duration) -> Result<SacRate, SacError> {
+/// Gradient steps per second over `gradient_steps` steps (rounded up to tens, after 20 untimed
+/// ones) on a buffer of 1000 random transitions.
+///
+/// A count, not a time window: a step's cost is not stationary. On this buffer some ReLUs die
+/// early, their weights' Adam first moments decay through the subnormal range from about 750
+/// steps on, and floating-point operations on subnormals take microcode assists (measured,
+/// [256, 256]: this learner 190-200 steps/s before, about 140 after; SB3's 80-90 before, 70-80
+/// after). A fixed window would time a faster learner over more of the costly steps.
+pub fn sac_rate(config: SacConfig, threads: usize, gradient_steps: u64) -> Result<SacRate, SacError> {
     tch::set_num_threads(threads as i32);
     let (obs_dim, act_dim) = (config.obs_dim, config.act_dim);
     let mut agent = Sac::new(config.clone(), Device::Cpu)?;
@@ -119,13 +126,14 @@ pub fn sac_rate(config: SacConfig, threads: usize, duration: Duration) -> Result
     agent.update(20)?;
     let started = Instant::now();
     let mut steps = 0_u64;
-    while started.elapsed() < duration {
+    while steps < gradient_steps.max(1) {
         agent.update(10)?;
         steps += 10;
     }
-    let rate = steps as f64 / started.elapsed().as_secs_f64();
+    let elapsed = started.elapsed();
+    let rate = steps as f64 / elapsed.as_secs_f64();
     let (ours, sb3) = sac_step_flops(&config);
-    let matmul = matmul_gflop_per_s(&config, duration / 5);
+    let matmul = matmul_gflop_per_s(&config, elapsed / 5);
     let achieved = rate * ours / 1e9;
     Ok(SacRate {
         hidden: config.hidden,
@@ -182,10 +190,8 @@ mod tests {
 
     #[test]
     fn rates_are_measured_on_real_updates() {
-        let sac =
-            sac_rate(SacConfig { hidden: vec![16], batch_size: 8, ..Default::default() }, 1, Duration::from_millis(50))
-                .expect("sac");
-        assert!(sac.gradient_steps >= 10 && sac.gradient_steps_per_s > 0.0, "{sac:?}");
+        let sac = sac_rate(SacConfig { hidden: vec![16], batch_size: 8, ..Default::default() }, 1, 25).expect("sac");
+        assert!(sac.gradient_steps == 30 && sac.gradient_steps_per_s > 0.0, "{sac:?}");
         let a2c = a2c_rate(2, 1, Duration::from_millis(50)).expect("a2c");
         assert!(a2c.env_steps >= 10 && a2c.env_steps_per_s > 0.0, "{a2c:?}");
     }

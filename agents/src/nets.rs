@@ -102,7 +102,12 @@ pub fn orthogonal_init(layer: &nn::Linear, gain: f64, rng: &mut Rng) {
 
 /// Standard-normal samples from `rng` (Box-Muller), shaped `[rows, cols]`.
 pub fn normal(rng: &mut Rng, rows: i64, cols: i64) -> Tensor {
-    let n = (rows * cols) as usize;
+    let values = normal_values(rng, (rows * cols) as usize);
+    Tensor::from_slice(&values).view([rows, cols]).to_kind(Kind::Float)
+}
+
+/// `n` standard-normal samples from `rng`, the draws `normal` makes.
+pub fn normal_values(rng: &mut Rng, n: usize) -> Vec<f32> {
     let mut values = Vec::with_capacity(n + 1);
     while values.len() < n {
         let u1 = rng.unit().max(f64::MIN_POSITIVE);
@@ -113,7 +118,7 @@ pub fn normal(rng: &mut Rng, rows: i64, cols: i64) -> Tensor {
         values.push((r * theta.sin()) as f32);
     }
     values.truncate(n);
-    Tensor::from_slice(&values).view([rows, cols]).to_kind(Kind::Float)
+    values
 }
 
 #[cfg(test)]

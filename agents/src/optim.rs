@@ -275,17 +275,125 @@ fn fused_cpu_step(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, c: &AdamCoeffi
         )
     };
     // The scalars in the buffers' precision, as libtorch's kernels take them.
-    let (one_minus_beta1, beta2, one_minus_beta2) =
-        (c.one_minus_beta1 as f32, c.beta2 as f32, c.one_minus_beta2 as f32);
-    let (bias_correction2_sqrt, eps, step_size) = (c.bias_correction2_sqrt as f32, c.eps as f32, c.step_size as f32);
-    // The op path's arithmetic for one element, in its order.
-    for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-        *m += one_minus_beta1 * (g - *m);
-        *v = *v * beta2 + (g * one_minus_beta2) * g;
-        let denom = v.sqrt() / bias_correction2_sqrt + eps;
-        *p -= (*m / denom) * step_size;
+    let k = ElementCoefficients {
+        one_minus_beta1: c.one_minus_beta1 as f32,
+        beta2: c.beta2 as f32,
+        one_minus_beta2: c.one_minus_beta2 as f32,
+        bias_correction2_sqrt: c.bias_correction2_sqrt as f32,
+        eps: c.eps as f32,
+        step_size: c.step_size as f32,
+    };
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F (detected just above), all this function requires.
+        unsafe { adam_elements_avx512(p, g, m, v, &k) };
+        return true;
     }
+    adam_elements(p, g, m, v, &k);
     true
+}
+
+#[derive(Debug, Clone, Copy)]
+struct ElementCoefficients {
+    one_minus_beta1: f32,
+    beta2: f32,
+    one_minus_beta2: f32,
+    bias_correction2_sqrt: f32,
+    eps: f32,
+    step_size: f32,
+}
+
+/// The op path's arithmetic for every element, in its order. Rust never contracts these into
+/// fused multiply-adds, so every instruction set computes the same bits; wider vectors only
+/// take more elements at a time (the baseline x86-64 build has 4 lanes, AVX-512 16: the step
+/// was about half divide latency).
+///
+/// One case is computed another way, to the same bits: a zero gradient with a subnormal first
+/// moment (see `decaying_moment`). Blocks without one take the plain loop; a block with one
+/// cost 2.2 us per 1000 elements against 9.4 us for the plain loop's assists (1.0 without).
+#[inline(always)]
+fn adam_elements(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: &ElementCoefficients) {
+    const BLOCK: usize = 64;
+    let shortcut = decaying_moment_applies(k);
+    let blocks = p.chunks_mut(BLOCK).zip(g.chunks(BLOCK)).zip(m.chunks_mut(BLOCK).zip(v.chunks_mut(BLOCK)));
+    for ((p, g), (m, v)) in blocks {
+        let any_decaying = shortcut
+            && p.iter()
+                .zip(g)
+                .zip(m.iter().zip(v.iter()))
+                .fold(false, |any, ((&p, &g), (&m, &v))| any | decaying_moment(p, g, m, v));
+        let lanes = p.iter_mut().zip(g).zip(m.iter_mut().zip(v.iter_mut()));
+        if any_decaying {
+            for ((p, &g), (m, v)) in lanes {
+                let decaying = decaying_moment(*p, g, *m, *v);
+                let m_in = if decaying { 0.0 } else { *m };
+                let m_next = adam_element(p, g, m_in, v, k);
+                *m = if decaying { decayed_subnormal(*m, k.one_minus_beta1) } else { m_next };
+            }
+        } else {
+            for ((p, &g), (m, v)) in lanes {
+                *m = adam_element(p, g, *m, v, k);
+            }
+        }
+    }
+}
+
+/// One element's step from first moment `m`; updates `p` and `v` and returns the new moment.
+#[inline(always)]
+fn adam_element(p: &mut f32, g: f32, m: f32, v: &mut f32, k: &ElementCoefficients) -> f32 {
+    let m_next = m + k.one_minus_beta1 * (g - m);
+    *v = *v * k.beta2 + (g * k.one_minus_beta2) * g;
+    let denom = v.sqrt() / k.bias_correction2_sqrt + k.eps;
+    *p -= (m_next / denom) * k.step_size;
+    m_next
+}
+
+/// A dead ReLU's weight: gradient exactly zero, first moment subnormal (it decays by `beta1` a
+/// step through the subnormal range). Every vector operation with a subnormal lane takes a
+/// microcode assist: at the study's shapes, from about 750 steps on, a quarter of the critics'
+/// first moments were subnormal and their step took 1.3 ms instead of 0.25 (PyTorch's Adam
+/// pays the same). For such an element the op path computes, bit for bit:
+/// - the first moment `decayed_subnormal` computes;
+/// - the same second moment (it does not read the first);
+/// - the same parameter, unchanged: the subnormal moment over a denominator of at least `eps`,
+///   times the step size, is below 2^-126 x 2^40 = 2^-86 (`decaying_moment_applies` bounds
+///   the step size by 2^40 eps), less than half an ulp of any |p| >= 2^-60, so `p - update`
+///   rounds to `p`. A first moment of zero gives that too, so the loop runs the ordinary
+///   arithmetic with zero in its place, and no lane holds a subnormal.
+#[inline(always)]
+fn decaying_moment(p: f32, g: f32, m: f32, v: f32) -> bool {
+    let (m_bits, g_bits) = (m.to_bits(), g.to_bits());
+    let subnormal_m = m_bits & 0x7f80_0000 == 0 && m_bits & 0x007f_ffff != 0;
+    subnormal_m && g_bits & 0x7fff_ffff == 0 && p.abs() >= MIN_UNMOVED_PARAMETER && !v.is_nan()
+}
+
+/// 2^-60.
+const MIN_UNMOVED_PARAMETER: f32 = f32::from_bits((127 - 60) << 23);
+
+fn decaying_moment_applies(k: &ElementCoefficients) -> bool {
+    (0.0..=1.0).contains(&k.one_minus_beta1)
+        && k.eps > 0.0
+        && (0.0..=k.eps * f32::from_bits((127 + 40) << 23)).contains(&k.step_size)
+}
+
+/// `m + c1 (0 - m)` for a subnormal m = n 2^-149, as f32 rounds it: `0 - m` is `-m`; `c1 (-m)`
+/// with 0 <= c1 <= 1 lies on the subnormal grid's range, so it rounds to the nearest multiple
+/// of 2^-149, ties to even, which is `round_ties_even(-c1 n)` with the product exact in f64
+/// (24 + 23 bits); the sum of two subnormals is exact, and a zero sum is +0.
+#[inline(always)]
+fn decayed_subnormal(m: f32, one_minus_beta1: f32) -> f32 {
+    let bits = m.to_bits();
+    let magnitude = f64::from(bits & 0x007f_ffff);
+    let grid_m = if bits >> 31 == 1 { -magnitude } else { magnitude };
+    let grid_next = grid_m + (f64::from(one_minus_beta1) * -grid_m).round_ties_even();
+    let sign = if grid_next < 0.0 { 0x8000_0000 } else { 0 };
+    f32::from_bits(sign | grid_next.abs() as u32)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn adam_elements_avx512(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: &ElementCoefficients) {
+    adam_elements(p, g, m, v, k);
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -360,6 +468,94 @@ impl RmsProp {
 mod tests {
     use super::*;
     use crate::determinism::with_torch_seed;
+
+    /// The op path's arithmetic, element by element, with nothing computed another way.
+    fn reference_element(p: &mut f32, g: f32, m: &mut f32, v: &mut f32, k: &ElementCoefficients) {
+        *m += k.one_minus_beta1 * (g - *m);
+        *v = *v * k.beta2 + (g * k.one_minus_beta2) * g;
+        let denom = v.sqrt() / k.bias_correction2_sqrt + k.eps;
+        *p -= (*m / denom) * k.step_size;
+    }
+
+    /// The element loop against the op path's arithmetic on every lane, with subnormal first
+    /// moments (the smallest and largest among them) beside signed zero gradients, parameters
+    /// on both sides of the shortcut's 2^-60, zero, tiny, NaN and infinite second moments, and
+    /// coefficients whose products tie.
+    #[test]
+    fn decaying_subnormal_moments_get_the_op_path_s_bits() {
+        let mut rng = blendlab_env::rng::Rng::new(3);
+        let n = 30_000;
+        let subnormal = |rng: &mut blendlab_env::rng::Rng| {
+            let magnitude = match rng.integers(0, 4) {
+                0 => 1,
+                1 => 0x007f_ffff,
+                _ => rng.integers(1, 0x0080_0000) as u32,
+            };
+            f32::from_bits(magnitude | (rng.integers(0, 2) as u32) << 31)
+        };
+        let wide = |rng: &mut blendlab_env::rng::Rng| {
+            (rng.uniform(-1.0, 1.0) * 10f64.powi(rng.integers(-44, 3) as i32)) as f32
+        };
+        let m0: Vec<f32> = (0..n).map(|i| if i % 3 == 2 { wide(&mut rng) } else { subnormal(&mut rng) }).collect();
+        let g: Vec<f32> = (0..n)
+            .map(|i| match i % 5 {
+                0 | 1 => 0.0,
+                2 => -0.0,
+                3 => wide(&mut rng),
+                _ => subnormal(&mut rng),
+            })
+            .collect();
+        let v0: Vec<f32> = (0..n)
+            .map(|i| match i % 11 {
+                0 => 0.0,
+                1 => f32::NAN,
+                2 => f32::INFINITY,
+                3 => subnormal(&mut rng).abs(),
+                _ => wide(&mut rng).abs(),
+            })
+            .collect();
+        let p0: Vec<f32> = (0..n)
+            .map(|i| match i % 7 {
+                0 => MIN_UNMOVED_PARAMETER,
+                1 => -MIN_UNMOVED_PARAMETER * 0.999,
+                2 => 0.0,
+                _ => wide(&mut rng),
+            })
+            .collect();
+        for (c1, beta2, steps, lr) in
+            [(0.1_f32, 0.999_f32, 3_i32, 3e-4_f32), (0.5, 0.9, 1, 1e-2), (0.25, 0.99, 40, 1.0), (1.0, 0.5, 2, 3e-4)]
+        {
+            let k = ElementCoefficients {
+                one_minus_beta1: c1,
+                beta2,
+                one_minus_beta2: 1.0 - beta2,
+                bias_correction2_sqrt: (1.0 - beta2.powi(steps)).sqrt(),
+                eps: 1e-8,
+                step_size: lr / (1.0 - (1.0 - c1).powi(steps)),
+            };
+            let (mut p, mut m, mut v) = (p0.clone(), m0.clone(), v0.clone());
+            let (mut pr, mut mr, mut vr) = (p0.clone(), m0.clone(), v0.clone());
+            let shortcut = (0..n).filter(|&i| decaying_moment(p0[i], g[i], m0[i], v0[i])).count();
+            assert!(shortcut > 3000, "the draw takes the shortcut often ({shortcut} lanes)");
+            for _ in 0..steps {
+                adam_elements(&mut p, &g, &mut m, &mut v, &k);
+                for i in 0..n {
+                    reference_element(&mut pr[i], g[i], &mut mr[i], &mut vr[i], &k);
+                }
+            }
+            for i in 0..n {
+                assert_eq!(
+                    (p[i].to_bits(), m[i].to_bits(), v[i].to_bits()),
+                    (pr[i].to_bits(), mr[i].to_bits(), vr[i].to_bits()),
+                    "c1 {c1}, element {i}: p0 {:e}, m0 {:e}, g {:e}, v0 {:e}",
+                    p0[i],
+                    m0[i],
+                    g[i],
+                    v0[i]
+                );
+            }
+        }
+    }
     use tch::Device;
     use tch::nn::{self, Module, OptimizerConfig};
 

@@ -49,6 +49,35 @@ pub struct Batch {
     pub truncated: Tensor,
 }
 
+/// A sampled batch in host memory, row-major: `obs` is `rows x obs_dim`, and so on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HostBatch {
+    pub rows: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub terminated: Vec<f32>,
+    pub truncated: Vec<f32>,
+}
+
+impl HostBatch {
+    pub fn to_device(&self, device: Device) -> Batch {
+        let tensor =
+            |data: &[f32], dim: usize| Tensor::from_slice(data).view([self.rows as i64, dim as i64]).to_device(device);
+        Batch {
+            obs: tensor(&self.obs, self.obs_dim),
+            actions: tensor(&self.actions, self.act_dim),
+            rewards: tensor(&self.rewards, 1),
+            next_obs: tensor(&self.next_obs, self.obs_dim),
+            terminated: tensor(&self.terminated, 1),
+            truncated: tensor(&self.truncated, 1),
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReplayBuffer {
     obs_dim: usize,
@@ -175,6 +204,11 @@ impl ReplayBuffer {
 
     /// `batch` transitions drawn uniformly with replacement, as tensors on `device`.
     pub fn sample(&self, batch: usize, rng: &mut Rng, device: Device) -> Result<Batch, ReplayError> {
+        Ok(self.sample_rows(batch, rng)?.to_device(device))
+    }
+
+    /// As `sample` (the same draws from `rng`), the rows left in host memory.
+    pub fn sample_rows(&self, batch: usize, rng: &mut Rng) -> Result<HostBatch, ReplayError> {
         if self.is_empty() {
             return Err(ReplayError::Empty);
         }
@@ -184,9 +218,12 @@ impl ReplayBuffer {
             for &i in &picks {
                 out.extend_from_slice(&data[i * dim..(i + 1) * dim]);
             }
-            Tensor::from_slice(&out).view([batch as i64, dim as i64]).to_device(device)
+            out
         };
-        Ok(Batch {
+        Ok(HostBatch {
+            rows: batch,
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
             obs: gather(&self.obs, self.obs_dim),
             actions: gather(&self.actions, self.act_dim),
             rewards: gather(&self.rewards, 1),

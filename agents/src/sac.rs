@@ -15,6 +15,8 @@ use crate::nets::{Mlp, init_like_pytorch, normal};
 use crate::optim::{Adam, AdamConfig};
 use crate::replay::{ReplayBuffer, ReplayError, Transition};
 
+mod fused;
+
 /// What the actor's output means.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -303,6 +305,8 @@ pub struct Sac {
     rng: Rng,
     env_steps: u64,
     gradient_steps: u64,
+    /// Whether gradient steps take `fused`'s hand-written gradients instead of autograd.
+    fused_step: bool,
 }
 
 impl Sac {
@@ -346,7 +350,7 @@ impl Sac {
         let target_flat = FlatParams::adopt(&target.parameters());
         let (critic_values, target_values) =
             (critic_flat.values().shallow_clone(), target_flat.values().shallow_clone());
-        Ok(Self {
+        let mut sac = Self {
             actor_opt: Adam::flat(actor_flat, adam),
             critic_opt: Adam::flat(critic_flat, adam),
             alpha_opt: Adam::new(vec![log_alpha.shallow_clone()], adam),
@@ -365,7 +369,16 @@ impl Sac {
             rng,
             env_steps: 0,
             gradient_steps: 0,
-        })
+            fused_step: false,
+        };
+        sac.fused_step = fused::supports(&sac);
+        Ok(sac)
+    }
+
+    /// Gradient steps through autograd from now on, even where the fused step applies (the
+    /// reference the fused step is checked and measured against).
+    pub fn use_autograd_step(&mut self) {
+        self.fused_step = false;
     }
 
     pub fn config(&self) -> &SacConfig {
@@ -487,6 +500,9 @@ impl Sac {
     }
 
     fn gradient_step(&mut self) -> Result<SacLosses, SacError> {
+        if self.fused_step {
+            return self.fused_gradient_step();
+        }
         if self.config.action_space == ActionSpace::Binary {
             return self.binary_gradient_step();
         }
@@ -612,17 +628,22 @@ impl Sac {
 
     /// REDQ's random subset of critics for this step's target; `None` when the target uses all.
     fn target_subset(&mut self) -> Option<Tensor> {
+        let indices: Vec<i64> = self.target_subset_indices()?.into_iter().map(|i| i as i64).collect();
+        Some(Tensor::from_slice(&indices).to_device(self.device))
+    }
+
+    fn target_subset_indices(&mut self) -> Option<Vec<usize>> {
         let (n, m) = (self.config.critics, self.config.target_critics);
         if m >= n {
             return None;
         }
-        let mut indices: Vec<i64> = (0..n as i64).collect();
+        let mut indices: Vec<usize> = (0..n).collect();
         for i in 0..m {
             let j = self.rng.integers(i as i64, n as i64) as usize;
             indices.swap(i, j);
         }
         indices.truncate(m);
-        Some(Tensor::from_slice(&indices).to_device(self.device))
+        Some(indices)
     }
 
     fn polyak(&mut self) {

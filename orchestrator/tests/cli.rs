@@ -333,8 +333,10 @@ fn subjects_baselines_json_has_the_contract_keys() {
 
 #[test]
 fn agents_bench_measures_both_learners() {
-    let report = json_of(&["agents", "bench", "--duration-s", "0.2", "--sac-hidden", "32,32", "--json"]);
+    let report =
+        json_of(&["agents", "bench", "--duration-s", "0.2", "--sac-steps", "40", "--sac-hidden", "32,32", "--json"]);
     assert!(report["sac"][0]["blendlab"]["gradient_steps_per_s"].as_f64().unwrap_or(0.0) > 0.0, "{report}");
+    assert_eq!(report["sac"][0]["blendlab"]["gradient_steps"], 40, "the steps asked for are timed: {report}");
     assert!(report["a2c"][0]["blendlab"]["env_steps_per_s"].as_f64().unwrap_or(0.0) > 0.0, "{report}");
     assert!(report["sac"][0]["sb3"].is_null(), "no SB3 unless asked");
     let fraction = report["sac"][0]["blendlab"]["fraction_of_matmul_peak"].as_f64().unwrap_or(0.0);

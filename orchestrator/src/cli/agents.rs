@@ -22,9 +22,13 @@ pub enum AgentsCommand {
 
 #[derive(Debug, Args)]
 pub struct BenchArgs {
-    /// Seconds per measurement.
+    /// Seconds per A2C measurement.
     #[arg(long, default_value_t = 5.0)]
     duration_s: f64,
+    /// SAC gradient steps timed on each side, after 20 untimed ones: both sides do the same
+    /// steps, because a step's cost grows after about 750 of them (see `sac_rate`).
+    #[arg(long, default_value_t = 1000)]
+    sac_steps: u64,
     /// SAC hidden layers measured, e.g. `256,256` (the SB3 comparison) and `64,64`.
     #[arg(long = "sac-hidden", value_delimiter = ';', default_values_t = ["256,256".to_string(), "64,64".to_string()])]
     sac_hidden: Vec<String>,
@@ -49,11 +53,12 @@ pub fn run(command: AgentsCommand) -> anyhow::Result<ExitCode> {
 
 const SB3_REQUIREMENTS: [&str; 3] = ["torch==2.13.0", "stable-baselines3==2.9.2", "gymnasium[box2d]==1.4.0"];
 
-/// SB3's side: SAC `train()` on a filled buffer (no env steps), and A2C `learn()` on
-/// Gymnasium's LunarLander-v3 with the same number of envs.
+/// SB3's side: SAC `train()` on a filled buffer (no env steps) for the steps ours took, and
+/// A2C `learn()` on Gymnasium's LunarLander-v3 with the same number of envs.
 const SB3_BENCH: &str = r#"
 import json, sys, time
-what, threads, duration = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+# sys.argv[3]: gradient steps timed (SAC), seconds (A2C).
+what, threads, amount = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
 import torch
 torch.set_num_threads(threads)
 import numpy as np
@@ -78,7 +83,7 @@ if what == "sac":
                                 rng.uniform(-1, 1, (1, 1)).astype(np.float32), np.array([1.0]), np.array([False]), [{}])
     model.train(gradient_steps=20, batch_size=256)
     steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < duration:
+    while steps < amount:
         model.train(gradient_steps=10, batch_size=256)
         steps += 10
     print(json.dumps({"rate": steps / (time.perf_counter() - start), "steps": steps}))
@@ -90,7 +95,7 @@ else:
     model.learn(20 * 5 * n_envs)
     chunk = 100 * 5 * n_envs
     steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < duration:
+    while time.perf_counter() - start < amount:
         model.learn(chunk, reset_num_timesteps=False)
         steps += chunk
     print(json.dumps({"rate": steps / (time.perf_counter() - start), "steps": steps}))
@@ -127,11 +132,11 @@ fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
         for &threads in &thread_counts {
             spin.set_message(format!("SAC [{hidden}] on {threads} thread(s)"));
             let config = SacConfig { hidden: layers.clone(), ..Default::default() };
-            let ours = sac_rate(config, threads, duration)?;
+            let ours = sac_rate(config, threads, args.sac_steps)?;
             spin.set_message(format!("SB3 SAC [{hidden}] on {threads} thread(s)"));
             let sb3 = sb3_rate(
                 python.as_ref(),
-                &["sac".into(), threads.to_string(), args.duration_s.to_string(), hidden.clone()],
+                &["sac".into(), threads.to_string(), ours.gradient_steps.to_string(), hidden.clone()],
             )?;
             let ratio = sb3.map(|s| ours.gradient_steps_per_s / s);
             sac_rows.push(Row { blendlab: ours, sb3, ratio_vs_sb3: ratio });
