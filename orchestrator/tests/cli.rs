@@ -360,9 +360,11 @@ fn study_bench_with_stations_loses_nothing_and_reports_every_figure() {
             assert!(v.is_finite() && v > 0.0, "{key}: {row}");
         }
         assert_eq!(row["game_state_hz_per_station"], 50.0, "{row}");
+        assert_eq!(row["start_phases"], "independent", "{row}");
     }
-    let one = json_of(&["study", "bench", "--stations", "1", "--decisions", "2", "--json"]);
+    let one = json_of(&["study", "bench", "--stations", "1", "--decisions", "2", "--aligned-starts", "--json"]);
     assert_eq!(one["stations"], 1, "one count gives one object: {one}");
+    assert_eq!(one["start_phases"], "aligned", "{one}");
     let (out, text) = run(&mut blendlab(&["study", "bench", "--stations", "0"]));
     assert_eq!(out.status.code(), Some(2), "{text}");
     assert!(text.contains("--stations"), "{text}");
@@ -375,13 +377,16 @@ fn bench_table_renders_a_saved_report_and_says_what_was_not_measured() {
     let report = serde_json::json!({
         "build_profile": "release", "cores": 2, "cpu": "test cpu", "load_average_before": [0.1, 0.2, 0.3],
         "load_average_after": [1.0, 0.5, 0.4],
-        "ratios": { "lander_vs_gymnasium": 6.5, "sac_256x256_1_thread_vs_sb3": null, "study_lost": 0, "study_stations": 64 },
+        "ratios": { "lander_vs_gymnasium": 6.5, "sac_256x256_1_thread_vs_sb3": null, "study_lost": 0, "study_stations": 64,
+                    "study_ingest_p99_ms": 7.04, "study_aligned_ingest_p99_ms": 31.0 },
     });
     std::fs::write(&file, report.to_string()).expect("write");
     let (out, text) = run(&mut blendlab(&["bench", "--table", file.to_str().expect("utf8")]));
     assert!(out.status.success(), "{text}");
     assert!(text.contains("| 6.50x | >= 10x |"), "{text}");
     assert!(text.contains("not measured"), "{text}");
+    assert!(text.contains("phases of their own | 7.0 | < 20 |"), "{text}");
+    assert!(text.contains("(worst case) | 31.0 | reported |"), "{text}");
     assert!(text.contains("release build, 2 cores, test cpu"), "{text}");
     std::fs::write(&file, "{}").expect("write");
     let (out, text) = run(&mut blendlab(&["bench", "--table", file.to_str().expect("utf8")]));

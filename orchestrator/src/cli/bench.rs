@@ -48,6 +48,8 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         ("agents", [&["agents", "bench", "--duration-s", &duration][..], peers("--sb3").as_slice()].concat()),
         ("perception", vec!["perceive", "bench"]),
         ("study", vec!["study", "bench", "--stations", &stations]),
+        // The worst case beside it: every station deciding in the same millisecond.
+        ("study_aligned", vec!["study", "bench", "--stations", &stations, "--aligned-starts"]),
     ];
     if args.demo {
         runs.push(("demo_threads_1", vec!["demo", "--threads", "1"]));
@@ -120,9 +122,10 @@ fn ratios(b: &serde_json::Map<String, Value>) -> Value {
         (Some(a), Some(b)) if b > 0.0 => json!(a / b),
         _ => Value::Null,
     };
-    let study = b
-        .get("study")
-        .map(|s| if let Value::Array(rows) = s { rows.last().cloned().unwrap_or(Value::Null) } else { s.clone() });
+    let last_row =
+        |s: &Value| if let Value::Array(rows) = s { rows.last().cloned().unwrap_or(Value::Null) } else { s.clone() };
+    let study = b.get("study").map(last_row);
+    let aligned = b.get("study_aligned").map(last_row);
     let sac_256 = sac(&[256, 256], 1);
     json!({
         "lander_vs_gymnasium": b.get("lander").map_or(Value::Null, |l| l["ratio_vs_gymnasium"].clone()),
@@ -133,6 +136,8 @@ fn ratios(b: &serde_json::Map<String, Value>) -> Value {
         "study_stations": study.as_ref().map_or(Value::Null, |s| s["stations"].clone()),
         "study_lost": study.as_ref().map_or(Value::Null, |s| s["lost"].clone()),
         "study_ingest_p99_ms": study.as_ref().map_or(Value::Null, |s| s["ingest_p99_ms"].clone()),
+        "study_aligned_lost": aligned.as_ref().map_or(Value::Null, |s| s["lost"].clone()),
+        "study_aligned_ingest_p99_ms": aligned.as_ref().map_or(Value::Null, |s| s["ingest_p99_ms"].clone()),
         "demo_threads_2_vs_1": over(b.get("demo_threads_1").map(|d| d["wall_s"].clone()), b.get("demo_threads_2").map(|d| d["wall_s"].clone())),
     })
 }
@@ -161,7 +166,12 @@ fn table(report: &Value) -> anyhow::Result<String> {
             "keep",
         ),
         ("study loop: transitions lost", figure("study_lost", 0), "0"),
-        ("study loop: ingest p99 (ms)", figure("study_ingest_p99_ms", 1), "< 20"),
+        ("study loop: ingest p99 (ms), stations at phases of their own", figure("study_ingest_p99_ms", 1), "< 20"),
+        (
+            "same, every station deciding in the same millisecond (worst case)",
+            figure("study_aligned_ingest_p99_ms", 1),
+            "reported",
+        ),
         ("demo wall time, --threads 1 vs --threads 2", figure("demo_threads_2_vs_1", 2) + "x", ">= 1.6x"),
     ];
     let mut out = format!(

@@ -58,6 +58,11 @@ pub struct StudyBenchArgs {
     /// With --stations: the learner's batch (default: the paper study's 128).
     #[arg(long)]
     batch_size: Option<u32>,
+    /// With --stations: every station starts at the same instant, so that all decide in the
+    /// same millisecond every second (the worst case); by default each starts at a phase of its
+    /// own within one decision period, as independent stations fly.
+    #[arg(long)]
+    aligned_starts: bool,
     #[arg(long)]
     json: bool,
 }
@@ -169,6 +174,7 @@ fn scale_bench(args: &StudyBenchArgs) -> anyhow::Result<ExitCode> {
             .unwrap_or(defaults.gradient_steps_per_transition),
         batch_size: args.batch_size.unwrap_or(defaults.batch_size),
         durable_outbox: !args.memory_outbox,
+        aligned_starts: args.aligned_starts,
     };
     if let Some(bad) = args.stations.iter().find(|&&n| n == 0) {
         anyhow::bail!("--stations: {bad} stations cannot run a study; give counts of at least 1");

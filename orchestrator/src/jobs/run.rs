@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use blendlab_agents::autopilot::builtin_policy;
 
@@ -69,6 +69,22 @@ pub fn run_stations_durable(
     outbox_root: Option<&std::path::Path>,
     progress: &(dyn Fn(&SessionResult) + Sync),
 ) -> Result<Vec<SessionResult>, RunError> {
+    run_stations_staggered(session, study, subjects, metrics, outbox_root, &|_| Duration::ZERO, progress)
+}
+
+/// [`run_stations_durable`], each station starting its session `start_offset(subject)` after
+/// its link is open. Stations started by one call otherwise fly in phase: every one decides in
+/// the same millisecond each decision period, which stations on machines of their own, started
+/// by their operators, never do.
+pub fn run_stations_staggered(
+    session: &zenoh::Session,
+    study: &Study,
+    subjects: &[ResolvedSubject],
+    metrics: Option<Arc<Metrics>>,
+    outbox_root: Option<&std::path::Path>,
+    start_offset: &(dyn Fn(&ResolvedSubject) -> Duration + Sync),
+    progress: &(dyn Fn(&SessionResult) + Sync),
+) -> Result<Vec<SessionResult>, RunError> {
     std::thread::scope(|scope| {
         let handles: Vec<_> = subjects
             .iter()
@@ -96,6 +112,7 @@ pub fn run_stations_durable(
                         metrics,
                         outbox,
                     )?;
+                    std::thread::sleep(start_offset(subject));
                     let result = run_session(study, subject, &autopilot, &mut link);
                     if let Err(e) = &result {
                         use blendlab_core::session::StationLink as _;

@@ -14,9 +14,9 @@ use serde::Serialize;
 use zenoh::Wait as _;
 
 use super::bench::{client, loopback_router};
-use super::run::{RunError, run_stations_durable};
+use super::run::{RunError, run_stations_staggered};
 use crate::learner::service::{LearnerOptions, run_learner};
-use blendlab_core::study::Study;
+use blendlab_core::study::{ResolvedSubject, Study};
 use blendlab_core::subjects::builtin_profiles;
 
 /// How a scale run is set up; every field has the default `blendlab study bench` documents.
@@ -32,6 +32,11 @@ pub struct ScaleSettings {
     pub batch_size: u32,
     /// Each transition written to disk as it is sent and fsynced within 50 ms, as deployed.
     pub durable_outbox: bool,
+    /// Every station starts flying at the same instant, so that all of them decide (and send
+    /// a transition) in the same millisecond every decision period: the worst case. Otherwise
+    /// each starts after an offset of its own, uniform over one decision period (seeded by the
+    /// study's seed), as independent stations do.
+    pub aligned_starts: bool,
 }
 
 impl Default for ScaleSettings {
@@ -43,6 +48,7 @@ impl Default for ScaleSettings {
             gradient_steps_per_transition: 20,
             batch_size: 128,
             durable_outbox: true,
+            aligned_starts: false,
         }
     }
 }
@@ -52,6 +58,8 @@ impl Default for ScaleSettings {
 #[derive(Debug, Clone, Serialize)]
 pub struct ScaleRow {
     pub stations: usize,
+    /// `independent` (each station's decisions at a phase of its own) or `aligned` (all at once).
+    pub start_phases: &'static str,
     /// Transitions the stations published (each once; resends not counted).
     pub sent: u64,
     /// Transitions the learner's agents took into their replay (each once).
@@ -110,6 +118,8 @@ pub fn run(stations: usize, settings: &ScaleSettings) -> Result<ScaleRow, RunErr
     let root = settings.durable_outbox.then_some(outbox.path());
     let stop = Arc::new(AtomicBool::new(false));
     let options = LearnerOptions { checkpoint_dir: None, until_done: true, metrics: None };
+    let offsets = start_offsets(&study, settings.aligned_starts);
+    let start_offset = |subject: &ResolvedSubject| offsets.get(&subject.station).copied().unwrap_or(Duration::ZERO);
     let sampler = CpuSampler::start("learner");
     let (cpu_before, started) = (process_cpu_s(), Instant::now());
     let (study_ref, options_ref, stop_ref) = (&study, &options, &stop);
@@ -121,7 +131,9 @@ pub fn run(stations: usize, settings: &ScaleSettings) -> Result<ScaleRow, RunErr
         let groups = study_ref.subjects.chunks(settings.stations_per_session.max(1)).zip(&machines);
         let handles: Vec<_> = groups
             .map(|(group, machine)| {
-                scope.spawn(move || run_stations_durable(machine, study_ref, group, None, root, &|_| {}))
+                scope.spawn(move || {
+                    run_stations_staggered(machine, study_ref, group, None, root, &start_offset, &|_| {})
+                })
             })
             .collect();
         let sessions: Result<Vec<_>, RunError> = handles
@@ -154,6 +166,7 @@ pub fn run(stations: usize, settings: &ScaleSettings) -> Result<ScaleRow, RunErr
     // Sessions report summaries: the p99 over deliveries is bounded by the worst station's.
     Ok(ScaleRow {
         stations,
+        start_phases: if settings.aligned_starts { "aligned" } else { "independent" },
         sent,
         ingested,
         lost: sent.saturating_sub(ingested),
@@ -173,6 +186,23 @@ pub fn run(stations: usize, settings: &ScaleSettings) -> Result<ScaleRow, RunErr
         wall_s,
     })
 }
+
+/// When each station starts flying after its link is open: all at once when `aligned`, else
+/// uniform over one decision period, drawn from the study's seed.
+fn start_offsets(study: &Study, aligned: bool) -> HashMap<String, Duration> {
+    let protocol = &study.file.protocol;
+    let period_s = f64::from(protocol.decision_period_steps) / protocol.steps_per_s;
+    let mut rng = blendlab_rng::Rng::derived(study.file.study.seed, START_OFFSET_STREAM);
+    let spread_s = if aligned { 0.0 } else { period_s };
+    study
+        .subjects
+        .iter()
+        .map(|s| (s.station.clone(), Duration::from_secs_f64(rng.uniform(0.0, 1.0) * spread_s)))
+        .collect()
+}
+
+/// The seed stream of the stations' start offsets (distinct from every simulation's).
+const START_OFFSET_STREAM: u64 = 0x5CA1_E0FF;
 
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
@@ -257,9 +287,24 @@ mod tests {
     }
 
     #[test]
+    fn independent_stations_start_spread_over_one_decision_period_and_aligned_ones_at_once() {
+        let study = scale_study(16, &ScaleSettings::default()).expect("study");
+        let period = Duration::from_secs(1);
+        let offsets = start_offsets(&study, false);
+        assert_eq!(offsets.len(), 16);
+        assert!(offsets.values().all(|&d| d < period), "{offsets:?}");
+        let (earliest, latest) =
+            (offsets.values().min().expect("16 offsets"), offsets.values().max().expect("16 offsets"));
+        assert!(*latest - *earliest > period / 2, "spread over the period: {offsets:?}");
+        assert_eq!(offsets, start_offsets(&study, false), "the study's seed decides them");
+        assert!(start_offsets(&study, true).values().all(|d| d.is_zero()));
+    }
+
+    #[test]
     fn the_knee_is_the_first_count_past_the_limit() {
         let row = |stations, p99| ScaleRow {
             stations,
+            start_phases: "independent",
             sent: 0,
             ingested: 0,
             lost: 0,
