@@ -289,6 +289,12 @@ fn fused_cpu_step(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, c: &AdamCoeffi
         unsafe { adam_elements_avx512(p, g, m, v, &k) };
         return true;
     }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (detected just above), all this function requires.
+        unsafe { adam_elements_avx2(p, g, m, v, &k) };
+        return true;
+    }
     adam_elements(p, g, m, v, &k);
     true
 }
@@ -305,8 +311,8 @@ struct ElementCoefficients {
 
 /// The op path's arithmetic for every element, in its order. Rust never contracts these into
 /// fused multiply-adds, so every instruction set computes the same bits; wider vectors only
-/// take more elements at a time (the baseline x86-64 build has 4 lanes, AVX-512 16: the step
-/// was about half divide latency).
+/// take more elements at a time (the baseline x86-64 build has 4 lanes, AVX2 8, AVX-512 16:
+/// the step was about half divide latency).
 ///
 /// One case is computed another way, to the same bits: a zero gradient with a subnormal first
 /// moment (see `decaying_moment`). Blocks without one take the plain loop; a block with one
@@ -393,6 +399,14 @@ fn decayed_subnormal(m: f32, one_minus_beta1: f32) -> f32 {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 fn adam_elements_avx512(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: &ElementCoefficients) {
+    adam_elements(p, g, m, v, k);
+}
+
+/// For CPUs without AVX-512 (AMD before Zen 4): 8 lanes instead of the baseline's 4. AVX2
+/// alone, not FMA, though every AVX2 CPU has both: the loop's bits must not depend on the CPU.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn adam_elements_avx2(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: &ElementCoefficients) {
     adam_elements(p, g, m, v, k);
 }
 
