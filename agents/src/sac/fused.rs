@@ -17,7 +17,7 @@
 
 use tch::{Device, Kind, Tensor};
 
-use super::{ActionSpace, Actor, CriticEnsemble, LOG_STD_MAX, LOG_STD_MIN, Sac, SacError, SacLosses};
+use super::state::{ActionSpace, Actor, CriticEnsemble, LOG_STD_MAX, LOG_STD_MIN, Sac, SacError, SacLosses};
 use crate::nets::normal_values;
 
 /// Whether this agent's step can take the fused path: CPU, continuous actions, at least one
