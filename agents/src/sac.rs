@@ -17,6 +17,8 @@ use crate::replay::{ReplayBuffer, Transition};
 mod fused;
 mod state;
 
+mod bootstrap;
+
 pub use state::{ActionSpace, BINARY_TARGET_ENTROPY, Sac, SacConfig, SacError, SacLosses};
 pub(crate) use state::{Actor, SacParts, SacPartsMut};
 use state::{CriticEnsemble, binary_decision, binary_draw};
@@ -37,6 +39,17 @@ impl Sac {
         }
         if config.action_space == ActionSpace::Binary && config.act_dim != 1 {
             return Err(SacError::Config(format!("a binary action space has act_dim 1, not {}", config.act_dim)));
+        }
+        if !(config.deviation_pessimism.is_finite() && config.deviation_pessimism >= 0.0) {
+            return Err(SacError::Config(format!(
+                "deviation_pessimism {} must be 0 or more",
+                config.deviation_pessimism
+            )));
+        }
+        if config.deviation_pessimism > 0.0 && (config.action_space != ActionSpace::Binary || config.critics < 3) {
+            return Err(SacError::Config(
+                "deviation_pessimism needs the binary action space and at least 3 critics (a spread to measure)".into(),
+            ));
         }
         if config.initial_alpha <= 0.0 || config.fixed_alpha.is_some_and(|a| a.is_nan() || a < 0.0) {
             return Err(SacError::Config("initial_alpha must be positive, fixed_alpha non-negative".into()));
@@ -246,10 +259,9 @@ impl Sac {
 
     /// The target critics' minimum at (`next_obs`, `action`), over `subset` when REDQ draws one.
     fn target_min(&self, next_obs: &Tensor, action: &Tensor, subset: Option<&Tensor>) -> Tensor {
-        let all = self.target.all(next_obs, action, false);
         match subset {
-            Some(indices) => all.index_select(0, indices),
-            None => all,
+            Some(indices) => self.target.some(next_obs, action, indices),
+            None => self.target.all(next_obs, action, false),
         }
         .amin(0, false)
     }
@@ -257,9 +269,25 @@ impl Sac {
     /// One step of the critics towards `target_q`; the loss, SB3's 0.5 * sum over critics of
     /// each critic's mean squared error.
     fn critic_step(&mut self, obs: &Tensor, actions: &Tensor, target_q: &Tensor) -> Tensor {
+        self.weighted_critic_step(obs, actions, target_q, None)
+    }
+
+    /// [`critic_step`](Self::critic_step) with every critic's squared errors weighted by its own
+    /// `[N, B, 1]` bootstrap counts.
+    fn weighted_critic_step(
+        &mut self,
+        obs: &Tensor,
+        actions: &Tensor,
+        target_q: &Tensor,
+        weights: Option<&Tensor>,
+    ) -> Tensor {
         let q = self.critics.all(obs, actions, false);
-        let critic_loss =
-            (q - target_q.unsqueeze(0)).square().mean_dim(&[1_i64, 2][..], false, Kind::Float).sum(Kind::Float) * 0.5;
+        let squared = (q - target_q.unsqueeze(0)).square();
+        let squared = match weights {
+            Some(w) => squared * w,
+            None => squared,
+        };
+        let critic_loss = squared.mean_dim(&[1_i64, 2][..], false, Kind::Float).sum(Kind::Float) * 0.5;
         self.critic_opt.backward_step(&critic_loss);
         critic_loss
     }
@@ -293,7 +321,12 @@ impl Sac {
     /// then the actor against the updated critics), with every expectation over the policy
     /// summed over both actions.
     fn binary_gradient_step(&mut self) -> Result<SacLosses, SacError> {
-        let batch = self.replay.sample(self.config.batch_size, &mut self.rng, self.device)?;
+        let rows = self.replay.sample_rows(self.config.batch_size, &mut self.rng)?;
+        let weights = self.config.bootstrap_critics.then(|| {
+            let counts = bootstrap::counts(&rows, self.config.critics, self.config.seed);
+            Tensor::from_slice(&counts).view([self.config.critics as i64, rows.rows as i64, 1]).to_device(self.device)
+        });
+        let batch = rows.to_device(self.device);
         let target_entropy = self.config.target_entropy.unwrap_or(BINARY_TARGET_ENTROPY);
         let rows = batch.obs.size()[0];
         let plus = Tensor::ones([rows, 1], (Kind::Float, self.device));
@@ -316,12 +349,22 @@ impl Sac {
             let next_v = value(&plus, &next_plus) + value(&minus, &next_minus);
             &batch.rewards + (1.0 - &batch.terminated) * self.config.gamma * next_v
         });
-        let critic_loss = self.critic_step(&batch.obs, &batch.actions, &target_q);
+        let critic_loss = self.weighted_critic_step(&batch.obs, &batch.actions, &target_q, weights.as_ref());
 
-        let q_at = |action: &Tensor| self.actor_q(tch::no_grad(|| self.critics.all(&batch.obs, action, false)));
-        let actor_loss = (&p_plus * (&alpha * &logp_plus - q_at(&plus))
-            + &p_minus * (&alpha * &logp_minus - q_at(&minus)))
-        .mean(Kind::Float);
+        let (q_plus, q_minus) = tch::no_grad(|| {
+            let all_plus = self.critics.all(&batch.obs, &plus, false);
+            let all_minus = self.critics.all(&batch.obs, &minus, false);
+            let kappa = self.config.deviation_pessimism;
+            if kappa > 0.0 {
+                // The first action's value at its lower confidence bound against the second's.
+                let spread = (&all_plus - &all_minus).std_dim(0, true, false);
+                (all_plus.mean_dim(0, false, Kind::Float) - spread * kappa, all_minus.mean_dim(0, false, Kind::Float))
+            } else {
+                (self.actor_q(all_plus), self.actor_q(all_minus))
+            }
+        });
+        let actor_loss =
+            (&p_plus * (&alpha * &logp_plus - q_plus) + &p_minus * (&alpha * &logp_minus - q_minus)).mean(Kind::Float);
         Ok(self.finish_step(&actor_loss, &critic_loss, &alpha_loss, &alpha))
     }
 
@@ -546,6 +589,51 @@ mod tests {
             obs = next;
         }
         agent
+    }
+
+    /// A bandit with a sure deviation and a doubtful one: where the observation is positive, +1
+    /// pays 1 (sd 0.1) against -1's 0; where it is negative, +1 pays 0.05 (sd 1.5), better on
+    /// average by less than its noise can show in a few hundred pulls.
+    fn train_doubtful_task(pessimism: f64) -> Sac {
+        let config = SacConfig {
+            action_space: ActionSpace::Binary,
+            learning_starts_steps: 20,
+            critics: 6,
+            target_critics: 2,
+            bootstrap_critics: pessimism > 0.0,
+            deviation_pessimism: pessimism,
+            gamma: 0.0,
+            ..identity_config(3)
+        };
+        let mut agent = Sac::new(config, Device::Cpu).expect("agent");
+        let mut rng = Rng::new(77);
+        for _ in 0..400 {
+            let obs = [if rng.bernoulli(0.5) { 0.5 } else { -0.5 }];
+            let action = agent.act(&obs).expect("act");
+            let reward = match (action[0] > 0.0, obs[0] > 0.0) {
+                (false, _) => 0.0,
+                (true, true) => 1.0 + 0.1 * rng.normal(),
+                (true, false) => 0.05 + 1.5 * rng.normal(),
+            } as f32;
+            let t =
+                Transition { obs: &obs, action: &action, reward, next_obs: &obs, terminated: false, truncated: false };
+            agent.observe(t).expect("observe");
+        }
+        agent
+    }
+
+    #[test]
+    fn a_pessimistic_binary_agent_deviates_only_where_the_data_shows_it_pays() {
+        let agent = train_doubtful_task(1.0);
+        assert_eq!(agent.act_deterministic(&[0.5]).expect("act"), vec![1.0], "the sure deviation is taken");
+        assert_eq!(agent.act_deterministic(&[-0.5]).expect("act"), vec![-1.0], "the doubtful one is not");
+        let plain = train_doubtful_task(0.0);
+        assert_eq!(plain.act_deterministic(&[0.5]).expect("act"), vec![1.0]);
+        let bad = |c: SacConfig| Sac::new(c, Device::Cpu).expect_err("refused").to_string();
+        let pessimistic = SacConfig { deviation_pessimism: 1.0, critics: 4, ..Default::default() };
+        assert!(bad(pessimistic.clone()).contains("binary"), "continuous");
+        let two = SacConfig { action_space: ActionSpace::Binary, critics: 2, ..pessimistic };
+        assert!(bad(two).contains("at least 3 critics"));
     }
 
     #[test]

@@ -14,6 +14,7 @@ use blendlab_agents::sac::{Sac, SacConfig, SacError, SacLosses};
 use serde::{Deserialize, Serialize};
 use tch::Device;
 
+use crate::learning_signal::{LearningSignal, learning_reward};
 pub use crate::protocol::PartialTrial;
 use crate::protocol::{self, ACT_DIM, LearnerStatusBody, OBS_DIM, PolicyHeader, TransitionBody};
 use crate::study::{Study, Timing};
@@ -68,6 +69,9 @@ pub struct AgentSettings {
     pub sac: SacConfig,
     pub timing: Timing,
     pub reward_scale: f64,
+    /// What a transition is paid (`learning_signal`), and `time_priced`'s price per step.
+    pub learning_signal: LearningSignal,
+    pub autopilot_step_price: f64,
     pub decisions_per_trial: u64,
     pub training_trials: u32,
     pub offline_gradient_steps: u32,
@@ -92,10 +96,17 @@ impl AgentSettings {
                 gradient_steps_per_env_step: l.gradient_steps_per_transition as usize,
                 seed: blendlab_env::rng::Rng::derived(l.seed, index).next_u64(),
                 action_space: l.action_space,
+                initial_alpha: l.initial_temperature,
+                critics: l.critics as usize,
+                target_critics: 2,
+                bootstrap_critics: l.bootstrap_critics,
+                deviation_pessimism: l.deviation_pessimism,
                 ..SacConfig::default()
             },
             timing: study.file.study.timing,
             reward_scale: l.reward_scale,
+            learning_signal: l.learning_signal,
+            autopilot_step_price: l.autopilot_step_price,
             decisions_per_trial: u64::from(p.decisions_per_trial),
             training_trials: p.training_trials,
             offline_gradient_steps: p.offline_gradient_steps,
@@ -373,7 +384,7 @@ impl AgentLearner {
         let transition = Transition {
             obs: &body.obs,
             action: &body.action,
-            reward: (f64::from(body.reward) * self.settings.reward_scale) as f32,
+            reward: (self.learning_reward(body) * self.settings.reward_scale) as f32,
             next_obs: &body.next_obs,
             terminated: body.terminated,
             truncated: body.truncated,
@@ -384,6 +395,11 @@ impl AgentLearner {
             .map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
         self.progress.ingested += 1;
         Ok(owed)
+    }
+
+    /// What the study's learning signal pays for `body`'s window, before the reward scale.
+    pub fn learning_reward(&self, body: &TransitionBody) -> f64 {
+        learning_reward(self.settings.learning_signal, self.settings.autopilot_step_price, &body.into())
     }
 
     fn train(&mut self, steps: u64) -> Result<(), AgentError> {
@@ -691,6 +707,7 @@ mod tests {
             terminated: false,
             truncated: decision % 5 == 4,
             partial_trial: false,
+            ..Default::default()
         }
     }
 

@@ -6,6 +6,7 @@
 //! baselines. Leave-one-subject-out, k-fold by subject (seeded folds), and the
 //! train-on-one / test-on-every matrix.
 
+use crate::learning_signal::learning_reward;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
@@ -21,8 +22,9 @@ use crate::protocol::{Envelope, TransitionBody};
 use crate::recordings::read_lines;
 use crate::results::normalised;
 use crate::run::evaluation_settings;
+use crate::stats::{Estimate, crossed, crossed_ratio};
 use crate::study::{CrossSubjectJob, CrossSubjectKind, Study};
-use crate::subjects::baselines::{ProfileBaselines, estimate};
+use crate::subjects::baselines::{ProfileBaselines, Strategy};
 use crate::subjects::policy_eval::evaluate_policy;
 
 const FOLD_STREAM: u64 = 0xF01D;
@@ -31,12 +33,29 @@ const FOLD_STREAM: u64 = 0xF01D;
 pub struct Cell {
     pub train: Vec<String>,
     pub test: String,
+    /// Mean reward per 1000 steps over the learner seeds and the evaluation trials, and the
+    /// half-width of its 95% interval over both.
     pub mean: f64,
     pub ci95: f64,
+    /// The same as an estimate that says what it is over.
+    #[serde(default)]
+    pub interval: Option<Estimate>,
+    /// Per evaluation trial, the mean over the learner seeds.
     pub trial_rewards: Vec<f64>,
     /// 0 at the test subject's better floor, 1 at its oracle; `null` without headroom.
     pub normalised_score: Option<f64>,
+    /// Half-width of its 95% interval over the learner seeds and the evaluation trials.
+    #[serde(default)]
+    pub normalised_score_ci95: Option<f64>,
+    /// Fraction of the evaluation windows given to the person, over every seed's agent.
     pub human_window_fraction: f64,
+    /// `always_autopilot` or `always_human` when every seed's agent decided so on every
+    /// evaluation window: the fold's agent is a fixed policy, whatever the face shows.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decides_like: Option<String>,
+    /// The learner seeds a fresh agent was trained with (one whole fold each).
+    #[serde(default)]
+    pub learner_seeds: Vec<u64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -113,57 +132,119 @@ pub fn run_job(
     settings.trials = job.evaluation_trials.unwrap_or(p.evaluation_trials);
     let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu).map_err(|e| e.to_string())?;
     let transitions = subjects.iter().map(|s| (s.clone(), data.get(s).map_or(0, |t| t.len() as u64))).collect();
+    let seeds = study.learner_seeds();
     let mut cells = Vec::new();
     for (f, (train, test)) in folds(job, &subjects, study.file.study.seed).into_iter().enumerate() {
-        // The study's learner settings, with a seed of the fold's own.
-        let first = study.subject(&subjects[0]).map(|s| s.agent.clone()).unwrap_or_default();
-        let mut config = AgentSettings::from_study(study, &first).sac;
-        config.seed = Rng::derived(l.seed, (index as u64) << 32 | f as u64).next_u64();
-        let mut sac = Sac::new(config, tch::Device::Cpu).map_err(|e| e.to_string())?;
-        let mut pushed = 0;
-        for subject in &train {
-            for t in data.get(subject).into_iter().flatten() {
-                let transition = Transition {
-                    obs: &t.obs,
-                    action: &t.action,
-                    reward: (f64::from(t.reward) * l.reward_scale) as f32,
-                    next_obs: &t.next_obs,
-                    terminated: t.terminated,
-                    truncated: t.truncated,
-                };
-                sac.replay_push(transition).map_err(|e| e.to_string())?;
-                pushed += 1;
-            }
+        let mut policies = Vec::new();
+        for &seed in &seeds {
+            policies.push(train_fold(study, &data, &train, (index, f), seed, gradient_steps)?);
         }
-        if pushed == 0 {
-            return Err(format!("fold {}: no recorded transitions of {}", f + 1, train.join(", ")));
-        }
-        sac.update(gradient_steps as usize).map_err(|e| format!("fold {}: {e}", f + 1))?;
-        let policy = Policy::from_snapshot(&sac.policy_snapshot(), OBS_DIM, ACT_DIM, tch::Device::Cpu)
-            .map_err(|e| e.to_string())?;
         for subject in &test {
             let s = study.subject(subject).ok_or_else(|| format!("no subject `{subject}`"))?;
-            let (rewards, human) =
-                evaluate_policy(&s.profile, &autopilot, &policy, &settings, study.file.station.stale_emotion_s)
-                    .map_err(|e| format!("{subject}: {e}"))?;
-            let e = estimate(&rewards);
+            let mut by_seed = Vec::new();
+            let mut human = Vec::new();
+            for policy in &policies {
+                let (rewards, fraction) =
+                    evaluate_policy(&s.profile, &autopilot, policy, &settings, study.file.station.stale_emotion_s)
+                        .map_err(|e| format!("{subject}: {e}"))?;
+                by_seed.push(rewards);
+                human.push(fraction);
+            }
             let base = study.subjects.iter().position(|x| &x.id == subject).and_then(|i| baselines.get(i));
-            cells.push(Cell {
-                train: train.clone(),
-                test: subject.clone(),
-                mean: e.mean,
-                ci95: e.ci95,
-                // Baselines are per the study's evaluation trials; a job flying fewer is
-                // compared on its own trials' count only when they agree.
-                normalised_score: base
-                    .filter(|_| settings.trials == p.evaluation_trials)
-                    .and_then(|b| normalised(e.mean, b)),
-                trial_rewards: rewards,
-                human_window_fraction: human,
-            });
+            cells.push(cell(
+                train.clone(),
+                subject.clone(),
+                &by_seed,
+                &human,
+                &seeds,
+                base.filter(|_| settings.trials == p.evaluation_trials),
+            ));
         }
     }
     Ok(JobReport { kind: job.kind, gradient_steps, evaluation_trials: settings.trials, transitions, cells })
+}
+
+/// A fresh agent of the study's learner, seeded by the learner seed and the fold, trained
+/// offline on the recorded transitions of `train`; its policy, frozen.
+fn train_fold(
+    study: &Study,
+    data: &BTreeMap<String, Vec<TransitionBody>>,
+    train: &[String],
+    (job, fold): (usize, usize),
+    seed: u64,
+    gradient_steps: u32,
+) -> Result<Policy, String> {
+    let l = &study.file.learner;
+    let first = study.subjects.first().map(|s| s.agent.clone()).unwrap_or_default();
+    let mut config = AgentSettings::from_study(study, &first).sac;
+    config.seed = Rng::derived(seed, (job as u64) << 32 | fold as u64).next_u64();
+    let mut sac = Sac::new(config, tch::Device::Cpu).map_err(|e| e.to_string())?;
+    let mut pushed = 0;
+    for subject in train {
+        for t in data.get(subject).into_iter().flatten() {
+            let reward = learning_reward(l.learning_signal, l.autopilot_step_price, &t.into()) * l.reward_scale;
+            let transition = Transition {
+                obs: &t.obs,
+                action: &t.action,
+                reward: reward as f32,
+                next_obs: &t.next_obs,
+                terminated: t.terminated,
+                truncated: t.truncated,
+            };
+            sac.replay_push(transition).map_err(|e| e.to_string())?;
+            pushed += 1;
+        }
+    }
+    if pushed == 0 {
+        return Err(format!("fold {}: no recorded transitions of {}", fold + 1, train.join(", ")));
+    }
+    sac.update(gradient_steps as usize).map_err(|e| format!("fold {}: {e}", fold + 1))?;
+    Policy::from_snapshot(&sac.policy_snapshot(), OBS_DIM, ACT_DIM, tch::Device::Cpu).map_err(|e| e.to_string())
+}
+
+/// One cell from every seed's evaluation rewards (`by_seed[seed][trial]`), scored against the
+/// test subject's baselines when they were flown on the same trials.
+fn cell(
+    train: Vec<String>,
+    test: String,
+    by_seed: &[Vec<f64>],
+    human: &[f64],
+    seeds: &[u64],
+    baselines: Option<&ProfileBaselines>,
+) -> Cell {
+    let e = crossed(by_seed);
+    let trials = by_seed.iter().map(Vec::len).min().unwrap_or(0);
+    let trial_rewards =
+        (0..trials).map(|t| by_seed.iter().map(|r| r[t]).sum::<f64>() / by_seed.len().max(1) as f64).collect();
+    let score = baselines.and_then(|b| {
+        let floor_trials = b.trials(b.better_floor());
+        let room: Vec<f64> = b.trials(Strategy::Oracle).iter().zip(floor_trials).map(|(o, f)| o - f).collect();
+        normalised(e.mean, b).map(|score| {
+            let gains: Vec<Vec<f64>> =
+                by_seed.iter().map(|r| r.iter().zip(floor_trials).map(|(v, f)| v - f).collect()).collect();
+            (score, crossed_ratio(&gains, &room).ci95)
+        })
+    });
+    let decides_like = if human.iter().all(|h| *h == 0.0) {
+        Some("always_autopilot".to_string())
+    } else if human.iter().all(|h| *h == 1.0) {
+        Some("always_human".to_string())
+    } else {
+        None
+    };
+    Cell {
+        train,
+        test,
+        mean: e.mean,
+        ci95: e.ci95,
+        interval: Some(e),
+        trial_rewards,
+        normalised_score: score.map(|s| s.0),
+        normalised_score_ci95: score.map(|s| s.1).filter(|c| c.is_finite()),
+        human_window_fraction: human.iter().sum::<f64>() / human.len().max(1) as f64,
+        decides_like,
+        learner_seeds: seeds.to_vec(),
+    }
 }
 
 #[cfg(test)]

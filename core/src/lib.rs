@@ -6,11 +6,13 @@
 //! over `cargo metadata` checks); `blendlab-orchestrator` wraps it in the network.
 
 pub mod agent;
+pub mod bench_table;
 pub mod cross_subject;
 pub mod deployment;
 pub mod durable;
 pub mod keyspace;
 pub mod latency;
+pub mod learning_signal;
 pub mod memory;
 pub mod plots;
 pub mod protocol;
@@ -20,6 +22,7 @@ pub mod report;
 pub mod results;
 pub mod run;
 pub mod session;
+pub mod stats;
 pub mod study;
 pub mod study_dir;
 pub mod study_state;

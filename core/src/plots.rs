@@ -2,10 +2,11 @@
 //! `report.html`) and as PNG beside it (for places that do not render SVG). Text is drawn with
 //! Debian's DejaVu Sans (`fonts-dejavu-core`, which `scripts/setup.sh` installs).
 //!
-//! - learning curves: per subject, the mean evaluation reward after each training stage with its
-//!   95% interval over seeds as a band, and every reference as a labelled line;
-//! - the normalised score against the face's separability AUC, one point per subject with its
-//!   interval, the face ceiling's score beside it;
+//! - learning curves: per subject and learner, the mean evaluation reward after each training
+//!   stage with its 95% interval as a band (labelled with what it is over: learner seeds and
+//!   evaluation trials; no band over fewer than three values), and every reference as a line;
+//! - the normalised score against the face's in-play AUC, one point per subject and learner with
+//!   its interval, the face ceiling's score beside them;
 //! - each cross-subject job as an annotated heat map of normalised scores with a colour scale.
 
 use std::path::{Path, PathBuf};
@@ -87,11 +88,36 @@ fn references(s: &SubjectResult) -> Vec<(&'static str, RGBColor, Estimate)> {
     refs
 }
 
-/// Learning curves with 95% bands, one panel per subject.
+/// Learning curves with 95% bands, one panel per subject: the study's primary learner and each
+/// of its `[learners.*]`, every reference as a line.
 #[derive(Debug)]
 pub struct LearningCurves<'a>(pub &'a StudyResults);
 
 const PANEL_PX: (u32, u32) = (420, 300);
+
+/// The learners' colours: the primary's first, then each compared learner's by name.
+const LEARNER_COLOURS: [RGBColor; 4] =
+    [RGBColor(200, 30, 30), RGBColor(40, 40, 40), RGBColor(0, 150, 150), RGBColor(150, 90, 0)];
+
+/// Every learner of `results` as (name, colour, its results), the primary first.
+fn learners(results: &StudyResults) -> Vec<(String, RGBColor, &StudyResults)> {
+    let primary =
+        results.learning_signal.as_ref().map_or("learner".to_string(), |p| p.learning_signal.name().to_string());
+    std::iter::once((primary, results))
+        .chain(results.learners.iter().map(|(name, r)| (name.clone(), r)))
+        .enumerate()
+        .map(|(i, (name, r))| (name, LEARNER_COLOURS[i % LEARNER_COLOURS.len()], r))
+        .collect()
+}
+
+/// What a band is over, for its label: `5 seeds x 10 trials`.
+fn band_over(e: &Estimate) -> String {
+    match e.over {
+        Some(o) if o.learner_seeds > 0 => format!("{} seeds x {} trials", o.learner_seeds, o.evaluation_trials),
+        Some(o) => format!("{} trials", o.evaluation_trials),
+        None => format!("{} values", e.n),
+    }
+}
 
 impl LearningCurves<'_> {
     fn columns(&self) -> usize {
@@ -109,25 +135,41 @@ impl Plot for LearningCurves<'_> {
         area.fill(&WHITE).map_err(|e| e.to_string())?;
         let rows = self.0.subjects.len().div_ceil(self.columns()).max(1);
         let panels = area.split_evenly((rows, self.columns()));
-        for (subject, panel) in self.0.subjects.iter().zip(panels.iter()) {
-            draw_curve(subject, panel).map_err(|e| format!("{}: {e}", subject.subject))?;
+        let learners = learners(self.0);
+        for (k, (subject, panel)) in self.0.subjects.iter().zip(panels.iter()).enumerate() {
+            let curves: Vec<(&str, RGBColor, &SubjectResult)> = learners
+                .iter()
+                .filter_map(|(name, colour, r)| r.subjects.get(k).map(|s| (name.as_str(), *colour, s)))
+                .collect();
+            draw_curve(subject, &curves, panel).map_err(|e| format!("{}: {e}", subject.subject))?;
         }
         Ok(())
     }
 }
 
-fn draw_curve<DB: DrawingBackend>(s: &SubjectResult, area: &DrawingArea<DB, Shift>) -> Result<(), String> {
+/// A band exists only over at least three values and a finite interval.
+fn has_band(e: &Estimate) -> bool {
+    e.ci95.is_finite() && e.n >= 3
+}
+
+fn draw_curve<DB: DrawingBackend>(
+    s: &SubjectResult,
+    curves: &[(&str, RGBColor, &SubjectResult)],
+    area: &DrawingArea<DB, Shift>,
+) -> Result<(), String> {
     let stages = s.stages.len().max(1);
-    let finite = |e: &Estimate| e.ci95.is_finite();
-    let mut values: Vec<f64> =
-        s.stages.iter().flat_map(|e| [e.mean - e.ci95, e.mean + e.ci95]).filter(|v| v.is_finite()).collect();
-    values.extend(s.stages.iter().map(|e| e.mean));
+    let mut values: Vec<f64> = curves
+        .iter()
+        .flat_map(|(_, _, c)| c.stages.iter().filter(|e| has_band(e)).flat_map(|e| [e.mean - e.ci95, e.mean + e.ci95]))
+        .filter(|v| v.is_finite())
+        .collect();
+    values.extend(curves.iter().flat_map(|(_, _, c)| c.stages.iter().map(|e| e.mean)));
     values.extend(references(s).iter().map(|(_, _, e)| e.mean));
     let (lo, hi) = values.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
     let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (lo.min(0.0) - 1.0, hi.max(0.0) + 1.0) };
     let pad = (hi - lo) * 0.08;
     let mut chart = ChartBuilder::on(area)
-        .caption(format!("{} ({}), AUC {:.2}", s.subject, s.name, s.separability_auc), text(14))
+        .caption(format!("{} ({}), in-play AUC {:.2}", s.subject, s.name, s.in_play_auc), text(14))
         .margin(8)
         .x_label_area_size(28)
         .y_label_area_size(48)
@@ -144,18 +186,6 @@ fn draw_curve<DB: DrawingBackend>(s: &SubjectResult, area: &DrawingArea<DB, Shif
         .draw()
         .map_err(|e| e.to_string())?;
     let x = |i: usize| i as f64 + 1.0;
-    let band: Vec<(f64, f64)> = s
-        .stages
-        .iter()
-        .enumerate()
-        .filter(|(_, e)| finite(e))
-        .map(|(i, e)| (x(i), e.mean + e.ci95))
-        .chain(s.stages.iter().enumerate().rev().filter(|(_, e)| finite(e)).map(|(i, e)| (x(i), e.mean - e.ci95)))
-        .collect();
-    let learner = RGBColor(200, 30, 30);
-    if band.len() >= 4 {
-        chart.draw_series(std::iter::once(Polygon::new(band, learner.mix(0.2)))).map_err(|e| e.to_string())?;
-    }
     for (name, colour, e) in references(s) {
         chart
             .draw_series(LineSeries::new([(0.5, e.mean), (stages as f64 + 0.5, e.mean)], colour.stroke_width(1)))
@@ -163,14 +193,34 @@ fn draw_curve<DB: DrawingBackend>(s: &SubjectResult, area: &DrawingArea<DB, Shif
             .label(name)
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour));
     }
-    chart
-        .draw_series(LineSeries::new(s.stages.iter().enumerate().map(|(i, e)| (x(i), e.mean)), learner.stroke_width(2)))
-        .map_err(|e| e.to_string())?
-        .label("learner (95% band over seeds)")
-        .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], learner.stroke_width(2)));
-    chart
-        .draw_series(s.stages.iter().enumerate().map(|(i, e)| Circle::new((x(i), e.mean), 3, learner.filled())))
-        .map_err(|e| e.to_string())?;
+    for &(name, colour, c) in curves {
+        let band: Vec<(f64, f64)> = c
+            .stages
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| has_band(e))
+            .map(|(i, e)| (x(i), e.mean + e.ci95))
+            .chain(c.stages.iter().enumerate().rev().filter(|(_, e)| has_band(e)).map(|(i, e)| (x(i), e.mean - e.ci95)))
+            .collect();
+        if band.len() >= 4 {
+            chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2)))).map_err(|e| e.to_string())?;
+        }
+        let label = match c.stages.first() {
+            Some(e) if has_band(e) => format!("{name} (95% band over {})", band_over(e)),
+            _ => format!("{name} (no band: fewer than 3 values)"),
+        };
+        chart
+            .draw_series(LineSeries::new(
+                c.stages.iter().enumerate().map(|(i, e)| (x(i), e.mean)),
+                colour.stroke_width(2),
+            ))
+            .map_err(|e| e.to_string())?
+            .label(label)
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(2)));
+        chart
+            .draw_series(c.stages.iter().enumerate().map(|(i, e)| Circle::new((x(i), e.mean), 3, colour.filled())))
+            .map_err(|e| e.to_string())?;
+    }
     chart
         .configure_series_labels()
         .label_font(text(9))
@@ -181,7 +231,8 @@ fn draw_curve<DB: DrawingBackend>(s: &SubjectResult, area: &DrawingArea<DB, Shif
         .map_err(|e| e.to_string())
 }
 
-/// Normalised score against separability AUC, one point per subject.
+/// Normalised score against the face's in-play AUC, one point per subject and learner with its
+/// interval, the face ceiling's score beside them: how much a face must show before blending pays.
 #[derive(Debug)]
 pub struct ScoreVsAuc<'a>(pub &'a StudyResults);
 
@@ -192,19 +243,20 @@ impl Plot for ScoreVsAuc<'_> {
 
     fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<(), String> {
         area.fill(&WHITE).map_err(|e| e.to_string())?;
-        let scores: Vec<f64> = self
-            .0
-            .subjects
+        let learners = learners(self.0);
+        let interval = |s: &SubjectResult| s.normalised_score_ci95.filter(|c| c.is_finite()).unwrap_or(0.0);
+        let scores: Vec<f64> = learners
             .iter()
+            .flat_map(|(_, _, r)| r.subjects.iter())
             .flat_map(|s| {
-                let ci = s.normalised_score_ci95.filter(|c| c.is_finite()).unwrap_or(0.0);
+                let ci = interval(s);
                 s.normalised_score.map(|v| [v - ci, v + ci]).into_iter().flatten().chain(s.face_ceiling_score)
             })
             .collect();
         let lo = scores.iter().copied().fold(-0.2, f64::min) - 0.05;
         let hi = scores.iter().copied().fold(1.1, f64::max) + 0.05;
         let mut chart = ChartBuilder::on(area)
-            .caption("normalised score against the face's separability", text(15))
+            .caption("normalised score against the face's AUC in play", text(15))
             .margin(10)
             .x_label_area_size(36)
             .y_label_area_size(48)
@@ -213,7 +265,7 @@ impl Plot for ScoreVsAuc<'_> {
         chart
             .configure_mesh()
             .light_line_style(RGBColor(238, 238, 238))
-            .x_desc("separability AUC (fog against clear, held out)")
+            .x_desc("in-play AUC (lost against not, confounders included, held out)")
             .y_desc("normalised score (0: better floor, 1: oracle)")
             .label_style(text(10))
             .draw()
@@ -223,42 +275,53 @@ impl Plot for ScoreVsAuc<'_> {
                 .draw_series(LineSeries::new([(0.45, level), (1.08, level)], BLACK.mix(0.4)))
                 .map_err(|e| e.to_string())?;
         }
-        let learner = RGBColor(200, 30, 30);
         let ceiling = RGBColor(170, 0, 170);
-        let mut labelled = (false, false);
-        for s in &self.0.subjects {
-            let x = s.separability_auc;
-            if let Some(score) = s.normalised_score {
-                let ci = s.normalised_score_ci95.filter(|c| c.is_finite()).unwrap_or(0.0);
+        for (l, (name, colour, results)) in learners.iter().enumerate() {
+            let colour = *colour;
+            let mut labelled = false;
+            // Learners side by side at each subject's AUC.
+            let offset = (l as f64 - (learners.len() as f64 - 1.0) / 2.0) * 0.006;
+            for s in &results.subjects {
+                let Some(score) = s.normalised_score else { continue };
+                let (x, ci) = (s.in_play_auc + offset, interval(s));
                 chart
                     .draw_series(std::iter::once(ErrorBar::new_vertical(
                         x,
                         score - ci,
                         score,
                         score + ci,
-                        learner.filled(),
+                        colour.filled(),
                         8,
                     )))
                     .map_err(|e| e.to_string())?;
                 let points = chart
-                    .draw_series(std::iter::once(Circle::new((x, score), 4, learner.filled())))
+                    .draw_series(std::iter::once(Circle::new((x, score), 4, colour.filled())))
                     .map_err(|e| e.to_string())?;
-                if !labelled.0 {
-                    labelled.0 = true;
+                if !labelled {
+                    labelled = true;
+                    let over = s
+                        .normalised_score_interval
+                        .as_ref()
+                        .map_or_else(String::new, |e| format!(" over {}", band_over(e)));
                     points
-                        .label("learner (95% interval over seeds)")
-                        .legend(move |(x, y)| Circle::new((x + 8, y), 4, learner.filled()));
+                        .label(format!("{name} (95% interval{over})"))
+                        .legend(move |(x, y)| Circle::new((x + 8, y), 4, colour.filled()));
                 }
-                chart
-                    .draw_series(std::iter::once(Text::new(s.name.clone(), (x + 0.005, score), text(10))))
-                    .map_err(|e| e.to_string())?;
+                if l == 0 {
+                    chart
+                        .draw_series(std::iter::once(Text::new(s.name.clone(), (x + 0.008, score), text(10))))
+                        .map_err(|e| e.to_string())?;
+                }
             }
+        }
+        let mut labelled = false;
+        for s in &self.0.subjects {
             if let Some(face) = s.face_ceiling_score {
                 let points = chart
-                    .draw_series(std::iter::once(Circle::new((x, face), 4, ceiling.stroke_width(1))))
+                    .draw_series(std::iter::once(Circle::new((s.in_play_auc, face), 4, ceiling.stroke_width(1))))
                     .map_err(|e| e.to_string())?;
-                if !labelled.1 {
-                    labelled.1 = true;
+                if !labelled {
+                    labelled = true;
                     points
                         .label("face ceiling")
                         .legend(move |(x, y)| Circle::new((x + 8, y), 4, ceiling.stroke_width(1)));
@@ -433,9 +496,13 @@ mod tests {
             test: test.into(),
             mean,
             ci95: 1.0,
+            interval: None,
             trial_rewards: vec![mean],
             normalised_score: score,
+            normalised_score_ci95: None,
             human_window_fraction: 0.5,
+            decides_like: None,
+            learner_seeds: vec![1],
         };
         let job = JobReport {
             kind: crate::study::CrossSubjectKind::Matrix,

@@ -115,7 +115,7 @@ pub struct DecisionBody {
 }
 
 /// One window's transition for the learner.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct TransitionBody {
     pub agent: String,
     pub decision_index: u64,
@@ -129,6 +129,20 @@ pub struct TransitionBody {
     /// From a trial that was interrupted and is re-run (kept, but not counted in results).
     #[serde(default)]
     pub partial_trial: bool,
+    /// Steps of the window the autopilot flew (its decision, or a stale face): what
+    /// `time_priced` charges for.
+    #[serde(default)]
+    pub autopilot_steps: u32,
+    /// The lander potential at the decision instant and at the window's end, from the game the
+    /// station runs (0 when the study has no potential): what `potential_shaped` adds.
+    #[serde(default)]
+    pub potential_start: f64,
+    #[serde(default)]
+    pub potential_end: f64,
+    /// The disturbance was on at the decision instant (the experiment software's own record):
+    /// the label a calibrated learner is paid by; no learner's policy reads it.
+    #[serde(default)]
+    pub disturbed: bool,
 }
 
 /// A station's game, every few steps.
@@ -572,6 +586,7 @@ mod tests {
                 terminated: false,
                 truncated: true,
                 partial_trial: false,
+                ..Default::default()
             },
         }
     }

@@ -9,8 +9,9 @@ use std::path::Path;
 use serde::Serialize;
 
 use crate::cross_subject::{JobReport, run_job};
-use crate::results::{StudyResults, subject_result};
+use crate::results::{StudyResults, SubjectResult, subject_result};
 use crate::run::study_baselines;
+use crate::stats::Estimate;
 use crate::study::Study;
 use crate::study_dir::StudyDir;
 use crate::study_state::{AttemptOutcome, SessionStatus, StudyState};
@@ -82,13 +83,42 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
     let all = OrchestratedResults { results, sessions, cross_subject, orchestrator_starts: state.orchestrator_starts };
     let write = |path: &Path, bytes: &[u8]| std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()));
     write(&dir.results(), &serde_json::to_vec_pretty(&all).unwrap_or_default())?;
-    let plots = dir.root.join("plots");
+    let report = Report {
+        study,
+        results: &all.results,
+        sessions: &all.sessions,
+        cross_subject: &all.cross_subject,
+        orchestrator_starts: Some(all.orchestrator_starts),
+    };
+    write_report(&dir.root, &report)?;
+    tracing::info!("orchestrator: results and report written in {:.1} s", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// What a report is written from: a study's results (its compared learners among them) and what
+/// an orchestrated study adds (its sessions, its cross-subject jobs). `blendlab demo`, `study
+/// run` and the orchestrator all write theirs with [`write_report`].
+#[derive(Debug, Clone, Copy)]
+pub struct Report<'a> {
+    pub study: &'a Study,
+    pub results: &'a StudyResults,
+    pub sessions: &'a [SessionSummary],
+    pub cross_subject: &'a [JobReport],
+    /// Orchestrated studies: how many times the orchestrator started.
+    pub orchestrator_starts: Option<u32>,
+}
+
+/// Writes `report.md`, `report.html` (the same page with its plots inline) and `plots/` (each
+/// plot as SVG and PNG) into `dir`; returns the report's path.
+pub fn write_report(dir: &Path, report: &Report<'_>) -> Result<std::path::PathBuf, String> {
+    let write = |path: &Path, bytes: &[u8]| std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()));
+    let plots = dir.join("plots");
     std::fs::create_dir_all(&plots).map_err(|e| format!("{}: {e}", plots.display()))?;
     let mut svgs = vec![
-        ("learning_curves".to_string(), write_plot(&LearningCurves(&all.results), &plots, "learning_curves")),
-        ("score_vs_auc".to_string(), write_plot(&ScoreVsAuc(&all.results), &plots, "score_vs_auc")),
+        ("learning_curves".to_string(), write_plot(&LearningCurves(report.results), &plots, "learning_curves")),
+        ("score_vs_auc".to_string(), write_plot(&ScoreVsAuc(report.results), &plots, "score_vs_auc")),
     ];
-    for (i, job) in all.cross_subject.iter().enumerate() {
+    for (i, job) in report.cross_subject.iter().enumerate() {
         let name = format!("cross_subject_{}", i + 1);
         let svg = write_plot(&CrossSubjectMap(job), &plots, &name);
         svgs.push((name, svg));
@@ -97,22 +127,137 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
         .into_iter()
         .map(|(name, svg)| svg.map(|s| (name, s)).map_err(|e| e.to_string()))
         .collect::<Result<_, _>>()?;
-    let markdown = report_markdown(study, &all);
-    write(&dir.report(), markdown.as_bytes())?;
-    write(&dir.root.join("report.html"), report_html(&all.results.study, &markdown, &svgs).as_bytes())?;
-    tracing::info!("orchestrator: results and report written in {:.1} s", started.elapsed().as_secs_f64());
-    Ok(())
+    let markdown = report_markdown(report);
+    let path = dir.join("report.md");
+    write(&path, markdown.as_bytes())?;
+    write(&dir.join("report.html"), report_html(&report.results.study, &markdown, &svgs).as_bytes())?;
+    Ok(path)
 }
 
-fn report_markdown(study: &Study, all: &OrchestratedResults) -> String {
-    let r = &all.results;
+/// An estimate as `mean ± half-width`, or the mean alone where there is no interval (fewer than
+/// three values behind it).
+fn with_interval(e: &Estimate) -> String {
+    if e.ci95.is_finite() && e.n >= 3 { format!("{:.1} ± {:.1}", e.mean, e.ci95) } else { format!("{:.1}", e.mean) }
+}
+
+/// What the intervals of `results` are over, in words.
+fn intervals_over(results: &StudyResults) -> String {
+    let over = results.subjects.iter().find_map(|s| s.stages.first().and_then(|e| e.over));
+    match over {
+        Some(o) if o.learner_seeds > 1 => format!(
+            "{} learner seeds x {} evaluation trials (both sources of variance)",
+            o.learner_seeds, o.evaluation_trials
+        ),
+        Some(o) => format!("{} evaluation trials of one learner seed", o.evaluation_trials),
+        None => "the evaluation trials".into(),
+    }
+}
+
+fn score_with_interval(s: &SubjectResult) -> String {
+    match (s.normalised_score, s.normalised_score_ci95) {
+        (Some(v), Some(ci)) => format!("{v:.2} ± {ci:.2}"),
+        (Some(v), None) => format!("{v:.2}"),
+        (None, _) => "n/a".into(),
+    }
+}
+
+fn learner_label(results: &StudyResults) -> String {
+    results.learning_signal.as_ref().map_or_else(|| "learner".into(), |p| format!("`{}`", p.learning_signal.name()))
+}
+
+fn two_places(v: Option<f64>) -> String {
+    v.map_or_else(|| "n/a".into(), |v| format!("{v:.2}"))
+}
+
+/// Table 1 of one learner: every subject's stage means between the references.
+fn table_one(md: &mut String, r: &StudyResults) {
+    let mut header = String::from("| subject | profile | in-play AUC |");
+    let mut rule = String::from("|---|---|---|");
+    for i in 0..r.median_stage_means.len() {
+        let _ = write!(header, " stage {} |", i + 1);
+        rule.push_str("---|");
+    }
+    header.push_str(" rise | oracle | always human | always autopilot | random | face ceiling | normalised |");
+    rule.push_str("---|---|---|---|---|---|---|");
+    let _ = writeln!(md, "{header}\n{rule}");
+    for s in &r.subjects {
+        let mut line = format!("| {} | {} | {:.3} |", s.subject, s.name, s.in_play_auc);
+        for e in &s.stages {
+            let _ = write!(line, " {} |", with_interval(e));
+        }
+        let _ = write!(
+            line,
+            " {} | {} | {} | {} | {} | {} | {} |",
+            s.stage_rise.as_ref().map_or_else(|| "n/a".into(), with_interval),
+            with_interval(&s.oracle),
+            with_interval(&s.always_human),
+            with_interval(&s.always_autopilot),
+            with_interval(&s.random),
+            s.face_ceiling.as_ref().map_or_else(|| "n/a".into(), with_interval),
+            score_with_interval(s)
+        );
+        let _ = writeln!(md, "{line}");
+    }
+    let medians: Vec<String> = r.median_stage_means.iter().map(|m| format!("{m:.1}")).collect();
+    let _ = writeln!(
+        md,
+        "\nMedian stage means: {}. Median normalised score: {}; over the separable set {} against a face ceiling of \
+         {} ({} subject(s) without measurable headroom: their oracle is not better than their better floor, so no \
+         score).\n",
+        medians.join(" / "),
+        two_places(r.median_normalised_score),
+        two_places(r.median_normalised_score_separable),
+        two_places(r.median_face_ceiling_score_separable),
+        r.subjects_without_headroom
+    );
+}
+
+/// Every learner's normalised score per subject, one column each, the primary first.
+fn side_by_side(md: &mut String, r: &StudyResults) {
+    let _ = writeln!(md, "## The learners side by side\n");
+    let mut header = format!("| subject | profile | face ceiling | {} (primary) |", learner_label(r));
+    let mut rule = String::from("|---|---|---|---|");
+    for (name, l) in &r.learners {
+        let _ = write!(header, " {name}: {} |", learner_label(l));
+        rule.push_str("---|");
+    }
+    let _ = writeln!(md, "{header}\n{rule}");
+    for (k, s) in r.subjects.iter().enumerate() {
+        let mut line = format!(
+            "| {} | {} | {} | {} |",
+            s.subject,
+            s.name,
+            two_places(s.face_ceiling_score),
+            score_with_interval(s)
+        );
+        for l in r.learners.values() {
+            let _ = write!(line, " {} |", l.subjects.get(k).map_or_else(|| "n/a".into(), score_with_interval));
+        }
+        let _ = writeln!(md, "{line}");
+    }
+    let mut line = format!(
+        "| separable median | | {} | {} |",
+        two_places(r.median_face_ceiling_score_separable),
+        two_places(r.median_normalised_score_separable)
+    );
+    for l in r.learners.values() {
+        let _ = write!(line, " {} |", two_places(l.median_normalised_score_separable));
+    }
+    let _ = writeln!(md, "{line}\n\nNormalised score after the last stage, with its interval.\n");
+}
+
+fn report_markdown(report: &Report<'_>) -> String {
+    let (study, r) = (report.study, report.results);
     let p = &study.file.protocol;
     let mut md = String::new();
     let _ = writeln!(md, "# Study `{}`\n", r.study);
+    let starts = report.orchestrator_starts.map_or_else(String::new, |n| format!("; {n} orchestrator start(s)"));
     let _ = writeln!(
         md,
         "{} subjects, {} training trials of {} decisions, {} evaluation trials of {} steps after each, {} steps/s, \
-         training on {:?}, evaluation on {:?}; timing {}; {} orchestrator start(s).\n",
+         training on {:?}, evaluation on {:?}; timing {}{starts}. Rewards are per 1000 steps; every interval is a 95% \
+         interval over {}; the normalised score is 0 at the better of always-human and always-autopilot and 1 at the \
+         oracle.\n",
         study.subjects.len(),
         p.training_trials,
         p.decisions_per_trial,
@@ -122,68 +267,53 @@ fn report_markdown(study: &Study, all: &OrchestratedResults) -> String {
         p.disturbance,
         p.evaluation_disturbance(),
         r.timing,
-        all.orchestrator_starts
+        intervals_over(r)
     );
-    let _ = writeln!(md, "## Table 1: mean evaluation reward per 1000 steps after each training stage\n");
-    let mut header = String::from("| subject | profile | AUC |");
-    let mut rule = String::from("|---|---|---|");
-    for i in 0..r.median_stage_means.len() {
-        let _ = write!(header, " stage {} |", i + 1);
-        rule.push_str("---|");
+    if !r.learners.is_empty() {
+        side_by_side(&mut md, r);
     }
-    header.push_str(" oracle | always human | always autopilot | random | normalised |");
-    rule.push_str("---|---|---|---|---|");
-    let _ = writeln!(md, "{header}\n{rule}");
-    for s in &r.subjects {
-        let mut line = format!("| {} | {} | {:.3} |", s.subject, s.name, s.separability_auc);
-        for (m, e) in s.stage_means.iter().zip(&s.stages) {
-            let _ = write!(line, " {m:.1} ± {:.1} |", e.ci95);
-        }
-        let _ = write!(
-            line,
-            " {:.1} | {:.1} | {:.1} | {:.1} | {} |",
-            s.oracle.mean,
-            s.always_human.mean,
-            s.always_autopilot.mean,
-            s.random.mean,
-            s.normalised_score.map_or_else(|| "n/a".into(), |v| format!("{v:.2}"))
-        );
-        let _ = writeln!(md, "{line}");
-    }
-    let medians: Vec<String> = r.median_stage_means.iter().map(|m| format!("{m:.1}")).collect();
     let _ = writeln!(
         md,
-        "\nMedian stage means: {}. Median normalised score: {} ({} subject(s) without measurable headroom: their \
-         oracle is not better than their better floor, so no score).\n",
-        medians.join(" / "),
-        r.median_normalised_score.map_or_else(|| "n/a".into(), |v| format!("{v:.2}")),
-        r.subjects_without_headroom
+        "## Table 1: {} (primary), mean evaluation reward per 1000 steps after each training stage\n",
+        learner_label(r)
     );
+    table_one(&mut md, r);
+    for (name, l) in &r.learners {
+        let _ = writeln!(md, "## Table 1: {name}, {}\n", learner_label(l));
+        table_one(&mut md, l);
+    }
     let _ = writeln!(
         md,
-        "![learning curves](plots/learning_curves.svg)\n\nLearning curves: the learner's mean over seeds with its \
-         95% interval as a band, every reference as a line (PNG beside each SVG in `plots/`).\n"
+        "![learning curves](plots/learning_curves.svg)\n\nLearning curves: each learner's mean with its 95% interval \
+         as a band (over what, in its legend; no band over fewer than three values), every reference as a line (PNG \
+         beside each SVG in `plots/`).\n"
     );
-    let _ = writeln!(md, "![normalised score against separability AUC](plots/score_vs_auc.svg)\n");
-    let _ =
-        writeln!(md, "## Sessions\n\n| subject | status | attempts | interrupted | stations |\n|---|---|---|---|---|");
-    for s in &all.sessions {
+    let _ = writeln!(md, "![normalised score against in-play AUC](plots/score_vs_auc.svg)\n");
+    if !report.sessions.is_empty() {
         let _ = writeln!(
             md,
-            "| {} | {:?} | {} | {} | {} |",
-            s.subject,
-            s.status,
-            s.attempts,
-            s.interrupted_attempts,
-            s.stations.join(", ")
+            "## Sessions\n\n| subject | status | attempts | interrupted | stations |\n|---|---|---|---|---|"
         );
+        for s in report.sessions {
+            let _ = writeln!(
+                md,
+                "| {} | {:?} | {} | {} | {} |",
+                s.subject,
+                s.status,
+                s.attempts,
+                s.interrupted_attempts,
+                s.stations.join(", ")
+            );
+        }
     }
-    for (i, job) in all.cross_subject.iter().enumerate() {
+    for (i, job) in report.cross_subject.iter().enumerate() {
         let _ = writeln!(
             md,
             "\n## Cross-subject job {}: {:?}\n\nA fresh agent per fold, {} offline gradient steps on the recorded \
-             transitions of its training subjects, frozen, flown on {} evaluation trials of each test subject. Cells: \
-             mean reward per 1000 steps (normalised score in brackets).\n",
+             transitions of its training subjects, frozen, flown on {} evaluation trials of each test subject, once per \
+             learner seed. Cells: mean reward per 1000 steps with its 95% interval over the seeds and the trials \
+             (normalised score in brackets, with its interval; `decides as` where every seed's agent gave every \
+             window to the same controller).\n",
             i + 1,
             job.kind,
             job.gradient_steps,
@@ -192,14 +322,17 @@ fn report_markdown(study: &Study, all: &OrchestratedResults) -> String {
         md.push_str(&matrix_markdown(job));
         let _ = writeln!(md, "\n![cross-subject job {}](plots/cross_subject_{}.svg)", i + 1, i + 1);
     }
-    let _ = writeln!(
-        md,
-        "\n## The data\n\nEvery stream of every session is in `recordings/sessions/<session>/<stream>.jsonl` \
-         (emotion, decision, transition, state, status, ack; one message per line, envelope included), the \
-         learner's in `recordings/learner/<agent>/`. One line loads one: `pandas.read_json(path, lines=True)` or \
-         `polars.read_ndjson(path)`. `state.json` is every session's attempts; `assignment.json` the recorded \
-         session order; `study.toml` the resolved study file."
-    );
+    let data = if report.orchestrator_starts.is_some() {
+        "Every stream of every session is in `recordings/sessions/<session>/<stream>.jsonl` (emotion, decision, \
+         transition, state, status, ack; one message per line, envelope included), the learner's in \
+         `recordings/learner/<agent>/`. One line loads one: `pandas.read_json(path, lines=True)` or \
+         `polars.read_ndjson(path)`. `state.json` is every session's attempts; `assignment.json` the recorded session \
+         order; `study.toml` the resolved study file."
+    } else {
+        "`results.json` holds every figure above (the primary learner's at the top level, the others' under \
+         `learners`), `study.toml` the resolved study file, `checkpoints/` the agents."
+    };
+    let _ = writeln!(md, "\n## The data\n\n{data}");
     md
 }
 
@@ -230,8 +363,14 @@ fn matrix_markdown(job: &JobReport) -> String {
         for t in &tests {
             match job.cells.iter().find(|c| &c.train == row && &c.test == t) {
                 Some(c) => {
-                    let score = c.normalised_score.map_or_else(|| "n/a".into(), |v| format!("{v:.2}"));
-                    let _ = write!(md, " {:.1} ({score}) |", c.mean);
+                    let score = match (c.normalised_score, c.normalised_score_ci95) {
+                        (Some(v), Some(ci)) => format!("{v:.2} ± {ci:.2}"),
+                        (Some(v), None) => format!("{v:.2}"),
+                        (None, _) => "no headroom".into(),
+                    };
+                    let mean = c.interval.as_ref().map_or_else(|| format!("{:.1}", c.mean), with_interval);
+                    let fixed = c.decides_like.as_deref().map_or_else(String::new, |f| format!("; decides as {f}"));
+                    let _ = write!(md, " {mean} ({score}{fixed}) |");
                 }
                 None => md.push_str(" |"),
             }

@@ -5,7 +5,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::record::SessionResult;
-use crate::subjects::baselines::{Estimate, ProfileBaselines, estimate};
+use crate::stats::{crossed, crossed_ratio};
+use crate::subjects::baselines::{Estimate, ProfileBaselines, Strategy, estimate};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SubjectResult {
@@ -27,9 +28,12 @@ pub struct SubjectResult {
     pub learner_seeds: Vec<u64>,
     /// Mean reward per evaluation trial after each training stage (mean over the seeds).
     pub stage_means: Vec<f64>,
-    /// Per stage, over the evaluation trials, each trial's reward the mean over the seeds.
+    /// The same for each learner seed, in `learner_seeds`' order.
+    #[serde(default)]
+    pub stage_means_by_seed: Vec<Vec<f64>>,
+    /// Per stage, the evaluation reward over the learner seeds and the evaluation trials.
     pub stages: Vec<Estimate>,
-    /// The last stage minus the first, paired by evaluation trial (seed means).
+    /// The last stage minus the first, paired by seed and evaluation trial.
     #[serde(default)]
     pub stage_rise: Option<Estimate>,
     pub oracle: Estimate,
@@ -50,13 +54,17 @@ pub struct SubjectResult {
     /// After the last stage, the mean over the seeds; `null` where the oracle is not measurably
     /// better than the better floor (see [`normalised`]).
     pub normalised_score: Option<f64>,
-    /// Half-width of its 95% interval over the seeds (`null` with one seed or no score).
+    /// Half-width of its 95% interval over the learner seeds and the evaluation trials
+    /// (`null` without a score, or with one seed and one trial).
     #[serde(default)]
     pub normalised_score_ci95: Option<f64>,
+    /// The same as an estimate that says what it is over.
+    #[serde(default)]
+    pub normalised_score_interval: Option<Estimate>,
     #[serde(default)]
     pub normalised_scores_by_seed: Vec<Option<f64>>,
-    /// The last stage's mean reward minus the better floor's, paired by trial, one value per
-    /// seed; the estimate is over the seeds.
+    /// The last stage's reward minus the better floor's, paired by trial, over the learner
+    /// seeds and the evaluation trials.
     #[serde(default)]
     pub advantage_over_floor: Option<Estimate>,
     pub normalised_stage_scores: Vec<Option<f64>>,
@@ -78,44 +86,52 @@ pub fn normalised(value: f64, baselines: &ProfileBaselines) -> Option<f64> {
     (span > 1e-9 && headroom.mean - headroom.ci95 > 0.0).then(|| (value - floor) / span)
 }
 
+/// The oracle's span over the better floor, the unit of the normalised score (`None` where
+/// [`normalised`] gives no score).
+fn normalised_span(baselines: &ProfileBaselines) -> Option<f64> {
+    let floor = baselines.always_human.mean.max(baselines.always_autopilot.mean);
+    normalised(baselines.oracle.mean, baselines).map(|_| baselines.oracle.mean - floor)
+}
+
 /// One run's result: [`merge_seeds`] of one.
 pub fn subject_result(session: &SessionResult, baselines: &ProfileBaselines, separable: bool) -> SubjectResult {
     merge_seeds(&[(0, session)], baselines, separable)
 }
 
 /// A subject's result over whole runs with different learner seeds, on the same evaluation
-/// trials: stage means and scores averaged over the seeds, intervals over the seeds for the
-/// score and the advantage, over the trials (seed means) for the stages.
+/// trials: stage means and scores averaged over the seeds, every interval over both the seeds
+/// and the trials ([`crossed`]: a seed's score on the study's few trials is itself an estimate).
 pub fn merge_seeds(runs: &[(u64, &SessionResult)], baselines: &ProfileBaselines, separable: bool) -> SubjectResult {
     let first = runs[0].1;
     let n = runs.len() as f64;
     let stages = first.stage_trial_rewards.len();
-    // Per stage, per trial: the mean over the seeds.
-    let seed_mean_trials: Vec<Vec<f64>> = (0..stages)
-        .map(|k| {
-            let trials = runs.iter().map(|(_, r)| r.stage_trial_rewards[k].len()).min().unwrap_or(0);
-            (0..trials).map(|i| runs.iter().map(|(_, r)| r.stage_trial_rewards[k][i]).sum::<f64>() / n).collect()
-        })
-        .collect();
+    // Per stage, the seeds x trials table of evaluation rewards.
+    let table = |k: usize| -> Vec<Vec<f64>> { runs.iter().map(|(_, r)| r.stage_trial_rewards[k].clone()).collect() };
+    let cells = |k: usize, f: &dyn Fn(usize, f64) -> f64| -> Vec<Vec<f64>> {
+        table(k).into_iter().map(|row| row.into_iter().enumerate().map(|(t, v)| f(t, v)).collect()).collect()
+    };
     let stage_means: Vec<f64> =
         (0..first.stage_means.len()).map(|k| runs.iter().map(|(_, r)| r.stage_means[k]).sum::<f64>() / n).collect();
     let normalised_stage_scores: Vec<Option<f64>> = stage_means.iter().map(|m| normalised(*m, baselines)).collect();
     let by_seed: Vec<Option<f64>> =
         runs.iter().map(|(_, r)| r.stage_means.last().and_then(|m| normalised(*m, baselines))).collect();
     let scores: Option<Vec<f64>> = by_seed.iter().copied().collect();
-    let floor = baselines.better_floor();
-    let advantages: Vec<f64> = runs
-        .iter()
-        .filter_map(|(_, r)| r.stage_trial_rewards.last())
-        .map(|last| {
-            let diffs: Vec<f64> = last.iter().zip(baselines.trials(floor)).map(|(l, f)| l - f).collect();
-            estimate(&diffs).mean
-        })
-        .collect();
+    let floor_trials = baselines.trials(baselines.better_floor()).to_vec();
+    let floor_of = |t: usize| floor_trials.get(t).copied().unwrap_or(f64::NAN);
+    let advantage = (stages >= 1).then(|| crossed(&cells(stages - 1, &|t, v| v - floor_of(t))));
+    let oracle_trials = baselines.trials(Strategy::Oracle).to_vec();
+    let score_interval = scores.as_ref().and(normalised_span(baselines)).map(|_| {
+        let room: Vec<f64> = oracle_trials.iter().enumerate().map(|(t, o)| o - floor_of(t)).collect();
+        let e = crossed_ratio(&cells(stages - 1, &|t, v| v - floor_of(t)), &room);
+        // The ratio is the seeds' mean score up to rounding; keep the point figure the seeds
+        // give, bit for bit.
+        Estimate { mean: scores.as_ref().map_or(e.mean, |s| estimate(s).mean), ..e }
+    });
     let stage_rise = (stages >= 2).then(|| {
-        let diffs: Vec<f64> =
-            seed_mean_trials[stages - 1].iter().zip(&seed_mean_trials[0]).map(|(l, f)| l - f).collect();
-        estimate(&diffs)
+        let (last, first) = (table(stages - 1), table(0));
+        let diffs: Vec<Vec<f64>> =
+            last.iter().zip(&first).map(|(l, f)| l.iter().zip(f).map(|(a, b)| a - b).collect()).collect();
+        crossed(&diffs)
     });
     let mean_of = |f: &dyn Fn(&SessionResult) -> f64| runs.iter().map(|(_, r)| f(r)).sum::<f64>() / n;
     let training_rewards = (0..first.training_rewards.len())
@@ -130,7 +146,8 @@ pub fn merge_seeds(runs: &[(u64, &SessionResult)], baselines: &ProfileBaselines,
         in_play_auc: baselines.in_play_auc,
         separable,
         learner_seeds: runs.iter().map(|(seed, _)| *seed).collect(),
-        stages: seed_mean_trials.iter().map(|r| estimate(r)).collect(),
+        stages: (0..stages).map(|k| crossed(&table(k))).collect(),
+        stage_means_by_seed: runs.iter().map(|(_, r)| r.stage_means.clone()).collect(),
         stage_rise,
         stage_means,
         oracle: baselines.oracle.clone(),
@@ -142,9 +159,10 @@ pub fn merge_seeds(runs: &[(u64, &SessionResult)], baselines: &ProfileBaselines,
         face_ceiling_score: normalised(baselines.face_ceiling.mean, baselines),
         oracle_headroom: baselines.oracle_headroom(),
         normalised_score: scores.as_ref().map(|s| estimate(s).mean),
-        normalised_score_ci95: scores.as_ref().filter(|s| s.len() > 1).map(|s| estimate(s).ci95),
+        normalised_score_ci95: score_interval.as_ref().map(|e| e.ci95).filter(|c| c.is_finite()),
+        normalised_score_interval: score_interval,
         normalised_scores_by_seed: by_seed,
-        advantage_over_floor: Some(estimate(&advantages)),
+        advantage_over_floor: advantage,
         normalised_stage_scores,
         training_rewards,
         human_decision_fraction: mean_of(&|r| r.human_decisions as f64 / r.decisions.max(1) as f64),
@@ -196,6 +214,40 @@ pub struct StudyResults {
     pub out_dir: Option<String>,
     /// What the learner was offered (received, accepted, duplicates, rejected by reason).
     pub learner: serde_json::Value,
+    /// What the primary learner was paid (`[learner] learning_signal`), and the potential it was
+    /// shaped with (its fingerprint and the command that made it).
+    #[serde(default)]
+    pub learning_signal: Option<LearningSignalProvenance>,
+    /// The study's other learners (`[learners.NAME]`), each with every key above, on the same
+    /// subjects and evaluation trials.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub learners: std::collections::BTreeMap<String, StudyResults>,
+}
+
+/// Where a result's learning signal came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LearningSignalProvenance {
+    pub learning_signal: crate::learning_signal::LearningSignal,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub autopilot_step_price: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub potential_fingerprint: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub potential_command: Option<String>,
+}
+
+impl LearningSignalProvenance {
+    pub fn of(study: &crate::study::Study) -> Self {
+        use crate::learning_signal::LearningSignal;
+        let l = &study.file.learner;
+        let shaped = (l.learning_signal == LearningSignal::PotentialShaped).then_some(()).and(study.potential.as_ref());
+        Self {
+            learning_signal: l.learning_signal,
+            autopilot_step_price: (l.learning_signal == LearningSignal::TimePriced).then_some(l.autopilot_step_price),
+            potential_fingerprint: shaped.map(|p| p.fingerprint()),
+            potential_command: shaped.map(|p| p.provenance.command.clone()),
+        }
+    }
 }
 
 impl StudyResults {
@@ -220,7 +272,29 @@ impl StudyResults {
             wall_s: 0.0,
             out_dir: None,
             learner: serde_json::Value::Null,
+            learning_signal: None,
+            learners: std::collections::BTreeMap::new(),
         }
+    }
+
+    /// Every learner's [`Self::table`], named by what it was paid, and what the numbers are.
+    pub fn tables(&self) -> String {
+        let name = |r: &StudyResults| r.learning_signal.as_ref().map_or("learner", |p| p.learning_signal.name());
+        let mut out = String::new();
+        if !self.learners.is_empty() {
+            out.push_str(&format!("primary learner: {}\n", name(self)));
+        }
+        out.push_str(&self.table());
+        for (learner, r) in &self.learners {
+            out.push_str(&format!("\nlearner `{learner}`: {}\n{}", name(r), r.table()));
+        }
+        out.push_str(&format!(
+            "mean reward per 1000-step evaluation trial; normalised: 0 = the better of always-human and \
+             always-autopilot, 1 = the oracle. {:.0} s. Results in {}\n",
+            self.wall_s,
+            self.out_dir.as_deref().unwrap_or("-")
+        ));
+        out
     }
 
     /// The paper's Table 1 per subject, beside the baselines, as text.

@@ -63,32 +63,63 @@ fn subject_baselines(study: &Study, k: usize) -> Result<ProfileBaselines, StudyR
     profile_baselines(&s.profile, &autopilot, &settings, auc).map_err(|e| fail(e.to_string()))
 }
 
-/// One learner seed's run: the seed's index, and the study with that seed as its only one.
-pub type SeedRunner<'a, T, E> = dyn Fn(usize, &Study) -> Result<(Vec<SessionResult>, T), E> + Sync + 'a;
+/// Which whole run of a study a job is: one learner's (`None`: the primary `[learner]`, else a
+/// `[learners.NAME]`) run with one of the learner seeds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SeedRun<'a> {
+    pub learner: Option<&'a str>,
+    pub seed_index: usize,
+}
+
+impl SeedRun<'_> {
+    /// The primary learner's first seed: the run whose recording, metrics and learner counts a
+    /// study run reports.
+    pub fn is_first(&self) -> bool {
+        self.learner.is_none() && self.seed_index == 0
+    }
+}
+
+/// One learner seed's run: which run it is, and the study with that learner and seed as its
+/// only ones.
+pub type SeedRunner<'a, T, E> = dyn Fn(SeedRun<'_>, &Study) -> Result<(Vec<SessionResult>, T), E> + Sync + 'a;
 
 /// The independent parts of a study run, in the order the workers take them: the seeds first
-/// (the longest), then each subject's baselines.
+/// (the longest; the primary learner's, then each compared learner's), then each subject's
+/// baselines.
 enum Job {
-    Seed(usize),
+    /// A learner (its index in `learner_studies`) with one seed.
+    Seed(usize, usize),
     Baselines(usize),
 }
 
 enum Done<T, E> {
-    Seed(usize, Result<(Vec<SessionResult>, T), E>),
+    Seed(usize, usize, Result<(Vec<SessionResult>, T), E>),
     Baselines(usize, Box<Result<ProfileBaselines, StudyRunError>>),
 }
 
-/// Runs the study once per learner seed through `run_seed` and every subject's baselines,
-/// `threads` jobs at a time (one thread: one after another); returns the merged results and
-/// each seed's extra output `T` in seed order. The numbers do not depend on `threads`. The
-/// results' wall time is the caller's to fill in.
+/// The study once for each of its learners: the primary first, then `[learners.*]` by name.
+fn learner_studies(study: &Study) -> Vec<(Option<String>, Study)> {
+    std::iter::once((None, study.clone()))
+        .chain(study.compared.iter().filter_map(|(name, _)| study.with_learner(name).map(|s| (Some(name.clone()), s))))
+        .collect()
+}
+
+/// Runs the study once per learner and learner seed through `run_seed`, and every subject's
+/// baselines, `threads` jobs at a time (one thread: one after another); returns the merged
+/// results (the compared learners' under `learners`) and each run's extra output `T`, the
+/// primary learner's seeds first in seed order, then each compared learner's. The numbers do
+/// not depend on `threads`. The results' wall time is the caller's to fill in.
 pub fn run_study<T: Send, E: Send + From<StudyRunError>>(
     study: &Study,
     threads: usize,
     run_seed: &SeedRunner<'_, T, E>,
 ) -> Result<(StudyResults, Vec<T>), E> {
-    let seeds = study.learner_seeds();
-    let jobs: Vec<Job> = (0..seeds.len()).map(Job::Seed).chain((0..study.subjects.len()).map(Job::Baselines)).collect();
+    let learners = learner_studies(study);
+    let seeds: Vec<Vec<u64>> = learners.iter().map(|(_, s)| s.learner_seeds()).collect();
+    let jobs: Vec<Job> = (0..learners.len())
+        .flat_map(|l| (0..seeds[l].len()).map(move |i| Job::Seed(l, i)))
+        .chain((0..study.subjects.len()).map(Job::Baselines))
+        .collect();
     let next = AtomicUsize::new(0);
     let done: Vec<Done<T, E>> = std::thread::scope(|scope| {
         let workers: Vec<_> = (0..threads.clamp(1, jobs.len().max(1)))
@@ -100,7 +131,11 @@ pub fn run_study<T: Send, E: Send + From<StudyRunError>>(
                     let mut done = Vec::new();
                     while let Some(job) = jobs.get(next.fetch_add(1, Ordering::Relaxed)) {
                         done.push(match *job {
-                            Job::Seed(i) => Done::Seed(i, run_seed(i, &study.with_learner_seed(seeds[i]))),
+                            Job::Seed(l, i) => {
+                                let (name, learner_study) = &learners[l];
+                                let run = SeedRun { learner: name.as_deref(), seed_index: i };
+                                Done::Seed(l, i, run_seed(run, &learner_study.with_learner_seed(seeds[l][i])))
+                            }
                             Job::Baselines(k) => Done::Baselines(k, Box::new(subject_baselines(study, k))),
                         });
                     }
@@ -117,16 +152,27 @@ pub fn run_study<T: Send, E: Send + From<StudyRunError>>(
     let (mut runs, mut baselines) = (Vec::new(), Vec::new());
     for job in done {
         match job {
-            Done::Seed(i, run) => runs.push((i, run)),
+            Done::Seed(l, i, run) => runs.push(((l, i), run)),
             Done::Baselines(k, b) => baselines.push((k, b)),
         }
     }
-    runs.sort_by_key(|(i, _)| *i);
+    runs.sort_by_key(|(key, _)| *key);
     baselines.sort_by_key(|(k, _)| *k);
-    let runs = runs.into_iter().map(|(_, run)| run).collect::<Result<Vec<_>, E>>()?;
+    let runs = runs.into_iter().map(|(key, run)| run.map(|r| (key.0, r))).collect::<Result<Vec<_>, E>>()?;
     let baselines = baselines.into_iter().map(|(_, b)| *b).collect::<Result<Vec<_>, _>>()?;
-    let (sessions, extras): (Vec<_>, Vec<_>) = runs.into_iter().unzip();
-    Ok((study_results(study, &seeds, &sessions, &baselines), extras))
+    let mut extras = Vec::new();
+    let mut by_learner: Vec<Vec<Vec<SessionResult>>> = (0..learners.len()).map(|_| Vec::new()).collect();
+    for (l, (sessions, extra)) in runs {
+        by_learner[l].push(sessions);
+        extras.push(extra);
+    }
+    let mut results = study_results(study, &seeds[0], &by_learner[0], &baselines);
+    for (((name, learner_study), sessions), seeds) in learners.iter().zip(&by_learner).zip(&seeds).skip(1) {
+        if let Some(name) = name {
+            results.learners.insert(name.clone(), study_results(learner_study, seeds, sessions, &baselines));
+        }
+    }
+    Ok((results, extras))
 }
 
 /// Each subject's sessions merged over the seeds (`sessions[seed][subject]`, subjects in the
@@ -148,5 +194,7 @@ pub fn study_results(
         })
         .collect();
     let timing = format!("{:?}", study.file.study.timing).to_lowercase();
-    StudyResults::new(study.id(), &timing, subjects)
+    let mut results = StudyResults::new(study.id(), &timing, subjects);
+    results.learning_signal = Some(crate::results::LearningSignalProvenance::of(study));
+    results
 }

@@ -207,7 +207,8 @@ impl<L: StationLink> Session<'_, L> {
     }
 
     /// One window of `steps` steps; the autopilot flies when `autopilot_flies` or the emotion
-    /// sample is stale. Returns the window's summed standard reward.
+    /// sample is stale. Returns the window's summed standard reward and the steps the autopilot
+    /// flew.
     #[allow(clippy::too_many_arguments)]
     fn window(
         &mut self,
@@ -218,10 +219,11 @@ impl<L: StationLink> Session<'_, L> {
         trial_index: u32,
         trial_reward: &mut f64,
         pacer: &mut Pacer,
-    ) -> Result<f64, StationError> {
+    ) -> Result<(f64, u32), StationError> {
         let stale_limit = self.study.file.station.stale_emotion_s;
         let state_period = u64::from(self.study.file.station.game_state_period_steps);
         let mut total = 0.0;
+        let mut autopilot_steps = 0;
         for _ in 0..steps {
             let stale = self.emotion(trial).1 > stale_limit;
             if stale != self.status.stale_emotion {
@@ -232,6 +234,7 @@ impl<L: StationLink> Session<'_, L> {
                 self.status.stale_steps_total += 1;
             }
             let autopilot = autopilot_flies || stale;
+            autopilot_steps += u32::from(autopilot);
             if let Some(at) = self.decided_at.take()
                 && self.decision_ms.len() < MAX_LATENCY_SAMPLES
             {
@@ -274,7 +277,12 @@ impl<L: StationLink> Session<'_, L> {
             }
             pacer.tick();
         }
-        Ok(total)
+        Ok((total, autopilot_steps))
+    }
+
+    /// The lander potential of the game now (0 when the study has none).
+    fn potential(&self, trial: &BlendingTrial) -> f64 {
+        self.study.potential.as_ref().map_or(0.0, |p| p.value(&trial.lander_obs()))
     }
 
     fn trial_steps(&self, phase: &str) -> u64 {
@@ -594,7 +602,9 @@ impl<L: StationLink> Session<'_, L> {
         self.unpublished_decision = Some(decision);
         result.decisions += 1;
         result.human_decisions += u64::from(human);
-        let reward = self.window(trial, period, !human, "training", t, trial_reward, pacer)?;
+        let potential_start = self.potential(trial);
+        let disturbed = trial.disturbed();
+        let (reward, autopilot_steps) = self.window(trial, period, !human, "training", t, trial_reward, pacer)?;
         self.link.publish_transition(TransitionBody {
             agent: self.subject.agent.clone(),
             decision_index: index,
@@ -606,6 +616,10 @@ impl<L: StationLink> Session<'_, L> {
             terminated: false,
             truncated: u64::from(d) + 1 == dpt,
             partial_trial: false,
+            autopilot_steps,
+            potential_start,
+            potential_end: self.potential(trial),
+            disturbed,
         })
     }
 
@@ -650,7 +664,7 @@ fn evaluate<L: StationLink>(s: &mut Session<'_, L>, pacer: &mut Pacer, stage: u3
             s.decided_at = Some(Instant::now());
             let human = action.first().copied().unwrap_or(0.0) > 0.0;
             let mut running = total;
-            total += s.window(&mut trial, steps, !human, "evaluation", stage, &mut running, pacer)?;
+            total += s.window(&mut trial, steps, !human, "evaluation", stage, &mut running, pacer)?.0;
             done += steps;
         }
         rewards.push(total * 1000.0 / f64::from(p.evaluation_trial_steps));

@@ -17,7 +17,12 @@
 //!              # resend_after_s, resend_max_interval_s, final_ack_timeout_s
 //! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
 //!              # reward_scale, learning_starts_transitions, seed, seeds, torch_threads, device,
-//!              # checkpoint_period_s, action_space = "continuous" | "binary"
+//!              # checkpoint_period_s, action_space = "continuous" | "binary", learning_signal =
+//!              # "potential_shaped" | "window_reward" | "time_priced" | "disturbance_label",
+//!              # autopilot_step_price, potential_file, initial_temperature, critics,
+//!              # bootstrap_critics, deviation_pessimism
+//! [learners.NAME] # a learner run beside [learner] on the same trials: any [learner] field,
+//!              # the rest inherited (`[learners.paper]` in studies/paper.toml is the paper's)
 //! [orchestrator] # on_station_loss = "reschedule" | "mark_interrupted", max_attempts,
 //!              # poll_period_s, station_lost_after_s, session_order = "file" | "counterbalanced",
 //!              # shutdown_learner_at_end
@@ -38,6 +43,8 @@ use blendlab_env::DisturbanceKind;
 use blendlab_env::rng::Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::learning_signal::LearningSignal;
+use crate::learning_signal::potential::LanderPotential;
 use crate::protocol::valid_id;
 use crate::subjects::{SubjectProfile, builtin_profiles, load_profiles};
 
@@ -220,23 +227,52 @@ pub struct LearnerSection {
     /// `continuous`: the paper's one-dimensional squashed-Gaussian action, the human flying when
     /// it is above zero; `binary`: SAC for discrete actions over the same two choices.
     pub action_space: ActionSpace,
+    /// SAC's temperature before it tunes itself (SB3's 1.0): how much the agent's first
+    /// decisions weigh keeping both choices open against what the critics say.
+    pub initial_temperature: f64,
+    /// Critics in SAC's ensemble (2: SB3's twin critics; more: REDQ, the target's minimum over a
+    /// random two of them).
+    pub critics: u32,
+    /// Each critic fits its own bootstrap resample of the replay, so that their spread says how
+    /// well the data pins a value down.
+    pub bootstrap_critics: bool,
+    /// Binary: the agent gives the person a window only where the critics' advantage of doing so,
+    /// less this many of its standard deviations over the critics, is above zero: it leaves the
+    /// autopilot, the safe controller, only where the data shows the person is better (safe
+    /// policy improvement; 0: SAC's own rule).
+    pub deviation_pessimism: f64,
+    /// What a decision is paid (`core/src/learning_signal`): `potential_shaped` (the platform's:
+    /// the window's reward plus the change in the lander potential over it), `window_reward`
+    /// (the paper's: the window's summed standard reward) or `time_priced` (the window's reward
+    /// less `autopilot_step_price` per step the autopilot flew).
+    pub learning_signal: LearningSignal,
+    /// `time_priced`: standard reward charged for every step the autopilot flies.
+    pub autopilot_step_price: f64,
+    /// `potential_shaped`: the potential (`blendlab subjects fit-potential`), relative to the
+    /// study file; absent, the built-in one (10 steps/s, the default fog, 50-step decisions).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub potential_file: Option<PathBuf>,
 }
 
 impl Default for LearnerSection {
     fn default() -> Self {
-        // Chosen with `orchestrator/examples/learner_tune.rs` on the tuning profiles and seeds
-        // (3 learner seeds each, median last-stage normalised score): a small network, a high
-        // update-to-data ratio (360 transitions per subject are all the data there is) and a
-        // short horizon (a window's consequences are mostly inside it). Measured: learning
-        // starts after 60 transitions 0.21, after 20 0.70, after 10 0.58; gamma 0 0.12, 0.9 0.20;
-        // reward scale 0.003 0.30; 5 gradient steps per transition 0.22 (0.61 with a start at
-        // 20); a [32, 32] network 0.38 (0.64); 2000 offline steps 0.24. 5 gradient steps per
-        // transition it is: within the tuning runs' noise of 20, and a quarter of the learner's
-        // time, which keeps the demo's five seeds of six subjects under 5 minutes on 2 cores.
-        // The paper's continuous action stays: on the tuning set (5 seeds, 20 evaluation trials)
-        // the binary action space scored within noise of it (0.36-0.46 against 0.31-0.42), as did
-        // REDQ critics, an initial temperature of 0.05-0.1, gamma 0.8-0.9, n-step returns,
-        // centred-log-ratio inputs and critics that also read the lander and the fog.
+        // The platform's learner, chosen with `orchestrator/examples/learner_tune.rs` on the
+        // tuning profiles and seeds only (`core/profiles/tuning.json`: four faces unlike every
+        // shipped one, tune-blank among them, a face that shows almost nothing), 10 learner
+        // seeds and 20 evaluation trials per option; the table and its commands are in the
+        // README's "Choosing the learner". The paper's window reward scores a median 0.28 over
+        // the three tuning faces with a signal; the potential-shaped reward 0.72-0.80 with the
+        // paper's continuous SAC or the binary one, but every learner that reads a face at even
+        // odds harms tune-blank (-0.32 to -0.48, the true labels' reader -0.32): a face that
+        // says nothing must leave the autopilot flying. Bootstrapped critics with a deviation
+        // pessimism of 0.5 do (tune-blank -0.06 +- 0.11) at a median of 0.66 (1.0: 0.35, too
+        // timid; 0.25-0.4 harm tune-blank more). A 10-critic ensemble (REDQ's target, the
+        // minimum over a random two) to measure the spread on; gamma, the network, the update
+        // ratio, the batch and the learning start are issue 19's (measured then under the window
+        // reward: learning starts after 60 transitions 0.21, after 20 0.70, after 10 0.58; gamma
+        // 0 0.12, 0.9 0.20; a [32, 32] network 0.38; 2000 offline steps 0.24); under the shaped
+        // reward gamma 0.9 (0.63) and 0 (0.69, pessimism 0.5, temperature 0.2), [32, 32], 100
+        // offline steps and 2 gradient steps per transition stayed within noise.
         Self {
             hidden: vec![64, 64],
             gradient_steps_per_transition: 5,
@@ -250,7 +286,14 @@ impl Default for LearnerSection {
             torch_threads: 1,
             device: "cpu".into(),
             checkpoint_period_s: 2.0,
-            action_space: ActionSpace::Continuous,
+            action_space: ActionSpace::Binary,
+            initial_temperature: 0.1,
+            critics: 10,
+            bootstrap_critics: true,
+            deviation_pessimism: 0.5,
+            learning_signal: LearningSignal::PotentialShaped,
+            autopilot_step_price: 0.3,
+            potential_file: None,
         }
     }
 }
@@ -364,6 +407,12 @@ pub struct StudyFile {
     pub station: StationSection,
     #[serde(default)]
     pub learner: LearnerSection,
+    /// Learners run beside the primary one on the same subjects and evaluation trials, by name:
+    /// each table changes only the `[learner]` fields it names (`[learners.paper]` with
+    /// `learning_signal = "window_reward"` is the paper's learner). Their results are under
+    /// `learners.<name>`; a study with none runs `[learner]` alone.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub learners: std::collections::BTreeMap<String, toml::Table>,
     /// Extra profiles (the JSON format of `orchestrator/src/subjects/mod.rs`), relative to the
     /// study file.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -410,6 +459,11 @@ pub struct Study {
     pub subjects: Vec<ResolvedSubject>,
     /// Where it was read from (for messages).
     pub source: String,
+    /// The learners of `[learners.*]`, each `[learner]` with its table's fields, by name.
+    pub compared: Vec<(String, LearnerSection)>,
+    /// The lander potential the stations compute and `potential_shaped` learners are paid by;
+    /// loaded when any of the study's learners uses it.
+    pub potential: Option<std::sync::Arc<LanderPotential>>,
 }
 
 /// Trial seeds of the evaluation blocks: the same ten trials for every subject and stage, and
@@ -439,6 +493,73 @@ impl Study {
         study.file.learner.seed = seed;
         study.file.learner.seeds.clear();
         study
+    }
+
+    /// Whole runs a study in one process makes: every learner's seeds, compared ones included.
+    pub fn learner_runs(&self) -> usize {
+        self.learner_seeds().len()
+            + self
+                .compared
+                .iter()
+                .filter_map(|(name, _)| self.with_learner(name))
+                .map(|s| s.learner_seeds().len())
+                .sum::<usize>()
+    }
+
+    /// The settings a run uses, in one paragraph for the terminal before it starts.
+    pub fn describe(&self) -> String {
+        let p = &self.file.protocol;
+        let l = &self.file.learner;
+        let mut text = format!(
+            "study {} from {}: {} subjects, {:?} timing; {} training trials x {} decisions of {} steps at {} steps/s, \
+             {} offline gradient steps after each, evaluation {} x {} steps; SAC {:?} ({:?} actions, {} critics), {} \
+             gradient steps per transition, batch {}, gamma {}, reward scale {}, learning starts after {}, lr {}, {} \
+             torch thread(s) on {}; paid by {}, seeds {:?}",
+            self.id(),
+            self.source,
+            self.subjects.len(),
+            self.file.study.timing,
+            p.training_trials,
+            p.decisions_per_trial,
+            p.decision_period_steps,
+            p.steps_per_s,
+            p.offline_gradient_steps,
+            p.evaluation_trials,
+            p.evaluation_trial_steps,
+            l.hidden,
+            l.action_space,
+            l.critics,
+            l.gradient_steps_per_transition,
+            l.batch_size,
+            l.gamma,
+            l.reward_scale,
+            l.learning_starts_transitions,
+            l.learning_rate,
+            l.torch_threads,
+            l.device,
+            l.learning_signal.name(),
+            self.learner_seeds(),
+        );
+        for (name, section) in &self.compared {
+            text.push_str(&format!(
+                "; beside it `{name}`: paid by {}, {:?} actions, {} critics",
+                section.learning_signal.name(),
+                section.action_space,
+                section.critics
+            ));
+        }
+        text
+    }
+
+    /// This study with the compared learner `name` as its only learner (`None` when it has no
+    /// such learner).
+    pub fn with_learner(&self, name: &str) -> Option<Self> {
+        let (_, section) = self.compared.iter().find(|(n, _)| n == name)?;
+        let mut study = self.clone();
+        study.file.learner = section.clone();
+        study.file.learners.clear();
+        study.compared.clear();
+        Some(study)
     }
 
     /// The seed of the references' tuning trials (the face reader of `face_ceiling`): a stream
@@ -502,8 +623,90 @@ impl Study {
         let profiles = profiles_for(&file, base_dir, &here)?;
         let subjects = resolve_subjects(&file, &profiles, &here)?;
         check_cross_subject_jobs(&file, &subjects, &here)?;
-        Ok(Self { file, subjects, source: source.into() })
+        let compared = resolve_compared_learners(&file, &here)?;
+        let potential = load_potential(&file, &compared, base_dir, &here)?;
+        Ok(Self { file, subjects, source: source.into(), compared, potential })
     }
+}
+
+/// Each `[learners.NAME]` table over `[learner]`, checked as `[learner]` is.
+fn resolve_compared_learners(
+    file: &StudyFile,
+    here: &Locator<'_>,
+) -> Result<Vec<(String, LearnerSection)>, StudyError> {
+    let mut compared = Vec::new();
+    for (name, table) in &file.learners {
+        let at = here.line_for(&format!("[learners.{name}]"), 0);
+        if !valid_id(name) {
+            return Err(here.at(at, format!("learner name `{name}` is not 1-64 of A-Z a-z 0-9 _ -")));
+        }
+        let mut merged = toml::Table::try_from(&file.learner)
+            .map_err(|e| here.at(at.clone(), format!("[learner] as a table: {e}")))?;
+        merged.extend(table.clone());
+        let section: LearnerSection = toml::Value::Table(merged)
+            .try_into()
+            .map_err(|e: toml::de::Error| here.at(at.clone(), format!("[learners.{name}]: {}", e.message())))?;
+        let mut check = file.clone();
+        check.learner = section.clone();
+        check_numbers(&check)
+            .map_err(|(field, reason)| here.at(at.clone(), format!("[learners.{name}] `{field}` {reason}")))?;
+        compared.push((name.clone(), section));
+    }
+    Ok(compared)
+}
+
+/// The potential of any `potential_shaped` learner of the study, checked against the study it
+/// is to value: fitted at the study's rate, under its disturbance and decision period.
+fn load_potential(
+    file: &StudyFile,
+    compared: &[(String, LearnerSection)],
+    base_dir: Option<&Path>,
+    here: &Locator<'_>,
+) -> Result<Option<std::sync::Arc<LanderPotential>>, StudyError> {
+    let learners = std::iter::once(&file.learner).chain(compared.iter().map(|(_, l)| l));
+    let shaped: Vec<&LearnerSection> =
+        learners.filter(|l| l.learning_signal == LearningSignal::PotentialShaped).collect();
+    let Some(first) = shaped.first() else { return Ok(None) };
+    let at = || here.line_for("potential_file", 0).or_else(|| here.line_for("learning_signal", 0));
+    if shaped.iter().any(|l| l.potential_file != first.potential_file) {
+        return Err(here.at(at(), "every potential_shaped learner of a study must use the same potential_file".into()));
+    }
+    let p = &file.protocol;
+    let (rate, kind, period) = (p.steps_per_s, p.disturbance.kind(), p.decision_period_steps);
+    let fit_hint =
+        format!("fit one with `blendlab subjects fit-potential --steps-per-s {rate}` and name it in `potential_file`");
+    let potential = match &first.potential_file {
+        None => LanderPotential::builtin_for(rate, kind, period)
+            .map_err(|e| here.at(at(), e.to_string()))?
+            .ok_or_else(|| {
+                here.at(
+                    at(),
+                    format!(
+                        "learning_signal = \"potential_shaped\" needs a potential fitted for this study ({rate} steps/s, \
+                         {kind:?}, {period}-step decisions) and none is built in; {fit_hint}"
+                    ),
+                )
+            })?,
+        Some(path) => {
+            let path = match base_dir {
+                Some(dir) if path.is_relative() => dir.join(path),
+                _ => path.clone(),
+            };
+            let potential = LanderPotential::load(&path).map_err(|e| here.at(at(), e.to_string()))?;
+            if let Some(why) = potential.fits(rate, kind, period) {
+                return Err(here.at(
+                    at(),
+                    format!(
+                        "learning_signal = \"potential_shaped\" needs a potential fitted for this study: {} was fitted at \
+                         {why}; {fit_hint}",
+                        path.display()
+                    ),
+                ));
+            }
+            potential
+        }
+    };
+    Ok(Some(std::sync::Arc::new(potential)))
 }
 
 /// Where in a study file's text a finding is, for errors that name file and line.
@@ -711,6 +914,31 @@ fn check_numbers(file: &StudyFile) -> Result<(), (&'static str, String)> {
     if file.learner.hidden.is_empty() || file.learner.hidden.iter().any(|h| *h <= 0 || *h > 4096) {
         return Err(("hidden", format!("must be 1-4096 units per layer, not {:?}", file.learner.hidden)));
     }
+    if !(file.learner.initial_temperature.is_finite() && file.learner.initial_temperature > 0.0) {
+        return Err((
+            "initial_temperature",
+            format!("must be a positive number, not {}", file.learner.initial_temperature),
+        ));
+    }
+    if !(2..=32).contains(&file.learner.critics) {
+        return Err(("critics", format!("must be 2-32, not {}", file.learner.critics)));
+    }
+    let pessimism = file.learner.deviation_pessimism;
+    if !(pessimism.is_finite() && pessimism >= 0.0) {
+        return Err(("deviation_pessimism", format!("must be 0 or more, not {pessimism}")));
+    }
+    if pessimism > 0.0 && (file.learner.action_space != ActionSpace::Binary || file.learner.critics < 3) {
+        return Err((
+            "deviation_pessimism",
+            format!(
+                "is {pessimism} (a compared learner inherits [learner]'s) and needs action_space = \"binary\" and at \
+                 least 3 critics: set deviation_pessimism = 0 or choose both"
+            ),
+        ));
+    }
+    if !(file.learner.autopilot_step_price.is_finite() && file.learner.autopilot_step_price >= 0.0) {
+        return Err(("autopilot_step_price", format!("must be 0 or more, not {}", file.learner.autopilot_step_price)));
+    }
     if file.learner.torch_threads < 1 {
         return Err(("torch_threads", "must be at least 1".into()));
     }
@@ -731,6 +959,53 @@ mod tests {
         let again = Study::parse(&study.resolved_toml(), "resolved", None).expect("resolved file parses");
         assert_eq!(again.file, study.file);
         assert_eq!(again.subjects, study.subjects);
+    }
+
+    #[test]
+    fn compared_learners_change_only_the_fields_they_name() {
+        let base = "[study]\nid = \"x\"\n\n[learner]\ngamma = 0.7\nseeds = [1, 2, 3]\n\n\
+                    [learners.paper]\nlearning_signal = \"window_reward\"\nseeds = [4]\n\n\
+                    [[subjects]]\nid = \"a\"\nprofile = \"expressive\"\n";
+        let study = Study::parse(base, "ok.toml", None).expect("a study with a compared learner");
+        assert_eq!(study.file.learner.learning_signal, LearningSignal::PotentialShaped);
+        assert!(study.potential.is_some(), "the primary learner is shaped: the potential is loaded");
+        let paper = study.with_learner("paper").expect("paper");
+        assert_eq!(paper.file.learner.learning_signal, LearningSignal::WindowReward);
+        assert_eq!(paper.file.learner.gamma, 0.7, "inherited from [learner]");
+        assert_eq!(paper.learner_seeds(), vec![4]);
+        assert!(paper.compared.is_empty() && study.with_learner("nobody").is_none());
+        let again = Study::parse(&study.resolved_toml(), "resolved", None).expect("the resolved file parses");
+        assert_eq!(again.compared, study.compared);
+
+        let e = error(&base.replace("seeds = [4]", "gama = 0.9"));
+        assert!(e.starts_with("bad.toml:8:") && e.contains("unknown field `gama`"), "{e}");
+        let e = error(&base.replace("seeds = [4]", "gamma = 1.5"));
+        assert!(e.starts_with("bad.toml:8:") && e.contains("[learners.paper] `gamma`"), "{e}");
+        let e = error(&base.replace("[learners.paper]", "[learners.\"a b\"]"));
+        assert!(e.contains("learner name `a b`"), "{e}");
+    }
+
+    #[test]
+    fn a_shaped_learner_needs_a_potential_fitted_for_its_study() {
+        let base = "[study]\nid = \"x\"\n\n[protocol]\nsteps_per_s = 20.0\n\n\
+                    [[subjects]]\nid = \"a\"\nprofile = \"expressive\"\n";
+        let e = error(base);
+        assert!(e.contains("(20 steps/s, Fog, 50-step decisions) and none is built in"), "{e}");
+        assert!(e.contains("fit-potential --steps-per-s 20"), "{e}");
+        for rate in [10.0, 50.0] {
+            let at = base.replace("20.0", &format!("{rate:.1}"));
+            let study = Study::parse(&at, "ok.toml", None).expect("a built-in potential at this rate");
+            assert_eq!(study.potential.as_ref().map(|p| p.fitted_for.steps_per_s), Some(rate));
+        }
+        let paper = base.replace("[[subjects]]", "[learner]\nlearning_signal = \"window_reward\"\n\n[[subjects]]");
+        let study = Study::parse(&paper, "ok.toml", None).expect("the paper's learner needs no potential");
+        assert!(study.potential.is_none());
+        let e = error(
+            &paper
+                .replace("\"window_reward\"", "\"window_reward\"\npotential_file = \"/nope.json\"")
+                .replace("learning_signal = \"window_reward\"", "learning_signal = \"potential_shaped\""),
+        );
+        assert!(e.contains("/nope.json") && e.contains("cannot read"), "{e}");
     }
 
     #[test]

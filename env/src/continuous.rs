@@ -41,6 +41,11 @@ impl ContinuousPlay {
         &self.lander
     }
 
+    /// The rest of play in clear weather ([`LunarLander::clear_disturbances`]).
+    pub fn clear_disturbances(&mut self) {
+        self.lander.clear_disturbances();
+    }
+
     pub fn episode(&self) -> u64 {
         self.episode
     }

@@ -6,11 +6,16 @@
 //! same evaluation trials. Same station semantics as the study loop: uniform actions before
 //! learning starts, the autopilot on any step whose emotion sample is stale.
 //!
-//! `cargo run -p blendlab-orchestrator --example learner_tune -- [key=value ...]`. SAC's keys:
+//! `cargo run -p blendlab-orchestrator --example learner_tune -- [key=value ...]`; with no keys,
+//! the platform's learner (`LearnerSection::default`). SAC's keys:
 //! `utd`, `gamma`, `reward_scale`, `hidden` (`64x64`), `lr`, `batch`, `start`, `offline`,
 //! `action` (`continuous` | `binary`), `alpha0` (initial temperature), `entropy` (its target),
-//! `critics`, `tcrit` (REDQ), `tau`, `privileged` (1: the critics also read the lander's state
-//! and the fog flag, an asymmetric actor-critic). The run's: `seeds`, `trials`, `decisions` (per
+//! `critics`, `tcrit` (REDQ), `tau`, `boot` (1: bootstrapped critics), `pess` (the deviation
+//! pessimism), `privileged` (1: the critics also read the lander's state and the fog flag, an
+//! asymmetric actor-critic). The learning signal's: `signal` (`window_reward` | `time_priced` |
+//! `potential_shaped` | `disturbance_label`), `price` (`time_priced`'s), `potential` (a potential
+//! file; default the built-in one). `lcb=k` decides by the critics' lower bound instead of the
+//! actor (a diagnostic). The run's: `seeds`, `trials`, `decisions` (per
 //! training trial), `profiles` (a profile file), `features` (`probs` | `clr`: the learner reads
 //! the centred log-ratio of the softmax). `learner` decomposes the learner's shortfall against
 //! `face_ceiling`: `sac` (default), `ridge` (a reward regression per arm on the log-probabilities,
@@ -25,6 +30,8 @@ use blendlab_agents::autopilot::builtin_policy;
 use blendlab_agents::replay::Transition;
 use blendlab_agents::sac::{Sac, SacConfig};
 use blendlab_agents::snapshot::Policy;
+use blendlab_core::learning_signal::potential::LanderPotential;
+use blendlab_core::learning_signal::{LearningSignal, WindowOutcome, learning_reward};
 use blendlab_core::protocol::{ACT_DIM, OBS_DIM};
 use blendlab_core::results::median;
 use blendlab_core::study::LearnerSection;
@@ -61,11 +68,20 @@ struct Args {
     learner: Learner,
     centred_log_ratio: bool,
     stats: bool,
+    /// `truth=1`: each window's true advantage (both arms on copies, the oracle to the end)
+    /// beside what each learning signal says of it.
+    truth: bool,
     /// Windows summed into one transition's reward, and their discount.
     nstep: usize,
     nstep_gamma: f64,
     /// `labels`: the human flies when the reader's P(lost) is below this.
     threshold: f64,
+    signal: LearningSignal,
+    price: f64,
+    /// `lcb=k`: evaluation decides by the critics instead of the actor, the person flying where
+    /// the critics' mean advantage of the person less `k` of their spread is above zero.
+    lcb: Option<f64>,
+    potential: Option<LanderPotential>,
 }
 
 /// The study defaults (`LearnerSection::default`), overridden by `key=value` arguments.
@@ -80,6 +96,11 @@ fn parse() -> Args {
             gamma: l.gamma,
             learning_rate: l.learning_rate,
             action_space: l.action_space,
+            initial_alpha: l.initial_temperature,
+            critics: l.critics as usize,
+            target_critics: 2,
+            bootstrap_critics: l.bootstrap_critics,
+            deviation_pessimism: l.deviation_pessimism,
             ..SacConfig::default()
         },
         reward_scale: l.reward_scale,
@@ -97,9 +118,15 @@ fn parse() -> Args {
         learner: Learner::Sac,
         centred_log_ratio: false,
         stats: false,
+        truth: false,
         threshold: 0.5,
         nstep: 1,
         nstep_gamma: 1.0,
+        signal: l.learning_signal,
+        price: l.autopilot_step_price,
+        lcb: None,
+        potential: (l.learning_signal == LearningSignal::PotentialShaped)
+            .then(|| LanderPotential::builtin().expect("the built-in potential")),
     };
     for arg in std::env::args().skip(1) {
         let (key, value) = arg.split_once('=').unwrap_or_else(|| panic!("`{arg}`: expected key=value"));
@@ -119,6 +146,8 @@ fn parse() -> Args {
             "critics" => a.sac.critics = num() as usize,
             "tcrit" => a.sac.target_critics = num() as usize,
             "tau" => a.sac.tau = num(),
+            "boot" => a.sac.bootstrap_critics = num() > 0.0,
+            "pess" => a.sac.deviation_pessimism = num(),
             "privileged" => a.sac.privileged_dim = if num() > 0.0 { PRIVILEGED_DIM } else { 0 },
             "seeds" => a.seeds = num() as u64,
             "trials" => a.settings.trials = num() as u32,
@@ -126,9 +155,14 @@ fn parse() -> Args {
             "profiles" => a.profiles = value.into(),
             "features" => a.centred_log_ratio = value == "clr",
             "stats" => a.stats = num() > 0.0,
+            "truth" => a.truth = num() > 0.0,
             "threshold" => a.threshold = num(),
             "nstep" => a.nstep = (num() as usize).max(1),
             "ngamma" => a.nstep_gamma = num(),
+            "signal" => a.signal = serde_json::from_value(serde_json::json!(value)).expect("signal"),
+            "price" => a.price = num(),
+            "lcb" => a.lcb = Some(num()),
+            "potential" => a.potential = Some(LanderPotential::load(std::path::Path::new(value)).expect("potential")),
             "learner" => {
                 a.learner = match value {
                     "sac" => Learner::Sac,
@@ -160,6 +194,37 @@ fn window(trial: &mut BlendingTrial, autopilot: &A2cPolicy, human: bool, steps: 
             trial.step(!human || stale, autopilot).expect("step").reward
         })
         .sum()
+}
+
+/// [`window`], paid by the run's learning signal (as the learner computes it from a transition).
+fn paid_window(
+    trial: &mut BlendingTrial,
+    autopilot: &A2cPolicy,
+    human: bool,
+    steps: u32,
+    args: &Args,
+    trial_end: bool,
+) -> f64 {
+    let phi = |t: &BlendingTrial| args.potential.as_ref().map_or(0.0, |p| p.value(&t.lander_obs()));
+    let start = phi(trial);
+    let disturbed = trial.disturbed();
+    let mut reward = 0.0;
+    let mut autopilot_steps = 0;
+    for _ in 0..steps {
+        let stale = trial.emotion_age_s() > STALE_EMOTION_S;
+        autopilot_steps += u32::from(!human || stale);
+        reward += trial.step(!human || stale, autopilot).expect("step").reward;
+    }
+    let outcome = WindowOutcome {
+        reward,
+        autopilot_steps,
+        potential_start: start,
+        potential_end: phi(trial),
+        trial_end,
+        human,
+        disturbed,
+    };
+    learning_reward(args.signal, args.price, &outcome)
 }
 
 /// What the learner reads of a sample: the softmax, or its centred log-ratio (the logits up to
@@ -208,7 +273,15 @@ fn learn_sac(profile: &SubjectProfile, autopilot: &A2cPolicy, args: &Args, seed:
             for d in 0..args.decisions {
                 let obs = stored(&trial);
                 let action = agent.act(&obs).expect("act");
-                let reward = window(&mut trial, autopilot, action[0] > 0.0, args.settings.decision_period_steps);
+                let last_window = d + 1 == args.decisions;
+                let reward = paid_window(
+                    &mut trial,
+                    autopilot,
+                    action[0] > 0.0,
+                    args.settings.decision_period_steps,
+                    args,
+                    last_window,
+                );
                 let next = stored(&trial);
                 pending.push_back((obs, action, reward));
                 let last = d + 1 == args.decisions;
@@ -233,6 +306,18 @@ fn learn_sac(profile: &SubjectProfile, autopilot: &A2cPolicy, args: &Args, seed:
                 }
             }
             agent.update(args.offline).expect("offline");
+            if let Some(k) = args.lcb {
+                return evaluate(profile, autopilot, &args.settings, |p| {
+                    let f = features(args, p);
+                    let plus = agent.q_values(&f, &[1.0]).expect("q");
+                    let minus = agent.q_values(&f, &[-1.0]).expect("q");
+                    let d: Vec<f64> = plus.iter().zip(&minus).map(|(a, b)| a - b).collect();
+                    let n = d.len() as f64;
+                    let mean = d.iter().sum::<f64>() / n;
+                    let sd = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
+                    mean - k * sd > 0.0
+                });
+            }
             // The actor's snapshot, as a station would receive it.
             let policy =
                 Policy::from_snapshot(&agent.policy_snapshot(), OBS_DIM, ACT_DIM, tch::Device::Cpu).expect("snapshot");
@@ -332,10 +417,17 @@ fn reward_stats(profile: &SubjectProfile, autopilot: &A2cPolicy, args: &Args) ->
     let mut coin = Rng::derived(TUNING_TRAINING_SEED, 0x57A7);
     for t in 0..30 {
         let mut trial = new_trial(profile, &args.settings, trial_seed(TUNING_TRAINING_SEED ^ 9, t));
-        for _ in 0..args.decisions {
+        for d in 0..args.decisions {
             let lost = trial.operator_lost();
             let human = coin.bernoulli(0.5);
-            let reward = window(&mut trial, autopilot, human, args.settings.decision_period_steps);
+            let reward = paid_window(
+                &mut trial,
+                autopilot,
+                human,
+                args.settings.decision_period_steps,
+                args,
+                d + 1 == args.decisions,
+            );
             groups[usize::from(human) * 2 + usize::from(lost)].push(reward);
         }
     }
@@ -354,6 +446,71 @@ fn reward_stats(profile: &SubjectProfile, autopilot: &A2cPolicy, args: &Args) ->
     serde_json::json!({ "profile": profile.name, "window_rewards": summary })
 }
 
+/// The oracle from `trial` for `steps` steps, a decision per period; the reward summed.
+fn oracle_for(trial: &mut BlendingTrial, autopilot: &A2cPolicy, steps: u32, period: u32) -> f64 {
+    let mut total = 0.0;
+    let mut done = 0;
+    while done < steps {
+        let n = period.min(steps - done);
+        total += trial.window(n, trial.operator_lost(), autopilot).expect("window");
+        done += n;
+    }
+    total
+}
+
+/// Per window of coin-flown 1000-step trials: the true advantage of the person over the
+/// autopilot (both arms flown on copies, then the oracle to the trial's end) and what the
+/// window reward and the shaped reward say of it, by the truth at the decision instant.
+fn true_advantages(profile: &SubjectProfile, autopilot: &A2cPolicy, args: &Args) -> serde_json::Value {
+    let period = args.settings.decision_period_steps;
+    let trial_steps = args.settings.trial_steps;
+    let mut rows: [Vec<[f64; 3]>; 2] = Default::default();
+    let phi = |t: &BlendingTrial| args.potential.as_ref().map_or(0.0, |p| p.value(&t.lander_obs()));
+    for t in 0..args.settings.trials {
+        let mut trial = new_trial(profile, &args.settings, trial_seed(TUNING_TRAINING_SEED ^ 0x7207, t));
+        let mut coin = Rng::derived(TUNING_TRAINING_SEED ^ 0x7208, u64::from(t));
+        let mut done = 0;
+        while done < trial_steps {
+            let lost = trial.operator_lost();
+            let arm = |human: bool| {
+                let mut copy = trial.fork().expect("fork");
+                let start = phi(&copy);
+                let w = copy.window(period, !human, autopilot).expect("window");
+                let end = if done + period >= trial_steps { 0.0 } else { phi(&copy) };
+                let rest = oracle_for(&mut copy, autopilot, trial_steps - done - period, period);
+                (w + rest, w, w + end - start)
+            };
+            let (h, a) = (arm(true), arm(false));
+            rows[usize::from(lost)].push([h.0 - a.0, h.1 - a.1, h.2 - a.2]);
+            trial.window(period, coin.bernoulli(0.5), autopilot).expect("window");
+            done += period;
+        }
+    }
+    let summary = |r: &Vec<[f64; 3]>, i: usize| {
+        let v: Vec<f64> = r.iter().map(|x| x[i]).collect();
+        estimate(&v)
+    };
+    let corr = |r: &Vec<[f64; 3]>, i: usize| {
+        let n = r.len() as f64;
+        let (mx, my) = (r.iter().map(|x| x[0]).sum::<f64>() / n, r.iter().map(|x| x[i]).sum::<f64>() / n);
+        let cov: f64 = r.iter().map(|x| (x[0] - mx) * (x[i] - my)).sum();
+        let vx: f64 = r.iter().map(|x| (x[0] - mx).powi(2)).sum();
+        let vy: f64 = r.iter().map(|x| (x[i] - my).powi(2)).sum();
+        cov / (vx * vy).sqrt()
+    };
+    let by = |r: &Vec<[f64; 3]>| {
+        serde_json::json!({
+            "windows": r.len(),
+            "true_advantage": summary(r, 0),
+            "window_reward_difference": summary(r, 1),
+            "shaped_difference": summary(r, 2),
+            "corr_window": corr(r, 1),
+            "corr_shaped": corr(r, 2),
+        })
+    };
+    serde_json::json!({ "profile": profile.name, "clear": by(&rows[0]), "lost": by(&rows[1]) })
+}
+
 fn main() {
     let args = parse();
     tch::set_num_threads(1);
@@ -362,6 +519,10 @@ fn main() {
     let profiles = load_profiles(std::path::Path::new(&args.profiles)).expect("profiles");
     let mut medians = Vec::new();
     for profile in &profiles {
+        if args.truth {
+            println!("{}", true_advantages(profile, &autopilot, &args));
+            continue;
+        }
         if args.stats {
             println!("{}", reward_stats(profile, &autopilot, &args));
             continue;
@@ -405,7 +566,7 @@ fn main() {
             })
         );
     }
-    if !args.stats {
+    if !args.stats && !args.truth {
         println!("{}", serde_json::json!({ "median_normalised": median(&medians) }));
     }
 }

@@ -148,6 +148,7 @@ fn no_input_makes_a_decoder_panic() {
         terminated: false,
         truncated: true,
         partial_trial: false,
+        ..Default::default()
     }));
     tried += fuzz("transition", &transition, 3, |b| {
         protocol::decode::<TransitionBody>("fuzz", b, limits::TRANSITION).map(|_| ()).map_err(reason)

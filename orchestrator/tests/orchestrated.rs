@@ -166,6 +166,10 @@ fn check_complete(cluster: &mut Cluster, study: &Study) -> (StudyState, serde_js
     assert!(report.contains("Cross-subject job 1: LeaveOneOut"), "{report}");
     let loso = &results["cross_subject"][0];
     assert_eq!(loso["cells"].as_array().expect("cells").len(), 6, "one held-out cell per subject");
+    for cell in loso["cells"].as_array().into_iter().flatten() {
+        assert_eq!(cell["learner_seeds"], serde_json::json!([0, 1, 2]), "a fold agent per learner seed: {cell}");
+        assert!(cell["ci95"].as_f64().is_some_and(f64::is_finite), "every cell has its interval: {cell}");
+    }
     let plots = ["learning_curves", "score_vs_auc", "cross_subject_1", "cross_subject_2"];
     for plot in plots {
         let dir = cluster.study_dir().join("plots");

@@ -30,7 +30,8 @@ fn a_learner_on_a_separable_face_beats_the_better_fixed_policy_over_its_seeds() 
     let s = &results["subjects"][0];
     let advantage = &s["advantage_over_floor"];
     let (mean, ci95) = (advantage["mean"].as_f64().expect("mean"), advantage["ci95"].as_f64().expect("ci95"));
-    assert_eq!(advantage["n"], 3, "{s}");
+    assert_eq!(advantage["over"]["learner_seeds"], 3, "{s}");
+    assert_eq!(advantage["over"]["evaluation_trials"], 10, "{s}");
     assert!(mean - ci95 > 0.0, "the learned agent's advantage over the better floor: {mean} ± {ci95}: {s}");
     assert!(s["normalised_score"].as_f64().is_some_and(|v| v > 0.0), "{s}");
 }
@@ -54,4 +55,33 @@ fn a_face_that_shows_nothing_gets_a_score_whose_interval_holds_zero() {
     let ci95 = s["normalised_score_ci95"].as_f64().expect("an interval over three seeds");
     assert!((score - ci95..=score + ci95).contains(&0.0), "a blank face scored {score} ± {ci95}: {s}");
     assert!(ci95 <= 0.25, "the interval is {ci95} wide: {s}");
+}
+
+/// A study's compared learner is the same run as that learner alone: the paper's learner beside
+/// the platform's gives, under `learners.paper`, the figures it gives as a study's only learner,
+/// bit for bit (the same trials, seeds and sessions; nothing of one run reaches the other).
+#[test]
+fn a_compared_learner_gives_the_figures_it_gives_alone() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let subject = "\n[[subjects]]\nid = \"s01\"\nprofile = \"smiler\"\n";
+    let paper = "learning_signal = \"window_reward\"\naction_space = \"continuous\"\ninitial_temperature = 1.0\n\
+                 critics = 2\nbootstrap_critics = false\ndeviation_pessimism = 0.0\n";
+    let short = |text: String| {
+        text.replace("training_trials = 3", "training_trials = 2")
+            .replace("decisions_per_trial = 120", "decisions_per_trial = 40")
+            .replace("evaluation_trials = 10", "evaluation_trials = 4")
+            .replace("offline_gradient_steps = 500", "offline_gradient_steps = 100")
+            .replace("seeds = [0, 1, 2]", "seeds = [0, 1]")
+    };
+    let both = short(study("both", &format!("\n[learners.paper]\n{paper}{subject}")));
+    let alone = short(study("alone", subject).replace("[learner]\n", &format!("[learner]\n{paper}")));
+    let both = run(dir.path(), "both", &both);
+    let alone = run(dir.path(), "alone", &alone);
+    let compared = &both["learners"]["paper"];
+    assert_eq!(compared["learning_signal"]["learning_signal"], "window_reward", "{compared}");
+    assert_eq!(both["learning_signal"]["learning_signal"], "potential_shaped", "{both}");
+    for key in ["stage_means", "normalised_score", "normalised_scores_by_seed", "training_rewards"] {
+        assert_eq!(compared["subjects"][0][key], alone["subjects"][0][key], "{key}");
+    }
+    assert_ne!(both["subjects"][0]["stage_means"], alone["subjects"][0]["stage_means"], "two learners, two runs");
 }

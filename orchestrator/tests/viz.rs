@@ -1,5 +1,6 @@
-//! `blendlab demo --viz`: the whole demo, its JSON contract, and its recording read back by the
-//! Rerun CLI of the same version (`scripts/setup.sh` installs it), listing every entity.
+//! `blendlab demo --viz`: the whole demo, its JSON contract and the learner's headline bars on
+//! the demo's own figures, its report, and its recording read back by the Rerun CLI of the same
+//! version (`scripts/setup.sh` installs it), listing every entity.
 
 use std::process::Command;
 
@@ -12,8 +13,62 @@ fn rerun(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// A figure that must be a number.
+fn number(v: &serde_json::Value, what: &str) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("{what} is missing or null: {v}"))
+}
+
+/// The demo's learner bars (issue 29): the platform's learner on the separable set against its
+/// faces' ceiling, beating both fixed policies, harmless where the face says nothing, its stages
+/// rising or holding; the paper's and the calibrated learners beside it with every key.
+fn check_learner_bars(results: &serde_json::Value) {
+    let subjects = results["subjects"].as_array().expect("subjects");
+    let by_name = |name: &str| subjects.iter().find(|s| s["name"] == name).unwrap_or_else(|| panic!("{name}"));
+    let median = number(&results["median_normalised_score_separable"], "median_normalised_score_separable");
+    let ceiling = number(&results["median_face_ceiling_score_separable"], "median_face_ceiling_score_separable");
+    assert!(median >= 0.75 * ceiling, "separable median {median} against 0.75 x the face ceiling's {ceiling}");
+    let separable = ["expressive", "smiler", "noisy-detections", "confused-fearful"];
+    let above = separable
+        .iter()
+        .filter(|n| {
+            let s = by_name(n);
+            number(&s["normalised_score"], n) - number(&s["normalised_score_ci95"], n) > 0.0
+        })
+        .count();
+    assert!(above >= 3, "{above} of the separable four have their interval above zero");
+    for name in ["subtle", "stoic"] {
+        let s = by_name(name);
+        let (score, ci) = (number(&s["normalised_score"], name), number(&s["normalised_score_ci95"], name));
+        assert!(score >= -ci, "{name}: {score} ± {ci} is below the better fixed policy");
+    }
+    let mut rises: Vec<f64> = separable
+        .iter()
+        .map(|n| {
+            let rise = &by_name(n)["stage_rise"];
+            let (mean, ci) = (number(&rise["mean"], n), number(&rise["ci95"], n));
+            assert!(mean >= -ci, "{n}: stage rise {mean} ± {ci}");
+            mean
+        })
+        .collect();
+    rises.sort_by(f64::total_cmp);
+    assert!((rises[1] + rises[2]) / 2.0 >= 0.0, "median stage rise {rises:?}");
+    assert_eq!(results["learning_signal"]["learning_signal"], "potential_shaped");
+    for (learner, signal) in [("paper", "window_reward"), ("calibrated", "disturbance_label")] {
+        let r = &results["learners"][learner];
+        assert_eq!(r["learning_signal"]["learning_signal"], signal, "learners.{learner}");
+        assert_eq!(r["subjects"].as_array().map(Vec::len), Some(subjects.len()), "learners.{learner}");
+        for s in r["subjects"].as_array().into_iter().flatten() {
+            number(&s["normalised_score"], &format!("learners.{learner} {}", s["name"]));
+            assert_eq!(s["stage_means"].as_array().map(Vec::len), Some(3));
+        }
+        number(&r["median_normalised_score_separable"], learner);
+    }
+}
+
+/// The demo as the README runs it, once: its JSON contract, every headline bar, its report, and
+/// its recording read back by the Rerun CLI.
 #[test]
-fn the_demo_records_every_signal_and_rerun_reads_it() {
+fn the_demo_meets_its_bars_and_records_every_signal() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = Command::new(env!("CARGO_BIN_EXE_blendlab"))
         .args(["demo", "--viz", "--json", "--out"])
@@ -33,16 +88,13 @@ fn the_demo_records_every_signal_and_rerun_reads_it() {
             assert!(s[reference]["mean"].is_number() && s[reference]["ci95"].is_number(), "{reference} in {s}");
         }
         assert!(s["hindsight"]["mean"].as_f64() >= s["oracle"]["mean"].as_f64(), "hindsight below the oracle: {s}");
-        assert!(s.get("normalised_score").is_some());
-    }
-    // The demo's own figures (studies/paper.toml): every subject has headroom, so a score with
-    // an interval over its learner seeds; the references sit where the calibration put them.
-    assert!(results["median_normalised_score"].is_number(), "{results}");
-    assert!(results["median_normalised_score_separable"].is_number(), "{results}");
-    for s in subjects {
         assert!(s["normalised_score"].is_number() && s["normalised_score_ci95"].is_number(), "{s}");
         assert!(s["learner_seeds"].as_array().is_some_and(|seeds| seeds.len() >= 5), "{s}");
+        assert_eq!(s["normalised_score_interval"]["over"]["learner_seeds"], 5, "{s}");
+        assert_eq!(s["normalised_score_interval"]["over"]["evaluation_trials"], 10, "{s}");
     }
+    assert!(results["median_normalised_score"].is_number(), "{results}");
+    check_learner_bars(&results);
     let median_of = |key: &str| {
         let mut v: Vec<f64> = subjects.iter().map(|s| s[key]["mean"].as_f64().expect("mean")).collect();
         v.sort_by(f64::total_cmp);
@@ -50,6 +102,16 @@ fn the_demo_records_every_signal_and_rerun_reads_it() {
     };
     assert!(median_of("oracle") >= 150.0, "median oracle {}", median_of("oracle"));
     assert!((-300.0..=300.0).contains(&median_of("random")), "median random {}", median_of("random"));
+    let report = std::fs::read_to_string(dir.path().join("report.md")).expect("the demo writes report.md");
+    for needed in ["The learners side by side", "Table 1: paper", "Table 1: calibrated", "plots/learning_curves.svg"] {
+        assert!(report.contains(needed), "report.md lacks {needed}");
+    }
+    for plot in ["learning_curves", "score_vs_auc"] {
+        for ext in ["svg", "png"] {
+            assert!(dir.path().join("plots").join(format!("{plot}.{ext}")).exists(), "{plot}.{ext}");
+        }
+    }
+    assert!(dir.path().join("report.html").exists());
 
     let rrd = dir.path().join("paper-fog.rrd");
     let rrd = rrd.to_str().expect("utf8");

@@ -68,6 +68,33 @@ pub struct AutopilotEval {
     pub cases: Vec<CaseResult>,
 }
 
+impl AutopilotEval {
+    /// The flights as a text table, one line per start (`what` names the policy flown).
+    pub fn table(&self, what: &str) -> String {
+        let line = |name: &str, s: &FlightSummary| {
+            format!(
+                "{name:<13} {:>5} runs  airborne {:>6.1}%  landed {:>5.1}%  crash {:>5.1}%  out {:>5.1}%  reward/1000 steps {:>8.1}  main engine {:>4.1}%\n",
+                s.runs,
+                100.0 * s.airborne_fraction,
+                100.0 * s.landed_fraction,
+                100.0 * s.crash_fraction,
+                100.0 * s.out_of_bounds_fraction,
+                s.reward_per_1000_steps,
+                100.0 * s.main_engine_fraction
+            )
+        };
+        let mut out =
+            format!("{what}: {} steps per flight, seed {}\n", self.settings.steps_per_run, self.settings.seed);
+        out.push_str(&line("from reset", &self.from_reset));
+        out.push_str(&line("from handover", &self.from_handover));
+        for (pilot, summary) in &self.from_handover_by_pilot {
+            out.push_str(&line(&format!("  {pilot}"), summary));
+        }
+        out.push_str(&line("all", &self.overall));
+        out
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CaseResult {
     /// `None` for flights from the reset state.

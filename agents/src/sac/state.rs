@@ -61,6 +61,18 @@ pub struct SacConfig {
     /// read (an asymmetric actor-critic: the critics learn from state known while training,
     /// the policy acts from its own observation alone). 0: the critics see what the actor sees.
     pub privileged_dim: usize,
+    /// Each critic fits its own bootstrap resample of the replay: every transition counts a
+    /// Poisson(1) number of times, drawn from its contents and the critic's index (the online
+    /// bootstrap of Oza and Russell 2001, as in Osband et al. 2016's bootstrapped DQN), so that
+    /// the critics' spread measures how well the data pins a value down, not only how they were
+    /// initialised.
+    pub bootstrap_critics: bool,
+    /// Binary: the actor weighs the first action (+1) by the critics' mean value less this many
+    /// standard deviations over the critics of its advantage over the second (-1), which keeps
+    /// its mean: the agent leaves the second action, the safe one, only where the data says the
+    /// first is better (safe policy improvement over a baseline, Thomas et al. 2015; Laroche et
+    /// al. 2019). 0: SAC's own rule.
+    pub deviation_pessimism: f64,
 }
 
 impl Default for SacConfig {
@@ -84,6 +96,8 @@ impl Default for SacConfig {
             seed: 0,
             action_space: ActionSpace::Continuous,
             privileged_dim: 0,
+            bootstrap_critics: false,
+            deviation_pessimism: 0.0,
         }
     }
 }
@@ -231,11 +245,24 @@ impl CriticEnsemble {
     /// Q of every critic, `[N, B, 1]`. With `detached_weights` the graph reaches the inputs
     /// only: the actor's loss needs dQ/da, not gradients for the critics' weights.
     pub(super) fn all(&self, obs: &Tensor, action: &Tensor, detached_weights: bool) -> Tensor {
+        self.forward(obs, action, detached_weights, None)
+    }
+
+    /// Q of the critics `subset` only, `[subset, B, 1]` (REDQ's target: the others' values would
+    /// be computed to be thrown away).
+    pub(super) fn some(&self, obs: &Tensor, action: &Tensor, subset: &Tensor) -> Tensor {
+        self.forward(obs, action, false, Some(subset))
+    }
+
+    fn forward(&self, obs: &Tensor, action: &Tensor, detached_weights: bool, subset: Option<&Tensor>) -> Tensor {
         let mut h = Tensor::cat(&[obs, action], 1);
         let last = self.weights.len() - 1;
         for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
-            let (w, b) =
-                if detached_weights { (w.detach(), b.detach()) } else { (w.shallow_clone(), b.shallow_clone()) };
+            let (w, b) = match subset {
+                Some(indices) => (w.index_select(0, indices), b.index_select(0, indices)),
+                None if detached_weights => (w.detach(), b.detach()),
+                None => (w.shallow_clone(), b.shallow_clone()),
+            };
             if i == 0 {
                 // The input, shared by every critic, as a stride-0 batch: `matmul`'s broadcast
                 // would fold it and copy the output and its gradient back into shape.

@@ -93,31 +93,7 @@ impl Default for TrialSettings {
     }
 }
 
-/// Mean with a 95% confidence interval (Student's t) over trials.
-#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
-pub struct Estimate {
-    pub mean: f64,
-    /// Half-width of the 95% interval.
-    pub ci95: f64,
-    pub n: usize,
-}
-
-/// The two-sided 95% quantile of Student's t with `dof` degrees of freedom.
-pub fn t95(dof: usize) -> f64 {
-    use statrs::distribution::{ContinuousCDF as _, StudentsT};
-    StudentsT::new(0.0, 1.0, dof.max(1) as f64).map_or(f64::NAN, |t| t.inverse_cdf(0.975))
-}
-
-pub fn estimate(values: &[f64]) -> Estimate {
-    let n = values.len();
-    let mean = values.iter().sum::<f64>() / n.max(1) as f64;
-    if n < 2 {
-        return Estimate { mean, ci95: f64::INFINITY, n };
-    }
-    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-    let t = t95(n - 1);
-    Estimate { mean, ci95: t * (var / n as f64).sqrt(), n }
-}
+pub use crate::stats::{Estimate, estimate, over_trials, t95};
 
 /// The seed of trial `trial` of a block seeded `seed` (baselines and evaluations share it, so
 /// that they fly the same trials).
@@ -389,8 +365,9 @@ pub fn profile_baselines(
             Ok((strategy, rewards))
         })
         .collect::<Result<_, SubjectError>>()?;
-    let of =
-        |strategy| per_trial.iter().find(|(s, _)| *s == strategy).map_or_else(|| estimate(&[]), |(_, r)| estimate(r));
+    let of = |strategy| {
+        per_trial.iter().find(|(s, _)| *s == strategy).map_or_else(|| over_trials(&[]), |(_, r)| over_trials(r))
+    };
     Ok(ProfileBaselines {
         name: profile.name.clone(),
         separability_auc,
@@ -425,7 +402,7 @@ impl ProfileBaselines {
     pub fn oracle_headroom(&self) -> Estimate {
         let diffs: Vec<f64> =
             self.trials(Strategy::Oracle).iter().zip(self.trials(self.better_floor())).map(|(o, f)| o - f).collect();
-        estimate(&diffs)
+        over_trials(&diffs)
     }
 }
 
@@ -433,18 +410,6 @@ impl ProfileBaselines {
 mod tests {
     use super::*;
     use blendlab_agents::autopilot::builtin_policy;
-
-    #[test]
-    fn intervals_use_student_t() {
-        let e = estimate(&[1.0, 2.0, 3.0]);
-        assert!((e.mean - 2.0).abs() < 1e-12);
-        assert!((e.ci95 - t95(2) * (1.0 / 3.0_f64).sqrt()).abs() < 1e-12, "{e:?}");
-        assert!(estimate(&[5.0]).ci95.is_infinite());
-        // The printed tables' values, and past 30 degrees of freedom where a table stops.
-        for (dof, table) in [(1, 12.706), (2, 4.303), (10, 2.228), (30, 2.042), (39, 2.023), (120, 1.980)] {
-            assert!((t95(dof) - table).abs() < 5e-4, "t95({dof}) = {} against {table}", t95(dof));
-        }
-    }
 
     #[test]
     fn a_trial_is_a_function_of_its_seed_and_the_strategies_differ() {

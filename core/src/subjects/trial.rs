@@ -253,6 +253,11 @@ impl BlendingTrial {
         blendlab_env::render::render_into(self.play.lander(), frame);
     }
 
+    /// The game itself (lander, terrain, the disturbance's clock), to copy from.
+    pub fn play(&self) -> &ContinuousPlay {
+        &self.play
+    }
+
     /// The lander's observation (what the game-state stream carries).
     pub fn lander_obs(&self) -> [f32; 8] {
         self.play.obs()

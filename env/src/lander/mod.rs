@@ -383,6 +383,14 @@ impl LunarLander {
         self.schedule.as_ref()
     }
 
+    /// Drops the disturbance schedule: from the next step on, the lander flies in clear weather.
+    /// What a copy of a study's game needs to be flown on by a pilot who can see it (the value
+    /// of a lander's state to such a pilot is fitted that way).
+    pub fn clear_disturbances(&mut self) {
+        self.schedule = None;
+        self.disturbance = DisturbanceState::none();
+    }
+
     /// Leg joint angles (Box2D convention), for tests and diagnostics.
     pub fn joint_angles(&self) -> Option<[f64; 2]> {
         self.physics.as_ref().map(Physics::joint_angles)

@@ -228,29 +228,10 @@ fn run_eval(args: EvalArgs) -> anyhow::Result<ExitCode> {
 }
 
 fn report(eval: &AutopilotEval, what: &str, json: bool) -> anyhow::Result<ExitCode> {
-    let settings = &eval.settings;
     if json {
         println!("{}", serde_json::to_string(eval)?);
-        return Ok(ExitCode::SUCCESS);
+    } else {
+        print!("{}", eval.table(what));
     }
-    let line = |name: &str, s: &blendlab_agents::autopilot::eval::FlightSummary| {
-        println!(
-            "{name:<13} {:>5} runs  airborne {:>6.1}%  landed {:>5.1}%  crash {:>5.1}%  out {:>5.1}%  reward/1000 steps {:>8.1}  main engine {:>4.1}%",
-            s.runs,
-            100.0 * s.airborne_fraction,
-            100.0 * s.landed_fraction,
-            100.0 * s.crash_fraction,
-            100.0 * s.out_of_bounds_fraction,
-            s.reward_per_1000_steps,
-            100.0 * s.main_engine_fraction
-        );
-    };
-    println!("{what}: {} steps per flight, seed {}", settings.steps_per_run, settings.seed);
-    line("from reset", &eval.from_reset);
-    line("from handover", &eval.from_handover);
-    for (pilot, summary) in &eval.from_handover_by_pilot {
-        line(&format!("  {pilot}"), summary);
-    }
-    line("all", &eval.overall);
     Ok(ExitCode::SUCCESS)
 }

@@ -233,33 +233,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<ExitCode> {
 fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
     let out = output.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(study.id()));
     if !output.json {
-        let p = &study.file.protocol;
-        let l = &study.file.learner;
-        eprintln!(
-            "study {} from {}: {} subjects, {:?} timing; {} training trials x {} decisions of {} steps at {} steps/s, \
-             {} offline gradient steps after each, evaluation {} x {} steps; SAC {:?}, {} gradient steps per transition, \
-             batch {}, gamma {}, reward scale {}, learning starts after {}, lr {}, {} torch thread(s) on {}",
-            study.id(),
-            study.source,
-            study.subjects.len(),
-            study.file.study.timing,
-            p.training_trials,
-            p.decisions_per_trial,
-            p.decision_period_steps,
-            p.steps_per_s,
-            p.offline_gradient_steps,
-            p.evaluation_trials,
-            p.evaluation_trial_steps,
-            l.hidden,
-            l.gradient_steps_per_transition,
-            l.batch_size,
-            l.gamma,
-            l.reward_scale,
-            l.learning_starts_transitions,
-            l.learning_rate,
-            l.torch_threads,
-            l.device,
-        );
+        eprintln!("{}", study.describe());
     }
     // A study run in one process starts from nothing: checkpoints of an earlier run in the same
     // directory would be resumed by the learner while the stations start again from decision 0.
@@ -268,7 +242,7 @@ fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
         std::fs::remove_dir_all(&checkpoints)
             .with_context(|| format!("clearing the checkpoints of an earlier run in {}", checkpoints.display()))?;
     }
-    let bar = progress_bar(!output.json, (study.subjects.len() * study.learner_seeds().len()) as u64, "sessions");
+    let bar = progress_bar(!output.json, (study.subjects.len() * study.learner_runs()) as u64, "sessions");
     let (metrics, _server) = super::serve_metrics(output.metrics, output.json)?;
     let viz_rrd = output.viz.then(|| out.join(format!("{}.rrd", study.id())));
     if let Some(rrd) = &viz_rrd {
@@ -292,7 +266,19 @@ fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
     bar.finish_and_clear();
     results.out_dir = Some(out.display().to_string());
     write_results(&out, study, &results).with_context(|| format!("writing results into {}", out.display()))?;
+    let report = blendlab_core::report::Report {
+        study,
+        results: &results,
+        sessions: &[],
+        cross_subject: &[],
+        orchestrator_starts: None,
+    };
+    let report = blendlab_core::report::write_report(&out, &report)
+        .map_err(|e| anyhow::anyhow!("writing the report into {}: {e}", out.display()))?;
     print_results(&results, output.json)?;
+    if !output.json {
+        println!("report: {} (and report.html, plots/ beside it)", report.display());
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -300,13 +286,7 @@ pub fn print_results(results: &StudyResults, json: bool) -> anyhow::Result<()> {
     if json {
         println!("{}", serde_json::to_string(results)?);
     } else {
-        print!("{}", results.table());
-        println!(
-            "mean reward per 1000-step evaluation trial; normalised: 0 = the better of always-human and \
-             always-autopilot, 1 = the oracle. {:.0} s. Results in {}",
-            results.wall_s,
-            results.out_dir.as_deref().unwrap_or("-")
-        );
+        print!("{}", results.tables());
     }
     Ok(())
 }

@@ -22,6 +22,36 @@ pub enum SubjectsCommand {
     /// Reward per 1000-step trial of the oracle, always-human, always-autopilot and random
     /// blending for every profile, with 95% intervals.
     Baselines(BaselineArgs),
+    /// Fits the lander potential of the `potential_shaped` learning signal in simulation: the
+    /// value of a lander's state to a seeing pilot (of the tuning profiles by default), from
+    /// states as a study reaches them (`core/src/learning_signal/fit.rs`).
+    FitPotential(FitPotentialArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct FitPotentialArgs {
+    /// The pilots to fit on: the tuning set, never a reported subject.
+    #[arg(long, value_name = "FILE", default_value = "core/profiles/tuning.json")]
+    profiles: PathBuf,
+    /// The study's rate (the pilots' delays are seconds at this rate).
+    #[arg(long, default_value_t = 10.0)]
+    steps_per_s: f64,
+    /// Behaviour trials per profile (the last tenth held out for scoring).
+    #[arg(long, default_value_t = 120)]
+    trials: u32,
+    #[arg(long, default_value_t = 6000)]
+    gradient_steps: usize,
+    /// Who flies on from a state to value it: `oracle` (the same game, the oracle deciding) or
+    /// `seeing-pilot` (a fresh pilot who can see, in clear weather).
+    #[arg(long, default_value = "oracle")]
+    continuation: String,
+    #[arg(long, default_value_t = blendlab_core::learning_signal::fit::FitSettings::default().seed)]
+    seed: u64,
+    /// Where to write it (a study names it with `[learner] potential_file`).
+    #[arg(long, value_name = "FILE", default_value = "lander-potential.json")]
+    out: PathBuf,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -78,6 +108,7 @@ pub fn run(command: SubjectsCommand) -> anyhow::Result<ExitCode> {
     match command {
         SubjectsCommand::List(args) => list(&args),
         SubjectsCommand::Baselines(args) => baselines(&args),
+        SubjectsCommand::FitPotential(args) => fit_potential(&args),
     }
 }
 
@@ -174,6 +205,45 @@ fn baselines(args: &BaselineArgs) -> anyhow::Result<ExitCode> {
             cell(&b.hindsight),
             cell(&b.face_ceiling),
             r.rescue_rate
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn fit_potential(args: &FitPotentialArgs) -> anyhow::Result<ExitCode> {
+    use blendlab_core::learning_signal::fit::{FitSettings, fit_potential};
+    let profiles = load_profiles(&args.profiles)?;
+    let autopilot = builtin_policy(Device::Cpu).context("loading the committed autopilot")?;
+    tch::set_num_threads(1);
+    let settings =
+        FitSettings::for_command(&args.continuation, args.steps_per_s, args.trials, args.gradient_steps, args.seed)?;
+    let profiles_file = args.profiles.display().to_string();
+    let command = settings.command(&profiles_file);
+    if !args.json {
+        eprintln!("fitting on {} profiles, {} trials each ({command})", profiles.len(), args.trials);
+    }
+    let start = std::time::Instant::now();
+    let potential = fit_potential(&profiles, &autopilot, &settings, &profiles_file, &command)
+        .context("fitting the lander potential")?;
+    let text = serde_json::to_string_pretty(&potential)?;
+    std::fs::write(&args.out, format!("{text}\n")).with_context(|| format!("writing {}", args.out.display()))?;
+    let mut summary = serde_json::to_value(&potential.provenance)?;
+    summary["out"] = args.out.display().to_string().into();
+    summary["fingerprint"] = potential.fingerprint().into();
+    summary["wall_s"] = start.elapsed().as_secs_f64().into();
+    if args.json {
+        println!("{summary}");
+    } else {
+        let p = &potential.provenance;
+        println!(
+            "{}: rho {:.3} per step, {} states (held out {}), held-out R^2 {:.3} ({:.3} at decision instants), {:.0} s",
+            args.out.display(),
+            p.reward_rate_per_step,
+            p.samples,
+            p.held_out_samples,
+            p.held_out_r2,
+            p.held_out_r2_decision_states,
+            start.elapsed().as_secs_f64()
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -17,7 +17,7 @@ use crate::telemetry::Metrics;
 use crate::telemetry::viz::VizBridge;
 use blendlab_core::record::SessionResult;
 use blendlab_core::results::StudyResults;
-use blendlab_core::run::{StudyRunError, run_study, session_id};
+use blendlab_core::run::{SeedRun, StudyRunError, run_study, session_id};
 use blendlab_core::session::run_session;
 use blendlab_core::study::{ResolvedSubject, Study};
 
@@ -180,18 +180,21 @@ pub fn run_in_process(
     let started = Instant::now();
     tch::set_num_threads(study.file.learner.torch_threads);
     let several = study.learner_seeds().len() > 1;
-    let seed_options = |i: usize, seed: u64| InProcessOptions {
-        checkpoint_dir: options
-            .checkpoint_dir
-            .as_ref()
-            .map(|d| if several { d.join(format!("seed-{seed}")) } else { d.clone() }),
-        metrics: if i == 0 { options.metrics.clone() } else { None },
-        viz_rrd: if i == 0 { options.viz_rrd.clone() } else { None },
-        viz_viewer: if i == 0 { options.viz_viewer.clone() } else { None },
-        threads: 1,
+    let seed_options = |run: SeedRun<'_>, seed: u64| {
+        let first = run.is_first();
+        InProcessOptions {
+            checkpoint_dir: options.checkpoint_dir.as_ref().map(|d| {
+                let d = run.learner.map_or_else(|| d.clone(), |name| d.join(name));
+                if several { d.join(format!("seed-{seed}")) } else { d }
+            }),
+            metrics: if first { options.metrics.clone() } else { None },
+            viz_rrd: if first { options.viz_rrd.clone() } else { None },
+            viz_viewer: if first { options.viz_viewer.clone() } else { None },
+            threads: 1,
+        }
     };
     let run_seed =
-        |i: usize, seeded: &Study| run_one_seed(seeded, &seed_options(i, seeded.file.learner.seed), progress);
+        |run: SeedRun<'_>, seeded: &Study| run_one_seed(seeded, &seed_options(run, seeded.file.learner.seed), progress);
     let (mut results, mut learners) = run_study(study, options.threads, &run_seed)?;
     results.wall_s = started.elapsed().as_secs_f64();
     let learner = learners.swap_remove(0);

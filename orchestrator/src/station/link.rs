@@ -15,6 +15,7 @@ use super::emotion_slot::EmotionSlot;
 use super::outbox::{Outbox, OutboxSettings};
 use crate::clock::{ClockOffset, ClockSync};
 use crate::net;
+use crate::station::viewers::ViewerPublisher;
 use crate::telemetry::Metrics;
 use blendlab_core::keyspace::Stream as Wire;
 use blendlab_core::protocol::{
@@ -108,6 +109,8 @@ pub struct ZenohStationLink {
     /// The learner has answered this session's registration: until then its transitions would
     /// be refused, so no policy is used, however it arrived.
     registered: std::sync::atomic::AtomicBool,
+    /// Emotion samples, decisions and the game's state, put only while something watches.
+    viewers: [ViewerPublisher; 3],
     _policy_subscriber: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::liveliness::LivelinessToken,
 }
@@ -190,6 +193,15 @@ impl ZenohStationLink {
         } else {
             None
         };
+        let viewer = |stream: Stream, key: Result<String, blendlab_core::keyspace::KeyError>, reliable: bool| {
+            let key = key.map_err(|e| fail(e.to_string()))?;
+            ViewerPublisher::declare(session, key, stream.wire(), reliable).map_err(fail)
+        };
+        let viewers = [
+            viewer(Stream::Emotion, keys.emotion(&station), false)?,
+            viewer(Stream::Decision, keys.decision(&station), true)?,
+            viewer(Stream::State, keys.game_state(&station), false)?,
+        ];
         let alive_key = keys.alive("station", &station).map_err(|e| fail(e.to_string()))?;
         let alive =
             session.liveliness().declare_token(&alive_key).wait().map_err(|e| fail(format!("liveliness: {e}")))?;
@@ -219,9 +231,20 @@ impl ZenohStationLink {
             first_trial: 0,
             register_refusal: std::sync::Mutex::new(None),
             registered: std::sync::atomic::AtomicBool::new(false),
+            viewers,
             _policy_subscriber: subscriber,
             _alive: alive,
         })
+    }
+
+    /// The viewers' publisher of `stream`, if it is one of theirs.
+    fn viewer(&self, stream: Stream) -> Option<&ViewerPublisher> {
+        match stream {
+            Stream::Emotion => Some(&self.viewers[0]),
+            Stream::Decision => Some(&self.viewers[1]),
+            Stream::State => Some(&self.viewers[2]),
+            Stream::Transition | Stream::Status => None,
+        }
     }
 
     fn envelope<T>(&mut self, stream: Stream, body: T) -> Envelope<T> {
@@ -241,6 +264,15 @@ impl ZenohStationLink {
     }
 
     fn put<T: Serialize>(&mut self, stream: Stream, body: T, reliable: bool) -> Result<(), StationError> {
+        if let Some(viewer) = self.viewer(stream) {
+            if !viewer.watched() {
+                return Ok(());
+            }
+            let envelope = self.envelope(stream, body);
+            let bytes = serde_json::to_vec(&envelope).map_err(|e| self.fail(e.to_string()))?;
+            let viewer = self.viewer(stream).ok_or_else(|| self.fail("no viewer publisher".into()))?;
+            return viewer.put(bytes).map_err(|e| self.fail(e));
+        }
         let key = match stream {
             Stream::Emotion => self.keys.emotion(&self.station),
             Stream::Decision => self.keys.decision(&self.station),

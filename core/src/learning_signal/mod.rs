@@ -1,0 +1,173 @@
+//! What the learner is paid for a decision: its learning signal, a declared choice of the study
+//! file (`[learner] learning_signal`), computed by the learner from what every transition
+//! carries (the window's standard reward, the steps the autopilot flew, and the lander
+//! potential at the window's two ends, which the station computes from the game it runs).
+//!
+//! - `window_reward`: the paper's. A decision is paid the standard reward summed over its
+//!   window. A trial has a fixed length, and a window the autopilot hovers through costs the
+//!   progress the person would have made toward a landing, which that window's reward hardly
+//!   shows (its +100 is paid only in the window that lands, about five windows of the person
+//!   later). A learner paid this way hands control over at the first doubt.
+//! - `time_priced`: the window's reward less `autopilot_step_price` for every step the
+//!   autopilot flew: the opportunity cost of the person's time as one fixed number. It changes
+//!   what is optimal: where a face says nothing, any price that tilts the choice toward the
+//!   person costs the trial.
+//! - `potential_shaped`: the window's reward plus Φ(s') − Φ(s), Φ the value of the lander's state
+//!   to a pilot who can see it (`potential.rs`), with Φ := 0 at the trial's end. Over a trial the
+//!   added terms telescope to −Φ(s₀), which no decision changes, so every policy's shaped return
+//!   is its trial return less one constant: the ranking of policies, the better fixed one
+//!   included, is the trial's own (Ng, Harada and Russell 1999, with the trial's discount, 1).
+//!   And since Φ is close to the value of flying on, a window's shaped reward is close to the
+//!   advantage of its decision over the rest of the trial: the landing streak's value arrives in
+//!   the window that built it, which a learner with a short horizon can use. The actor still
+//!   reads the face alone; the game state stays at the station.
+//! - `disturbance_label`: supervised, not reinforcement, learning through the same agent. The
+//!   experiment software knows when the fog is on, so a real study can label its training trials:
+//!   a decision is paid +1 when it gave the person a clear window or the autopilot a disturbed one
+//!   (the disturbance at the decision instant), -1 otherwise. The agent then learns the reader of
+//!   the face that decides at even odds, the calibrated learner: the practical upper reference for
+//!   a real subject, not a learner that needs no labels.
+
+pub mod fit;
+pub mod potential;
+
+use serde::{Deserialize, Serialize};
+
+use crate::protocol::TransitionBody;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LearningSignal {
+    WindowReward,
+    TimePriced,
+    PotentialShaped,
+    DisturbanceLabel,
+}
+
+impl LearningSignal {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::WindowReward => "window_reward",
+            Self::TimePriced => "time_priced",
+            Self::PotentialShaped => "potential_shaped",
+            Self::DisturbanceLabel => "disturbance_label",
+        }
+    }
+}
+
+/// What a transition carries for the signal, in standard reward.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WindowOutcome {
+    /// The window's summed standard reward.
+    pub reward: f64,
+    /// Steps of the window the autopilot flew (its decision, or a stale face).
+    pub autopilot_steps: u32,
+    /// Φ at the decision instant and at the window's end.
+    pub potential_start: f64,
+    pub potential_end: f64,
+    /// The trial's last window.
+    pub trial_end: bool,
+    /// The decision gave the person the window, and the disturbance was on when it was taken.
+    pub human: bool,
+    pub disturbed: bool,
+}
+
+impl From<&TransitionBody> for WindowOutcome {
+    fn from(body: &TransitionBody) -> Self {
+        Self {
+            reward: f64::from(body.reward),
+            autopilot_steps: body.autopilot_steps,
+            potential_start: body.potential_start,
+            potential_end: body.potential_end,
+            trial_end: body.truncated,
+            human: body.action.first().is_some_and(|a| *a > 0.0),
+            disturbed: body.disturbed,
+        }
+    }
+}
+
+/// The learner's reward for a window, before its `reward_scale`.
+pub fn learning_reward(signal: LearningSignal, autopilot_step_price: f64, window: &WindowOutcome) -> f64 {
+    match signal {
+        LearningSignal::WindowReward => window.reward,
+        LearningSignal::TimePriced => window.reward - autopilot_step_price * f64::from(window.autopilot_steps),
+        LearningSignal::PotentialShaped => {
+            let end = if window.trial_end { 0.0 } else { window.potential_end };
+            window.reward + end - window.potential_start
+        }
+        LearningSignal::DisturbanceLabel => {
+            if window.human != window.disturbed {
+                1.0
+            } else {
+                -1.0
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn window(reward: f64, autopilot_steps: u32, start: f64, end: f64, trial_end: bool) -> WindowOutcome {
+        WindowOutcome {
+            reward,
+            autopilot_steps,
+            potential_start: start,
+            potential_end: end,
+            trial_end,
+            human: true,
+            disturbed: false,
+        }
+    }
+
+    #[test]
+    fn each_signal_pays_what_it_says() {
+        let w = window(12.5, 20, 30.0, 80.0, false);
+        assert_eq!(learning_reward(LearningSignal::WindowReward, 0.3, &w).to_bits(), 12.5f64.to_bits());
+        assert!((learning_reward(LearningSignal::TimePriced, 0.3, &w) - (12.5 - 6.0)).abs() < 1e-12);
+        assert_eq!(learning_reward(LearningSignal::PotentialShaped, 0.3, &w), 12.5 + 50.0);
+        // The trial's end is worth nothing more: the last window pays its reward less Φ(s).
+        let last = window(12.5, 0, 30.0, 80.0, true);
+        assert_eq!(learning_reward(LearningSignal::PotentialShaped, 0.3, &last), 12.5 - 30.0);
+    }
+
+    /// Shaped rewards telescope: over a trial they sum to the game's return less Φ(s₀), whatever
+    /// the potentials in between.
+    #[test]
+    fn a_trials_shaped_return_is_its_return_less_the_first_potential() {
+        let potentials = [40.0, -3.0, 120.5, 7.25, 60.0];
+        let rewards = [5.0, -100.0, 18.0, 2.5];
+        let shaped: f64 = rewards
+            .iter()
+            .enumerate()
+            .map(|(i, r)| {
+                let w = window(*r, 0, potentials[i], potentials[i + 1], i + 1 == rewards.len());
+                learning_reward(LearningSignal::PotentialShaped, 0.0, &w)
+            })
+            .sum();
+        assert!((shaped - (rewards.iter().sum::<f64>() - potentials[0])).abs() < 1e-9, "{shaped}");
+    }
+
+    #[test]
+    fn the_calibrated_signal_pays_a_decision_by_the_disturbance_it_was_taken_in() {
+        let paid = |human, disturbed| {
+            let w = WindowOutcome { human, disturbed, ..window(-80.0, 0, 0.0, 0.0, false) };
+            learning_reward(LearningSignal::DisturbanceLabel, 0.0, &w)
+        };
+        assert_eq!((paid(true, false), paid(false, true)), (1.0, 1.0));
+        assert_eq!((paid(true, true), paid(false, false)), (-1.0, -1.0));
+    }
+
+    #[test]
+    fn names_are_the_study_files() {
+        for s in [
+            LearningSignal::WindowReward,
+            LearningSignal::TimePriced,
+            LearningSignal::PotentialShaped,
+            LearningSignal::DisturbanceLabel,
+        ] {
+            assert_eq!(serde_json::to_value(s).expect("json"), serde_json::json!(s.name()));
+        }
+    }
+}
