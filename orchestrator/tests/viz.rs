@@ -63,6 +63,20 @@ fn check_learner_bars(results: &serde_json::Value) {
         }
         number(&r["median_normalised_score_separable"], learner);
     }
+    // The paper's learner gives the figures the demo gave before the platform's learner existed
+    // (c1ab0a6, when it was the demo's only learner), bit for bit.
+    let paper = &results["learners"]["paper"];
+    assert_eq!(paper["median_normalised_score_separable"].as_f64(), Some(0.46203643961052315), "{paper}");
+    assert_eq!(
+        paper["median_stage_means"],
+        serde_json::json!([-6.94239740443685, -18.29661244219831, -21.6403612061073]),
+        "learners.paper median stage means"
+    );
+    let scores: Vec<Option<f64>> =
+        paper["subjects"].as_array().into_iter().flatten().map(|s| s["normalised_score"].as_f64()).collect();
+    let before =
+        [1.0042292591378177, 0.8998616967912877, 0.024211182429758588, -0.00433316698124612, 0.004537686936669435, 0.0];
+    assert_eq!(scores, before.map(Some).to_vec(), "learners.paper normalised scores, in the study's subject order");
 }
 
 /// The demo as the README runs it, once: its JSON contract, every headline bar, its report, and
