@@ -15,7 +15,7 @@ use blendlab_perception::synthetic_face::FaceSample;
 use crate::latency::{LatencyStats, summarise};
 use crate::protocol::{ACT_DIM, DecisionBody, GameStateBody, OBS_DIM, PolicyHeader, StationStatusBody, TransitionBody};
 use crate::record::{SessionResult, StageRecord, push_stage};
-use crate::study::{EmotionSource, Pace, ResolvedSubject, Study, Timing};
+use crate::study::{EmotionSource, Pace, ResolvedSubject, Study, Timing, TrainingSessions};
 use crate::subjects::baselines::trial_seed;
 use crate::subjects::trial::BlendingTrial;
 use crate::time::unix_now_s;
@@ -358,9 +358,24 @@ impl Pacer {
 }
 
 /// The seed block of a subject's training trials (trial `t` is `trial_seed(block, t)`), for
-/// re-running a session's trials elsewhere (counterfactual replay).
-pub fn training_seed_block(subject_seed: u64) -> u64 {
-    Rng::derived(subject_seed, TRAINING_STREAM).next_u64()
+/// re-running a session's trials elsewhere (counterfactual replay): the subject's alone, or
+/// with `[protocol] training_sessions = "per_learner_seed"` the subject's and the learner seed's.
+pub fn training_seed_block(study: &Study, subject: &ResolvedSubject) -> u64 {
+    let shared = Rng::derived(subject.seed, TRAINING_STREAM).next_u64();
+    match study.file.protocol.training_sessions {
+        TrainingSessions::Shared => shared,
+        TrainingSessions::PerLearnerSeed => Rng::derived(shared, study.file.learner.seed).next_u64(),
+    }
+}
+
+/// The exploration coin's stream of a session (uniform actions before learning starts), drawn
+/// like its training trials.
+fn action_stream(study: &Study, subject: &ResolvedSubject) -> Rng {
+    let shared = Rng::derived(subject.seed, ACTION_STREAM);
+    match study.file.protocol.training_sessions {
+        TrainingSessions::Shared => shared,
+        TrainingSessions::PerLearnerSeed => Rng::derived(shared.clone().next_u64(), study.file.learner.seed),
+    }
 }
 
 /// Runs `subject`'s whole session: registration, the training trials with their decisions and
@@ -424,8 +439,8 @@ fn session_body<L: StationLink>(
 ) -> Result<SessionResult, StationError> {
     let mut s = register(study, subject, autopilot, link, front)?;
     let mut actions = match first_stage {
-        0 => Rng::derived(subject.seed, ACTION_STREAM),
-        n => Rng::derived(Rng::derived(subject.seed, ACTION_STREAM).next_u64(), u64::from(n)),
+        0 => action_stream(study, subject),
+        n => Rng::derived(action_stream(study, subject).next_u64(), u64::from(n)),
     };
     let mut pacer = Pacer::new(study.file.station.pace, study.file.protocol.steps_per_s);
     let mut result = empty_result(subject, first_stage);
@@ -535,7 +550,7 @@ impl<L: StationLink> Session<'_, L> {
         let p = self.study.file.protocol.clone();
         self.set_state("training")?;
         self.front.before_trial("training", t, t)?;
-        let mut trial = self.new_trial(trial_seed(training_seed_block(self.subject.seed), t), false)?;
+        let mut trial = self.new_trial(trial_seed(training_seed_block(self.study, self.subject), t), false)?;
         let mut trial_reward = 0.0;
         for d in 0..p.decisions_per_trial {
             self.training_window(&mut trial, t, d, actions, pacer, result, &mut trial_reward)?;

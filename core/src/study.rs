@@ -102,6 +102,19 @@ pub struct ProtocolSection {
     /// kind); absent: the training's.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub evaluation_disturbance: Option<DisturbanceName>,
+    /// Whose training trials a learner seed flies: `shared` (default: every learner seed flies
+    /// the subject's one session, so intervals count the seeds and the evaluation trials) or
+    /// `per_learner_seed` (each learner seed flies a session of its own, drawn from the subject
+    /// and the seed, so that the intervals also count one session of a subject against another).
+    pub training_sessions: TrainingSessions,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainingSessions {
+    #[default]
+    Shared,
+    PerLearnerSeed,
 }
 
 impl ProtocolSection {
@@ -122,6 +135,7 @@ impl Default for ProtocolSection {
             steps_per_s: 10.0,
             disturbance: DisturbanceName::Fog,
             evaluation_disturbance: None,
+            training_sessions: TrainingSessions::Shared,
         }
     }
 }
@@ -959,6 +973,24 @@ mod tests {
         let again = Study::parse(&study.resolved_toml(), "resolved", None).expect("resolved file parses");
         assert_eq!(again.file, study.file);
         assert_eq!(again.subjects, study.subjects);
+    }
+
+    #[test]
+    fn a_learner_seed_flies_its_own_session_only_when_the_protocol_says_so() {
+        use crate::session::training_seed_block;
+        let shared = Study::paper().expect("paper");
+        let block = |study: &Study, seed: u64| training_seed_block(&study.with_learner_seed(seed), &study.subjects[0]);
+        assert_eq!(block(&shared, 1), block(&shared, 2), "shared: one session per subject");
+        let mut own = shared.clone();
+        own.file.protocol.training_sessions = TrainingSessions::PerLearnerSeed;
+        assert_ne!(block(&own, 1), block(&own, 2), "per_learner_seed: a session per seed");
+        assert_eq!(block(&own, 1), block(&own, 1));
+        assert_ne!(training_seed_block(&own, &own.subjects[0]), training_seed_block(&own, &own.subjects[1]));
+        let text = shared
+            .resolved_toml()
+            .replace("training_sessions = \"shared\"", "training_sessions = \"per_learner_seed\"");
+        let parsed = Study::parse(&text, "own.toml", None).expect("per_learner_seed parses");
+        assert_eq!(parsed.file.protocol.training_sessions, TrainingSessions::PerLearnerSeed);
     }
 
     #[test]

@@ -117,7 +117,7 @@ fn rerun_session(study: &Study, dir: &StudyDir, subject: &str, policy: &Policy) 
     let training = TrialSettings {
         trial_steps: p.decisions_per_trial * p.decision_period_steps,
         trials: p.training_trials,
-        seed: training_seed_block(s.seed),
+        seed: training_seed_block(study, s),
         disturbance: p.disturbance.kind(),
         ..evaluation_settings(study)
     };
