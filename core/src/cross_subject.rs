@@ -20,11 +20,11 @@ use crate::agent::AgentSettings;
 use crate::protocol::{ACT_DIM, OBS_DIM};
 use crate::protocol::{Envelope, TransitionBody};
 use crate::recordings::read_lines;
-use crate::results::normalised;
+use crate::results::{normalised, normalised_interval};
 use crate::run::evaluation_settings;
-use crate::stats::{Estimate, crossed, crossed_ratio};
+use crate::stats::{Estimate, crossed};
 use crate::study::{CrossSubjectJob, CrossSubjectKind, Study};
-use crate::subjects::baselines::{ProfileBaselines, Strategy};
+use crate::subjects::baselines::ProfileBaselines;
 use crate::subjects::policy_eval::evaluate_policy;
 
 const FOLD_STREAM: u64 = 0xF01D;
@@ -216,15 +216,7 @@ fn cell(
     let trials = by_seed.iter().map(Vec::len).min().unwrap_or(0);
     let trial_rewards =
         (0..trials).map(|t| by_seed.iter().map(|r| r[t]).sum::<f64>() / by_seed.len().max(1) as f64).collect();
-    let score = baselines.and_then(|b| {
-        let floor_trials = b.trials(b.better_floor());
-        let room: Vec<f64> = b.trials(Strategy::Oracle).iter().zip(floor_trials).map(|(o, f)| o - f).collect();
-        normalised(e.mean, b).map(|score| {
-            let gains: Vec<Vec<f64>> =
-                by_seed.iter().map(|r| r.iter().zip(floor_trials).map(|(v, f)| v - f).collect()).collect();
-            (score, crossed_ratio(&gains, &room).ci95)
-        })
-    });
+    let score = baselines.and_then(|b| Some((normalised(e.mean, b)?, normalised_interval(by_seed, b)?.ci95)));
     let decides_like = if human.iter().all(|h| *h == 0.0) {
         Some("always_autopilot".to_string())
     } else if human.iter().all(|h| *h == 1.0) {

@@ -86,11 +86,16 @@ pub fn normalised(value: f64, baselines: &ProfileBaselines) -> Option<f64> {
     (span > 1e-9 && headroom.mean - headroom.ci95 > 0.0).then(|| (value - floor) / span)
 }
 
-/// The oracle's span over the better floor, the unit of the normalised score (`None` where
-/// [`normalised`] gives no score).
-fn normalised_span(baselines: &ProfileBaselines) -> Option<f64> {
-    let floor = baselines.always_human.mean.max(baselines.always_autopilot.mean);
-    normalised(baselines.oracle.mean, baselines).map(|_| baselines.oracle.mean - floor)
+/// The normalised score's interval over a seeds x trials table of evaluation rewards
+/// (`rewards[seed][trial]`, flown on the baselines' trials): each trial's gain over the better
+/// floor against the oracle's room on it ([`crossed_ratio`]); `None` where [`normalised`] gives
+/// no score.
+pub fn normalised_interval(rewards: &[Vec<f64>], baselines: &ProfileBaselines) -> Option<Estimate> {
+    normalised(baselines.oracle.mean, baselines)?;
+    let floor = baselines.trials(baselines.better_floor());
+    let room: Vec<f64> = baselines.trials(Strategy::Oracle).iter().zip(floor).map(|(o, f)| o - f).collect();
+    let gains: Vec<Vec<f64>> = rewards.iter().map(|r| r.iter().zip(floor).map(|(v, f)| v - f).collect()).collect();
+    Some(crossed_ratio(&gains, &room))
 }
 
 /// One run's result: [`merge_seeds`] of one.
@@ -116,16 +121,14 @@ pub fn merge_seeds(runs: &[(u64, &SessionResult)], baselines: &ProfileBaselines,
     let by_seed: Vec<Option<f64>> =
         runs.iter().map(|(_, r)| r.stage_means.last().and_then(|m| normalised(*m, baselines))).collect();
     let scores: Option<Vec<f64>> = by_seed.iter().copied().collect();
-    let floor_trials = baselines.trials(baselines.better_floor()).to_vec();
+    let floor_trials = baselines.trials(baselines.better_floor());
     let floor_of = |t: usize| floor_trials.get(t).copied().unwrap_or(f64::NAN);
     let advantage = (stages >= 1).then(|| crossed(&cells(stages - 1, &|t, v| v - floor_of(t))));
-    let oracle_trials = baselines.trials(Strategy::Oracle).to_vec();
-    let score_interval = scores.as_ref().and(normalised_span(baselines)).map(|_| {
-        let room: Vec<f64> = oracle_trials.iter().enumerate().map(|(t, o)| o - floor_of(t)).collect();
-        let e = crossed_ratio(&cells(stages - 1, &|t, v| v - floor_of(t)), &room);
+    let score_interval = scores.as_ref().and_then(|s| {
+        let e = normalised_interval(&table(stages - 1), baselines)?;
         // The ratio is the seeds' mean score up to rounding; keep the point figure the seeds
         // give, bit for bit.
-        Estimate { mean: scores.as_ref().map_or(e.mean, |s| estimate(s).mean), ..e }
+        Some(Estimate { mean: estimate(s).mean, ..e })
     });
     let stage_rise = (stages >= 2).then(|| {
         let (last, first) = (table(stages - 1), table(0));
@@ -240,7 +243,7 @@ impl LearningSignalProvenance {
     pub fn of(study: &crate::study::Study) -> Self {
         use crate::learning_signal::LearningSignal;
         let l = &study.file.learner;
-        let shaped = (l.learning_signal == LearningSignal::PotentialShaped).then_some(()).and(study.potential.as_ref());
+        let shaped = study.potential.as_ref().filter(|_| l.learning_signal == LearningSignal::PotentialShaped);
         Self {
             learning_signal: l.learning_signal,
             autopilot_step_price: (l.learning_signal == LearningSignal::TimePriced).then_some(l.autopilot_step_price),

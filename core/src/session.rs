@@ -361,17 +361,13 @@ impl Pacer {
 /// re-running a session's trials elsewhere (counterfactual replay): the subject's alone, or
 /// with `[protocol] training_sessions = "per_learner_seed"` the subject's and the learner seed's.
 pub fn training_seed_block(study: &Study, subject: &ResolvedSubject) -> u64 {
-    let shared = Rng::derived(subject.seed, TRAINING_STREAM).next_u64();
-    match study.file.protocol.training_sessions {
-        TrainingSessions::Shared => shared,
-        TrainingSessions::PerLearnerSeed => Rng::derived(shared, study.file.learner.seed).next_u64(),
-    }
+    session_stream(study, subject, TRAINING_STREAM).next_u64()
 }
 
-/// The exploration coin's stream of a session (uniform actions before learning starts), drawn
-/// like its training trials.
-fn action_stream(study: &Study, subject: &ResolvedSubject) -> Rng {
-    let shared = Rng::derived(subject.seed, ACTION_STREAM);
+/// A session's random stream `stream` (its training trials' seeds, the exploration coin): the
+/// subject's, or under `per_learner_seed` drawn again with the learner seed.
+fn session_stream(study: &Study, subject: &ResolvedSubject, stream: u64) -> Rng {
+    let shared = Rng::derived(subject.seed, stream);
     match study.file.protocol.training_sessions {
         TrainingSessions::Shared => shared,
         TrainingSessions::PerLearnerSeed => Rng::derived(shared.clone().next_u64(), study.file.learner.seed),
@@ -439,8 +435,8 @@ fn session_body<L: StationLink>(
 ) -> Result<SessionResult, StationError> {
     let mut s = register(study, subject, autopilot, link, front)?;
     let mut actions = match first_stage {
-        0 => action_stream(study, subject),
-        n => Rng::derived(action_stream(study, subject).next_u64(), u64::from(n)),
+        0 => session_stream(study, subject, ACTION_STREAM),
+        n => Rng::derived(session_stream(study, subject, ACTION_STREAM).next_u64(), u64::from(n)),
     };
     let mut pacer = Pacer::new(study.file.station.pace, study.file.protocol.steps_per_s);
     let mut result = empty_result(subject, first_stage);

@@ -263,33 +263,31 @@ impl ZenohStationLink {
         envelope
     }
 
-    fn put<T: Serialize>(&mut self, stream: Stream, body: T, reliable: bool) -> Result<(), StationError> {
-        if let Some(viewer) = self.viewer(stream) {
-            if !viewer.watched() {
-                return Ok(());
-            }
-            let envelope = self.envelope(stream, body);
-            let bytes = serde_json::to_vec(&envelope).map_err(|e| self.fail(e.to_string()))?;
-            let viewer = self.viewer(stream).ok_or_else(|| self.fail("no viewer publisher".into()))?;
-            return viewer.put(bytes).map_err(|e| self.fail(e));
+    /// A viewers' stream message (emotion, decision, state): serialised and put only while
+    /// something watches.
+    fn show<T: Serialize>(&mut self, stream: Stream, body: T) -> Result<(), StationError> {
+        match self.viewer(stream) {
+            None => return Err(self.fail(format!("{stream:?} is not a viewers' stream"))),
+            Some(viewer) if !viewer.watched() => return Ok(()),
+            Some(_) => {}
         }
-        let key = match stream {
-            Stream::Emotion => self.keys.emotion(&self.station),
-            Stream::Decision => self.keys.decision(&self.station),
-            Stream::Transition => self.keys.transition(&self.station),
-            Stream::State => self.keys.game_state(&self.station),
-            Stream::Status => self.keys.station_status(&self.station),
-        }
-        .map_err(|e| self.fail(e.to_string()))?;
         let envelope = self.envelope(stream, body);
         let bytes = serde_json::to_vec(&envelope).map_err(|e| self.fail(e.to_string()))?;
-        // Status must arrive; viewers' streams may drop under congestion. Transitions go
-        // through the outbox.
-        let congestion = if reliable { CongestionControl::Block } else { CongestionControl::Drop };
+        match self.viewer(stream) {
+            Some(viewer) => viewer.put(bytes).map_err(|e| self.fail(e)),
+            None => Ok(()),
+        }
+    }
+
+    /// The station's status, which must arrive (transitions go through the outbox).
+    fn put_status(&mut self, body: StationStatusBody) -> Result<(), StationError> {
+        let key = self.keys.station_status(&self.station).map_err(|e| self.fail(e.to_string()))?;
+        let envelope = self.envelope(Stream::Status, body);
+        let bytes = serde_json::to_vec(&envelope).map_err(|e| self.fail(e.to_string()))?;
         self.session
             .put(&key, bytes)
-            .congestion_control(congestion)
-            .priority(net::priority(stream.wire()))
+            .congestion_control(CongestionControl::Block)
+            .priority(net::priority(Stream::Status.wire()))
             .wait()
             .map_err(|e| self.fail(format!("put on {key}: {e}")))
     }
@@ -391,7 +389,7 @@ impl StationLink for ZenohStationLink {
                 .probs
                 .map(|p| EMOTION_CLASSES.iter().zip(p.0).map(|(name, v)| ((*name).to_string(), v)).collect());
             let body = EmotionBody { probs, model_id: self.model_id.clone() };
-            self.put(Stream::Emotion, body, false)?;
+            self.show(Stream::Emotion, body)?;
         }
         Ok(())
     }
@@ -400,7 +398,7 @@ impl StationLink for ZenohStationLink {
         if let Some(m) = &self.metrics {
             m.station.decisions.with_label_values(&[self.station.as_str(), body.controller.as_str()]).inc();
         }
-        self.put(Stream::Decision, body, true)
+        self.show(Stream::Decision, body)
     }
 
     fn publish_transition(&mut self, body: TransitionBody) -> Result<(), StationError> {
@@ -440,7 +438,7 @@ impl StationLink for ZenohStationLink {
     }
 
     fn publish_state(&mut self, body: GameStateBody) -> Result<(), StationError> {
-        self.put(Stream::State, body, false)
+        self.show(Stream::State, body)
     }
 
     fn registration_refused(&self) -> Option<String> {
@@ -484,7 +482,7 @@ impl StationLink for ZenohStationLink {
             m.station.policy_version_lag.with_label_values(&st).set(lag as i64);
             self.last_status = (body.state.clone(), body.lockstep_timeouts, body.rejected_total);
         }
-        self.put(Stream::Status, body, true)
+        self.put_status(body)
     }
 
     fn await_policy(
