@@ -181,7 +181,9 @@ fn train_fold(
     let mut sac = Sac::new(config, tch::Device::Cpu).map_err(|e| e.to_string())?;
     let mut pushed = 0;
     for subject in train {
-        for t in data.get(subject).into_iter().flatten() {
+        // With several learner seeds each seed's fold trains on that seed's sessions.
+        let agent = study.subject(subject).map(|s| study.seeded_agent(&s.agent, seed));
+        for t in data.get(subject).into_iter().flatten().filter(|t| Some(&t.agent) == agent.as_ref()) {
             let reward = learning_reward(l.learning_signal, l.autopilot_step_price, &t.into()) * l.reward_scale;
             let transition = Transition {
                 obs: &t.obs,

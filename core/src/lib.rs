@@ -28,3 +28,4 @@ pub mod study_dir;
 pub mod study_state;
 pub mod subjects;
 pub mod time;
+pub mod worker;

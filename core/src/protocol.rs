@@ -376,7 +376,15 @@ pub enum WorkerCommand {
     State,
     /// Run `session` of `subject` from training stage `first_stage`. Repeating the assignment
     /// the worker already runs is harmless; a different one while busy is refused.
-    Assign { session: String, subject: String, first_stage: u32 },
+    /// `learner_seed`: the seed whose copy of the subject's agent it trains, in a study with
+    /// several (absent with one, and from orchestrators before it).
+    Assign {
+        session: String,
+        subject: String,
+        first_stage: u32,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        learner_seed: Option<u64>,
+    },
     /// The orchestrator has recorded `session`'s end: forget it and be free.
     Release { session: String },
 }

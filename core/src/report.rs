@@ -9,7 +9,8 @@ use std::path::Path;
 use serde::Serialize;
 
 use crate::cross_subject::{JobReport, run_job};
-use crate::results::{StudyResults, SubjectResult, subject_result};
+use crate::record::SessionResult;
+use crate::results::{StudyResults, SubjectResult, merge_seeds};
 use crate::run::study_baselines;
 use crate::stats::Estimate;
 use crate::study::Study;
@@ -21,6 +22,9 @@ use crate::plots::{CrossSubjectMap, LearningCurves, ScoreVsAuc, write_plot};
 #[derive(Debug, Clone, Serialize)]
 pub struct SessionSummary {
     pub subject: String,
+    /// The learner seed it flew, where the study has several.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learner_seed: Option<u64>,
     pub status: SessionStatus,
     pub attempts: usize,
     pub interrupted_attempts: usize,
@@ -45,16 +49,23 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
     let baselines = study_baselines(study).map_err(|e| e.to_string())?;
     let mut subjects = Vec::new();
     for (i, s) in study.subjects.iter().enumerate() {
-        let Some(session) = state.sessions.iter().find(|x| x.subject == s.id) else { continue };
-        if let (SessionStatus::Done, Some(result)) = (session.status, session.merged_result()) {
-            let mut merged = subject_result(&result, &baselines[i], s.profile.separable);
-            merged.learner_seeds = vec![study.file.learner.seed];
-            subjects.push(merged);
+        // One session per learner seed (one in all with a single seed); a seed whose session
+        // failed is left out, and `learner_seeds` says which are in.
+        let runs: Vec<(u64, SessionResult)> = state
+            .sessions
+            .iter()
+            .filter(|x| x.subject == s.id && x.status == SessionStatus::Done)
+            .filter_map(|x| Some((x.learner_seed.unwrap_or(study.file.learner.seed), x.merged_result()?)))
+            .collect();
+        if !runs.is_empty() {
+            let runs: Vec<(u64, &SessionResult)> = runs.iter().map(|(seed, r)| (*seed, r)).collect();
+            subjects.push(merge_seeds(&runs, &baselines[i], s.profile.separable));
         }
     }
     let timing = format!("{:?}", study.file.study.timing).to_lowercase();
     let mut results = StudyResults::new(study.id(), &timing, subjects);
     results.wall_s = crate::time::unix_now_s() - state.started_unix_s;
+    results.learning_signal = Some(crate::results::LearningSignalProvenance::of(study));
     results.out_dir = Some(dir.root.display().to_string());
     let mut cross_subject = Vec::new();
     let withdrawn: Vec<&str> = state.forgotten.iter().map(|f| f.subject.as_str()).collect();
@@ -73,6 +84,7 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
         .iter()
         .map(|s| SessionSummary {
             subject: s.subject.clone(),
+            learner_seed: s.learner_seed,
             status: s.status,
             attempts: s.attempts.len(),
             interrupted_attempts: s.attempts.iter().filter(|a| a.outcome == AttemptOutcome::Interrupted).count(),
@@ -292,13 +304,14 @@ fn report_markdown(report: &Report<'_>) -> String {
     if !report.sessions.is_empty() {
         let _ = writeln!(
             md,
-            "## Sessions\n\n| subject | status | attempts | interrupted | stations |\n|---|---|---|---|---|"
+            "## Sessions\n\n| subject | learner seed | status | attempts | interrupted | stations |\n|---|---|---|---|---|---|"
         );
         for s in report.sessions {
             let _ = writeln!(
                 md,
-                "| {} | {:?} | {} | {} | {} |",
+                "| {} | {} | {:?} | {} | {} | {} |",
                 s.subject,
+                s.learner_seed.map_or_else(|| "-".to_string(), |seed| seed.to_string()),
                 s.status,
                 s.attempts,
                 s.interrupted_attempts,

@@ -226,9 +226,11 @@ pub struct LearnerSection {
     /// Transitions per agent before it trains; until then stations act uniformly at random.
     pub learning_starts_transitions: u32,
     pub seed: u64,
-    /// Learner seeds a study in one process (`study run`, `demo`) is repeated over, each a
-    /// whole run with its own agents, to give every score an interval over seeds; empty: `seed`
-    /// alone. The stations, the subjects and the evaluation trials are the same in every run.
+    /// Learner seeds a study is repeated over, to give every score an interval over seeds;
+    /// empty: `seed` alone. In one process (`study run`, `demo`) each is a whole run with its
+    /// own agents; orchestrated, each is a session per subject training that seed's copy of the
+    /// agent (`<agent>-seed<seed>`). The subjects and the evaluation trials are the same for
+    /// every seed.
     pub seeds: Vec<u64>,
     /// libtorch intra-op threads; pinned so that results do not depend on the machine.
     pub torch_threads: i32,
@@ -587,6 +589,29 @@ impl Study {
         self.subjects.iter().filter(|s| s.agent == agent).collect()
     }
 
+    /// The learner's name for `agent` flown with learner seed `seed` in an orchestrated study:
+    /// the agent's own with one seed (so single-seed studies are what they were), else
+    /// `<agent>-seed<seed>`, each seed's agent learning from sessions of its own.
+    pub fn seeded_agent(&self, agent: &str, seed: u64) -> String {
+        if self.learner_seeds().len() > 1 { seeded_agent_name(agent, seed) } else { agent.to_string() }
+    }
+
+    /// Every agent an orchestrated study's learner serves: each agent once per learner seed,
+    /// seed by seed.
+    pub fn orchestrated_agents(&self) -> Vec<SeededAgent> {
+        let agents = self.agents();
+        self.learner_seeds()
+            .into_iter()
+            .flat_map(|seed| {
+                agents.iter().map(move |agent| SeededAgent {
+                    name: self.seeded_agent(agent, seed),
+                    agent: agent.clone(),
+                    seed,
+                })
+            })
+            .collect()
+    }
+
     /// Agents in order of first appearance.
     pub fn agents(&self) -> Vec<String> {
         let mut agents: Vec<String> = Vec::new();
@@ -787,6 +812,29 @@ fn profiles_for(
     Ok(profiles)
 }
 
+/// One learner seed's copy of an agent in an orchestrated study ([`Study::orchestrated_agents`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SeededAgent {
+    /// Its name on the wire and in checkpoints.
+    pub name: String,
+    /// The study's agent it is a copy of.
+    pub agent: String,
+    pub seed: u64,
+}
+
+fn seeded_agent_name(agent: &str, seed: u64) -> String {
+    format!("{agent}-seed{seed}")
+}
+
+/// The session id of an orchestrated session's attempt: `<subject>-a<n>`, or with several
+/// learner seeds `<subject>-seed<seed>-a<n>`.
+pub fn session_attempt_id(subject: &str, learner_seed: Option<u64>, attempt: usize) -> String {
+    match learner_seed {
+        Some(seed) => format!("{subject}-seed{seed}-a{attempt}"),
+        None => format!("{subject}-a{attempt}"),
+    }
+}
+
 /// Every `[[subjects]]` entry with its profile found, its ids checked and its defaults filled.
 fn resolve_subjects(
     file: &StudyFile,
@@ -812,6 +860,21 @@ fn resolve_subjects(
         for (what, id) in [("subject id", &entry.id), ("agent", &agent), ("station", &station)].into_iter().chain(pin) {
             if !valid_id(id) {
                 return Err(here.at(at_entry.clone(), format!("{what} `{id}` is not 1-64 of A-Z a-z 0-9 _ -")));
+            }
+        }
+        // With several learner seeds the orchestrator names each seed's agent and sessions.
+        if let (true, Some(&seed)) = (file.learner.seeds.len() > 1, file.learner.seeds.iter().max()) {
+            let attempts = file.orchestrator.max_attempts as usize;
+            for (what, id) in [
+                ("agent", seeded_agent_name(&agent, seed)),
+                ("session", session_attempt_id(&entry.id, Some(seed), attempts)),
+            ] {
+                if !valid_id(&id) {
+                    return Err(here.at(
+                        at_entry.clone(),
+                        format!("{what} `{id}` (learner seed {seed}) is not 1-64 of A-Z a-z 0-9 _ -: a shorter id"),
+                    ));
+                }
             }
         }
         if subjects.iter().any(|s| s.id == entry.id) {
@@ -973,6 +1036,31 @@ mod tests {
         let again = Study::parse(&study.resolved_toml(), "resolved", None).expect("resolved file parses");
         assert_eq!(again.file, study.file);
         assert_eq!(again.subjects, study.subjects);
+    }
+
+    #[test]
+    fn an_orchestrated_study_serves_each_agent_once_per_learner_seed() {
+        let one = Study::parse("[study]\nid = \"x\"\n[[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n", "x.toml", None)
+            .expect("one seed");
+        let names: Vec<String> = one.orchestrated_agents().into_iter().map(|a| a.name).collect();
+        assert_eq!(names, ["a"], "one seed: the agent's own name, as before");
+        let text = "[study]\nid = \"x\"\n[learner]\nseeds = [4, 7]\n[[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n\
+                    [[subjects]]\nid = \"b\"\nprofile = \"stoic\"\n";
+        let two = Study::parse(text, "x.toml", None).expect("two seeds");
+        let agents = two.orchestrated_agents();
+        let names: Vec<&str> = agents.iter().map(|a| a.name.as_str()).collect();
+        assert_eq!(names, ["a-seed4", "b-seed4", "a-seed7", "b-seed7"]);
+        assert_eq!((agents[3].agent.as_str(), agents[3].seed), ("b", 7));
+        assert_eq!(two.with_learner_seed(7).seeded_agent("a", 7), "a", "a one-seed run names agents plainly");
+        let planned = crate::study_state::SessionState::planned(&two, &two.subjects[0]);
+        let ids: Vec<(String, String)> = planned.iter().map(|s| (s.agent.clone(), s.next_attempt_id())).collect();
+        assert_eq!(ids, [("a-seed4".into(), "a-seed4-a1".into()), ("a-seed7".into(), "a-seed7-a1".into())]);
+        let long = "s".repeat(60);
+        let text = format!(
+            "[study]\nid = \"x\"\n[learner]\nseeds = [1, 2]\n[[subjects]]\nid = \"{long}\"\nprofile = \"stoic\"\n"
+        );
+        let err = Study::parse(&text, "x.toml", None).expect_err("a seeded id past 64 characters");
+        assert!(err.to_string().contains("x.toml:5") && err.to_string().contains("learner seed 2"), "{err}");
     }
 
     #[test]

@@ -50,7 +50,12 @@ pub struct Attempt {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SessionState {
     pub subject: String,
+    /// The learner's agent it trains (with several learner seeds, that seed's copy).
     pub agent: String,
+    /// The learner seed it flies, where the study has several (one session per subject and
+    /// seed); absent with one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learner_seed: Option<u64>,
     pub status: SessionStatus,
     pub attempts: Vec<Attempt>,
     /// Finished stages by index, from whichever attempt finished them first.
@@ -61,6 +66,32 @@ pub struct SessionState {
 }
 
 impl SessionState {
+    /// A session of `subject` not yet run, for each learner seed where the study has several.
+    pub fn planned(study: &crate::study::Study, subject: &crate::study::ResolvedSubject) -> Vec<Self> {
+        let seeds: Vec<Option<u64>> = match study.learner_seeds() {
+            seeds if seeds.len() > 1 => seeds.into_iter().map(Some).collect(),
+            _ => vec![None],
+        };
+        seeds
+            .into_iter()
+            .map(|learner_seed| Self {
+                subject: subject.id.clone(),
+                agent: learner_seed
+                    .map_or_else(|| subject.agent.clone(), |seed| study.seeded_agent(&subject.agent, seed)),
+                learner_seed,
+                status: SessionStatus::Pending,
+                attempts: Vec::new(),
+                stages: BTreeMap::new(),
+                result: None,
+            })
+            .collect()
+    }
+
+    /// The session id of its next attempt.
+    pub fn next_attempt_id(&self) -> String {
+        crate::study::session_attempt_id(&self.subject, self.learner_seed, self.attempts.len() + 1)
+    }
+
     /// Stages finished from the first on without a gap: where a re-run starts.
     pub fn contiguous_stages(&self) -> u32 {
         (0..).take_while(|i| self.stages.contains_key(i)).count() as u32
@@ -145,8 +176,9 @@ impl StudyState {
         write_atomically(path, &serde_json::to_vec_pretty(self).unwrap_or_default())
     }
 
-    pub fn session_mut(&mut self, subject: &str) -> Option<&mut SessionState> {
-        self.sessions.iter_mut().find(|s| s.subject == subject)
+    /// The session of `subject` flying `learner_seed` (`None`: the study's one seed).
+    pub fn session_mut(&mut self, subject: &str, learner_seed: Option<u64>) -> Option<&mut SessionState> {
+        self.sessions.iter_mut().find(|s| s.subject == subject && s.learner_seed == learner_seed)
     }
 
     pub fn remaining(&self) -> usize {
@@ -182,6 +214,7 @@ mod tests {
         let mut session = SessionState {
             subject: "s01".into(),
             agent: "s01".into(),
+            learner_seed: None,
             status: SessionStatus::Running,
             attempts: Vec::new(),
             stages: BTreeMap::new(),

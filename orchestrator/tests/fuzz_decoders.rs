@@ -229,8 +229,12 @@ fn no_input_makes_a_decoder_panic() {
     tried += fuzz("register", &register, 13, |b| {
         serde_json::from_slice::<protocol::RegisterBody>(b).map(|_| ()).map_err(|e| e.to_string())
     });
-    let command =
-        json(&protocol::WorkerCommand::Assign { session: "p01-a1".into(), subject: "p01".into(), first_stage: 0 });
+    let command = json(&protocol::WorkerCommand::Assign {
+        session: "p01-a1".into(),
+        subject: "p01".into(),
+        first_stage: 0,
+        learner_seed: None,
+    });
     tried += fuzz("worker command", &command, 14, |b| {
         serde_json::from_slice::<protocol::WorkerCommand>(b).map(|_| ()).map_err(|e| e.to_string())
     });

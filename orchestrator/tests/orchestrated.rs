@@ -1,7 +1,9 @@
 //! The orchestrator across processes: a router, a learner and three station workers, each its
-//! own `blendlab` process on 127.0.0.1, run `studies/six-subjects.toml`; the orchestrator
-//! survives its own SIGKILL, and a station SIGKILLed mid-session has its session re-run
-//! elsewhere, with nothing counted twice.
+//! own `blendlab` process on 127.0.0.1, run `studies/six-subjects.toml` as the README does and
+//! report a result for every subject with headroom, over its three learner seeds; on a shorter
+//! copy of it (`tests/studies/six-subjects-quick.toml`) the orchestrator survives its own
+//! SIGKILL, and a station SIGKILLed mid-session has its session re-run elsewhere, with nothing
+//! counted twice.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -19,6 +21,7 @@ use common::{Reaped, blendlab, finish};
 static SERIAL: Mutex<()> = Mutex::new(());
 
 const STUDY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../studies/six-subjects.toml");
+const QUICK: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/studies/six-subjects-quick.toml");
 
 struct Cluster {
     endpoint: String,
@@ -138,8 +141,8 @@ fn check_report_in_a_browser(dir: &Path, markdown: &str, plots: &[&str]) {
     assert!(dom.contains("<h2>Table 1"), "the page has report.md's sections");
 }
 
-fn study() -> Study {
-    Study::load(Path::new(STUDY)).expect("the shipped six-subject study")
+fn study(path: &str) -> Study {
+    Study::load(Path::new(path)).expect("the six-subject study")
 }
 
 /// What every completed run must show: each subject's stages exactly once, Table 1 and the
@@ -148,6 +151,8 @@ fn check_complete(cluster: &mut Cluster, study: &Study) -> (StudyState, serde_js
     let state = cluster.state().expect("state");
     assert!(state.complete, "{state:?}");
     let trials = study.file.protocol.training_trials;
+    let seeds = study.learner_seeds();
+    assert_eq!(state.sessions.len(), 6 * seeds.len(), "a session per subject and learner seed");
     for s in &state.sessions {
         assert_eq!(s.status, SessionStatus::Done, "{s:?}");
         assert_eq!(s.stages.keys().copied().collect::<Vec<_>>(), (0..trials).collect::<Vec<_>>(), "{}", s.subject);
@@ -160,6 +165,7 @@ fn check_complete(cluster: &mut Cluster, study: &Study) -> (StudyState, serde_js
     assert_eq!(subjects.len(), 6);
     for s in subjects {
         assert_eq!(s["stage_means"].as_array().expect("stages").len(), trials as usize, "{s}");
+        assert_eq!(s["learner_seeds"], serde_json::json!(seeds), "every seed's session in the result: {s}");
     }
     let report = std::fs::read_to_string(cluster.study_dir().join("report.md")).expect("report");
     assert!(report.contains("## Table 1") && report.contains("| s06 | stoic |"), "{report}");
@@ -167,11 +173,14 @@ fn check_complete(cluster: &mut Cluster, study: &Study) -> (StudyState, serde_js
     let loso = &results["cross_subject"][0];
     assert_eq!(loso["cells"].as_array().expect("cells").len(), 6, "one held-out cell per subject");
     for cell in loso["cells"].as_array().into_iter().flatten() {
-        assert_eq!(cell["learner_seeds"], serde_json::json!([0, 1, 2]), "a fold agent per learner seed: {cell}");
+        assert_eq!(cell["learner_seeds"], serde_json::json!(seeds), "a fold agent per learner seed: {cell}");
         assert!(cell["ci95"].as_f64().is_some_and(f64::is_finite), "every cell has its interval: {cell}");
     }
-    let plots = ["learning_curves", "score_vs_auc", "cross_subject_1", "cross_subject_2"];
-    for plot in plots {
+    let jobs = (1..=study.file.cross_subject.len()).map(|i| format!("cross_subject_{i}"));
+    let plots: Vec<String> =
+        ["learning_curves".to_string(), "score_vs_auc".to_string()].into_iter().chain(jobs).collect();
+    let plots: Vec<&str> = plots.iter().map(String::as_str).collect();
+    for &plot in &plots {
         let dir = cluster.study_dir().join("plots");
         let svg = std::fs::read_to_string(dir.join(format!("{plot}.svg"))).expect("plot");
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"), "{plot}");
@@ -200,21 +209,76 @@ fn check_complete(cluster: &mut Cluster, study: &Study) -> (StudyState, serde_js
     (state, learner)
 }
 
+/// The README's orchestrated flow on the shipped study: what a lab runs first must report a
+/// result. Every subject with measurable headroom has a normalised score with its interval over
+/// the three learner seeds and the evaluation trials, and no band is drawn over fewer than three
+/// seeds.
 #[test]
 fn a_six_subject_study_runs_across_three_station_processes_and_reports() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let study = study();
+    let study = study(STUDY);
+    let seeds = study.learner_seeds();
+    assert!(seeds.len() >= 3, "the shipped study reports over at least three learner seeds: {seeds:?}");
     let mut cluster = Cluster::start(Path::new(STUDY));
     let orchestrator = cluster.orchestrator(Path::new(STUDY));
-    finish(orchestrator, Duration::from_secs(300));
+    finish(orchestrator, Duration::from_secs(600));
     let (state, learner) = check_complete(&mut cluster, &study);
     let stations: std::collections::BTreeSet<&str> =
         state.sessions.iter().flat_map(|s| s.attempts.iter().map(|a| a.station.as_str())).collect();
     assert_eq!(stations.len(), 3, "all three stations flew sessions: {stations:?}");
     assert_eq!(learner["counts"]["duplicates"].as_u64(), Some(0));
+    let agents: Vec<&str> =
+        learner["agents"].as_array().expect("agents").iter().filter_map(|a| a["agent"].as_str()).collect();
+    assert_eq!(agents.len(), 6 * seeds.len(), "an agent per subject and seed: {agents:?}");
+    assert!(agents.contains(&format!("s01-seed{}", seeds[0]).as_str()), "{agents:?}");
+
+    let results: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(cluster.study_dir().join("results.json")).expect("results"))
+            .expect("json");
+    let report = std::fs::read_to_string(cluster.study_dir().join("report.md")).expect("report");
+    let mut scored = Vec::new();
+    for s in results["subjects"].as_array().expect("subjects") {
+        let name = s["name"].as_str().expect("profile");
+        let headroom = &s["oracle_headroom"];
+        let has_headroom = headroom["mean"].as_f64().expect("headroom") - headroom["ci95"].as_f64().expect("ci") > 0.0;
+        let separable = s["separable"].as_bool().expect("separable");
+        if !(separable || has_headroom) {
+            continue;
+        }
+        let score = s["normalised_score"].as_f64();
+        assert!(score.is_some_and(f64::is_finite), "{name} has headroom or is separable, and no score: {s}");
+        let interval = &s["normalised_score_interval"];
+        assert!(interval["ci95"].as_f64().is_some_and(f64::is_finite), "{name}'s score has its interval: {s}");
+        assert_eq!(interval["over"]["learner_seeds"].as_u64(), Some(seeds.len() as u64), "{name}: {interval}");
+        assert_eq!(
+            interval["over"]["evaluation_trials"].as_u64(),
+            Some(u64::from(study.file.protocol.evaluation_trials)),
+            "{name}: {interval}"
+        );
+        let row = report
+            .lines()
+            .find(|l| l.starts_with(&format!("| {} | {name} |", s["subject"].as_str().unwrap_or(""))))
+            .expect("row");
+        assert!(!row.ends_with("n/a |"), "{name}'s row in report.md has its score: {row}");
+        scored.push(name.to_string());
+    }
+    for profile in ["expressive", "smiler", "noisy-detections", "confused-fearful"] {
+        assert!(scored.iter().any(|p| p == profile), "{profile} is scored: {scored:?}");
+    }
+    // A band says what it is over, and exists over three seeds or more only.
+    let curves = std::fs::read_to_string(cluster.study_dir().join("plots/learning_curves.svg")).expect("curves");
+    let bands: Vec<usize> = curves
+        .match_indices("band over ")
+        .map(|(i, m)| curves[i + m.len()..].split(' ').next().and_then(|n| n.parse().ok()).expect("band over N seeds"))
+        .collect();
+    assert_eq!(bands.len(), 6, "a labelled band per subject: {bands:?}");
+    assert!(bands.iter().all(|&n| n >= 3), "every band is over at least three seeds: {bands:?}");
+
     // Every stream of every session is on disk, one message per line.
-    let transitions = std::fs::read_to_string(cluster.study_dir().join("recordings/sessions/s01-a1/transition.jsonl"))
-        .expect("recorded transitions");
+    let first = format!("s01-seed{}-a1", seeds[0]);
+    let transitions =
+        std::fs::read_to_string(cluster.study_dir().join(format!("recordings/sessions/{first}/transition.jsonl")))
+            .expect("recorded transitions");
     assert_eq!(transitions.lines().count() as u64, study.total_decisions());
     let status = blendlab(&["study", "status", "--study", cluster.study_dir().to_str().expect("path"), "--json"], true);
     let status: StudyState = serde_json::from_str(finish(status, Duration::from_secs(30)).trim()).expect("status json");
@@ -222,7 +286,7 @@ fn a_six_subject_study_runs_across_three_station_processes_and_reports() {
 
     // A counterfactual: s02's final policy on s01's recorded session, and s01's re-flown under it.
     let dir = cluster.study_dir();
-    let policy = cluster.dir.path().join("checkpoints/s02");
+    let policy = cluster.dir.path().join(format!("checkpoints/s02-seed{}", seeds[0]));
     let replay = blendlab(
         &[
             "replay",
@@ -230,7 +294,7 @@ fn a_six_subject_study_runs_across_three_station_processes_and_reports() {
             "--study",
             dir.to_str().expect("path"),
             "--session",
-            "s01-a1",
+            &first,
             "--policy",
             policy.to_str().expect("path"),
             "--rerun",
@@ -243,8 +307,9 @@ fn a_six_subject_study_runs_across_three_station_processes_and_reports() {
     assert_eq!(replay["decisions"].as_u64(), Some(study.total_decisions()), "{replay}");
     let (agree, decisions) = (replay["agreements"].as_u64().expect("n"), study.total_decisions());
     assert_eq!(replay["disagreements"].as_array().expect("list").len() as u64, decisions - agree);
-    assert_eq!(replay["rerun"]["training_trial_rewards"].as_array().map(Vec::len), Some(2));
-    assert_eq!(replay["rerun"]["evaluation_rewards"].as_array().map(Vec::len), Some(3));
+    let p = &study.file.protocol;
+    assert_eq!(replay["rerun"]["training_trial_rewards"].as_array().map(Vec::len), Some(p.training_trials as usize));
+    assert_eq!(replay["rerun"]["evaluation_rewards"].as_array().map(Vec::len), Some(p.evaluation_trials as usize));
     // k-fold by subject from the command line, on the same recordings.
     let kfold = blendlab(
         &[
@@ -264,7 +329,7 @@ fn a_six_subject_study_runs_across_three_station_processes_and_reports() {
         ],
         true,
     );
-    let kfold: serde_json::Value = serde_json::from_str(finish(kfold, Duration::from_secs(120)).trim()).expect("json");
+    let kfold: serde_json::Value = serde_json::from_str(finish(kfold, Duration::from_secs(300)).trim()).expect("json");
     let cells = kfold[0]["cells"].as_array().expect("cells");
     assert_eq!(cells.len(), 6, "each subject tested once: {kfold}");
     assert!(cells.iter().all(|c| c["train"].as_array().map(Vec::len) == Some(4)), "two held out per fold");
@@ -273,17 +338,17 @@ fn a_six_subject_study_runs_across_three_station_processes_and_reports() {
 #[test]
 fn an_orchestrator_killed_mid_study_resumes_and_counts_every_session_once() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let study = study();
-    let mut cluster = Cluster::start(Path::new(STUDY));
-    let first = cluster.orchestrator(Path::new(STUDY));
+    let study = study(QUICK);
+    let mut cluster = Cluster::start(Path::new(QUICK));
+    let first = cluster.orchestrator(Path::new(QUICK));
     let killed = cluster.wait_for(Duration::from_secs(180), "a session done, others not", |s| {
         s.sessions.iter().any(|x| x.status == SessionStatus::Done) && s.remaining() >= 2
     });
     drop(first); // SIGKILL
     let done_before = killed.sessions.iter().filter(|s| s.status == SessionStatus::Done).count();
-    eprintln!("orchestrator SIGKILLed with {done_before} of 6 sessions done");
+    eprintln!("orchestrator SIGKILLed with {done_before} of {} sessions done", killed.sessions.len());
     std::thread::sleep(Duration::from_secs(2));
-    let second = cluster.orchestrator(Path::new(STUDY));
+    let second = cluster.orchestrator(Path::new(QUICK));
     finish(second, Duration::from_secs(300));
     let (state, learner) = check_complete(&mut cluster, &study);
     assert_eq!(state.orchestrator_starts, 2);
@@ -296,28 +361,30 @@ fn an_orchestrator_killed_mid_study_resumes_and_counts_every_session_once() {
 #[test]
 fn a_station_killed_mid_session_has_the_session_rescheduled_on_another() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let study = study();
-    let mut cluster = Cluster::start(Path::new(STUDY));
-    let orchestrator = cluster.orchestrator(Path::new(STUDY));
+    let study = study(QUICK);
+    let mut cluster = Cluster::start(Path::new(QUICK));
+    let orchestrator = cluster.orchestrator(Path::new(QUICK));
     // A session past its first stage, in its second training trial.
     let running = cluster.wait_for(Duration::from_secs(180), "a session past stage 1", |s| {
         s.sessions.iter().any(|x| x.status == SessionStatus::Running && x.stages.len() == 1)
     });
     let victim =
         running.sessions.iter().find(|x| x.status == SessionStatus::Running && x.stages.len() == 1).expect("one");
-    let (subject, station) = (victim.subject.clone(), victim.attempts.last().expect("attempt").station.clone());
+    let (subject, seed, agent) = (victim.subject.clone(), victim.learner_seed, victim.agent.clone());
+    let station = victim.attempts.last().expect("attempt").station.clone();
     let slot = cluster.stations.iter_mut().find(|(w, _)| *w == station).expect("station");
     drop(slot.1.take()); // SIGKILL
     eprintln!("station {station} SIGKILLed in the middle of {subject}'s session");
     finish(orchestrator, Duration::from_secs(300));
     let (state, learner) = check_complete(&mut cluster, &study);
-    let session = state.sessions.iter().find(|s| s.subject == subject).expect("session");
+    let session = state.sessions.iter().find(|s| s.subject == subject && s.learner_seed == seed).expect("session");
+    assert!(seed.is_some(), "the quick study's sessions each fly one of its learner seeds");
     assert_eq!(session.attempts.len(), 2, "{session:?}");
     assert_eq!(session.attempts[0].outcome, AttemptOutcome::Interrupted);
     assert_ne!(session.attempts[1].station, station, "re-run elsewhere");
     assert_eq!(session.attempts[1].first_stage, 1, "from the interrupted trial");
     let agent =
-        learner["agents"].as_array().expect("agents").iter().find(|a| a["agent"] == subject.as_str()).expect("agent");
+        learner["agents"].as_array().expect("agents").iter().find(|a| a["agent"] == agent.as_str()).expect("agent");
     eprintln!("{subject}'s agent after the re-run: {agent}");
 }
 

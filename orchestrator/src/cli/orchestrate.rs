@@ -232,7 +232,7 @@ pub fn status(args: StatusArgs) -> anyhow::Result<ExitCode> {
         };
         println!(
             "{:<12} {:<8} {:>8} {:>9}  {:<14} {}",
-            s.subject,
+            s.learner_seed.map_or_else(|| s.subject.clone(), |seed| format!("{} seed {seed}", s.subject)),
             format!("{:?}", s.status).to_lowercase(),
             format!("{}/{stages}", s.stages.len()),
             s.attempts.len(),

@@ -96,7 +96,7 @@ pub fn replay(dir: &StudyDir, session: &str, policy: &Policy, rerun: bool) -> Re
         }
     }
     let n = rows.len();
-    let rerun = if rerun { Some(rerun_session(&study, dir, &subject, policy)?) } else { None };
+    let rerun = if rerun { Some(rerun_session(&study, dir, (&subject, session), policy)?) } else { None };
     Ok(CounterfactualReport {
         session: session.into(),
         subject,
@@ -110,8 +110,22 @@ pub fn replay(dir: &StudyDir, session: &str, policy: &Policy, rerun: bool) -> Re
     })
 }
 
-fn rerun_session(study: &Study, dir: &StudyDir, subject: &str, policy: &Policy) -> Result<Rerun, String> {
+fn rerun_session(
+    study: &Study,
+    dir: &StudyDir,
+    (subject, session): (&str, &str),
+    policy: &Policy,
+) -> Result<Rerun, String> {
     let s = study.subject(subject).ok_or_else(|| format!("no subject `{subject}` in {}", study.source))?;
+    // The recorded session's own: with several learner seeds, its seed's session streams.
+    let recorded = blendlab_core::study_state::StudyState::load(&dir.state())
+        .ok()
+        .flatten()
+        .and_then(|state| state.sessions.into_iter().find(|x| x.attempts.iter().any(|a| a.session == session)));
+    let study = &recorded
+        .as_ref()
+        .and_then(|r| r.learner_seed)
+        .map_or_else(|| study.clone(), |seed| study.with_learner_seed(seed));
     let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu).map_err(|e| e.to_string())?;
     let p = &study.file.protocol;
     let training = TrialSettings {
@@ -126,11 +140,7 @@ fn rerun_session(study: &Study, dir: &StudyDir, subject: &str, policy: &Policy) 
         evaluate_policy(&s.profile, &autopilot, policy, &training, stale).map_err(|e| e.to_string())?;
     let (evaluation_rewards, _) = evaluate_policy(&s.profile, &autopilot, policy, &evaluation_settings(study), stale)
         .map_err(|e| e.to_string())?;
-    let recorded_last_stage_rewards = blendlab_core::study_state::StudyState::load(&dir.state())
-        .ok()
-        .flatten()
-        .and_then(|state| state.sessions.into_iter().find(|x| x.subject == subject))
-        .and_then(|x| x.stages.into_values().last())
-        .map(|r| r.evaluation_rewards);
+    let recorded_last_stage_rewards =
+        recorded.and_then(|x| x.stages.into_values().last()).map(|r| r.evaluation_rewards);
     Ok(Rerun { training_trial_rewards, evaluation_rewards, recorded_last_stage_rewards })
 }

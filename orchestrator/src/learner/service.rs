@@ -483,8 +483,13 @@ pub fn run_learner(
         inboxes,
         ended_subjects: BTreeSet::new(),
     };
-    // A subject's session may be re-run on another station: the study ends by subject.
-    let expected_subjects: BTreeSet<String> = study.subjects.iter().map(|s| s.id.clone()).collect();
+    // A subject's session may be re-run on another station: the study ends by subject and
+    // agent (each learner seed's copy of it).
+    let expected_subjects: BTreeSet<(String, String)> = study
+        .orchestrated_agents()
+        .iter()
+        .flat_map(|a| study.contributors(&a.agent).into_iter().map(|s| (s.id.clone(), a.name.clone())))
+        .collect();
     while !stop.load(Ordering::Relaxed) {
         if options.until_done {
             let finished = shared.finished.lock().map(|f| f.len()).unwrap_or(0);
@@ -536,21 +541,22 @@ fn start_agents(
     shared: &Arc<Shared>,
     device: tch::Device,
 ) -> Result<(Inboxes, Vec<AgentThread>), LearnerError> {
-    let names = study.agents();
+    let agents = study.orchestrated_agents();
     // Async agents train apart from taking data in and share the cores; lockstep agents train
     // as they ingest, each on a thread of its own, so that one agent's offline phase never
     // holds another's acknowledgements (which would have its stations resend).
     let threads = match study.file.study.timing {
         Timing::Async => std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
-        Timing::Lockstep => names.len(),
+        Timing::Lockstep => agents.len(),
     }
-    .min(names.len())
+    .min(agents.len())
     .max(1);
     let mut groups: Vec<Vec<(usize, Worker)>> = (0..threads).map(|_| Vec::new()).collect();
     let channels: Vec<_> = (0..threads).map(|_| sync_channel::<(usize, Work)>(1 << 14)).collect();
     let mut inboxes: Inboxes = HashMap::new();
-    for (place, name) in names.iter().enumerate() {
-        let agent = open_agent(study, options, name, device)?;
+    for (place, seeded) in agents.iter().enumerate() {
+        let name = &seeded.name;
+        let agent = open_agent(&study.with_learner_seed(seeded.seed), options, (&seeded.agent, name), device)?;
         let worker = Worker {
             offline_done: agent.offline_done_trials(),
             agent,
@@ -592,10 +598,10 @@ fn start_agents(
 fn open_agent(
     study: &Study,
     options: &LearnerOptions,
-    name: &str,
+    (agent, name): (&str, &str),
     device: tch::Device,
 ) -> Result<AgentLearner, LearnerError> {
-    let settings = AgentSettings::from_study(study, name);
+    let settings = AgentSettings::from_study(study, agent);
     let restored = match &options.checkpoint_dir {
         Some(dir) => AgentLearner::restore(name, settings.clone(), &dir.join(name), device)?,
         None => None,
@@ -704,8 +710,8 @@ struct Dispatcher {
     keys: StudyKeys,
     study_id: String,
     inboxes: Inboxes,
-    /// Subjects whose station said `done` or `failed`.
-    ended_subjects: BTreeSet<String>,
+    /// (subject, agent) of every session whose station said `done` or `failed`.
+    ended_subjects: BTreeSet<(String, String)>,
 }
 
 impl Dispatcher {
@@ -769,7 +775,7 @@ impl Dispatcher {
     fn status(&mut self, key: &str, bytes: &[u8]) {
         match protocol::decode::<StationStatusBody>(&self.study_id, bytes, limits::STATUS) {
             Ok(envelope) if matches!(envelope.body.state.as_str(), "done" | "failed") => {
-                self.ended_subjects.insert(envelope.subject);
+                self.ended_subjects.insert((envelope.subject, envelope.body.agent));
             }
             Ok(_) => {}
             Err(e) => self.shared.reject(e.reason(), key, &e.to_string()),

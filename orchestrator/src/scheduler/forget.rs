@@ -13,7 +13,7 @@ use zenoh::query::{ConsolidationMode, QueryTarget};
 use super::OrchestratorError;
 use blendlab_core::protocol::{self, ForgetReply, ForgetRequest, StudyKeys};
 use blendlab_core::study_dir::StudyDir;
-use blendlab_core::study_state::{ForgottenSubject, SessionStatus, StudyState};
+use blendlab_core::study_state::{ForgottenSubject, SessionState, SessionStatus, StudyState};
 use blendlab_core::time::unix_now_s;
 
 /// What one `forget` did.
@@ -47,23 +47,28 @@ pub fn forget_subject(
     let Some(mut state) = StudyState::load(&dir.state())? else {
         return Err(fail("no state.json: not a study directory".into()));
     };
-    let Some(entry) = state.sessions.iter_mut().find(|s| s.subject == subject) else {
+    // Every session of theirs: one per learner seed where the study has several.
+    let entries: Vec<&mut SessionState> = state.sessions.iter_mut().filter(|s| s.subject == subject).collect();
+    if entries.is_empty() {
         return Err(fail(format!("no subject `{subject}` in study `{}`", state.study)));
-    };
-    if let Some(running) = entry.running() {
+    }
+    if let Some(running) = entries.iter().find_map(|e| e.running()) {
         return Err(fail(format!(
             "`{subject}`'s session {} is running on {}: let it end or stop its station first",
             running.session, running.station
         )));
     }
-    if entry.status == SessionStatus::Pending {
-        // Never to be scheduled: nothing of a withdrawn subject is taken again.
-        entry.status = SessionStatus::Failed;
+    let mut sessions: Vec<String> = Vec::new();
+    for entry in entries {
+        if entry.status == SessionStatus::Pending {
+            // Never to be scheduled: nothing of a withdrawn subject is taken again.
+            entry.status = SessionStatus::Failed;
+        }
+        // Their results go with their data: a report written from here on leaves them out.
+        entry.stages.clear();
+        entry.result = None;
+        sessions.extend(entry.attempts.iter().map(|a| a.session.clone()));
     }
-    // Their results go with their data: a report written from here on leaves them out.
-    entry.stages.clear();
-    entry.result = None;
-    let sessions: Vec<String> = entry.attempts.iter().map(|a| a.session.clone()).collect();
     let (mut machines, mut errors) = (Vec::new(), Vec::new());
     if let Some(session) = session {
         ask(session, &state.study, subject, wait, &mut machines, &mut errors)?;

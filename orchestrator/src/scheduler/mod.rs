@@ -8,7 +8,7 @@
 pub mod forget;
 pub mod recorder;
 
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeSet, HashMap};
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -84,18 +84,8 @@ pub fn open_state(study: &Study, dir: &StudyDir) -> Result<StudyState, Orchestra
         "order": order,
     });
     write_atomically(&dir.assignment(), &serde_json::to_vec_pretty(&assignment).unwrap_or_default())?;
-    let sessions = order
-        .iter()
-        .filter_map(|id| study.subject(id))
-        .map(|s| SessionState {
-            subject: s.id.clone(),
-            agent: s.agent.clone(),
-            status: SessionStatus::Pending,
-            attempts: Vec::new(),
-            stages: BTreeMap::new(),
-            result: None,
-        })
-        .collect();
+    let sessions =
+        order.iter().filter_map(|id| study.subject(id)).flat_map(|s| SessionState::planned(study, s)).collect();
     let state = StudyState {
         format_version: blendlab_core::study_state::STATE_FORMAT_VERSION,
         study: study.id().into(),
@@ -190,11 +180,12 @@ impl Orchestrator<'_> {
         Ok(self.state.save(&self.dir.state())?)
     }
 
-    /// Ends `subject`'s running attempt with `outcome` and decides what becomes of the session.
-    fn end_attempt(&mut self, subject: &str, outcome: AttemptOutcome, reason: Option<String>) {
+    /// Ends session `index`'s running attempt with `outcome` and decides what becomes of it.
+    fn end_attempt(&mut self, index: usize, outcome: AttemptOutcome, reason: Option<String>) {
         let o = &self.study.file.orchestrator;
         let (policy, max_attempts) = (o.on_station_loss, o.max_attempts as usize);
-        let Some(session) = self.state.session_mut(subject) else { return };
+        let Some(session) = self.state.sessions.get_mut(index) else { return };
+        let subject = session.subject.clone();
         let Some(attempt) = session.attempts.last_mut() else { return };
         attempt.outcome = outcome;
         attempt.ended_unix_s = Some(unix_now_s());
@@ -207,7 +198,7 @@ impl Orchestrator<'_> {
             _ if session.attempts.len() >= max_attempts => SessionStatus::Failed,
             _ => SessionStatus::Pending,
         };
-        (self.progress)(&Progress::Ended { subject: subject.into(), session: session_id, outcome, reason });
+        (self.progress)(&Progress::Ended { subject, session: session_id, outcome, reason });
     }
 
     /// One look at the stations: running attempts checked, finished ones recorded, free
@@ -221,15 +212,15 @@ impl Orchestrator<'_> {
         let lost_after = Duration::from_secs_f64(self.study.file.orchestrator.station_lost_after_s);
         let mut changed = false;
         let mut busy: BTreeSet<String> = BTreeSet::new();
-        let running: Vec<(String, Attempt)> =
-            self.state.sessions.iter().filter_map(|s| s.running().map(|a| (s.subject.clone(), a.clone()))).collect();
-        for (subject, attempt) in running {
+        let running: Vec<(usize, Attempt)> =
+            self.state.sessions.iter().enumerate().filter_map(|(i, s)| s.running().map(|a| (i, a.clone()))).collect();
+        for (index, attempt) in running {
             busy.insert(attempt.station.clone());
             if !alive.contains(&attempt.station) {
                 let seen = self.last_seen.entry(attempt.station.clone()).or_insert(now);
                 if now.duration_since(*seen) >= lost_after {
                     let reason = format!("station `{}` disappeared", attempt.station);
-                    self.end_attempt(&subject, AttemptOutcome::Interrupted, Some(reason));
+                    self.end_attempt(index, AttemptOutcome::Interrupted, Some(reason));
                     changed = true;
                 }
                 continue;
@@ -243,29 +234,29 @@ impl Orchestrator<'_> {
                     "station `{}` is not running {} (restarted, or never got it)",
                     attempt.station, attempt.session
                 );
-                self.end_attempt(&subject, AttemptOutcome::Interrupted, Some(reason));
+                self.end_attempt(index, AttemptOutcome::Interrupted, Some(reason));
                 changed = true;
                 continue;
             }
-            if let Some(session) = self.state.session_mut(&subject) {
+            if let Some(session) = self.state.sessions.get_mut(index) {
                 for record in &worker.stages {
                     if let std::collections::btree_map::Entry::Vacant(slot) = session.stages.entry(record.stage) {
                         slot.insert(record.clone());
-                        (self.progress)(&Progress::Stage { subject: subject.clone(), stage: record.stage });
+                        (self.progress)(&Progress::Stage { subject: session.subject.clone(), stage: record.stage });
                         changed = true;
                     }
                 }
             }
             match worker.state.as_str() {
                 "done" => {
-                    if let Some(session) = self.state.session_mut(&subject) {
+                    if let Some(session) = self.state.sessions.get_mut(index) {
                         session.result = worker.result.map(|r| *r);
                     }
-                    self.end_attempt(&subject, AttemptOutcome::Done, None);
+                    self.end_attempt(index, AttemptOutcome::Done, None);
                     changed = true;
                 }
                 "failed" => {
-                    self.end_attempt(&subject, AttemptOutcome::Failed, worker.error.clone());
+                    self.end_attempt(index, AttemptOutcome::Failed, worker.error.clone());
                     changed = true;
                 }
                 _ => {}
@@ -295,7 +286,7 @@ impl Orchestrator<'_> {
             let first_stage = self.state.sessions[index].contiguous_stages();
             let session = &mut self.state.sessions[index];
             let attempt = Attempt {
-                session: format!("{}-a{}", session.subject, session.attempts.len() + 1),
+                session: session.next_attempt_id(),
                 station: worker.clone(),
                 first_stage,
                 started_unix_s: unix_now_s(),
@@ -305,11 +296,15 @@ impl Orchestrator<'_> {
             };
             session.attempts.push(attempt.clone());
             session.status = SessionStatus::Running;
-            let subject = session.subject.clone();
+            let (subject, learner_seed) = (session.subject.clone(), session.learner_seed);
             // Persisted before it is sent: a kill in between only costs an attempt number.
             self.save()?;
-            let command =
-                WorkerCommand::Assign { session: attempt.session.clone(), subject: subject.clone(), first_stage };
+            let command = WorkerCommand::Assign {
+                session: attempt.session.clone(),
+                subject: subject.clone(),
+                first_stage,
+                learner_seed,
+            };
             match self.command(worker, &command) {
                 Ok(_) => (self.progress)(&Progress::Assigned {
                     subject,
@@ -318,11 +313,7 @@ impl Orchestrator<'_> {
                     first_stage,
                 }),
                 Err(reason) => {
-                    self.end_attempt(
-                        &subject,
-                        AttemptOutcome::Interrupted,
-                        Some(format!("assignment refused: {reason}")),
-                    );
+                    self.end_attempt(index, AttemptOutcome::Interrupted, Some(format!("assignment refused: {reason}")));
                     self.save()?;
                 }
             }
@@ -381,11 +372,13 @@ pub fn run_orchestrator(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::collections::BTreeMap;
 
     fn pending(subject: &str) -> SessionState {
         SessionState {
             subject: subject.into(),
             agent: subject.into(),
+            learner_seed: None,
             status: SessionStatus::Pending,
             attempts: Vec::new(),
             stages: BTreeMap::new(),

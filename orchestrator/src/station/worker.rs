@@ -15,6 +15,7 @@ use crate::telemetry::Metrics;
 use blendlab_core::protocol::{self, StudyKeys, WorkerCommand, WorkerState, limits, valid_id};
 use blendlab_core::session::{FrontEnd, Headless, StationError, StationLink as _, run_session_with};
 use blendlab_core::study::Study;
+use blendlab_core::worker::{Assignment, answer_command, idle};
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
@@ -35,9 +36,6 @@ pub struct WorkerOptions {
     /// A person flies its sessions (`station --human --worker`).
     pub human: Option<super::human::HumanWorker>,
 }
-
-/// A session the orchestrator assigned: its id, its subject, the stage it starts at.
-type Assignment = (String, String, u32);
 
 /// Serves as worker `worker` of `study` until `stop` is set (between sessions: a running one
 /// is finished first unless the process is killed).
@@ -78,18 +76,27 @@ pub fn run_worker(
     let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu)
         .map_err(|e| fail(format!("loading the autopilot: {e}")))?;
     on_event(&format!("worker {worker} of study {} ready", study.id()));
-    let flight = Flight { session, study, worker, metrics, outbox, human, autopilot, shared: shared.clone(), on_event };
+    let flight = Flight { session, worker, metrics, outbox, human, autopilot, shared: shared.clone(), on_event };
     while !stop.load(Ordering::Relaxed) {
-        let (session_id, subject_id, first_stage) = match assignments.recv_timeout(Duration::from_millis(200)) {
-            Ok(a) => a,
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
-            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
-        };
+        let (session_id, subject_id, first_stage, learner_seed) =
+            match assignments.recv_timeout(Duration::from_millis(200)) {
+                Ok(a) => a,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+            };
         let Some(mut subject) = study.subject(&subject_id).cloned() else { continue };
         // The session flies under this worker's station id; the learner keys by subject.
         subject.station = worker.to_string();
+        // A seed's session trains that seed's copy of the agent, on that seed's session streams.
+        let flown = match learner_seed {
+            Some(seed) => {
+                subject.agent = study.seeded_agent(&subject.agent, seed);
+                study.with_learner_seed(seed)
+            }
+            None => study.clone(),
+        };
         on_event(&format!("worker {worker}: session {session_id} of {subject_id} from stage {first_stage}"));
-        let outcome = flight.fly(&subject, &session_id, first_stage);
+        let outcome = flight.fly(&flown, &subject, &session_id, first_stage);
         if let Ok(mut state) = shared.state.lock() {
             match outcome {
                 Ok(result) => {
@@ -119,6 +126,7 @@ fn declare_commands(
 ) -> Result<zenoh::query::Queryable<()>, String> {
     let (study_id, worker) = (study.id().to_string(), worker.to_string());
     let subjects: Vec<String> = study.subjects.iter().map(|s| s.id.clone()).collect();
+    let seeds = study.learner_seeds();
     session
         .declare_queryable(keys.worker_command(worker.as_str()).map_err(|e| e.to_string())?)
         .callback(move |query| {
@@ -129,7 +137,7 @@ fn declare_commands(
                 serde_json::from_slice::<WorkerCommand>(&bytes).map_err(|e| format!("command: {e}"))
             };
             let Ok(mut state) = shared.state.lock() else { return };
-            let answer = command.and_then(|c| answer_command(&mut state, c, &study_id, &worker, &subjects));
+            let answer = command.and_then(|c| answer_command(&mut state, c, &study_id, &worker, (&subjects, &seeds)));
             let _ = match answer {
                 Ok(assigned) => {
                     if let Some(assignment) = assigned {
@@ -142,46 +150,6 @@ fn declare_commands(
         })
         .wait()
         .map_err(|e| format!("declaring the command queryable: {e}"))
-}
-
-/// What one command does to the worker's state; the session to fly when it assigns one.
-fn answer_command(
-    state: &mut WorkerState,
-    command: WorkerCommand,
-    study_id: &str,
-    worker: &str,
-    subjects: &[String],
-) -> Result<Option<Assignment>, String> {
-    match command {
-        WorkerCommand::State => Ok(None),
-        WorkerCommand::Assign { session, subject, first_stage } => {
-            if state.session.as_deref() == Some(session.as_str()) {
-                Ok(None)
-            } else if state.state != "idle" {
-                Err(format!(
-                    "worker `{worker}` is {} with session {}",
-                    state.state,
-                    state.session.as_deref().unwrap_or("-")
-                ))
-            } else if !subjects.contains(&subject) || !valid_id(&session) {
-                Err(format!("no subject `{subject}` in study `{study_id}`, or a bad session id"))
-            } else {
-                *state = WorkerState {
-                    state: "running".into(),
-                    session: Some(session.clone()),
-                    subject: Some(subject.clone()),
-                    ..idle(study_id, worker)
-                };
-                Ok(Some((session, subject, first_stage)))
-            }
-        }
-        WorkerCommand::Release { session } => {
-            if state.session.as_deref() == Some(session.as_str()) && state.state != "running" {
-                *state = idle(study_id, worker);
-            }
-            Ok(None)
-        }
-    }
 }
 
 /// The worker's part of `study forget`: its outbox's and face records' entries of the subject.
@@ -229,7 +197,6 @@ fn declare_forget(
 /// What flying an assigned session needs, set up once per worker.
 struct Flight<'a> {
     session: &'a zenoh::Session,
-    study: &'a Study,
     worker: &'a str,
     metrics: Option<Arc<Metrics>>,
     outbox: Arc<super::outbox::Outbox>,
@@ -243,13 +210,14 @@ impl Flight<'_> {
     /// One assigned session, its stages recorded in the worker's state as they finish.
     fn fly(
         &self,
+        study: &Study,
         subject: &blendlab_core::study::ResolvedSubject,
         session_id: &str,
         first_stage: u32,
     ) -> Result<blendlab_core::record::SessionResult, StationError> {
         let flown = match &self.human {
-            Some(_) => super::human::HumanWorker::study(self.study),
-            None => self.study.clone(),
+            Some(_) => super::human::HumanWorker::study(study),
+            None => study.clone(),
         };
         let mut link = ZenohStationLink::open_with_outbox(
             self.session,
@@ -291,49 +259,5 @@ impl Flight<'_> {
             let _ = link.publish_status(status);
         }
         result
-    }
-}
-
-fn idle(study: &str, worker: &str) -> WorkerState {
-    WorkerState {
-        protocol_version: protocol::PROTOCOL_VERSION,
-        study: study.into(),
-        worker: worker.into(),
-        state: "idle".into(),
-        session: None,
-        subject: None,
-        stages: Vec::new(),
-        result: None,
-        error: None,
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn assign(session: &str, subject: &str) -> WorkerCommand {
-        WorkerCommand::Assign { session: session.into(), subject: subject.into(), first_stage: 0 }
-    }
-
-    #[test]
-    fn a_worker_takes_one_session_at_a_time_and_keeps_it_until_released() {
-        let subjects = vec!["s01".to_string()];
-        let mut state = idle("fog", "w1");
-        let answer = |state: &mut WorkerState, c| answer_command(state, c, "fog", "w1", &subjects);
-        assert_eq!(answer(&mut state, assign("s01-1", "s01")), Ok(Some(("s01-1".into(), "s01".into(), 0))));
-        assert_eq!(state.state, "running");
-        // The same assignment again (the orchestrator retrying) is no new session.
-        assert_eq!(answer(&mut state, assign("s01-1", "s01")), Ok(None));
-        let busy = answer(&mut state, assign("s01-2", "s01")).expect_err("busy");
-        assert!(busy.contains("running with session s01-1"), "{busy}");
-        // A running session is not released; a finished one is.
-        assert_eq!(answer(&mut state, WorkerCommand::Release { session: "s01-1".into() }), Ok(None));
-        assert_eq!(state.state, "running");
-        state.state = "done".into();
-        assert_eq!(answer(&mut state, WorkerCommand::Release { session: "s01-1".into() }), Ok(None));
-        assert_eq!(state.state, "idle");
-        let unknown = answer(&mut state, assign("x-1", "nobody")).expect_err("unknown subject");
-        assert!(unknown.contains("no subject `nobody`"), "{unknown}");
     }
 }
