@@ -7,6 +7,7 @@
 
 pub mod agent;
 pub mod bench_table;
+pub mod counterfactual;
 pub mod cross_subject;
 pub mod deployment;
 pub mod durable;
@@ -27,5 +28,6 @@ pub mod study;
 pub mod study_dir;
 pub mod study_state;
 pub mod subjects;
+pub mod sweep;
 pub mod time;
 pub mod worker;

@@ -268,8 +268,10 @@ fn report_markdown(report: &Report<'_>) -> String {
         md,
         "{} subjects, {} training trials of {} decisions, {} evaluation trials of {} steps after each, {} steps/s, \
          training on {:?}, evaluation on {:?}; timing {}{starts}. Rewards are per 1000 steps; every interval is a 95% \
-         interval over {}; the normalised score is 0 at the better of always-human and always-autopilot and 1 at the \
-         oracle.\n",
+         interval: the learner's (stages, rise, normalised score) over {}, the references' (oracle, always human, \
+         always autopilot, random, face ceiling) over the {} evaluation trials, which every learner seed flies alike; \
+         none is drawn from fewer than three values. The normalised score is 0 at the better of always-human and \
+         always-autopilot and 1 at the oracle.\n",
         study.subjects.len(),
         p.training_trials,
         p.decisions_per_trial,
@@ -279,7 +281,8 @@ fn report_markdown(report: &Report<'_>) -> String {
         p.disturbance,
         p.evaluation_disturbance(),
         r.timing,
-        intervals_over(r)
+        intervals_over(r),
+        p.evaluation_trials
     );
     if !r.learners.is_empty() {
         side_by_side(&mut md, r);
@@ -398,7 +401,8 @@ fn escape(text: &str) -> String {
 }
 
 /// `report.md` as one self-contained page: the same text, its plots inline.
-fn report_html(study: &str, markdown: &str, svgs: &[(String, String)]) -> String {
+/// `markdown` as one page with the plots' SVGs inline (where it names `plots/<name>.svg`).
+pub(crate) fn report_html(study: &str, markdown: &str, svgs: &[(String, String)]) -> String {
     let parser = pulldown_cmark::Parser::new_ext(markdown, pulldown_cmark::Options::ENABLE_TABLES);
     let mut body = String::new();
     pulldown_cmark::html::push_html(&mut body, parser);

@@ -51,6 +51,15 @@ pub struct SubjectResult {
     pub face_ceiling_score: Option<f64>,
     /// The oracle minus the better floor, paired by trial.
     pub oracle_headroom: Estimate,
+    /// The last stage's evaluation rewards, `[seed][trial]` in `learner_seeds`' order, and the
+    /// better floor's and the oracle's on the same trials: what a sweep's and a power
+    /// analysis's resampling draws from.
+    #[serde(default)]
+    pub evaluation_rewards_by_seed: Vec<Vec<f64>>,
+    #[serde(default)]
+    pub better_floor_trials: Vec<f64>,
+    #[serde(default)]
+    pub oracle_trials: Vec<f64>,
     /// After the last stage, the mean over the seeds; `null` where the oracle is not measurably
     /// better than the better floor (see [`normalised`]).
     pub normalised_score: Option<f64>,
@@ -161,6 +170,9 @@ pub fn merge_seeds(runs: &[(u64, &SessionResult)], baselines: &ProfileBaselines,
         face_ceiling: Some(baselines.face_ceiling.clone()),
         face_ceiling_score: normalised(baselines.face_ceiling.mean, baselines),
         oracle_headroom: baselines.oracle_headroom(),
+        evaluation_rewards_by_seed: if stages >= 1 { table(stages - 1) } else { Vec::new() },
+        better_floor_trials: floor_trials.to_vec(),
+        oracle_trials: baselines.trials(Strategy::Oracle).to_vec(),
         normalised_score: scores.as_ref().map(|s| estimate(s).mean),
         normalised_score_ci95: score_interval.as_ref().map(|e| e.ci95).filter(|c| c.is_finite()),
         normalised_score_interval: score_interval,

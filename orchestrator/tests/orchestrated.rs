@@ -119,18 +119,7 @@ impl Cluster {
 fn check_report_in_a_browser(dir: &Path, markdown: &str, plots: &[&str]) {
     let html = dir.join("report.html");
     assert!(html.is_file(), "report.html beside report.md");
-    let chromium = "/usr/bin/chromium";
-    assert!(Path::new(chromium).exists(), "{chromium} is missing: scripts/setup.sh installs Debian's chromium");
-    let profile = tempfile::tempdir().expect("browser profile");
-    let out = std::process::Command::new(chromium)
-        .args(["--headless", "--no-sandbox", "--disable-gpu", "--allow-file-access-from-files"])
-        .arg(format!("--user-data-dir={}", profile.path().display()))
-        .arg("--dump-dom")
-        .arg(format!("file://{}", html.display()))
-        .output()
-        .expect("chromium runs");
-    assert!(out.status.success(), "chromium: {}", String::from_utf8_lossy(&out.stderr));
-    let dom = String::from_utf8_lossy(&out.stdout);
+    let dom = common::browser_dom(&html);
     for plot in plots {
         let figure = format!("<figure class=\"plot\" id=\"{plot}\"><svg");
         assert!(dom.contains(&figure), "{plot} is drawn inline in the page");
@@ -355,6 +344,22 @@ fn an_orchestrator_killed_mid_study_resumes_and_counts_every_session_once() {
     assert_eq!(learner["counts"]["duplicates"].as_u64(), Some(0), "no station was lost: nothing sent twice");
     for agent in learner["agents"].as_array().expect("agents") {
         assert_eq!(agent["partial_trials"].as_array().map(Vec::len), Some(0), "{agent}");
+    }
+    // Lockstep, every learner seed a session of its own on the learner: the orchestrated study's
+    // numbers are the same study's in one process over memory, bit for bit, a kill between.
+    let results: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(cluster.study_dir().join("results.json")).expect("results"))
+            .expect("json");
+    let memory = blendlab_core::memory::run_study_in_memory(&study, 2).expect("the study over memory");
+    for (orchestrated, alone) in results["subjects"].as_array().expect("subjects").iter().zip(&memory.subjects) {
+        let means: Vec<f64> = orchestrated["stage_means"]
+            .as_array()
+            .expect("means")
+            .iter()
+            .filter_map(serde_json::Value::as_f64)
+            .collect();
+        assert_eq!(means, alone.stage_means, "{}", alone.subject);
+        assert_eq!(orchestrated["evaluation_rewards_by_seed"], serde_json::json!(alone.evaluation_rewards_by_seed));
     }
 }
 

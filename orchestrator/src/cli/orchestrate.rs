@@ -300,10 +300,10 @@ pub fn eval(command: EvalCommand) -> anyhow::Result<ExitCode> {
 pub fn replay(command: ReplayCommand) -> anyhow::Result<ExitCode> {
     let ReplayCommand::Counterfactual(args) = command;
     let dir = StudyDir::new(&args.study);
-    let policy = blendlab_orchestrator::jobs::counterfactual::load_policy(&args.policy).map_err(anyhow::Error::msg)?;
+    let policy = blendlab_core::counterfactual::load_policy(&args.policy).map_err(anyhow::Error::msg)?;
     let spinner = super::spinner(!args.json && args.rerun, "re-flying the session under the new policy");
-    let report = blendlab_orchestrator::jobs::counterfactual::replay(&dir, &args.session, &policy, args.rerun)
-        .map_err(anyhow::Error::msg)?;
+    let report =
+        blendlab_core::counterfactual::replay(&dir, &args.session, &policy, args.rerun).map_err(anyhow::Error::msg)?;
     spinner.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string(&report)?);

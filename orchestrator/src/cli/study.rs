@@ -18,6 +18,9 @@ pub enum StudyCommand {
     Run(StudyRunArgs),
     /// Check a study file and print it resolved (every default filled in), without running it.
     Check(StudyCheckArgs),
+    /// Run a grid of overrides of a study file (`--set learner.gamma=0.5,0.9`), each variant a
+    /// whole `study run`; writes sweep.json, sweep.md and sweep.html with every variant's scores.
+    Sweep(StudySweepArgs),
     /// Latencies of the study loop over a Zenoh router on 127.0.0.1 (p50, p99 against targets).
     Bench(StudyBenchArgs),
     /// Progress of an orchestrated study: which subject, stage and station; what is left.
@@ -78,6 +81,27 @@ pub struct StudyRunArgs {
 #[derive(Debug, Args)]
 pub struct StudyCheckArgs {
     file: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct StudySweepArgs {
+    /// The study file the variants override.
+    file: PathBuf,
+    /// A dotted key of the study file and the values it takes (`learner.gamma=0.5,0.9`,
+    /// `protocol.decisions_per_trial=60,120`, `subjects.0.profile=smiler,stoic`); several give
+    /// the grid of every combination, the first varying slowest.
+    #[arg(long = "set", value_name = "KEY=V1,V2,...", required = true)]
+    set: Vec<blendlab_core::sweep::Axis>,
+    /// Where sweep.json, sweep.md, sweep.html and each variant's run (`variant-NN/`) go
+    /// (default: runs/<study id>-sweep).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// One JSON object on stdout (the sweep), nothing else.
+    #[arg(long)]
+    json: bool,
+    /// Jobs of a variant run at once (default: the machine's cores); the numbers do not depend on it.
+    #[arg(long, value_name = "N")]
+    threads: Option<usize>,
 }
 
 #[derive(Debug, Args)]
@@ -151,6 +175,7 @@ pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
         }
         StudyCommand::Status(args) => super::orchestrate::status(args),
         StudyCommand::Forget(args) => super::orchestrate::forget(args),
+        StudyCommand::Sweep(args) => sweep(&args),
         StudyCommand::Check(args) => {
             let study = Study::load(&args.file)?;
             print!("{}", study.resolved_toml());
@@ -235,13 +260,6 @@ fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
     if !output.json {
         eprintln!("{}", study.describe());
     }
-    // A study run in one process starts from nothing: checkpoints of an earlier run in the same
-    // directory would be resumed by the learner while the stations start again from decision 0.
-    let checkpoints = out.join("checkpoints");
-    if checkpoints.exists() {
-        std::fs::remove_dir_all(&checkpoints)
-            .with_context(|| format!("clearing the checkpoints of an earlier run in {}", checkpoints.display()))?;
-    }
     let bar = progress_bar(!output.json, (study.subjects.len() * study.learner_runs()) as u64, "sessions");
     let (metrics, _server) = super::serve_metrics(output.metrics, output.json)?;
     let viz_rrd = output.viz.then(|| out.join(format!("{}.rrd", study.id())));
@@ -251,21 +269,47 @@ fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
             eprintln!("recording every signal into {}", rrd.display());
         }
     }
-    let threads = output.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from));
     let options = InProcessOptions {
-        checkpoint_dir: Some(checkpoints),
+        checkpoint_dir: Some(out.join("checkpoints")),
         metrics,
         viz_rrd,
         viz_viewer: output.viz_viewer.clone(),
-        threads,
+        threads: output.threads.unwrap_or_else(default_threads),
     };
-    let (mut results, _learner) = run_in_process(study, &options, &|session| {
-        bar.inc(1);
-        bar.set_message(format!("{} done", session.subject));
-    })?;
+    let (results, report) = run_into(study, &out, &options, &bar, "")?;
     bar.finish_and_clear();
+    print_results(&results, output.json)?;
+    if !output.json {
+        println!("report: {} (and report.html, plots/ beside it)", report.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, usize::from)
+}
+
+/// Runs `study` in this process into `out` (its checkpoints from nothing): results.json, the
+/// resolved study.toml and the report; returns the results and the report's path.
+fn run_into(
+    study: &Study,
+    out: &std::path::Path,
+    options: &InProcessOptions,
+    bar: &indicatif::ProgressBar,
+    label: &str,
+) -> anyhow::Result<(StudyResults, PathBuf)> {
+    // A study run in one process starts from nothing: checkpoints of an earlier run in the same
+    // directory would be resumed by the learner while the stations start again from decision 0.
+    if let Some(checkpoints) = options.checkpoint_dir.as_ref().filter(|c| c.exists()) {
+        std::fs::remove_dir_all(checkpoints)
+            .with_context(|| format!("clearing the checkpoints of an earlier run in {}", checkpoints.display()))?;
+    }
+    let (mut results, _learner) = run_in_process(study, options, &|session| {
+        bar.inc(1);
+        bar.set_message(format!("{label}{} done", session.subject));
+    })?;
     results.out_dir = Some(out.display().to_string());
-    write_results(&out, study, &results).with_context(|| format!("writing results into {}", out.display()))?;
+    write_results(out, study, &results).with_context(|| format!("writing results into {}", out.display()))?;
     let report = blendlab_core::report::Report {
         study,
         results: &results,
@@ -273,11 +317,53 @@ fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
         cross_subject: &[],
         orchestrator_starts: None,
     };
-    let report = blendlab_core::report::write_report(&out, &report)
+    let report = blendlab_core::report::write_report(out, &report)
         .map_err(|e| anyhow::anyhow!("writing the report into {}: {e}", out.display()))?;
-    print_results(&results, output.json)?;
-    if !output.json {
-        println!("report: {} (and report.html, plots/ beside it)", report.display());
+    Ok((results, report))
+}
+
+/// `study sweep`: every variant checked before any runs, then each run as `study run` runs it.
+fn sweep(args: &StudySweepArgs) -> anyhow::Result<ExitCode> {
+    use blendlab_core::sweep::{SweepReport, grid, summarise, variant_study, write_sweep};
+    let text = std::fs::read_to_string(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
+    let source = args.file.display().to_string();
+    let variants = grid(&args.set);
+    let studies: Vec<Study> =
+        variants.iter().map(|v| variant_study(&text, &source, args.file.parent(), v)).collect::<Result<_, _>>()?;
+    let id = studies.first().map_or_else(String::new, |s| s.id().to_string());
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("{id}-sweep")));
+    let sessions: usize = studies.iter().map(|s| s.subjects.len() * s.learner_runs()).sum();
+    let bar = progress_bar(!args.json, sessions as u64, "sessions");
+    let started = std::time::Instant::now();
+    let mut rows = Vec::new();
+    for (variant, study) in variants.iter().zip(&studies) {
+        let dir = out.join(variant.dir_name());
+        let options = InProcessOptions {
+            checkpoint_dir: Some(dir.join("checkpoints")),
+            metrics: None,
+            viz_rrd: None,
+            viz_viewer: None,
+            threads: args.threads.unwrap_or_else(default_threads),
+        };
+        let t = std::time::Instant::now();
+        let (results, _) = run_into(study, &dir, &options, &bar, &format!("variant {}: ", variant.index))?;
+        rows.push(summarise(variant, study, &results, t.elapsed().as_secs_f64(), &dir));
+    }
+    bar.finish_and_clear();
+    let report = SweepReport {
+        file: source,
+        study: id,
+        axes: args.set.clone(),
+        variants: rows,
+        wall_s: started.elapsed().as_secs_f64(),
+    };
+    let path =
+        write_sweep(&out, &report).map_err(|e| anyhow::anyhow!("writing the sweep into {}: {e}", out.display()))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print!("{}", blendlab_core::sweep::sweep_markdown(&report));
+        println!("sweep: {} (and sweep.html, sweep.json, plots/ beside it)", path.display());
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -52,6 +52,25 @@ pub fn finish(mut child: Reaped, limit: Duration) -> String {
     }
 }
 
+/// The page `html` as a real headless browser (Debian's chromium) builds it: its DOM.
+pub fn browser_dom(html: &std::path::Path) -> String {
+    let chromium = "/usr/bin/chromium";
+    assert!(
+        std::path::Path::new(chromium).exists(),
+        "{chromium} is missing: scripts/setup.sh installs Debian's chromium"
+    );
+    let profile = tempfile::tempdir().expect("browser profile");
+    let out = Command::new(chromium)
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--allow-file-access-from-files"])
+        .arg(format!("--user-data-dir={}", profile.path().display()))
+        .arg("--dump-dom")
+        .arg(format!("file://{}", html.display()))
+        .output()
+        .expect("chromium runs");
+    assert!(out.status.success(), "chromium: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 /// Writes `text` as `<dir>/<name>.toml` and returns what `blendlab study run` of it prints with
 /// `--json`, `threads` learner seeds at a time, its output in `<dir>/<name>/`.
 pub fn study_run(dir: &std::path::Path, name: &str, text: &str, threads: usize, limit: Duration) -> serde_json::Value {
