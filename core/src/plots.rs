@@ -70,6 +70,30 @@ pub fn write_plot(plot: &impl Plot, dir: &Path, name: &str) -> Result<String, Pl
     Ok(svg)
 }
 
+/// Points with their intervals as vertical bars, `(x, value, low, high)`, and a grey reference
+/// line at `reference` across `x_span` (`study sweep`'s and `study power`'s plots).
+pub(crate) fn interval_marks<DB: DrawingBackend>(
+    chart: &mut ChartContext<
+        '_,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    points: impl Iterator<Item = (f64, f64, f64, f64)>,
+    reference: f64,
+    x_span: (f64, f64),
+) -> Result<(), String> {
+    let colour = RGBColor(0, 90, 200);
+    for (x, value, low, high) in points {
+        chart
+            .draw_series(std::iter::once(PathElement::new(vec![(x, low), (x, high)], colour.stroke_width(2))))
+            .map_err(|e| e.to_string())?;
+        chart.draw_series(std::iter::once(Circle::new((x, value), 5, colour.filled()))).map_err(|e| e.to_string())?;
+    }
+    let line = vec![(x_span.0, reference), (x_span.1, reference)];
+    chart.draw_series(std::iter::once(PathElement::new(line, BLACK.mix(0.4)))).map_err(|e| e.to_string())?;
+    Ok(())
+}
+
 fn text(size: u32) -> TextStyle<'static> {
     ("sans-serif", size).into_font().color(&BLACK)
 }

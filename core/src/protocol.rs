@@ -385,6 +385,10 @@ pub enum WorkerCommand {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         learner_seed: Option<u64>,
     },
+    /// Run one learner seed's whole study (`study sweep --connect`): `study_toml` is the
+    /// variant's resolved file (the worker's own study id), `job` names it on the wire. Its
+    /// results come back in the worker state's `job_results`; repeating it is harmless.
+    RunJob { job: String, study_toml: String, run: crate::run::SeedJob },
     /// The orchestrator has recorded `session`'s end: forget it and be free.
     Release { session: String },
 }
@@ -407,6 +411,9 @@ pub struct WorkerState {
     /// On `done`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub result: Option<Box<crate::record::SessionResult>>,
+    /// On `done` of a `RunJob`: every subject's session, in the study's order.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub job_results: Option<Vec<crate::record::SessionResult>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }

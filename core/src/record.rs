@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use crate::latency::LatencyStats;
 
 /// What a finished session reports.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct SessionResult {
     pub subject: String,
     pub profile: String,

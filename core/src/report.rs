@@ -107,6 +107,17 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
     Ok(())
 }
 
+/// A run written into `dir` (`study run`, `demo`, each variant of `study sweep`): `results.json`,
+/// the resolved `study.toml` and the report ([`write_report`]); returns the report's path.
+pub fn write_run(dir: &Path, study: &Study, results: &StudyResults) -> Result<std::path::PathBuf, String> {
+    let write = |path: &Path, bytes: &[u8]| std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()));
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    write(&dir.join("study.toml"), study.resolved_toml().as_bytes())?;
+    write(&dir.join("results.json"), serde_json::to_string_pretty(results).unwrap_or_default().as_bytes())?;
+    let report = Report { study, results, sessions: &[], cross_subject: &[], orchestrator_starts: None };
+    write_report(dir, &report)
+}
+
 /// What a report is written from: a study's results (its compared learners among them) and what
 /// an orchestrated study adds (its sessions, its cross-subject jobs). `blendlab demo`, `study
 /// run` and the orchestrator all write theirs with [`write_report`].
@@ -401,6 +412,28 @@ fn escape(text: &str) -> String {
 }
 
 /// `report.md` as one self-contained page: the same text, its plots inline.
+/// Writes a one-plot page `<name>.json` (`value`), `<name>.md` (`markdown`, naming
+/// `plots/<name>.svg`), `<name>.html` (the same with the plot inline) and `plots/<name>.{svg,png}`
+/// into `dir` (`study sweep`'s and `study power`'s); returns the markdown's path.
+pub(crate) fn write_page(
+    dir: &Path,
+    name: &str,
+    title: &str,
+    value: &impl Serialize,
+    markdown: &str,
+    plot: &impl crate::plots::Plot,
+) -> Result<std::path::PathBuf, String> {
+    let write = |path: &Path, bytes: &[u8]| std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()));
+    let plots = dir.join("plots");
+    std::fs::create_dir_all(&plots).map_err(|e| format!("{}: {e}", plots.display()))?;
+    write(&dir.join(format!("{name}.json")), &serde_json::to_vec_pretty(value).map_err(|e| e.to_string())?)?;
+    let svg = write_plot(plot, &plots, name).map_err(|e| e.to_string())?;
+    let path = dir.join(format!("{name}.md"));
+    write(&path, markdown.as_bytes())?;
+    write(&dir.join(format!("{name}.html")), report_html(title, markdown, &[(name.to_string(), svg)]).as_bytes())?;
+    Ok(path)
+}
+
 /// `markdown` as one page with the plots' SVGs inline (where it names `plots/<name>.svg`).
 pub(crate) fn report_html(study: &str, markdown: &str, svgs: &[(String, String)]) -> String {
     let parser = pulldown_cmark::Parser::new_ext(markdown, pulldown_cmark::Options::ENABLE_TABLES);

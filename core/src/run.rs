@@ -98,7 +98,7 @@ enum Done<T, E> {
 }
 
 /// The study once for each of its learners: the primary first, then `[learners.*]` by name.
-fn learner_studies(study: &Study) -> Vec<(Option<String>, Study)> {
+pub fn learner_studies(study: &Study) -> Vec<(Option<String>, Study)> {
     std::iter::once((None, study.clone()))
         .chain(study.compared.iter().filter_map(|(name, _)| study.with_learner(name).map(|s| (Some(name.clone()), s))))
         .collect()
@@ -166,13 +166,58 @@ pub fn run_study<T: Send, E: Send + From<StudyRunError>>(
         by_learner[l].push(sessions);
         extras.push(extra);
     }
-    let mut results = study_results(study, &seeds[0], &by_learner[0], &baselines);
-    for (((name, learner_study), sessions), seeds) in learners.iter().zip(&by_learner).zip(&seeds).skip(1) {
+    Ok((merged_results(study, &by_learner, &baselines), extras))
+}
+
+/// Every learner's seeds' sessions (`by_learner[learner][seed][subject]`, learners in
+/// [`learner_studies`]' order, seeds in each one's order) merged and scored: the primary's
+/// results, the compared learners' under `learners`. Wherever the runs ran, the same numbers.
+pub fn merged_results(
+    study: &Study,
+    by_learner: &[Vec<Vec<SessionResult>>],
+    baselines: &[ProfileBaselines],
+) -> StudyResults {
+    let learners = learner_studies(study);
+    let seeds: Vec<Vec<u64>> = learners.iter().map(|(_, s)| s.learner_seeds()).collect();
+    let mut results = study_results(study, &seeds[0], &by_learner[0], baselines);
+    for (((name, learner_study), sessions), seeds) in learners.iter().zip(by_learner).zip(&seeds).skip(1) {
         if let Some(name) = name {
-            results.learners.insert(name.clone(), study_results(learner_study, seeds, sessions, &baselines));
+            results.learners.insert(name.clone(), study_results(learner_study, seeds, sessions, baselines));
         }
     }
-    Ok((results, extras))
+    results
+}
+
+/// One learner seed's whole run of a study, as a worker is handed it: the study's resolved file,
+/// which learner (`None`: the primary), which seed.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct SeedJob {
+    pub learner: Option<String>,
+    pub seed: u64,
+}
+
+impl SeedJob {
+    /// Every seed job of `study`, in [`merged_results`]' order.
+    pub fn all(study: &Study) -> Vec<Self> {
+        learner_studies(study)
+            .into_iter()
+            .flat_map(|(learner, s)| {
+                s.learner_seeds().into_iter().map(move |seed| Self { learner: learner.clone(), seed })
+            })
+            .collect()
+    }
+
+    /// Runs the job over memory: the sessions `run_study`'s seed gives, bit for bit (lockstep).
+    pub fn run(&self, study: &Study) -> Result<Vec<SessionResult>, StudyRunError> {
+        let learner_study = match &self.learner {
+            Some(name) => study
+                .with_learner(name)
+                .ok_or_else(|| StudyRunError::Thread(format!("no learner `{name}` in study `{}`", study.id())))?,
+            None => study.clone(),
+        };
+        tch::set_num_threads(study.file.learner.torch_threads);
+        crate::memory::run_seed(&learner_study.with_learner_seed(self.seed)).map(|(sessions, _)| sessions)
+    }
 }
 
 /// Each subject's sessions merged over the seeds (`sessions[seed][subject]`, subjects in the

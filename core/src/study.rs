@@ -289,6 +289,17 @@ impl Default for LearnerSection {
         // 0 0.12, 0.9 0.20; a [32, 32] network 0.38; 2000 offline steps 0.24); under the shaped
         // reward gamma 0.9 (0.63) and 0 (0.69, pessimism 0.5, temperature 0.2), [32, 32], 100
         // offline steps and 2 gradient steps per transition stayed within noise.
+        //
+        // Reproduced through the study loop itself with `blendlab study sweep studies/tuning.toml
+        // --set learner.deviation_pessimism=0,0.5,0.75` (the same tuning faces in a study file of
+        // their own, 10 learner seeds x 10 evaluation trials; 15 min on 2 cores): separable median
+        // 0.53 [0.29, 0.83] / 0.40 [0.22, 0.66] / 0.41 [0.23, 0.67], tune-blank -0.17 +- 0.24 /
+        // -0.06 +- 0.09 / -0.04 +- 0.10: the pessimism trades some of the median for no harm to a
+        // face that says nothing, as above. Any other default is re-measured the same way:
+        // `--set learner.KEY=V1,V2` with the key's name and the values in the figures above
+        // (`learning_signal`, `action_space`, `initial_temperature`, `critics`, `gamma`,
+        // `hidden`, `gradient_steps_per_transition`, `learning_starts_transitions`,
+        // `protocol.offline_gradient_steps`).
         Self {
             hidden: vec![64, 64],
             gradient_steps_per_transition: 5,

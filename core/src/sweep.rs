@@ -13,7 +13,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::plots::{Plot, write_plot};
+use crate::plots::Plot;
 use crate::results::{StudyResults, SubjectResult};
 use crate::stats::{Estimate, Over};
 use crate::study::{Study, StudyError};
@@ -193,6 +193,68 @@ pub fn variant_study(
     })
 }
 
+/// Every seed job of every variant, for the workers (`study sweep --connect`): the variants must
+/// keep the file's study id (the workers' key space) and fit a worker command.
+pub fn pool_jobs(variants: &[Variant], studies: &[Study]) -> Result<Vec<crate::job_pool::PoolJob>, SweepError> {
+    let mut jobs = Vec::new();
+    let id = studies.first().map(|s| s.id().to_string()).unwrap_or_default();
+    for (variant, study) in variants.iter().zip(studies) {
+        let fail = |reason: String| SweepError::Override { variant: variant.index, label: variant.label(), reason };
+        if study.id() != id {
+            return Err(fail(format!(
+                "study id `{}`: on the workers every variant keeps the file's `{id}`",
+                study.id()
+            )));
+        }
+        let toml = study.resolved_toml();
+        if toml.len() > crate::protocol::limits::COMMAND - 512 {
+            return Err(fail(format!(
+                "a resolved study file of {} bytes is too long for a worker command",
+                toml.len()
+            )));
+        }
+        let learners: Vec<Option<String>> = crate::run::learner_studies(study).into_iter().map(|(l, _)| l).collect();
+        for run in crate::run::SeedJob::all(study) {
+            let l = learners.iter().position(|x| *x == run.learner).unwrap_or(0);
+            jobs.push(crate::job_pool::PoolJob {
+                id: format!("v{:02}-l{l}-s{}", variant.index, run.seed),
+                variant: variant.index,
+                study_toml: toml.clone(),
+                run,
+                subjects: study.subjects.len(),
+            });
+        }
+    }
+    Ok(jobs)
+}
+
+/// A variant's results from its jobs' sessions (`sessions[i]` job `jobs[i]`'s), with its
+/// baselines computed here: the numbers `study run` gives.
+pub fn variant_results(
+    study: &Study,
+    variant: &Variant,
+    jobs: &[crate::job_pool::PoolJob],
+    sessions: &[Vec<crate::record::SessionResult>],
+) -> Result<StudyResults, String> {
+    let baselines = crate::run::study_baselines(study).map_err(|e| e.to_string())?;
+    let by_learner: Vec<Vec<Vec<crate::record::SessionResult>>> = crate::run::learner_studies(study)
+        .into_iter()
+        .map(|(learner, s)| {
+            s.learner_seeds()
+                .into_iter()
+                .map(|seed| {
+                    jobs.iter()
+                        .zip(sessions)
+                        .find(|(j, _)| j.variant == variant.index && j.run.learner == learner && j.run.seed == seed)
+                        .map(|(_, r)| r.clone())
+                        .ok_or_else(|| format!("variant {}: no job for {learner:?} seed {seed}", variant.index))
+                })
+                .collect::<Result<Vec<_>, String>>()
+        })
+        .collect::<Result<_, _>>()?;
+    Ok(crate::run::merged_results(study, &by_learner, &baselines))
+}
+
 /// One subject's score in a variant.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SubjectScore {
@@ -224,7 +286,8 @@ pub struct VariantResult {
     pub label: String,
     pub subjects: Vec<SubjectScore>,
     pub separable_median: Option<MedianInterval>,
-    pub wall_s: f64,
+    /// Its run's wall time; `null` where its jobs ran on the workers, interleaved with others'.
+    pub wall_s: Option<f64>,
     /// Its results.json, resolved study.toml and report, under the sweep's output.
     pub out_dir: String,
 }
@@ -236,6 +299,10 @@ pub struct SweepReport {
     pub axes: Vec<Axis>,
     pub variants: Vec<VariantResult>,
     pub wall_s: f64,
+    /// With `--connect`: every seed job, the workers it was given to and the one whose results
+    /// were taken (each job once).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub jobs: Vec<crate::job_pool::JobRecord>,
 }
 
 /// A scored subject's normalised score on a resample of seeds and trials: its mean gain over
@@ -291,7 +358,7 @@ pub fn summarise(
     variant: &Variant,
     study: &Study,
     results: &StudyResults,
-    wall_s: f64,
+    wall_s: Option<f64>,
     out_dir: &Path,
 ) -> VariantResult {
     VariantResult {
@@ -357,7 +424,7 @@ pub fn sweep_markdown(report: &SweepReport) -> String {
         for s in &v.subjects {
             let _ = write!(md, " {} |", score_text(s));
         }
-        let _ = writeln!(md, " {:.0} |", v.wall_s);
+        let _ = writeln!(md, " {} |", v.wall_s.map_or_else(|| "-".into(), |w| format!("{w:.0}")));
     }
     let _ = writeln!(
         md,
@@ -401,37 +468,22 @@ impl Plot for SweepPlot<'_> {
             .y_desc("normalised score")
             .draw()
             .map_err(|e| e.to_string())?;
-        let colour = RGBColor(0, 90, 200);
-        for (i, m) in &points {
-            let x = *i as f64 + 1.0;
-            chart
-                .draw_series(std::iter::once(PathElement::new(vec![(x, m.low), (x, m.high)], colour.stroke_width(2))))
-                .map_err(|e| e.to_string())?;
-            chart
-                .draw_series(std::iter::once(Circle::new((x, m.median), 5, colour.filled())))
-                .map_err(|e| e.to_string())?;
-        }
-        chart
-            .draw_series(std::iter::once(PathElement::new(vec![(0.5, 0.0), (n as f64 + 0.5, 0.0)], BLACK.mix(0.4))))
-            .map_err(|e| e.to_string())?;
-        Ok(())
+        let marks = points.iter().map(|(i, m)| (*i as f64 + 1.0, m.median, m.low, m.high));
+        crate::plots::interval_marks(&mut chart, marks, 0.0, (0.5, n as f64 + 0.5))
     }
 }
 
 /// Writes `sweep.json`, `sweep.md`, `sweep.html` (its plot inline) and `plots/sweep.{svg,png}`
 /// into `dir`; returns the markdown's path.
 pub fn write_sweep(dir: &Path, report: &SweepReport) -> Result<PathBuf, String> {
-    let write = |path: &Path, bytes: &[u8]| std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()));
-    let plots = dir.join("plots");
-    std::fs::create_dir_all(&plots).map_err(|e| format!("{}: {e}", plots.display()))?;
-    write(&dir.join("sweep.json"), &serde_json::to_vec_pretty(report).map_err(|e| e.to_string())?)?;
-    let svg = write_plot(&SweepPlot(report), &plots, "sweep").map_err(|e| e.to_string())?;
-    let markdown = sweep_markdown(report);
-    let path = dir.join("sweep.md");
-    write(&path, markdown.as_bytes())?;
-    let html = crate::report::report_html(&format!("sweep of {}", report.study), &markdown, &[("sweep".into(), svg)]);
-    write(&dir.join("sweep.html"), html.as_bytes())?;
-    Ok(path)
+    crate::report::write_page(
+        dir,
+        "sweep",
+        &format!("sweep of {}", report.study),
+        report,
+        &sweep_markdown(report),
+        &SweepPlot(report),
+    )
 }
 
 #[cfg(test)]

@@ -5,9 +5,30 @@
 
 use crate::protocol::{self, WorkerCommand, WorkerState, valid_id};
 
-/// A session the orchestrator assigned: its id, its subject, the stage it starts at, and the
-/// learner seed it flies where the study has several.
-pub type Assignment = (String, String, u32, Option<u64>);
+/// What the orchestrator handed a worker to run.
+#[derive(Debug, Clone)]
+pub enum Assignment {
+    /// A session: its id, its subject, the stage it starts at, and the learner seed it flies
+    /// where the study has several.
+    Session { session: String, subject: String, first_stage: u32, learner_seed: Option<u64> },
+    /// One learner seed's whole run of a sweep variant, over memory in the worker's process.
+    Job { job: String, study: Box<crate::study::Study>, run: crate::run::SeedJob },
+}
+
+impl PartialEq for Assignment {
+    fn eq(&self, other: &Self) -> bool {
+        match (self, other) {
+            (
+                Self::Session { session, subject, first_stage, learner_seed },
+                Self::Session { session: s, subject: j, first_stage: f, learner_seed: l },
+            ) => (session, subject, first_stage, learner_seed) == (s, j, f, l),
+            (Self::Job { job, study, run }, Self::Job { job: j, study: s, run: r }) => {
+                (job, run) == (j, r) && study.resolved_toml() == s.resolved_toml()
+            }
+            _ => false,
+        }
+    }
+}
 
 /// A worker with no session.
 pub fn idle(study: &str, worker: &str) -> WorkerState {
@@ -21,6 +42,7 @@ pub fn idle(study: &str, worker: &str) -> WorkerState {
         stages: Vec::new(),
         result: None,
         error: None,
+        job_results: None,
     }
 }
 
@@ -31,6 +53,7 @@ pub fn answer_command(
     study_id: &str,
     worker: &str,
     (subjects, seeds): (&[String], &[u64]),
+    base_dir: Option<&std::path::Path>,
 ) -> Result<Option<Assignment>, String> {
     match command {
         WorkerCommand::State => Ok(None),
@@ -54,8 +77,30 @@ pub fn answer_command(
                     subject: Some(subject.clone()),
                     ..idle(study_id, worker)
                 };
-                Ok(Some((session, subject, first_stage, learner_seed)))
+                Ok(Some(Assignment::Session { session, subject, first_stage, learner_seed }))
             }
+        }
+        WorkerCommand::RunJob { job, study_toml, run } => {
+            if state.session.as_deref() == Some(job.as_str()) {
+                return Ok(None);
+            }
+            if state.state != "idle" {
+                return Err(format!(
+                    "worker `{worker}` is {} with {}",
+                    state.state,
+                    state.session.as_deref().unwrap_or("-")
+                ));
+            }
+            if !valid_id(&job) {
+                return Err(format!("job id `{job}` is not 1-64 of A-Z a-z 0-9 _ -"));
+            }
+            let study = crate::study::Study::parse(&study_toml, &format!("job {job}'s study file"), base_dir)
+                .map_err(|e| e.to_string())?;
+            if study.id() != study_id {
+                return Err(format!("job {job} is of study `{}`, this worker serves `{study_id}`", study.id()));
+            }
+            *state = WorkerState { state: "running".into(), session: Some(job.clone()), ..idle(study_id, worker) };
+            Ok(Some(Assignment::Job { job, study: Box::new(study), run }))
         }
         WorkerCommand::Release { session } => {
             if state.session.as_deref() == Some(session.as_str()) && state.state != "running" {
@@ -78,8 +123,16 @@ mod tests {
     fn a_worker_takes_one_session_at_a_time_and_keeps_it_until_released() {
         let subjects = vec!["s01".to_string()];
         let mut state = idle("fog", "w1");
-        let answer = |state: &mut WorkerState, c| answer_command(state, c, "fog", "w1", (&subjects, &[1]));
-        assert_eq!(answer(&mut state, assign("s01-1", "s01")), Ok(Some(("s01-1".into(), "s01".into(), 0, None))));
+        let answer = |state: &mut WorkerState, c| answer_command(state, c, "fog", "w1", (&subjects, &[1]), None);
+        assert_eq!(
+            answer(&mut state, assign("s01-1", "s01")),
+            Ok(Some(Assignment::Session {
+                session: "s01-1".into(),
+                subject: "s01".into(),
+                first_stage: 0,
+                learner_seed: None
+            }))
+        );
         assert_eq!(state.state, "running");
         // The same assignment again (the orchestrator retrying) is no new session.
         assert_eq!(answer(&mut state, assign("s01-1", "s01")), Ok(None));
@@ -101,8 +154,31 @@ mod tests {
         };
         let one_seed = answer(&mut state, seeded(2)).expect_err("a study of one seed");
         assert!(one_seed.contains("learner seed Some(2)"), "{one_seed}");
-        let several = |state: &mut WorkerState, c| answer_command(state, c, "fog", "w1", (&subjects, &[1, 2]));
+        let several = |state: &mut WorkerState, c| answer_command(state, c, "fog", "w1", (&subjects, &[1, 2]), None);
         assert!(several(&mut state, seeded(3)).is_err(), "3 is not one of the seeds");
-        assert_eq!(several(&mut state, seeded(2)), Ok(Some(("s01-seed2-a1".into(), "s01".into(), 0, Some(2)))));
+        let job = |toml: &str| WorkerCommand::RunJob {
+            job: "v01-s1".into(),
+            study_toml: toml.into(),
+            run: crate::run::SeedJob { learner: None, seed: 1 },
+        };
+        let other = "[study]\nid = \"other\"\n[[subjects]]\nid = \"s01\"\nprofile = \"stoic\"\n";
+        let mut fresh = idle("fog", "w1");
+        let refused = answer(&mut fresh, job(other)).expect_err("another study's job");
+        assert!(refused.contains("of study `other`, this worker serves `fog`"), "{refused}");
+        let refused = answer(&mut fresh, job("[study\n")).expect_err("not a study file");
+        assert!(refused.contains("job v01-s1's study file"), "{refused}");
+        let own = other.replace("other", "fog");
+        assert!(matches!(answer(&mut fresh, job(&own)), Ok(Some(Assignment::Job { .. }))));
+        assert_eq!((fresh.state.as_str(), fresh.session.as_deref()), ("running", Some("v01-s1")));
+        assert_eq!(answer(&mut fresh, job(&own)), Ok(None), "the same job again is no new one");
+        assert_eq!(
+            several(&mut state, seeded(2)),
+            Ok(Some(Assignment::Session {
+                session: "s01-seed2-a1".into(),
+                subject: "s01".into(),
+                first_stage: 0,
+                learner_seed: Some(2)
+            }))
+        );
     }
 }

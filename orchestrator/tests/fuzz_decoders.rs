@@ -239,6 +239,7 @@ fn no_input_makes_a_decoder_panic() {
         serde_json::from_slice::<protocol::WorkerCommand>(b).map(|_| ()).map_err(|e| e.to_string())
     });
     let worker = json(&protocol::WorkerState {
+        job_results: None,
         protocol_version: 1,
         study: "fuzz".into(),
         worker: "w1".into(),

@@ -15,6 +15,7 @@
 
 pub mod baselines;
 pub mod error;
+pub mod keyboard;
 pub mod policy_eval;
 pub mod trial;
 

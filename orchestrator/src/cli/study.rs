@@ -2,13 +2,14 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Duration;
 
 use anyhow::Context as _;
 use clap::{Args, Subcommand};
 
 use blendlab_core::results::StudyResults;
 use blendlab_core::study::Study;
-use blendlab_orchestrator::jobs::run::{InProcessOptions, run_in_process, write_results};
+use blendlab_orchestrator::jobs::run::{InProcessOptions, run_in_process};
 
 use super::progress_bar;
 
@@ -21,6 +22,9 @@ pub enum StudyCommand {
     /// Run a grid of overrides of a study file (`--set learner.gamma=0.5,0.9`), each variant a
     /// whole `study run`; writes sweep.json, sweep.md and sweep.html with every variant's scores.
     Sweep(StudySweepArgs),
+    /// How many subjects the study needs: the probability that it finds its learner above the
+    /// better fixed policy with N subjects, from resampled simulated runs; power.json, .md, .html.
+    Power(StudyPowerArgs),
     /// Latencies of the study loop over a Zenoh router on 127.0.0.1 (p50, p99 against targets).
     Bench(StudyBenchArgs),
     /// Progress of an orchestrated study: which subject, stage and station; what is left.
@@ -84,6 +88,44 @@ pub struct StudyCheckArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct StudyPowerArgs {
+    /// The study file: its protocol and primary learner fly the pool.
+    file: PathBuf,
+    /// Study sizes, subjects (each at least 2).
+    #[arg(long, value_delimiter = ',', default_value = "4,8,16,32")]
+    subjects: Vec<usize>,
+    /// Training minutes per subject (sets the decisions per training trial; default: the file's).
+    #[arg(long)]
+    minutes: Option<f64>,
+    /// The paired test's level.
+    #[arg(long, default_value_t = 0.05)]
+    alpha: f64,
+    /// Draw subjects from this profiles file's profiles (default: the shipped ones).
+    #[arg(long, value_name = "FILE")]
+    profiles: Option<PathBuf>,
+    /// Simulated studies per size.
+    #[arg(long, default_value_t = 2000)]
+    studies: usize,
+    #[command(flatten)]
+    output: DesignOutputArgs,
+}
+
+/// Where `study sweep` and `study power` write, and how.
+#[derive(Debug, Args)]
+pub struct DesignOutputArgs {
+    /// Where the page (`sweep` or `power`: .json, .md, .html, plots/) and the runs behind it
+    /// (`variant-NN/`, `pool/`) go (default: runs/<study id>-sweep or runs/<study id>-power).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// One JSON object on stdout (the page's JSON), nothing else.
+    #[arg(long)]
+    json: bool,
+    /// Jobs of a run at once (default: the machine's cores); the numbers do not depend on it.
+    #[arg(long, value_name = "N")]
+    threads: Option<usize>,
+}
+
+#[derive(Debug, Args)]
 pub struct StudySweepArgs {
     /// The study file the variants override.
     file: PathBuf,
@@ -92,16 +134,15 @@ pub struct StudySweepArgs {
     /// the grid of every combination, the first varying slowest.
     #[arg(long = "set", value_name = "KEY=V1,V2,...", required = true)]
     set: Vec<blendlab_core::sweep::Axis>,
-    /// Where sweep.json, sweep.md, sweep.html and each variant's run (`variant-NN/`) go
-    /// (default: runs/<study id>-sweep).
-    #[arg(long, value_name = "DIR")]
-    out: Option<PathBuf>,
-    /// One JSON object on stdout (the sweep), nothing else.
-    #[arg(long)]
-    json: bool,
-    /// Jobs of a variant run at once (default: the machine's cores); the numbers do not depend on it.
-    #[arg(long, value_name = "N")]
-    threads: Option<usize>,
+    /// Run the variants' seed jobs on the station workers of this router (`station --worker ID
+    /// --study FILE`), as many at once as there are workers; the numbers are the same as here.
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// User and password for the router (a study with `[deployment]` credentials).
+    #[arg(long, value_name = "FILE", requires = "connect")]
+    credentials: Option<PathBuf>,
+    #[command(flatten)]
+    output: DesignOutputArgs,
 }
 
 #[derive(Debug, Args)]
@@ -176,6 +217,7 @@ pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
         StudyCommand::Status(args) => super::orchestrate::status(args),
         StudyCommand::Forget(args) => super::orchestrate::forget(args),
         StudyCommand::Sweep(args) => sweep(&args),
+        StudyCommand::Power(args) => power(&args),
         StudyCommand::Check(args) => {
             let study = Study::load(&args.file)?;
             print!("{}", study.resolved_toml());
@@ -285,6 +327,34 @@ fn run_study(study: &Study, output: &OutputArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// A run with its checkpoints in `checkpoints`, no metrics and no recording.
+fn quiet_options(checkpoints: PathBuf, threads: Option<usize>) -> InProcessOptions {
+    InProcessOptions {
+        checkpoint_dir: Some(checkpoints),
+        metrics: None,
+        viz_rrd: None,
+        viz_viewer: None,
+        threads: threads.unwrap_or_else(default_threads),
+    }
+}
+
+/// A page's JSON on stdout with `--json`, else its markdown and where it is.
+fn print_page(
+    json: bool,
+    value: &impl serde::Serialize,
+    markdown: &str,
+    path: &std::path::Path,
+    name: &str,
+) -> anyhow::Result<ExitCode> {
+    if json {
+        println!("{}", serde_json::to_string(value)?);
+    } else {
+        print!("{markdown}");
+        println!("{name}: {} (and {name}.html, {name}.json, plots/ beside it)", path.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, usize::from)
 }
@@ -309,17 +379,14 @@ fn run_into(
         bar.set_message(format!("{label}{} done", session.subject));
     })?;
     results.out_dir = Some(out.display().to_string());
-    write_results(out, study, &results).with_context(|| format!("writing results into {}", out.display()))?;
-    let report = blendlab_core::report::Report {
-        study,
-        results: &results,
-        sessions: &[],
-        cross_subject: &[],
-        orchestrator_starts: None,
-    };
-    let report = blendlab_core::report::write_report(out, &report)
-        .map_err(|e| anyhow::anyhow!("writing the report into {}: {e}", out.display()))?;
+    let report = write_run(study, out, &results)?;
     Ok((results, report))
+}
+
+/// results.json, the resolved study.toml and the report of a run into `out`; the report's path.
+fn write_run(study: &Study, out: &std::path::Path, results: &StudyResults) -> anyhow::Result<PathBuf> {
+    blendlab_core::report::write_run(out, study, results)
+        .map_err(|e| anyhow::anyhow!("writing into {}: {e}", out.display()))
 }
 
 /// `study sweep`: every variant checked before any runs, then each run as `study run` runs it.
@@ -331,23 +398,45 @@ fn sweep(args: &StudySweepArgs) -> anyhow::Result<ExitCode> {
     let studies: Vec<Study> =
         variants.iter().map(|v| variant_study(&text, &source, args.file.parent(), v)).collect::<Result<_, _>>()?;
     let id = studies.first().map_or_else(String::new, |s| s.id().to_string());
-    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("{id}-sweep")));
+    let out = args.output.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("{id}-sweep")));
     let sessions: usize = studies.iter().map(|s| s.subjects.len() * s.learner_runs()).sum();
-    let bar = progress_bar(!args.json, sessions as u64, "sessions");
+    let bar = progress_bar(!args.output.json, sessions as u64, "sessions");
     let started = std::time::Instant::now();
-    let mut rows = Vec::new();
-    for (variant, study) in variants.iter().zip(&studies) {
-        let dir = out.join(variant.dir_name());
-        let options = InProcessOptions {
-            checkpoint_dir: Some(dir.join("checkpoints")),
-            metrics: None,
-            viz_rrd: None,
-            viz_viewer: None,
-            threads: args.threads.unwrap_or_else(default_threads),
-        };
-        let t = std::time::Instant::now();
-        let (results, _) = run_into(study, &dir, &options, &bar, &format!("variant {}: ", variant.index))?;
-        rows.push(summarise(variant, study, &results, t.elapsed().as_secs_f64(), &dir));
+    let (mut rows, mut jobs) = (Vec::new(), Vec::new());
+    if args.connect.is_empty() {
+        for (variant, study) in variants.iter().zip(&studies) {
+            let dir = out.join(variant.dir_name());
+            let options = quiet_options(dir.join("checkpoints"), args.output.threads);
+            let t = std::time::Instant::now();
+            let (results, _) = run_into(study, &dir, &options, &bar, &format!("variant {}: ", variant.index))?;
+            rows.push(summarise(variant, study, &results, Some(t.elapsed().as_secs_f64()), &dir));
+        }
+    } else {
+        use blendlab_core::job_pool::JobPool;
+        let planned = blendlab_core::sweep::pool_jobs(&variants, &studies)?;
+        let session = super::parts::client(&args.connect, &studies[0], args.credentials.as_deref())?;
+        let keys = blendlab_core::protocol::StudyKeys::new(&id)?;
+        let mut pool = JobPool::new(planned.clone());
+        bar.set_length(planned.len() as u64);
+        let o = &studies[0].file.orchestrator;
+        let timing = (Duration::from_secs_f64(o.poll_period_s), Duration::from_secs_f64(o.station_lost_after_s));
+        blendlab_orchestrator::scheduler::pool::run_pool(&session, &keys, &mut pool, timing, &|event| {
+            if event.contains(" done on ") {
+                bar.inc(1);
+            }
+            bar.set_message(event.to_string());
+        })?;
+        let _ = zenoh::Wait::wait(session.close());
+        let (sessions, records) = pool.finish().context("the pool ended with jobs missing")?;
+        for (variant, study) in variants.iter().zip(&studies) {
+            let mut results = blendlab_core::sweep::variant_results(study, variant, &planned, &sessions)
+                .map_err(anyhow::Error::msg)?;
+            let dir = out.join(variant.dir_name());
+            results.out_dir = Some(dir.display().to_string());
+            write_run(study, &dir, &results)?;
+            rows.push(summarise(variant, study, &results, None, &dir));
+        }
+        jobs = records;
     }
     bar.finish_and_clear();
     let report = SweepReport {
@@ -356,16 +445,47 @@ fn sweep(args: &StudySweepArgs) -> anyhow::Result<ExitCode> {
         axes: args.set.clone(),
         variants: rows,
         wall_s: started.elapsed().as_secs_f64(),
+        jobs,
     };
     let path =
         write_sweep(&out, &report).map_err(|e| anyhow::anyhow!("writing the sweep into {}: {e}", out.display()))?;
-    if args.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        print!("{}", blendlab_core::sweep::sweep_markdown(&report));
-        println!("sweep: {} (and sweep.html, sweep.json, plots/ beside it)", path.display());
-    }
-    Ok(ExitCode::SUCCESS)
+    print_page(args.output.json, &report, &blendlab_core::sweep::sweep_markdown(&report), &path, "sweep")
+}
+
+/// `study power`: the pool flown once as `study run` flies it, then resampled.
+fn power(args: &StudyPowerArgs) -> anyhow::Result<ExitCode> {
+    use blendlab_core::power::{
+        PowerReport, PowerSettings, TEST, analyse, pool_study, smallest_for_80_percent, write_power,
+    };
+    let settings = PowerSettings { subjects: args.subjects.clone(), alpha: args.alpha, studies: args.studies };
+    settings.check()?;
+    let text = std::fs::read_to_string(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
+    let source = args.file.display().to_string();
+    let pool = pool_study(&text, &source, args.file.parent(), args.profiles.as_deref(), args.minutes)?;
+    let out = args.output.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("{}-power", pool.id())));
+    let bar = progress_bar(!args.output.json, (pool.subjects.len() * pool.learner_runs()) as u64, "pool sessions");
+    let started = std::time::Instant::now();
+    let options = quiet_options(out.join("pool/checkpoints"), args.output.threads);
+    let (results, _) = run_into(&pool, &out.join("pool"), &options, &bar, "pool: ")?;
+    bar.finish_and_clear();
+    let (profiles, curve) = analyse(&results, &settings, pool.file.study.seed)?;
+    let p = &pool.file.protocol;
+    let report = PowerReport {
+        file: source,
+        study: pool.id().to_string(),
+        training_minutes_per_subject: f64::from(p.training_trials * p.decisions_per_trial * p.decision_period_steps)
+            / p.steps_per_s
+            / 60.0,
+        test: TEST.into(),
+        pool: profiles,
+        smallest_subjects_for_80_percent: smallest_for_80_percent(&curve),
+        curve,
+        settings,
+        wall_s: started.elapsed().as_secs_f64(),
+    };
+    let path =
+        write_power(&out, &report).map_err(|e| anyhow::anyhow!("writing the analysis into {}: {e}", out.display()))?;
+    print_page(args.output.json, &report, &blendlab_core::power::power_markdown(&report), &path, "power")
 }
 
 pub fn print_results(results: &StudyResults, json: bool) -> anyhow::Result<()> {

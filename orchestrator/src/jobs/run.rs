@@ -3,7 +3,7 @@
 //! elsewhere (`blendlab station`). The same session code runs in both, so the same study gives
 //! the same numbers either way (lockstep timing).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
@@ -236,16 +236,4 @@ fn run_one_seed(
     let learner = learner??;
     let _ = zenoh::Wait::wait(session.close());
     Ok((sessions, learner))
-}
-
-/// Writes `results.json` and the resolved `study.toml` into `dir`.
-pub fn write_results(dir: &Path, study: &Study, results: &StudyResults) -> Result<(), RunError> {
-    let out =
-        |path: &Path, e: std::io::Error| RunError::Output { path: path.display().to_string(), message: e.to_string() };
-    std::fs::create_dir_all(dir).map_err(|e| out(dir, e))?;
-    let path = dir.join("study.toml");
-    std::fs::write(&path, study.resolved_toml()).map_err(|e| out(&path, e))?;
-    let path = dir.join("results.json");
-    let text = serde_json::to_string_pretty(results).unwrap_or_default();
-    std::fs::write(&path, text).map_err(|e| out(&path, e))
 }

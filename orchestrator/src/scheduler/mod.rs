@@ -6,6 +6,7 @@
 //! records every stream; at the end it writes the results and the report (`blendlab_core::report`).
 
 pub mod forget;
+pub mod pool;
 pub mod recorder;
 
 use std::collections::{BTreeSet, HashMap};
@@ -120,60 +121,13 @@ struct Orchestrator<'a> {
 }
 
 impl Orchestrator<'_> {
-    fn zerr(what: &str) -> impl Fn(zenoh::Error) -> OrchestratorError + '_ {
-        move |e| OrchestratorError::Zenoh(format!("{what}: {e}"))
-    }
-
     fn alive_workers(&self) -> Result<BTreeSet<String>, OrchestratorError> {
-        let replies = self
-            .session
-            .liveliness()
-            .get(self.keys.all_workers_alive())
-            .timeout(Duration::from_secs(1))
-            .wait()
-            .map_err(Self::zerr("asking for the stations' liveliness"))?;
-        let mut alive = BTreeSet::new();
-        while let Ok(reply) = replies.recv() {
-            if let Ok(sample) = reply.result()
-                && let Some(key) = self.keys.parse(sample.key_expr().as_str())
-                && key.stream == blendlab_core::keyspace::Stream::WorkerAlive
-                && let Some(id) = key.id
-            {
-                alive.insert(id.to_string());
-            }
-        }
-        Ok(alive)
+        alive_workers(self.session, &self.keys)
     }
 
     /// Sends `command` to `worker`; its state, or why not.
     fn command(&self, worker: &str, command: &WorkerCommand) -> Result<WorkerState, String> {
-        let key = self.keys.worker_command(worker).map_err(|e| e.to_string())?;
-        let payload = serde_json::to_vec(command).unwrap_or_default();
-        let replies = self
-            .session
-            .get(&key)
-            .payload(payload)
-            .timeout(Duration::from_secs(3))
-            .wait()
-            .map_err(|e| e.to_string())?;
-        match replies.recv() {
-            Ok(reply) => match reply.result() {
-                Ok(sample) => {
-                    let bytes = sample.payload().to_bytes();
-                    if bytes.len() > limits::WORKER_STATE {
-                        return Err(format!("a worker state of {} bytes", bytes.len()));
-                    }
-                    let state: WorkerState =
-                        serde_json::from_slice(&bytes).map_err(|e| format!("worker state: {e}"))?;
-                    if state.study != self.study.id() || state.worker != worker {
-                        return Err(format!("answer from worker `{}` of study `{}`", state.worker, state.study));
-                    }
-                    Ok(state)
-                }
-                Err(e) => Err(e.payload().try_to_string().map(|s| s.into_owned()).unwrap_or_default()),
-            },
-            Err(_) => Err(format!("worker `{worker}` did not answer")),
-        }
+        ask(self.session, &self.keys, worker, command)
     }
 
     fn save(&self) -> Result<(), OrchestratorError> {
@@ -320,6 +274,57 @@ impl Orchestrator<'_> {
             changed = true;
         }
         Ok(changed)
+    }
+}
+
+/// The station workers alive on the study's key space now.
+pub(crate) fn alive_workers(session: &zenoh::Session, keys: &StudyKeys) -> Result<BTreeSet<String>, OrchestratorError> {
+    let replies = session
+        .liveliness()
+        .get(keys.all_workers_alive())
+        .timeout(Duration::from_secs(1))
+        .wait()
+        .map_err(|e| OrchestratorError::Zenoh(format!("asking for the stations' liveliness: {e}")))?;
+    let mut alive = BTreeSet::new();
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result()
+            && let Some(key) = keys.parse(sample.key_expr().as_str())
+            && key.stream == blendlab_core::keyspace::Stream::WorkerAlive
+            && let Some(id) = key.id
+        {
+            alive.insert(id.to_string());
+        }
+    }
+    Ok(alive)
+}
+
+/// Sends `command` to `worker`; its state (checked to be that worker's, of this study), or why not.
+pub(crate) fn ask(
+    session: &zenoh::Session,
+    keys: &StudyKeys,
+    worker: &str,
+    command: &WorkerCommand,
+) -> Result<WorkerState, String> {
+    let key = keys.worker_command(worker).map_err(|e| e.to_string())?;
+    let payload = serde_json::to_vec(command).unwrap_or_default();
+    let replies =
+        session.get(&key).payload(payload).timeout(Duration::from_secs(3)).wait().map_err(|e| e.to_string())?;
+    match replies.recv() {
+        Ok(reply) => match reply.result() {
+            Ok(sample) => {
+                let bytes = sample.payload().to_bytes();
+                if bytes.len() > limits::WORKER_STATE {
+                    return Err(format!("a worker state of {} bytes", bytes.len()));
+                }
+                let state: WorkerState = serde_json::from_slice(&bytes).map_err(|e| format!("worker state: {e}"))?;
+                if state.study != keys.study() || state.worker != worker {
+                    return Err(format!("answer from worker `{}` of study `{}`", state.worker, state.study));
+                }
+                Ok(state)
+            }
+            Err(e) => Err(e.payload().try_to_string().map(|s| s.into_owned()).unwrap_or_default()),
+        },
+        Err(_) => Err(format!("worker `{worker}` did not answer")),
     }
 }
 

@@ -78,37 +78,46 @@ pub fn run_worker(
     on_event(&format!("worker {worker} of study {} ready", study.id()));
     let flight = Flight { session, worker, metrics, outbox, human, autopilot, shared: shared.clone(), on_event };
     while !stop.load(Ordering::Relaxed) {
-        let (session_id, subject_id, first_stage, learner_seed) =
-            match assignments.recv_timeout(Duration::from_millis(200)) {
-                Ok(a) => a,
-                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
-                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
-            };
-        let Some(mut subject) = study.subject(&subject_id).cloned() else { continue };
-        // The session flies under this worker's station id; the learner keys by subject.
-        subject.station = worker.to_string();
-        // A seed's session trains that seed's copy of the agent, on that seed's session streams.
-        let flown = match learner_seed {
-            Some(seed) => {
-                subject.agent = study.seeded_agent(&subject.agent, seed);
-                study.with_learner_seed(seed)
-            }
-            None => study.clone(),
+        let assignment = match assignments.recv_timeout(Duration::from_millis(200)) {
+            Ok(a) => a,
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
         };
-        on_event(&format!("worker {worker}: session {session_id} of {subject_id} from stage {first_stage}"));
-        let outcome = flight.fly(&flown, &subject, &session_id, first_stage);
+        let (id, outcome) = match assignment {
+            Assignment::Session { session, subject, first_stage, learner_seed } => {
+                let Some(mut resolved) = study.subject(&subject).cloned() else { continue };
+                // The session flies under this worker's station id; the learner keys by subject.
+                resolved.station = worker.to_string();
+                // A seed's session trains that seed's copy of the agent, on that seed's streams.
+                let flown = match learner_seed {
+                    Some(seed) => {
+                        resolved.agent = study.seeded_agent(&resolved.agent, seed);
+                        study.with_learner_seed(seed)
+                    }
+                    None => study.clone(),
+                };
+                on_event(&format!("worker {worker}: session {session} of {subject} from stage {first_stage}"));
+                let outcome = flight.fly(&flown, &resolved, &session, first_stage).map(|r| (Some(r), None));
+                (session, outcome.map_err(|e| e.to_string()))
+            }
+            Assignment::Job { job, study, run } => {
+                on_event(&format!("worker {worker}: job {job} ({:?} seed {})", run.learner, run.seed));
+                (job, run.run(&study).map(|sessions| (None, Some(sessions))).map_err(|e| e.to_string()))
+            }
+        };
         if let Ok(mut state) = shared.state.lock() {
             match outcome {
-                Ok(result) => {
+                Ok((result, job_results)) => {
                     state.state = "done".into();
-                    state.result = Some(Box::new(result));
+                    state.result = result.map(Box::new);
+                    state.job_results = job_results;
                 }
                 Err(e) => {
                     state.state = "failed".into();
-                    state.error = Some(e.to_string());
+                    state.error = Some(e);
                 }
             }
-            on_event(&format!("worker {worker}: session {session_id} {}", state.state));
+            on_event(&format!("worker {worker}: {id} {}", state.state));
         }
     }
     let _ = queryable.undeclare().wait();
@@ -127,6 +136,7 @@ fn declare_commands(
     let (study_id, worker) = (study.id().to_string(), worker.to_string());
     let subjects: Vec<String> = study.subjects.iter().map(|s| s.id.clone()).collect();
     let seeds = study.learner_seeds();
+    let base_dir = std::path::Path::new(&study.source).parent().map(std::path::Path::to_path_buf);
     session
         .declare_queryable(keys.worker_command(worker.as_str()).map_err(|e| e.to_string())?)
         .callback(move |query| {
@@ -137,7 +147,9 @@ fn declare_commands(
                 serde_json::from_slice::<WorkerCommand>(&bytes).map_err(|e| format!("command: {e}"))
             };
             let Ok(mut state) = shared.state.lock() else { return };
-            let answer = command.and_then(|c| answer_command(&mut state, c, &study_id, &worker, (&subjects, &seeds)));
+            let answer = command.and_then(|c| {
+                answer_command(&mut state, c, &study_id, &worker, (&subjects, &seeds), base_dir.as_deref())
+            });
             let _ = match answer {
                 Ok(assigned) => {
                     if let Some(assignment) = assigned {

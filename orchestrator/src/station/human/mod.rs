@@ -8,7 +8,7 @@
 
 pub mod camera;
 pub mod face_record;
-pub mod keys;
+
 pub mod window;
 
 use std::path::PathBuf;
@@ -22,10 +22,10 @@ use serde::Serialize;
 
 use self::camera::{CameraThread, PerceiverFactory};
 use self::face_record::FaceRecorder;
-use self::keys::{KeyboardPilot, Keys};
 use self::window::{GameWindow, Hud, Screen, ScreenshotPlan, WindowStats};
 use blendlab_core::protocol::DecisionBody;
 use blendlab_core::session::{FrontEnd, StationError, StepView};
+use blendlab_core::subjects::keyboard::{KeyboardPilot, Keys};
 use blendlab_core::subjects::trial::{BlendingTrial, Operator};
 
 /// How a human station (or `play`) runs. Defaults: `blendlab station --help`.

@@ -16,7 +16,7 @@ use opencv::core::{Mat, Point, Rect, Scalar};
 use opencv::imgproc;
 use opencv::prelude::*;
 
-use super::keys::Keys;
+use blendlab_core::subjects::keyboard::Keys;
 use blendlab_env::render::{HEIGHT_PX, WIDTH_PX};
 
 /// Window size: the game's 600x400 frame with a status strip below it.

@@ -12,7 +12,7 @@ use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 
 use blendlab_env::Action;
 
-use blendlab_core::subjects::trial::HumanInput;
+use crate::subjects::trial::HumanInput;
 
 /// What the keyboard says now; written by the window's thread, read by the game's.
 #[derive(Debug, Default)]
