@@ -10,9 +10,9 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+use crate::protocol::SeedJob;
 use crate::protocol::{WorkerCommand, WorkerState};
 use crate::record::SessionResult;
-use crate::run::SeedJob;
 
 /// One seed job of one variant.
 #[derive(Debug, Clone)]

@@ -251,3 +251,17 @@ pub fn run_study_in_memory(study: &Study, threads: usize) -> Result<StudyResults
     results.wall_s = started.elapsed().as_secs_f64();
     Ok(results)
 }
+
+impl crate::protocol::SeedJob {
+    /// Runs the job over memory: the sessions `run_study`'s seed gives, bit for bit (lockstep).
+    pub fn run(&self, study: &Study) -> Result<Vec<SessionResult>, StudyRunError> {
+        let learner_study = match &self.learner {
+            Some(name) => study
+                .with_learner(name)
+                .ok_or_else(|| StudyRunError::Thread(format!("no learner `{name}` in study `{}`", study.id())))?,
+            None => study.clone(),
+        };
+        tch::set_num_threads(study.file.learner.torch_threads);
+        run_seed(&learner_study.with_learner_seed(self.seed)).map(|(sessions, _)| sessions)
+    }
+}

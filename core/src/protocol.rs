@@ -388,9 +388,17 @@ pub enum WorkerCommand {
     /// Run one learner seed's whole study (`study sweep --connect`): `study_toml` is the
     /// variant's resolved file (the worker's own study id), `job` names it on the wire. Its
     /// results come back in the worker state's `job_results`; repeating it is harmless.
-    RunJob { job: String, study_toml: String, run: crate::run::SeedJob },
+    RunJob { job: String, study_toml: String, run: SeedJob },
     /// The orchestrator has recorded `session`'s end: forget it and be free.
     Release { session: String },
+}
+
+/// One learner seed's whole run of a study, as a worker is handed it: which learner (`None`:
+/// the primary `[learner]`, else a `[learners.NAME]`), which seed (`SeedJob::run`, in `memory`, runs it).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SeedJob {
+    pub learner: Option<String>,
+    pub seed: u64,
 }
 
 /// A station worker's answer to every command.

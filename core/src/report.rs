@@ -338,12 +338,14 @@ fn report_markdown(report: &Report<'_>) -> String {
             md,
             "\n## Cross-subject job {}: {:?}\n\nA fresh agent per fold, {} offline gradient steps on the recorded \
              transitions of its training subjects, frozen, flown on {} evaluation trials of each test subject, once per \
-             learner seed. Cells: mean reward per 1000 steps with its 95% interval over the seeds and the trials \
-             (normalised score in brackets, with its interval; `decides as` where every seed's agent gave every \
-             window to the same controller).\n",
+             learner seed. Cells: mean reward per 1000 steps with its 95% interval over {} learner seed(s) x {} \
+             evaluation trials, both sources of variance (normalised score in brackets, with its interval; `decides as` \
+             where every seed's agent gave every window to the same controller).\n",
             i + 1,
             job.kind,
             job.gradient_steps,
+            job.evaluation_trials,
+            job.cells.first().map_or(0, |c| c.learner_seeds.len()),
             job.evaluation_trials
         );
         md.push_str(&matrix_markdown(job));

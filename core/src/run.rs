@@ -10,6 +10,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use blendlab_agents::autopilot::builtin_policy;
 use blendlab_perception::separability::face_separability;
 
+use crate::protocol::SeedJob;
 use crate::record::SessionResult;
 use crate::results::{StudyResults, merge_seeds};
 use crate::study::{ResolvedSubject, Study};
@@ -188,14 +189,6 @@ pub fn merged_results(
     results
 }
 
-/// One learner seed's whole run of a study, as a worker is handed it: the study's resolved file,
-/// which learner (`None`: the primary), which seed.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub struct SeedJob {
-    pub learner: Option<String>,
-    pub seed: u64,
-}
-
 impl SeedJob {
     /// Every seed job of `study`, in [`merged_results`]' order.
     pub fn all(study: &Study) -> Vec<Self> {
@@ -205,18 +198,6 @@ impl SeedJob {
                 s.learner_seeds().into_iter().map(move |seed| Self { learner: learner.clone(), seed })
             })
             .collect()
-    }
-
-    /// Runs the job over memory: the sessions `run_study`'s seed gives, bit for bit (lockstep).
-    pub fn run(&self, study: &Study) -> Result<Vec<SessionResult>, StudyRunError> {
-        let learner_study = match &self.learner {
-            Some(name) => study
-                .with_learner(name)
-                .ok_or_else(|| StudyRunError::Thread(format!("no learner `{name}` in study `{}`", study.id())))?,
-            None => study.clone(),
-        };
-        tch::set_num_threads(study.file.learner.torch_threads);
-        crate::memory::run_seed(&learner_study.with_learner_seed(self.seed)).map(|(sessions, _)| sessions)
     }
 }
 

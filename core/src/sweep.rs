@@ -214,7 +214,7 @@ pub fn pool_jobs(variants: &[Variant], studies: &[Study]) -> Result<Vec<crate::j
             )));
         }
         let learners: Vec<Option<String>> = crate::run::learner_studies(study).into_iter().map(|(l, _)| l).collect();
-        for run in crate::run::SeedJob::all(study) {
+        for run in crate::protocol::SeedJob::all(study) {
             let l = learners.iter().position(|x| *x == run.learner).unwrap_or(0);
             jobs.push(crate::job_pool::PoolJob {
                 id: format!("v{:02}-l{l}-s{}", variant.index, run.seed),
