@@ -215,7 +215,12 @@ fn a_six_subject_study_runs_across_three_station_processes_and_reports() {
     let stations: std::collections::BTreeSet<&str> =
         state.sessions.iter().flat_map(|s| s.attempts.iter().map(|a| a.station.as_str())).collect();
     assert_eq!(stations.len(), 3, "all three stations flew sessions: {stations:?}");
-    assert_eq!(learner["counts"]["duplicates"].as_u64(), Some(0));
+    // Exactly once (checked per agent above) whatever the load: a transition whose acknowledgement
+    // (after the agent's next checkpoint) came later than `resend_after_s` is sent again and
+    // dropped by the learner, so every duplicate is a resend the stations counted.
+    let resent: u64 = state.sessions.iter().filter_map(|s| s.result.as_ref()).map(|r| r.resent_transitions).sum();
+    let duplicates = learner["counts"]["duplicates"].as_u64().expect("duplicates");
+    assert!(duplicates <= resent, "{duplicates} duplicates, {resent} resent");
     let agents: Vec<&str> =
         learner["agents"].as_array().expect("agents").iter().filter_map(|a| a["agent"].as_str()).collect();
     assert_eq!(agents.len(), 6 * seeds.len(), "an agent per subject and seed: {agents:?}");
