@@ -209,7 +209,7 @@ fn a_sweep_on_the_workers_equals_the_sweep_in_one_process_even_with_a_worker_kil
     // Again, and w1 SIGKILLed in the middle of a job: the job runs again on w2, counted once.
     let killed = dir.path().join("killed");
     let running = sweep(&killed, Some(&endpoint));
-    std::thread::sleep(Duration::from_secs(4));
+    wait_for_a_job_on(&endpoint, "w1");
     drop(w1);
     let out: serde_json::Value = serde_json::from_str(&finish(running, Duration::from_secs(600))).expect("json");
     assert_eq!(variant_numbers(&killed), variant_numbers(&alone), "a worker lost changes nothing");
@@ -223,4 +223,25 @@ fn a_sweep_on_the_workers_equals_the_sweep_in_one_process_even_with_a_worker_kil
         assert_eq!(j["attempts"][0], "w1", "{j}");
         assert_eq!(j["completed_by"], "w2", "{j}");
     }
+}
+
+/// Waits (at most two minutes) until `worker` says it is running one of a sweep's jobs.
+fn wait_for_a_job_on(endpoint: &str, worker: &str) {
+    use zenoh::Wait as _;
+    let client = common::client(endpoint);
+    let keys = blendlab_core::protocol::StudyKeys::new("two-subjects").expect("keys");
+    let key = keys.worker_command(worker).expect("key");
+    let ask = serde_json::to_vec(&blendlab_core::protocol::WorkerCommand::State).expect("json");
+    let started = std::time::Instant::now();
+    loop {
+        let replies = client.get(&key).payload(ask.clone()).timeout(Duration::from_secs(2)).wait().expect("get");
+        let state = replies.recv().ok().and_then(|r| r.result().ok().map(|s| s.payload().to_bytes().into_owned()));
+        let state: Option<blendlab_core::protocol::WorkerState> = state.and_then(|b| serde_json::from_slice(&b).ok());
+        if state.is_some_and(|s| s.state == "running" && s.session.is_some_and(|j| j.starts_with('v'))) {
+            break;
+        }
+        assert!(started.elapsed() < Duration::from_secs(120), "{worker} never ran a job");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let _ = client.close().wait();
 }
