@@ -48,6 +48,8 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
     let started = std::time::Instant::now();
     let baselines = study_baselines(study).map_err(|e| e.to_string())?;
     let mut subjects = Vec::new();
+    // A session without a seed of its own flew the study's one seed: `seed`, or `seeds`' only one.
+    let only_seed = study.learner_seeds().first().copied().unwrap_or(study.file.learner.seed);
     for (i, s) in study.subjects.iter().enumerate() {
         // One session per learner seed (one in all with a single seed); a seed whose session
         // failed is left out, and `learner_seeds` says which are in.
@@ -55,7 +57,7 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
             .sessions
             .iter()
             .filter(|x| x.subject == s.id && x.status == SessionStatus::Done)
-            .filter_map(|x| Some((x.learner_seed.unwrap_or(study.file.learner.seed), x.merged_result()?)))
+            .filter_map(|x| Some((x.learner_seed.unwrap_or(only_seed), x.merged_result()?)))
             .collect();
         if !runs.is_empty() {
             let runs: Vec<(u64, &SessionResult)> = runs.iter().map(|(seed, r)| (*seed, r)).collect();
