@@ -9,5 +9,8 @@ source scripts/lib.sh
 bash scripts/setup.sh
 timed "rustfmt" cargo fmt --all -- --check
 timed "clippy" cargo clippy --locked --workspace --all-targets -- -D warnings
-timed "build tests" cargo test --locked --workspace --no-run
-timed "tests" cargo test --locked --workspace
+# cargo-nextest (installed by setup.sh): each test in a process of its own, with the time limit
+# of .config/nextest.toml, so that a hung test fails by name within minutes.
+nextest=(.fixtures/tools/cargo-nextest nextest)
+timed "build tests" "${nextest[@]}" list --locked --workspace >/dev/null
+timed "tests" "${nextest[@]}" run --locked --workspace --no-tests=fail

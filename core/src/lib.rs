@@ -5,12 +5,15 @@
 //! statistics and time. It never depends on zenoh, tokio, rerun, prometheus or minifb (a test
 //! over `cargo metadata` checks); `blendlab-orchestrator` wraps it in the network.
 
+pub mod access;
 pub mod agent;
 pub mod bench_table;
 pub mod counterfactual;
+pub mod cpu;
 pub mod cross_subject;
 pub mod deployment;
 pub mod durable;
+pub mod end_watch;
 pub mod job_pool;
 pub mod keyspace;
 pub mod latency;

@@ -491,6 +491,23 @@ pub struct AckBody {
     pub acked_through: u64,
 }
 
+/// The learner's answer to a station's final status (a query on the station's status key
+/// carrying its `done` or `failed` envelope): the end of `session` is heard.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EndAckBody {
+    pub protocol_version: u32,
+    pub study: String,
+    pub station: String,
+    pub session: String,
+}
+
+impl StationStatusBody {
+    /// `done` and `failed` end a session; the station asks the learner to acknowledge them.
+    pub fn is_final(&self) -> bool {
+        matches!(self.state.as_str(), "done" | "failed")
+    }
+}
+
 pub fn encode_policy(header: &PolicyHeader, snapshot: &[u8]) -> Vec<u8> {
     let json = serde_json::to_vec(header).unwrap_or_default();
     let mut out = Vec::with_capacity(4 + json.len() + snapshot.len());

@@ -26,6 +26,24 @@ pub enum StudyRunError {
     Thread(String),
 }
 
+/// When each station starts flying after its link is open: all at once when `aligned`, else
+/// uniform over one decision period, drawn from the study's seed, as stations on machines of
+/// their own, started by their operators, fly (never all deciding in the same millisecond).
+pub fn start_offsets(study: &Study, aligned: bool) -> std::collections::HashMap<String, std::time::Duration> {
+    let protocol = &study.file.protocol;
+    let period_s = f64::from(protocol.decision_period_steps) / protocol.steps_per_s;
+    let mut rng = blendlab_env::rng::Rng::derived(study.file.study.seed, START_OFFSET_STREAM);
+    let spread_s = if aligned { 0.0 } else { period_s };
+    study
+        .subjects
+        .iter()
+        .map(|s| (s.station.clone(), std::time::Duration::from_secs_f64(rng.uniform(0.0, 1.0) * spread_s)))
+        .collect()
+}
+
+/// The seed stream of the stations' start offsets (distinct from every simulation's).
+const START_OFFSET_STREAM: u64 = 0x5CA1_E0FF;
+
 /// The session id of a subject's (only) session in a study run; the orchestrator numbers re-runs.
 pub fn session_id(subject: &ResolvedSubject) -> String {
     format!("{}-1", subject.id)

@@ -90,6 +90,12 @@ pub trait StationLink {
     fn publish_transition(&mut self, body: TransitionBody) -> Result<(), StationError>;
     fn publish_state(&mut self, body: GameStateBody) -> Result<(), StationError>;
     fn publish_status(&mut self, body: StationStatusBody) -> Result<(), StationError>;
+    /// The session's final status (`done` or `failed`), which the learner must acknowledge:
+    /// asked again until it is, up to `timeout`. Whether it was.
+    fn end_session(&mut self, body: StationStatusBody, timeout: Duration) -> Result<bool, StationError> {
+        let _ = timeout;
+        self.publish_status(body).map(|()| true)
+    }
     /// Messages the link refused so far (broken or foreign policy frames), each logged.
     fn rejected(&self) -> u64;
     /// Why the learner refused this session's registration, if it did.
@@ -399,6 +405,22 @@ pub fn run_session_from<L: StationLink>(
     run_session_with(study, subject, autopilot, link, first_stage, on_stage, &mut Headless)
 }
 
+/// Ends a session that failed with `error`: its `failed` status, acknowledged by the learner
+/// as `done` is (so that a learner waiting for the study's end hears of it).
+pub fn end_failed_session<L: StationLink>(
+    link: &mut L,
+    study: &Study,
+    subject: &ResolvedSubject,
+    error: &StationError,
+) {
+    let mut status = StationStatusBody::new("failed", &subject.agent);
+    status.error = Some(error.to_string());
+    let timeout = Duration::from_secs_f64(study.file.station.final_ack_timeout_s);
+    if let Err(e) = link.end_session(status, timeout) {
+        tracing::warn!("station {}: could not say that its session failed: {e}", subject.station);
+    }
+}
+
 /// [`run_session_from`] with a person-facing `front` end (a human station's window, keys and
 /// camera). An abort from it still waits for the learner to acknowledge what was sent, so that
 /// nothing already recorded is lost.
@@ -653,7 +675,14 @@ impl<L: StationLink> Session<'_, L> {
         result.policy_adoption_ms = summarise(&self.adoption_ms);
         result.policy_delivery_ms = summarise(&self.link.policy_delivery_ms());
         self.status.stage_means = Some(result.stage_means.clone());
-        self.set_state("done")?;
+        self.front.state("done");
+        self.status.state = "done".into();
+        if !self.link.end_session(self.status.clone(), final_wait)? {
+            tracing::warn!(
+                "station {}: the learner did not acknowledge the end of the session within {final_wait:?}",
+                self.subject.station
+            );
+        }
         Ok(result)
     }
 }

@@ -634,6 +634,26 @@ impl Study {
         agents
     }
 
+    /// Whether `station` may fly `subject`'s sessions: the subject's own station, the worker it
+    /// is pinned to, or, unpinned, a worker (a station that is no other subject's). A learner
+    /// refuses registrations and transitions from any other.
+    pub fn may_fly(&self, station: &str, subject: &str) -> bool {
+        let Some(own) = self.subject(subject) else { return false };
+        if own.station == station {
+            return true;
+        }
+        match &own.worker {
+            Some(pinned) => pinned == station,
+            None => !self.subjects.iter().any(|s| s.station == station),
+        }
+    }
+
+    /// `station` is flying a subject of this study that it may not fly (an unknown subject is
+    /// the agent's to refuse, as not one of its contributors).
+    pub fn foreign_station(&self, station: &str, subject: &str) -> bool {
+        self.subject(subject).is_some() && !self.may_fly(station, subject)
+    }
+
     pub fn subject(&self, id: &str) -> Option<&ResolvedSubject> {
         self.subjects.iter().find(|s| s.id == id)
     }
@@ -673,6 +693,7 @@ impl Study {
         let profiles = profiles_for(&file, base_dir, &here)?;
         let subjects = resolve_subjects(&file, &profiles, &here)?;
         check_cross_subject_jobs(&file, &subjects, &here)?;
+        check_station_bindings(&file, &subjects, &here)?;
         let compared = resolve_compared_learners(&file, &here)?;
         let potential = load_potential(&file, &compared, base_dir, &here)?;
         Ok(Self { file, subjects, source: source.into(), compared, potential })
@@ -905,6 +926,27 @@ fn resolve_subjects(
         });
     }
     Ok(subjects)
+}
+
+/// A station user bound to stations must be bound to stations of this study.
+fn check_station_bindings(
+    file: &StudyFile,
+    subjects: &[ResolvedSubject],
+    here: &Locator<'_>,
+) -> Result<(), StudyError> {
+    for (user, stations) in file.deployment.station_users.bound() {
+        let at = here.line_for("station_users", 0);
+        if stations.is_empty() {
+            return Err(here.at(at, format!("[deployment] station_users: user `{user}` is bound to no station")));
+        }
+        if let Some(unknown) = stations.iter().find(|st| !subjects.iter().any(|s| &s.station == *st)) {
+            return Err(here.at(
+                here.line_for(&format!("\"{unknown}\""), 0).or(at),
+                format!("[deployment] station_users: user `{user}` is bound to station `{unknown}`, which no subject flies at"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 fn check_cross_subject_jobs(
@@ -1147,6 +1189,30 @@ mod tests {
         assert_eq!(d.tls_root_ca_file.as_deref(), Some(dir.join("secure/ca.pem").as_path()));
         assert_eq!(d.viewer_users, vec!["viewer".to_string()]);
         assert!(d.uses_tls());
+    }
+
+    #[test]
+    fn a_subject_is_flown_at_its_station_its_pinned_worker_or_any_worker_when_unpinned() {
+        let text = "[study]\nid = \"x\"\n[[subjects]]\nid = \"a\"\nprofile = \"expressive\"\n\
+                    [[subjects]]\nid = \"b\"\nprofile = \"stoic\"\nworker = \"w1\"\n";
+        let study = Study::parse(text, "ok.toml", None).expect("study");
+        assert!(study.may_fly("st-a", "a") && study.may_fly("w9", "a"), "its station, or a worker");
+        assert!(!study.may_fly("st-b", "a"), "another subject's station");
+        assert!(study.may_fly("w1", "b") && study.may_fly("st-b", "b") && !study.may_fly("w2", "b"), "pinned");
+        assert!(study.foreign_station("st-b", "a") && !study.foreign_station("st-a", "zz"), "unknown: the agent's");
+    }
+
+    #[test]
+    fn station_users_bind_to_the_studys_stations_or_are_refused_by_line() {
+        let base = "[study]\nid = \"x\"\n\n[[subjects]]\nid = \"a\"\nprofile = \"expressive\"\n\n[deployment]\n";
+        let bound = Study::parse(&format!("{base}station_users = {{ lab-a = [\"st-a\"] }}\n"), "ok.toml", None)
+            .expect("bound to its station");
+        let users = &bound.file.deployment.station_users;
+        assert_eq!(users.bound().map(|(u, s)| (u.as_str(), s.len())).collect::<Vec<_>>(), [("lab-a", 1)]);
+        let listed = Study::parse(&format!("{base}station_users = [\"station\"]\n"), "ok.toml", None).expect("list");
+        assert_eq!(listed.file.deployment.station_users.unbound(), ["station".to_string()]);
+        let e = error(&format!("{base}station_users = {{ lab-a = [\"st-zz\"] }}\n"));
+        assert!(e.starts_with("bad.toml:9:") && e.contains("lab-a") && e.contains("st-zz"), "{e}");
     }
 
     fn error(text: &str) -> String {

@@ -38,12 +38,18 @@ fn endpoints_json(endpoints: &[String]) -> String {
 }
 
 /// Common to every mode: no multicast scouting (studies name their routers; multicast would let
-/// two studies on one LAN find each other) and timestamped samples (streams are ordered by them).
+/// two studies on one LAN find each other), timestamped samples (streams are ordered by them) and
+/// no shared memory.
 fn base(mode: &str) -> Result<zenoh::Config, NetError> {
     let mut config = zenoh::Config::default();
     set(&mut config, "mode", &format!("\"{mode}\""))?;
     set(&mut config, "scouting/multicast/enabled", "false")?;
     set(&mut config, "timestamping/enabled", "true")?;
+    // Zenoh's shared memory carries messages over 3 KB between sessions of one machine through a
+    // pool; policy frames took that path and their delivery p99 was 30-45 ms against 5-10 over
+    // plain TCP (`study bench --stations 64`). Stations and learners of a study are on machines of
+    // their own, where it never applies.
+    set(&mut config, "transport/shared_memory/enabled", "false")?;
     Ok(config)
 }
 

@@ -12,6 +12,7 @@ use blendlab_orchestrator::jobs::run::run_stations_with_metrics;
 use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
 use blendlab_orchestrator::net;
 use blendlab_orchestrator::station::emotion_slot::EmotionPublisher;
+use blendlab_orchestrator::station::link::{LinkFaults, ZenohStationLink};
 use blendlab_orchestrator::telemetry::Metrics;
 use zenoh::Wait as _;
 
@@ -292,4 +293,98 @@ fn a_station_cut_off_from_the_router_for_30_s_flies_on_and_loses_nothing() {
     for s in [station_session, router] {
         let _ = s.close().wait();
     }
+}
+
+/// Two lockstep subjects, simulated pace; their stations wait `final_ack_s` for the learner to
+/// hear their end, and the learner gives up that long after a station leaves without one.
+fn ending_study(id: &str, final_ack_s: f64) -> Study {
+    let text = format!(
+        "[study]\nid = \"{id}\"\n[protocol]\ntraining_trials = 1\ndecisions_per_trial = 6\noffline_gradient_steps = 2\n\
+         evaluation_trials = 1\nevaluation_trial_steps = 50\n[station]\nfinal_ack_timeout_s = {final_ack_s}\n\
+         [learner]\nhidden = [8]\nbatch_size = 4\nlearning_starts_transitions = 2\n\
+         [[subjects]]\nid = \"p0\"\nprofile = \"expressive\"\n[[subjects]]\nid = \"p1\"\nprofile = \"stoic\"\n"
+    );
+    Study::parse(&text, &format!("{id}.toml"), None).expect("study")
+}
+
+/// Flies every subject of `study` on `session`, p0's link with `faults`; each session's result.
+fn fly_with_faults(
+    session: &zenoh::Session,
+    study: &Study,
+    faults: LinkFaults,
+) -> Vec<Result<blendlab_core::record::SessionResult, String>> {
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = study
+            .subjects
+            .iter()
+            .map(|subject| {
+                let faults = if subject.id == "p0" { faults.clone() } else { LinkFaults::default() };
+                scope.spawn(move || {
+                    let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu).expect("autopilot");
+                    let id = blendlab_core::run::session_id(subject);
+                    let link = ZenohStationLink::open(session, study, subject, &id, None).expect("link");
+                    let mut link = link.with_faults(faults);
+                    blendlab_core::session::run_session(study, subject, &autopilot, &mut link)
+                        .map_err(|e| e.to_string())
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().expect("station thread")).collect()
+    })
+}
+
+#[test]
+fn a_lost_final_status_is_asked_for_again_and_the_study_ends_once() {
+    let study = ending_study("lost-end", 30.0);
+    let (router, endpoint) = common::router();
+    let learner = common::learner_thread(&endpoint, &study);
+    let stations = common::client(&endpoint);
+    // p0's `done` put and its first acknowledged ask are both lost: only the second ask tells
+    // the learner that p0 has ended (a plain put, lost, left it waiting forever).
+    let results = fly_with_faults(&stations, &study, LinkFaults { drop_final_statuses: 2, ..LinkFaults::default() });
+    let report = learner.join().expect("the learner ends: it heard both ends");
+    let _ = stations.close().wait();
+    let _ = router.close().wait();
+    assert_eq!(results.iter().filter(|r| r.is_ok()).count(), 2, "{results:?}");
+    assert_eq!(report.agents.len(), 2);
+    assert!(
+        report.agents.iter().all(|a| a.offline_done_trials == 1 && a.transitions_ingested == 6),
+        "{:?}",
+        report.agents
+    );
+    assert_eq!(report.counts.accepted, 12, "each transition once: {:?}", report.counts);
+}
+
+#[test]
+fn a_station_that_dies_after_its_last_transition_ends_the_learner_with_its_name() {
+    let study = ending_study("dead-end", 2.0);
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (router, endpoint) = common::router();
+    let learner_session = common::client(&endpoint);
+    let options = LearnerOptions { checkpoint_dir: Some(dir.path().to_path_buf()), until_done: true, metrics: None };
+    let started = Instant::now();
+    let stations = common::client(&endpoint);
+    let (results, learner) = std::thread::scope(|scope| {
+        let learner = scope.spawn(|| run_learner(&learner_session, &study, &options, Arc::new(AtomicBool::new(false))));
+        let results = fly_with_faults(&stations, &study, LinkFaults { die_before_end: true, ..LinkFaults::default() });
+        (results, learner.join().expect("learner thread"))
+    });
+    for s in [stations, learner_session, router] {
+        let _ = s.close().wait();
+    }
+    let error = learner.expect_err("the learner must not wait for p0's end forever").to_string();
+    assert!(
+        error.contains("subject `p0`") && error.contains("st-p0") && error.contains("6 transitions"),
+        "the error names the subject, its station and what was heard: {error}"
+    );
+    assert!(!error.contains("subject `p1`"), "p1 ended: {error}");
+    assert!(started.elapsed() < Duration::from_secs(60), "gave up after its grace, not never");
+    assert!(results[0].as_ref().is_err_and(|e| e.contains("died")), "{results:?}");
+    assert!(results[1].is_ok(), "{results:?}");
+    // Nothing lost: the checkpoint written on the way out holds every transition p0 sent.
+    let settings = blendlab_core::agent::AgentSettings::from_study(&study, "p0");
+    let agent = blendlab_core::agent::AgentLearner::restore("p0", settings, &dir.path().join("p0"), tch::Device::Cpu)
+        .expect("restore")
+        .expect("p0's checkpoint");
+    assert_eq!(agent.status(Default::default()).transitions_ingested, 6);
 }

@@ -104,14 +104,14 @@ fn only_credentialed_roles_get_in_and_each_only_where_it_belongs() {
         tls_router_certificate_file: Some(dir.path().join("router.pem")),
         tls_router_private_key_file: Some(dir.path().join("router.key")),
         credentials_file: Some(dir.path().join("users.txt")),
-        station_users: vec!["station".into()],
+        station_users: vec!["station".to_string()].into(),
         learner_users: vec!["learner".into()],
         viewer_users: vec!["viewer".into()],
         orchestrator_users: vec!["orchestrator".into()],
     };
     let endpoint = format!("tls/127.0.0.1:{}", net::free_local_port().expect("port"));
     let mut config = net::router_config(std::slice::from_ref(&endpoint)).expect("config");
-    secure_router(&deployment, &mut config, "sec").expect("secure router");
+    secure_router(&deployment, &mut config, "sec", &Default::default()).expect("secure router");
     let router = zenoh::open(config).wait().expect("a TLS router with authentication and access control");
 
     let join = |credentials: Option<Credentials>| {
@@ -259,13 +259,97 @@ fn a_deployment_that_names_only_some_roles_still_starts_its_router() {
     std::fs::write(dir.path().join("users.txt"), "station:st-s3cret\nlearner:le-s3cret\n").expect("users");
     let deployment = DeploymentSection {
         credentials_file: Some(dir.path().join("users.txt")),
-        station_users: vec!["station".into()],
+        station_users: vec!["station".to_string()].into(),
         learner_users: vec!["learner".into()],
         ..DeploymentSection::default()
     };
     let endpoint = net::tcp_endpoint(net::free_local_port().expect("port"));
     let mut config = net::router_config(std::slice::from_ref(&endpoint)).expect("config");
-    secure_router(&deployment, &mut config, "sec").expect("no viewers and no orchestrator: their roles are left out");
+    secure_router(&deployment, &mut config, "sec", &Default::default())
+        .expect("no viewers and no orchestrator: their roles are left out");
     let router = zenoh::open(config).wait().expect("the router starts");
     let _ = router.close().wait();
+}
+
+#[test]
+fn a_station_user_bound_to_its_station_cannot_write_for_another_or_read_its_policy() {
+    use blendlab_core::deployment::StationUsers;
+    use blendlab_core::study::Study;
+    use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
+
+    let dir = tempfile::tempdir().expect("tempdir");
+    certificates(dir.path());
+    std::fs::write(
+        dir.path().join("users.txt"),
+        "lab-a:a-s3cret\nlab-b:b-s3cret\nlearner:le-s3cret\norchestrator:or-s3cret\n",
+    )
+    .expect("users");
+    let text = "[study]\nid = \"two-labs\"\ntiming = \"async\"\n[learner]\nhidden = [8]\n\
+                [[subjects]]\nid = \"a\"\nprofile = \"expressive\"\n[[subjects]]\nid = \"b\"\nprofile = \"stoic\"\n";
+    let study = Study::parse(text, "two-labs.toml", None).expect("study");
+    let deployment = DeploymentSection {
+        tls_root_ca_file: Some(dir.path().join("ca.pem")),
+        tls_router_certificate_file: Some(dir.path().join("router.pem")),
+        tls_router_private_key_file: Some(dir.path().join("router.key")),
+        credentials_file: Some(dir.path().join("users.txt")),
+        station_users: StationUsers::Bound(
+            [("lab-a".to_string(), vec!["st-a".to_string()]), ("lab-b".to_string(), vec!["st-b".to_string()])].into(),
+        ),
+        learner_users: vec!["learner".into()],
+        orchestrator_users: vec!["orchestrator".into()],
+        ..DeploymentSection::default()
+    };
+    let endpoint = format!("tls/127.0.0.1:{}", net::free_local_port().expect("port"));
+    let mut config = net::router_config(std::slice::from_ref(&endpoint)).expect("config");
+    let scopes = blendlab_core::access::station_scopes(&study);
+    secure_router(&deployment, &mut config, study.id(), &scopes).expect("secure router");
+    let router = zenoh::open(config).wait().expect("router");
+    let join = |user: &str, password: &str| {
+        let mut config = net::client_config(std::slice::from_ref(&endpoint), Duration::from_secs(3)).expect("config");
+        secure_client(&deployment, &mut config, Some(&Credentials::new(user, password))).expect("secure client");
+        zenoh::open(config).wait().expect("joins")
+    };
+    let (lab_a, lab_b, learner, orchestrator) = (
+        join("lab-a", "a-s3cret"),
+        join("lab-b", "b-s3cret"),
+        join("learner", "le-s3cret"),
+        join("orchestrator", "or-s3cret"),
+    );
+    let keys = StudyKeys::new(study.id()).expect("keys");
+    let key = |f: fn(&StudyKeys, &str) -> Result<String, blendlab_core::keyspace::KeyError>, id: &str| {
+        f(&keys, id).expect("key")
+    };
+    // The orchestrator reads every stream: what reaches it on b's emotion key reached the router.
+    let (_e, b_emotions) = listen(&orchestrator, &key(StudyKeys::emotion, "st-b"));
+    let (_pa, a_policies) = listen(&lab_a, &key(StudyKeys::policy, "a"));
+    let (_pb, b_policies_at_a) = listen(&lab_a, &key(StudyKeys::policy, "b"));
+    std::thread::sleep(Duration::from_millis(500));
+
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let options = LearnerOptions { checkpoint_dir: None, until_done: false, metrics: None };
+    let report = std::thread::scope(|scope| {
+        let learner = scope.spawn(|| run_learner(&learner, &study, &options, stop.clone()));
+        // The learner publishes each agent's first policy as it starts: a's reaches lab-a.
+        assert!(a_policies.recv_timeout(Duration::from_secs(20)).is_ok(), "lab-a reads its own subject's policy");
+        for seq in 0..3 {
+            let forged = format!("forged {seq}").into_bytes();
+            lab_a.put(key(StudyKeys::transition, "st-b"), forged.clone()).wait().expect("the put itself is local");
+            lab_a.put(key(StudyKeys::emotion, "st-b"), forged).wait().expect("put");
+        }
+        lab_a.put(key(StudyKeys::transition, "st-a"), b"lab-a's own, not json".to_vec()).wait().expect("put");
+        lab_b.put(key(StudyKeys::emotion, "st-b"), b"b's face".to_vec()).wait().expect("put");
+        std::thread::sleep(Duration::from_secs(1));
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        learner.join().expect("learner thread").expect("learner")
+    });
+    assert_eq!(b_emotions.recv_timeout(Duration::from_secs(2)).expect("lab-b's own emotion sample"), b"b's face");
+    assert!(b_emotions.try_recv().is_err(), "lab-a's put on lab-b's emotion key got through");
+    assert!(b_policies_at_a.try_recv().is_err(), "lab-a read the policy of lab-b's subject");
+    // Only lab-a's put on its own key reached the learner, which refused it for what it is.
+    assert_eq!(report.counts.received, 1, "{:?}", report.counts);
+    assert_eq!(report.counts.rejected.get("not_json"), Some(&1), "{:?}", report.counts.rejected);
+    assert_eq!(report.counts.rejected.values().sum::<u64>(), 1, "{:?}", report.counts.rejected);
+    for s in [orchestrator, learner, lab_b, lab_a, router] {
+        let _ = s.close().wait();
+    }
 }

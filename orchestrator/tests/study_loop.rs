@@ -220,11 +220,13 @@ fn bad_input_on_every_key_is_refused_with_its_reason_and_stops_nothing() {
         (own.clone(), serde_json::to_vec(&good("st-p00", "p00", "nobody", 905)).expect("json"), "unknown_agent"),
         (own.clone(), serde_json::to_vec(&good("st-p00", "p99", "p00", 908)).expect("json"), "not_a_contributor"),
         (own.clone(), serde_json::to_vec(&good("st-p01", "p01", "p01", 906)).expect("json"), "key_mismatch"),
+        // One station's credentials writing for another station's subject.
         (
             keys.transition("st-p01").expect("key"),
             serde_json::to_vec(&good("st-p01", "p00", "p00", 907)).expect("json"),
-            "unregistered_session",
+            "foreign_station",
         ),
+        (own.clone(), serde_json::to_vec(&good("st-p00", "p00", "p00", 909)).expect("json"), "unregistered_session"),
         (own.clone(), serde_json::to_vec(&short_obs).expect("json"), "bad_transition"),
         (own.clone(), serde_json::to_vec(&huge_action).expect("json"), "bad_transition"),
         (keys.control("learner").expect("key"), b"{\"command\": \"explode\"}".to_vec(), "schema"),

@@ -137,7 +137,12 @@ fn connect(args: &OrchestratorArgs, study: &Study) -> anyhow::Result<zenoh::Sess
         return super::parts::client(&connect, study, args.credentials.as_deref());
     }
     let mut config = net::router_config(&args.listen)?;
-    blendlab_orchestrator::net_security::secure_router(&study.file.deployment, &mut config, study.id())?;
+    blendlab_orchestrator::net_security::secure_router(
+        &study.file.deployment,
+        &mut config,
+        study.id(),
+        &blendlab_core::access::station_scopes(study),
+    )?;
     zenoh::Wait::wait(zenoh::open(config))
         .map_err(|e| anyhow::anyhow!("opening a router on {}: {e}", args.listen.join(", ")))
 }

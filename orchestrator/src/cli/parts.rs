@@ -10,6 +10,7 @@ use std::time::Duration;
 use anyhow::{Context as _, bail};
 use clap::Args;
 
+use blendlab_core::access::station_scopes;
 use blendlab_core::study::Study;
 use blendlab_orchestrator::jobs::run::run_stations_durable;
 use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
@@ -122,7 +123,7 @@ pub async fn router(args: RouterArgs) -> anyhow::Result<ExitCode> {
     let mut config = net::router_config(&args.listen)?;
     if let Some(path) = &args.study {
         let study = Study::load(path)?;
-        secure_router(&study.file.deployment, &mut config, study.id())?;
+        secure_router(&study.file.deployment, &mut config, study.id(), &station_scopes(&study))?;
     }
     let session = zenoh::open(config)
         .await

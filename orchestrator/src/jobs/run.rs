@@ -19,7 +19,7 @@ use blendlab_core::record::SessionResult;
 use blendlab_core::results::StudyResults;
 use blendlab_core::run::{SeedRun, StudyRunError, run_study, session_id};
 use blendlab_core::session::run_session;
-use blendlab_core::study::{ResolvedSubject, Study};
+use blendlab_core::study::{Pace, ResolvedSubject, Study};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -60,7 +60,8 @@ pub fn run_stations_with_metrics(
 }
 
 /// [`run_stations_with_metrics`], each station's outbox on disk in `outbox_root/<station>`
-/// (in memory without a root).
+/// (in memory without a root); real-time stations start at phases of their own
+/// (`blendlab_core::run::start_offsets`).
 pub fn run_stations_durable(
     session: &zenoh::Session,
     study: &Study,
@@ -69,7 +70,14 @@ pub fn run_stations_durable(
     outbox_root: Option<&std::path::Path>,
     progress: &(dyn Fn(&SessionResult) + Sync),
 ) -> Result<Vec<SessionResult>, RunError> {
-    run_stations_staggered(session, study, subjects, metrics, outbox_root, &|_| Duration::ZERO, progress)
+    // Real-time stations of one process start at phases of their own, as independent ones do;
+    // simulated ones fly as fast as they can, and their numbers never depend on when.
+    let offsets = match study.file.station.pace {
+        Pace::RealTime => blendlab_core::run::start_offsets(study, false),
+        Pace::Simulated => Default::default(),
+    };
+    let offset = |s: &ResolvedSubject| offsets.get(&s.station).copied().unwrap_or(Duration::ZERO);
+    run_stations_staggered(session, study, subjects, metrics, outbox_root, &offset, progress)
 }
 
 /// [`run_stations_durable`], each station starting its session `start_offset(subject)` after
@@ -115,10 +123,7 @@ pub fn run_stations_staggered(
                     std::thread::sleep(start_offset(subject));
                     let result = run_session(study, subject, &autopilot, &mut link);
                     if let Err(e) = &result {
-                        use blendlab_core::session::StationLink as _;
-                        let mut status = blendlab_core::protocol::StationStatusBody::new("failed", &subject.agent);
-                        status.error = Some(e.to_string());
-                        let _ = link.publish_status(status);
+                        blendlab_core::session::end_failed_session(&mut link, study, subject, e);
                     }
                     let result = result?;
                     progress(&result);
@@ -126,21 +131,14 @@ pub fn run_stations_staggered(
                 })
             })
             .collect();
-        let results = handles
+        // Each station's end was acknowledged by the learner (`StationLink::end_session`):
+        // the caller may close the session at once.
+        handles
             .into_iter()
             .map(|h| h.join().map_err(|_| RunError::Thread("a station thread panicked".into()))?)
-            .collect();
-        // A put returns once queued, and a caller closes the session next. A learner running
-        // `--until-done` waits for every station's `done` status, and once (CI, 2 cores under
-        // load) it waited forever after its stations had returned; a status lost at close is
-        // the likely cause, not proven. Give the queue time to drain first.
-        std::thread::sleep(FINAL_STATUS_LINGER);
-        results
+            .collect()
     })
 }
-
-/// How long the stations' session stays open after their last status.
-const FINAL_STATUS_LINGER: std::time::Duration = std::time::Duration::from_millis(300);
 
 /// What an in-process run writes and serves besides its results.
 #[derive(Clone, Default)]

@@ -5,7 +5,6 @@
 //! Measured: transitions lost (sent and never ingested), ingest latency (publication to the
 //! agent taking it), policy delivery (publication to the station's slot) and the learner's CPU.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -16,6 +15,7 @@ use zenoh::Wait as _;
 use super::bench::{client, loopback_router};
 use super::run::{RunError, run_stations_staggered};
 use crate::learner::service::{LearnerOptions, run_learner};
+use blendlab_core::cpu::{CpuSampler, process_cpu_s};
 use blendlab_core::study::{ResolvedSubject, Study};
 use blendlab_core::subjects::builtin_profiles;
 
@@ -118,7 +118,7 @@ pub fn run(stations: usize, settings: &ScaleSettings) -> Result<ScaleRow, RunErr
     let root = settings.durable_outbox.then_some(outbox.path());
     let stop = Arc::new(AtomicBool::new(false));
     let options = LearnerOptions { checkpoint_dir: None, until_done: true, metrics: None };
-    let offsets = start_offsets(&study, settings.aligned_starts);
+    let offsets = blendlab_core::run::start_offsets(&study, settings.aligned_starts);
     let start_offset = |subject: &ResolvedSubject| offsets.get(&subject.station).copied().unwrap_or(Duration::ZERO);
     let sampler = CpuSampler::start("learner");
     let (cpu_before, started) = (process_cpu_s(), Instant::now());
@@ -187,23 +187,6 @@ pub fn run(stations: usize, settings: &ScaleSettings) -> Result<ScaleRow, RunErr
     })
 }
 
-/// When each station starts flying after its link is open: all at once when `aligned`, else
-/// uniform over one decision period, drawn from the study's seed.
-fn start_offsets(study: &Study, aligned: bool) -> HashMap<String, Duration> {
-    let protocol = &study.file.protocol;
-    let period_s = f64::from(protocol.decision_period_steps) / protocol.steps_per_s;
-    let mut rng = blendlab_rng::Rng::derived(study.file.study.seed, START_OFFSET_STREAM);
-    let spread_s = if aligned { 0.0 } else { period_s };
-    study
-        .subjects
-        .iter()
-        .map(|s| (s.station.clone(), Duration::from_secs_f64(rng.uniform(0.0, 1.0) * spread_s)))
-        .collect()
-}
-
-/// The seed stream of the stations' start offsets (distinct from every simulation's).
-const START_OFFSET_STREAM: u64 = 0x5CA1_E0FF;
-
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     values.get(values.len() / 2).copied().unwrap_or(0.0)
@@ -214,80 +197,13 @@ pub fn knee(rows: &[ScaleRow], limit_ms: f64) -> Option<usize> {
     rows.iter().filter(|r| r.ingest_p99_ms > limit_ms).map(|r| r.stations).min()
 }
 
-fn process_cpu_s() -> f64 {
-    std::fs::read_to_string("/proc/self/stat").ok().and_then(|s| ticks_of(&s)).map_or(0.0, ticks_to_s)
-}
-
-/// utime + stime of a `/proc/.../stat` line, in clock ticks.
-fn ticks_of(stat: &str) -> Option<u64> {
-    // The name is in parentheses and may hold spaces: the fields start after the last `)`.
-    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
-    Some(fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?)
-}
-
-fn ticks_to_s(ticks: u64) -> f64 {
-    // The kernel's USER_HZ, 100 on every Linux this runs on.
-    ticks as f64 / 100.0
-}
-
-/// Polls the CPU time of this process's threads whose names start with a prefix: a thread's
-/// figures vanish with it, so the newest reading of each is kept.
-struct CpuSampler {
-    stop: Arc<AtomicBool>,
-    handle: std::thread::JoinHandle<HashMap<u32, u64>>,
-}
-
-impl CpuSampler {
-    fn start(prefix: &'static str) -> Self {
-        let stop = Arc::new(AtomicBool::new(false));
-        let flag = stop.clone();
-        let handle = std::thread::spawn(move || {
-            let mut newest = HashMap::new();
-            loop {
-                read_threads(prefix, &mut newest);
-                if flag.load(Ordering::Relaxed) {
-                    break newest;
-                }
-                std::thread::sleep(Duration::from_millis(100));
-            }
-        });
-        Self { stop, handle }
-    }
-
-    /// CPU seconds of the matching threads since `start`.
-    fn stop(self) -> f64 {
-        self.stop.store(true, Ordering::Relaxed);
-        self.handle.join().map_or(0.0, |newest| ticks_to_s(newest.values().sum()))
-    }
-}
-
-fn read_threads(prefix: &str, newest: &mut HashMap<u32, u64>) {
-    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else { return };
-    for task in tasks.flatten() {
-        let Some(tid) = task.file_name().to_str().and_then(|t| t.parse::<u32>().ok()) else { continue };
-        let Ok(stat) = std::fs::read_to_string(task.path().join("stat")) else { continue };
-        let name = stat.split_once('(').and_then(|(_, rest)| rest.rsplit_once(')')).map(|(n, _)| n);
-        if name.is_some_and(|n| n.starts_with(prefix))
-            && let Some(ticks) = ticks_of(&stat)
-        {
-            newest.insert(tid, ticks);
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn stat_lines_with_spaces_in_the_name_are_read_past_the_name() {
-        let line = "42 (learner a) b) S 1 2 3 4 5 6 7 8 9 10 250 50 0 0";
-        assert_eq!(ticks_of(line), Some(300));
-        assert_eq!(ticks_of("garbage"), None);
-    }
-
-    #[test]
     fn independent_stations_start_spread_over_one_decision_period_and_aligned_ones_at_once() {
+        use blendlab_core::run::start_offsets;
         let study = scale_study(16, &ScaleSettings::default()).expect("study");
         let period = Duration::from_secs(1);
         let offsets = start_offsets(&study, false);

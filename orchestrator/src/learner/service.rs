@@ -15,6 +15,7 @@ use zenoh::qos::CongestionControl;
 
 use crate::telemetry::Metrics;
 use blendlab_core::agent::{AgentError, AgentForgot, AgentLearner, AgentSettings};
+use blendlab_core::end_watch::EndWatch;
 use blendlab_core::latency::{LatencyStats, summarise};
 use blendlab_core::time::unix_now_s;
 
@@ -33,6 +34,9 @@ pub enum LearnerError {
     Agent(#[from] AgentError),
     #[error("learner: device `{0}` is not `cpu`, `cuda` or `cuda:N`")]
     Device(String),
+    /// `--until-done` gave up on sessions whose station left without ending them.
+    #[error("learner: {0}")]
+    Unended(String),
 }
 
 #[derive(Clone, Default)]
@@ -130,6 +134,10 @@ enum Inbound {
     Transition(String, Vec<u8>),
     Control(String, Vec<u8>),
     Status(String, Vec<u8>),
+    /// A registration the register queryable passed on: (subject, agent, station, session).
+    Registered([String; 4]),
+    /// A station's liveliness token appeared (`true`) or went.
+    StationAlive(String, bool),
 }
 
 enum Work {
@@ -464,7 +472,8 @@ pub fn run_learner(
     let _control =
         subscribe(keys.control("learner").map_err(|e| LearnerError::Zenoh(e.to_string()))?, Inbound::Control)?;
     let _statuses = subscribe(keys.all_station_status(), Inbound::Status)?;
-    drop(inbound_tx);
+    let _ends = declare_end_heard(session, &keys, study, inbound_tx.clone())?;
+    let _stations_alive = watch_stations_alive(session, &keys, inbound_tx.clone())?;
     let _alive = session
         .liveliness()
         .declare_token(keys.alive("learner", "learner").map_err(|e| LearnerError::Zenoh(e.to_string()))?)
@@ -474,15 +483,9 @@ pub fn run_learner(
     let _clock = crate::clock::serve(session, study.id()).map_err(zerr("declaring the clock queryable"))?;
 
     let (inboxes, handles) = start_agents(session, study, options, &keys, &shared, device)?;
-    let queryable = declare_register(session, &keys, study, &shared, &inboxes)?;
+    let queryable = declare_register(session, &keys, study, &shared, &inboxes, inbound_tx.clone())?;
+    drop(inbound_tx);
     let forget_queryable = declare_forget(session, &keys, study, &inboxes)?;
-    let mut dispatcher = Dispatcher {
-        shared: shared.clone(),
-        keys: keys.clone(),
-        study_id: study.id().to_string(),
-        inboxes,
-        ended_subjects: BTreeSet::new(),
-    };
     // A subject's session may be re-run on another station: the study ends by subject and
     // agent (each learner seed's copy of it).
     let expected_subjects: BTreeSet<(String, String)> = study
@@ -490,10 +493,23 @@ pub fn run_learner(
         .iter()
         .flat_map(|a| study.contributors(&a.agent).into_iter().map(|s| (s.id.clone(), a.name.clone())))
         .collect();
+    let grace = Duration::from_secs_f64(study.file.station.final_ack_timeout_s);
+    let mut dispatcher = Dispatcher {
+        shared: shared.clone(),
+        keys: keys.clone(),
+        study: study.clone(),
+        inboxes,
+        ends: EndWatch::new(expected_subjects, grace),
+    };
+    let mut unended = None;
     while !stop.load(Ordering::Relaxed) {
         if options.until_done {
             let finished = shared.finished.lock().map(|f| f.len()).unwrap_or(0);
-            if finished == dispatcher.inboxes.len() && dispatcher.ended_subjects.is_superset(&expected_subjects) {
+            if finished == dispatcher.inboxes.len() && dispatcher.ends.all_ended() {
+                break;
+            }
+            unended = dispatcher.ends.overdue(std::time::Instant::now());
+            if unended.is_some() {
                 break;
             }
         }
@@ -516,6 +532,9 @@ pub fn run_learner(
             Ok(result) => agents.extend(result?),
             Err(_) => return Err(LearnerError::Zenoh("an agent's thread panicked".into())),
         }
+    }
+    if let Some(message) = unended {
+        return Err(LearnerError::Unended(message));
     }
     agents.sort_by_key(|(place, _)| *place);
     let agents = agents.into_iter().map(|(_, status)| status).collect();
@@ -577,6 +596,7 @@ fn start_agents(
     }
     let mut handles = Vec::new();
     let torch_threads = study.file.learner.torch_threads;
+    let background = study.file.study.timing == Timing::Async;
     for (k, (group, (_, rx))) in groups.into_iter().zip(channels).enumerate() {
         handles.push(
             std::thread::Builder::new()
@@ -587,12 +607,29 @@ fn start_agents(
                     // the small networks' GEMMs never are, so each ran on every core, spinning
                     // (a fifth of the demo's CPU was the kernel switching between them).
                     tch::set_num_threads(torch_threads);
+                    if background {
+                        lower_priority();
+                    }
                     serve(group, rx)
                 })
                 .map_err(|e| LearnerError::Zenoh(e.to_string()))?,
         );
     }
     Ok((inboxes, handles))
+}
+
+/// Async agents' training is throughput work beside the latency work of the learner's process
+/// (Zenoh's threads delivering policies and taking transitions in, and stations sharing the
+/// machine): its threads run at nice 9, so that a wake-up of those never waits behind a gradient
+/// step, and training still has every core nobody else wants. Measured at 64 stations: policy
+/// delivery p99 5-7 ms against 7-10 at nice 0 (README, Performance).
+fn lower_priority() {
+    // The crate's portable scale (0-99) maps 25 to nice 9 on Linux.
+    let value = thread_priority::ThreadPriorityValue::try_from(25u8).unwrap_or_default();
+    if let Err(e) = thread_priority::set_current_thread_priority(thread_priority::ThreadPriority::Crossplatform(value))
+    {
+        tracing::warn!("learner: could not lower a training thread's priority: {e:?}");
+    }
 }
 
 fn open_agent(
@@ -626,10 +663,12 @@ fn declare_register(
     study: &Study,
     shared: &Arc<Shared>,
     inboxes: &Inboxes,
+    heard: SyncSender<Inbound>,
 ) -> Result<zenoh::query::Queryable<()>, LearnerError> {
     let register_key = keys.all_registers();
     let (frames, routes, study_id, register_keys) =
         (shared.clone(), inboxes.clone(), study.id().to_string(), keys.clone());
+    let study = study.clone();
     session
         .declare_queryable(&register_key)
         .callback(move |query| {
@@ -642,6 +681,8 @@ fn declare_register(
                 serde_json::from_slice::<RegisterBody>(&bytes).map_err(|e| format!("registration: {e}")).and_then(|r| {
                     if r.study != study_id || r.protocol_version != protocol::PROTOCOL_VERSION {
                         Err(format!("registration for study `{}` v{}", r.study, r.protocol_version))
+                    } else if study.foreign_station(&r.station, &r.subject) {
+                        Err(format!("station `{}` may not fly subject `{}`", r.station, r.subject))
                     } else {
                         Ok(r)
                     }
@@ -649,10 +690,18 @@ fn declare_register(
             });
             match (register, routes.get(&agent)) {
                 (Some(Ok(register)), Some(inbox)) => {
+                    let r = &register;
+                    let _ = heard.send(Inbound::Registered([
+                        r.subject.clone(),
+                        agent.clone(),
+                        r.station.clone(),
+                        r.session.clone(),
+                    ]));
                     let _ = inbox.send(Work::Resume(Box::new((register, query))));
                 }
                 (Some(Err(reason)), _) => {
-                    frames.reject("schema", query.key_expr().as_str(), &reason);
+                    let why = if reason.contains("may not fly") { "foreign_station" } else { "schema" };
+                    frames.reject(why, query.key_expr().as_str(), &reason);
                     let _ = query.reply_err(reason).wait();
                 }
                 _ => match frames.frames.lock().ok().and_then(|f| f.get(&agent).cloned()) {
@@ -667,6 +716,64 @@ fn declare_register(
         })
         .wait()
         .map_err(zerr("declaring the register queryable"))
+}
+
+/// The end of a session, acknowledged: a station's final status comes as a query on its
+/// status key, is handed to the dispatcher as a status, and is answered at once.
+fn declare_end_heard(
+    session: &zenoh::Session,
+    keys: &StudyKeys,
+    study: &Study,
+    heard: SyncSender<Inbound>,
+) -> Result<zenoh::query::Queryable<()>, LearnerError> {
+    let (study_id, status_keys) = (study.id().to_string(), keys.clone());
+    session
+        .declare_queryable(keys.all_station_status())
+        .callback(move |query| {
+            let key = query.key_expr().as_str();
+            let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let envelope = protocol::decode::<StationStatusBody>(&study_id, &bytes, limits::STATUS);
+            let from_key = status_keys.parse(key).and_then(|k| k.id).map(str::to_string);
+            let answer = match envelope {
+                Ok(e) if from_key.as_deref() == Some(e.station.as_str()) && e.body.is_final() => {
+                    let _ = heard.send(Inbound::Status(key.to_string(), bytes));
+                    Ok(protocol::EndAckBody {
+                        protocol_version: protocol::PROTOCOL_VERSION,
+                        study: study_id.clone(),
+                        station: e.station,
+                        session: e.session,
+                    })
+                }
+                Ok(_) => Err("an end of session is a `done` or `failed` status on its own station's key".to_string()),
+                Err(e) => Err(e.to_string()),
+            };
+            let _ = match answer {
+                Ok(ack) => query.reply(query.key_expr().clone(), serde_json::to_vec(&ack).unwrap_or_default()).wait(),
+                Err(reason) => query.reply_err(reason).wait(),
+            };
+        })
+        .wait()
+        .map_err(zerr("declaring the end-of-session queryable"))
+}
+
+/// Stations coming and going (their liveliness tokens, those already there included).
+fn watch_stations_alive(
+    session: &zenoh::Session,
+    keys: &StudyKeys,
+    heard: SyncSender<Inbound>,
+) -> Result<zenoh::pubsub::Subscriber<()>, LearnerError> {
+    let alive_keys = keys.clone();
+    session
+        .liveliness()
+        .declare_subscriber(keys.all(blendlab_core::keyspace::Stream::StationAlive))
+        .history(true)
+        .callback(move |sample| {
+            let Some(station) = alive_keys.parse(sample.key_expr().as_str()).and_then(|k| k.id) else { return };
+            let alive = sample.kind() == zenoh::sample::SampleKind::Put;
+            let _ = heard.send(Inbound::StationAlive(station.to_string(), alive));
+        })
+        .wait()
+        .map_err(zerr("watching the stations' liveliness"))
 }
 
 /// The forget queryable: every agent removes the subject's entries and the answers are summed.
@@ -708,10 +815,10 @@ enum Flow {
 struct Dispatcher {
     shared: Arc<Shared>,
     keys: StudyKeys,
-    study_id: String,
+    study: Study,
     inboxes: Inboxes,
-    /// (subject, agent) of every session whose station said `done` or `failed`.
-    ended_subjects: BTreeSet<(String, String)>,
+    /// What was heard of each session's end.
+    ends: EndWatch,
 }
 
 impl Dispatcher {
@@ -720,6 +827,12 @@ impl Dispatcher {
             Inbound::Transition(key, bytes) => self.transition(&key, &bytes),
             Inbound::Control(key, bytes) => return self.control(&key, &bytes),
             Inbound::Status(key, bytes) => self.status(&key, &bytes),
+            Inbound::Registered([subject, agent, station, session]) => {
+                self.ends.registered(&subject, &agent, &station, &session);
+            }
+            Inbound::StationAlive(station, alive) => {
+                self.ends.station_alive(&station, alive, std::time::Instant::now());
+            }
         }
         Flow::Continue
     }
@@ -732,15 +845,20 @@ impl Dispatcher {
         if let Some(m) = &shared.metrics {
             m.learner.transitions_received.inc();
         }
-        match protocol::decode::<TransitionBody>(&self.study_id, bytes, limits::TRANSITION) {
+        match protocol::decode::<TransitionBody>(self.study.id(), bytes, limits::TRANSITION) {
             Err(e) => shared.reject(e.reason(), key, &e.to_string()),
             Ok(envelope) if self.keys.parse(key).and_then(|k| k.id) != Some(envelope.station.as_str()) => {
                 let e = WireError::Schema(format!("station `{}` on another station's key", envelope.station));
                 shared.reject("key_mismatch", key, &e.to_string());
             }
+            Ok(envelope) if self.study.foreign_station(&envelope.station, &envelope.subject) => {
+                let detail = format!("station `{}` may not fly subject `{}`", envelope.station, envelope.subject);
+                shared.reject("foreign_station", key, &detail);
+            }
             Ok(envelope) => match self.inboxes.get(&envelope.body.agent) {
                 Some(inbox) => {
                     note_latency(&shared.dispatch_ms, envelope.t_unix_s);
+                    self.ends.transition(&envelope.subject, &envelope.body.agent);
                     let _ = inbox.send(Work::Transition(Box::new(envelope)));
                 }
                 None => shared.reject("unknown_agent", key, &format!("no agent `{}`", envelope.body.agent)),
@@ -773,11 +891,8 @@ impl Dispatcher {
     }
 
     fn status(&mut self, key: &str, bytes: &[u8]) {
-        match protocol::decode::<StationStatusBody>(&self.study_id, bytes, limits::STATUS) {
-            Ok(envelope) if matches!(envelope.body.state.as_str(), "done" | "failed") => {
-                self.ended_subjects.insert((envelope.subject, envelope.body.agent));
-            }
-            Ok(_) => {}
+        match protocol::decode::<StationStatusBody>(self.study.id(), bytes, limits::STATUS) {
+            Ok(envelope) => self.ends.status(&envelope.subject, &envelope.body.agent, &envelope.body.state),
             Err(e) => self.shared.reject(e.reason(), key, &e.to_string()),
         }
     }

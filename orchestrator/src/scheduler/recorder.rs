@@ -1,6 +1,6 @@
 //! Records every stream of a study into its directory as JSON Lines, one file per session and
 //! stream: `recordings/sessions/<session>/<stream>.jsonl` (each line the message as it was
-//! published, envelope included), the learner's under `recordings/learner/<agent>/` (policy
+//! published, envelope included; each transition once, resends dropped), the learner's under `recordings/learner/<agent>/` (policy
 //! frames as their JSON headers). One line of pandas or polars loads a file:
 //! `pd.read_json(path, lines=True)`, `pl.read_ndjson(path)`.
 //!
@@ -92,7 +92,15 @@ impl Recorder {
 
 /// Where a message on `key` is recorded, and the line to write; `None` for what is not a
 /// study stream (or is malformed: a recorder records, it does not judge).
-fn route(dir: &Path, keys: &StudyKeys, key: &str, payload: &[u8]) -> Option<(PathBuf, Vec<u8>)> {
+/// Where a message goes and the line it becomes; `None`: nowhere (a transition already recorded,
+/// resent by a station that had not heard its acknowledgement, is recorded once).
+fn route(
+    dir: &Path,
+    keys: &StudyKeys,
+    key: &str,
+    payload: &[u8],
+    seen: &mut protocol::SeqTracker,
+) -> Option<(PathBuf, Vec<u8>)> {
     let study = keys.study();
     let parsed = keys.parse(key)?;
     let (id, leaf) = (parsed.id?, parsed.stream.leaf());
@@ -102,6 +110,9 @@ fn route(dir: &Path, keys: &StudyKeys, key: &str, payload: &[u8]) -> Option<(Pat
         }
         let value: serde_json::Value = serde_json::from_slice(payload).ok()?;
         let session = value.get("session")?.as_str().filter(|s| valid_id(s))?;
+        if parsed.stream == Stream::Transition && !seen.accept(id, session, value.get("seq")?.as_u64()?) {
+            return None;
+        }
         let line = serde_json::to_vec(&value).ok()?;
         return Some((dir.join("sessions").join(session).join(format!("{leaf}.jsonl")), line));
     }
@@ -123,11 +134,12 @@ fn write_loop(dir: &Path, study: &str, rx: &Receiver<Message>, dropped: &AtomicU
     let Ok(keys) = StudyKeys::new(study) else { return };
     let mut files: HashMap<PathBuf, std::io::BufWriter<std::fs::File>> = HashMap::new();
     let mut last_flush = Instant::now();
+    let mut seen = protocol::SeqTracker::default();
     loop {
         let message = rx.recv_timeout(Duration::from_millis(100));
         match message {
             Ok(Message::Sample(key, payload)) => {
-                let Some((path, mut line)) = route(dir, &keys, &key, &payload) else { continue };
+                let Some((path, mut line)) = route(dir, &keys, &key, &payload, &mut seen) else { continue };
                 if !files.contains_key(&path) {
                     if files.len() >= MAX_OPEN_FILES {
                         dropped.fetch_add(1, Ordering::Relaxed);
@@ -168,7 +180,7 @@ fn write_loop(dir: &Path, study: &str, rx: &Receiver<Message>, dropped: &AtomicU
     }
     // What arrived before the stop is still in the channel.
     while let Ok(Message::Sample(key, payload)) = rx.try_recv() {
-        if let Some((path, mut line)) = route(dir, &keys, &key, &payload)
+        if let Some((path, mut line)) = route(dir, &keys, &key, &payload, &mut seen)
             && let Some(f) = files.get_mut(&path)
         {
             line.push(b'\n');
@@ -210,11 +222,15 @@ mod tests {
         let dir = Path::new("/rec");
         let body = br#"{"session":"s01-a1","seq":3}"#;
         let keys = StudyKeys::new("x").expect("keys");
-        let (path, _) = route(dir, &keys, "blendlab/x/station/st-a/transition", body).expect("routed");
+        let seen = &mut protocol::SeqTracker::default();
+        let key = "blendlab/x/station/st-a/transition";
+        let (path, _) = route(dir, &keys, key, body, seen).expect("routed");
         assert_eq!(path, dir.join("sessions/s01-a1/transition.jsonl"));
-        assert!(route(dir, &keys, "blendlab/x/station/st-a/transition", br#"{"session":"../../etc"}"#).is_none());
-        assert!(route(dir, &keys, "blendlab/x/station/st-a/transition", b"not json").is_none());
-        assert!(route(dir, &keys, "blendlab/x/station/st-a", body).is_none());
+        assert!(route(dir, &keys, key, body, seen).is_none(), "a resent transition is recorded once");
+        assert!(route(dir, &keys, key, br#"{"session":"s01-a1","seq":4}"#, seen).is_some());
+        assert!(route(dir, &keys, key, br#"{"session":"../../etc"}"#, seen).is_none());
+        assert!(route(dir, &keys, key, b"not json", seen).is_none());
+        assert!(route(dir, &keys, "blendlab/x/station/st-a", body, seen).is_none());
     }
 
     #[test]

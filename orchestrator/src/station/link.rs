@@ -111,8 +111,29 @@ pub struct ZenohStationLink {
     registered: std::sync::atomic::AtomicBool,
     /// Emotion samples, decisions and the game's state, put only while something watches.
     viewers: [ViewerPublisher; 3],
+    faults: LinkFaults,
     _policy_subscriber: zenoh::pubsub::Subscriber<()>,
-    _alive: zenoh::liveliness::LivelinessToken,
+    /// Undeclared before the session closes (a token dropped after its session is gone makes
+    /// zenoh log an error), and at once by a station that dies (fault injection).
+    alive: Option<zenoh::liveliness::LivelinessToken>,
+}
+
+/// Faults a test injects into a link, to show that the protocol survives them.
+#[derive(Debug, Clone, Default)]
+pub struct LinkFaults {
+    /// The first this many final statuses (put and query alike) are lost on the way.
+    pub drop_final_statuses: u32,
+    /// The station dies after its last transition: it never says `done`, its liveliness
+    /// token goes, and every later publication fails.
+    pub die_before_end: bool,
+}
+
+impl Drop for ZenohStationLink {
+    fn drop(&mut self) {
+        if let Some(alive) = self.alive.take() {
+            let _ = alive.undeclare().wait();
+        }
+    }
 }
 
 impl std::fmt::Debug for ZenohStationLink {
@@ -232,8 +253,9 @@ impl ZenohStationLink {
             register_refusal: std::sync::Mutex::new(None),
             registered: std::sync::atomic::AtomicBool::new(false),
             viewers,
+            faults: LinkFaults::default(),
             _policy_subscriber: subscriber,
-            _alive: alive,
+            alive: Some(alive),
         })
     }
 
@@ -294,6 +316,26 @@ impl ZenohStationLink {
 
     fn fail(&self, message: String) -> StationError {
         StationError::Link { station: self.station.clone(), message }
+    }
+
+    /// Injects `faults` (tests of the protocol's recovery).
+    pub fn with_faults(mut self, faults: LinkFaults) -> Self {
+        self.faults = faults;
+        self
+    }
+
+    /// Asks the learner once, within `timeout`, to acknowledge `bytes` (a final status
+    /// envelope); whether it did.
+    fn ask_end_heard(&self, key: &str, bytes: &[u8], timeout: Duration) -> bool {
+        let Ok(replies) = self.session.get(key).payload(bytes.to_vec()).timeout(timeout).wait() else { return false };
+        while let Ok(reply) = replies.recv() {
+            let Ok(sample) = reply.result() else { continue };
+            let heard = serde_json::from_slice::<protocol::EndAckBody>(&sample.payload().to_bytes());
+            if heard.is_ok_and(|a| a.session == self.session_id && a.station == self.station) {
+                return true;
+            }
+        }
+        false
     }
 
     /// This session re-runs an interrupted one from training trial `first_trial`: the learner
@@ -455,6 +497,9 @@ impl StationLink for ZenohStationLink {
     }
 
     fn publish_status(&mut self, mut body: StationStatusBody) -> Result<(), StationError> {
+        if self.alive.is_none() {
+            return Err(self.fail("the station has died (fault injection)".into()));
+        }
         body.rejected_total = self.rejected();
         let offset = self.clock.offset();
         body.clock_offset_s = offset.map(|o| o.offset_s);
@@ -483,6 +528,43 @@ impl StationLink for ZenohStationLink {
             self.last_status = (body.state.clone(), body.lockstep_timeouts, body.rejected_total);
         }
         self.put_status(body)
+    }
+
+    fn end_session(&mut self, body: StationStatusBody, timeout: Duration) -> Result<bool, StationError> {
+        if self.faults.die_before_end {
+            if let Some(alive) = self.alive.take() {
+                let _ = alive.undeclare().wait();
+            }
+            return Err(self.fail("the station died before ending its session (fault injection)".into()));
+        }
+        let dropped = self.faults.drop_final_statuses > 0;
+        if dropped {
+            self.faults.drop_final_statuses -= 1;
+        } else {
+            // Watchers (the orchestrator's recorder, viewers) hear the end as any status.
+            self.publish_status(body.clone())?;
+        }
+        if !self.registered.load(Ordering::Relaxed) {
+            // No learner ever answered this session: nobody waits for its end.
+            return Ok(false);
+        }
+        let key = self.keys.station_status(&self.station).map_err(|e| self.fail(e.to_string()))?;
+        let bytes = serde_json::to_vec(&self.envelope(Stream::Status, body)).map_err(|e| self.fail(e.to_string()))?;
+        let deadline = Instant::now() + timeout;
+        let mut wait = Duration::from_millis(500);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Ok(false);
+            }
+            if self.faults.drop_final_statuses > 0 {
+                self.faults.drop_final_statuses -= 1;
+                std::thread::sleep(wait.min(left));
+            } else if self.ask_end_heard(&key, &bytes, wait.min(left)) {
+                return Ok(true);
+            }
+            wait = (wait * 2).min(Duration::from_secs(5));
+        }
     }
 
     fn await_policy(

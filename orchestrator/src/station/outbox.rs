@@ -247,6 +247,10 @@ impl Outbox {
             session
                 .liveliness()
                 .declare_subscriber(&learner_key)
+                // With the tokens already there: zenoh 1.10 sends a client the undeclaration of a
+                // token whose declaration it never sent it, and the client logs `ERROR Unknown
+                // token id=0` (at every study's end, when the learner's token goes).
+                .history(true)
                 .callback(move |sample| match sample.kind() {
                     SampleKind::Put => shared.learner_back(),
                     SampleKind::Delete => shared.learner_gone(),

@@ -13,7 +13,7 @@ use zenoh::Wait as _;
 use super::link::{ZenohStationLink, open_outbox};
 use crate::telemetry::Metrics;
 use blendlab_core::protocol::{self, StudyKeys, WorkerCommand, WorkerState, limits, valid_id};
-use blendlab_core::session::{FrontEnd, Headless, StationError, StationLink as _, run_session_with};
+use blendlab_core::session::{FrontEnd, Headless, StationError, run_session_with};
 use blendlab_core::study::Study;
 use blendlab_core::worker::{Assignment, answer_command, idle};
 
@@ -266,9 +266,7 @@ impl Flight<'_> {
             ));
         }
         if let Err(e) = &result {
-            let mut status = protocol::StationStatusBody::new("failed", &subject.agent);
-            status.error = Some(e.to_string());
-            let _ = link.publish_status(status);
+            blendlab_core::session::end_failed_session(&mut link, &flown, subject, e);
         }
         result
     }

@@ -442,7 +442,6 @@ pub fn run_human_session(
     outbox_dir: Option<PathBuf>,
     metrics: Option<Arc<crate::telemetry::Metrics>>,
 ) -> Result<(blendlab_core::record::SessionResult, HumanReport), StationError> {
-    use blendlab_core::session::StationLink as _;
     let fail = |m: String| StationError::Link { station: subject.station.clone(), message: m };
     if options.source.is_none() {
         return Err(fail("a human station needs a camera (--source camera:N, video:FILE or images:DIR)".into()));
@@ -459,9 +458,7 @@ pub fn run_human_session(
     let result =
         blendlab_core::session::run_session_with(&study, subject, &autopilot, &mut link, 0, &mut |_| {}, &mut front);
     if let Err(e) = &result {
-        let mut status = blendlab_core::protocol::StationStatusBody::new("failed", &subject.agent);
-        status.error = Some(e.to_string());
-        let _ = link.publish_status(status);
+        blendlab_core::session::end_failed_session(&mut link, &study, subject, e);
     }
     let report = front.finish();
     result.map(|r| (r, report))
