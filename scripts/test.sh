@@ -12,5 +12,6 @@ timed "clippy" cargo clippy --locked --workspace --all-targets -- -D warnings
 # cargo-nextest (installed by setup.sh): each test in a process of its own, with the time limit
 # of .config/nextest.toml, so that a hung test fails by name within minutes.
 nextest=(.fixtures/tools/cargo-nextest nextest)
-timed "build tests" "${nextest[@]}" list --locked --workspace >/dev/null
+build_tests() { "${nextest[@]}" list --locked --workspace >/dev/null; }
+timed "build tests" build_tests
 timed "tests" "${nextest[@]}" run --locked --workspace --no-tests=fail

@@ -33,17 +33,18 @@ pub enum AccessError {
     Key(#[from] KeyError),
 }
 
-/// The scopes of `study`'s stations.
+/// The scopes of `study`'s stations: each subject's own station, and the worker a subject is
+/// pinned to (an orchestrated study flies a subject's sessions under the worker's id).
 pub fn station_scopes(study: &Study) -> StationScopes {
     let agents = study.orchestrated_agents();
-    study
-        .subjects
-        .iter()
-        .map(|s| {
-            let names = agents.iter().filter(|a| a.agent == s.agent).map(|a| a.name.clone()).collect();
-            (s.station.clone(), names)
-        })
-        .collect()
+    let mut scopes = StationScopes::new();
+    for s in &study.subjects {
+        let names = agents.iter().filter(|a| a.agent == s.agent).map(|a| a.name.clone());
+        for station in std::iter::once(&s.station).chain(&s.worker) {
+            scopes.entry(station.clone()).or_default().extend(names.clone());
+        }
+    }
+    scopes
 }
 
 /// One access-control rule: which messages, in which direction, on which keys.

@@ -939,10 +939,14 @@ fn check_station_bindings(
         if stations.is_empty() {
             return Err(here.at(at, format!("[deployment] station_users: user `{user}` is bound to no station")));
         }
-        if let Some(unknown) = stations.iter().find(|st| !subjects.iter().any(|s| &s.station == *st)) {
+        let flies = |st: &String| subjects.iter().any(|s| &s.station == st || s.worker.as_ref() == Some(st));
+        if let Some(unknown) = stations.iter().find(|st| !flies(st)) {
             return Err(here.at(
                 here.line_for(&format!("\"{unknown}\""), 0).or(at),
-                format!("[deployment] station_users: user `{user}` is bound to station `{unknown}`, which no subject flies at"),
+                format!(
+                    "[deployment] station_users: user `{user}` is bound to station `{unknown}`, which is no subject's station \
+                     nor a worker a subject is pinned to"
+                ),
             ));
         }
     }
@@ -1211,6 +1215,10 @@ mod tests {
         assert_eq!(users.bound().map(|(u, s)| (u.as_str(), s.len())).collect::<Vec<_>>(), [("lab-a", 1)]);
         let listed = Study::parse(&format!("{base}station_users = [\"station\"]\n"), "ok.toml", None).expect("list");
         assert_eq!(listed.file.deployment.station_users.unbound(), ["station".to_string()]);
+        let pinned = base.replace("profile = \"expressive\"\n", "profile = \"expressive\"\nworker = \"w1\"\n");
+        let worker = Study::parse(&format!("{pinned}station_users = {{ lab-a = [\"w1\"] }}\n"), "ok.toml", None)
+            .expect("bound to the worker its subject is pinned to");
+        assert_eq!(crate::access::station_scopes(&worker).get("w1"), Some(&vec!["a".to_string()]));
         let e = error(&format!("{base}station_users = {{ lab-a = [\"st-zz\"] }}\n"));
         assert!(e.starts_with("bad.toml:9:") && e.contains("lab-a") && e.contains("st-zz"), "{e}");
     }

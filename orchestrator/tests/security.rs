@@ -321,16 +321,27 @@ fn a_station_user_bound_to_its_station_cannot_write_for_another_or_read_its_poli
     };
     // The orchestrator reads every stream: what reaches it on b's emotion key reached the router.
     let (_e, b_emotions) = listen(&orchestrator, &key(StudyKeys::emotion, "st-b"));
-    let (_pa, a_policies) = listen(&lab_a, &key(StudyKeys::policy, "a"));
     let (_pb, b_policies_at_a) = listen(&lab_a, &key(StudyKeys::policy, "b"));
     std::thread::sleep(Duration::from_millis(500));
+    // A policy through the register queryable, which answers a plain get with the agent's newest
+    // frame: whether `who` got one within `limit`.
+    let policy_answered = |who: &zenoh::Session, agent: &str, limit: Duration| {
+        let deadline = std::time::Instant::now() + limit;
+        while std::time::Instant::now() < deadline {
+            let replies = who.get(key(StudyKeys::register, agent)).timeout(Duration::from_secs(1)).wait().expect("get");
+            if std::iter::from_fn(|| replies.recv().ok()).any(|r| r.result().is_ok()) {
+                return true;
+            }
+        }
+        false
+    };
 
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let options = LearnerOptions { checkpoint_dir: None, until_done: false, metrics: None };
-    let report = std::thread::scope(|scope| {
+    let (report, own_policy, others_policy) = std::thread::scope(|scope| {
         let learner = scope.spawn(|| run_learner(&learner, &study, &options, stop.clone()));
-        // The learner publishes each agent's first policy as it starts: a's reaches lab-a.
-        assert!(a_policies.recv_timeout(Duration::from_secs(20)).is_ok(), "lab-a reads its own subject's policy");
+        let own_policy = policy_answered(&lab_a, "a", Duration::from_secs(30));
+        let others_policy = policy_answered(&lab_a, "b", Duration::from_secs(3));
         for seq in 0..3 {
             let forged = format!("forged {seq}").into_bytes();
             lab_a.put(key(StudyKeys::transition, "st-b"), forged.clone()).wait().expect("the put itself is local");
@@ -339,9 +350,12 @@ fn a_station_user_bound_to_its_station_cannot_write_for_another_or_read_its_poli
         lab_a.put(key(StudyKeys::transition, "st-a"), b"lab-a's own, not json".to_vec()).wait().expect("put");
         lab_b.put(key(StudyKeys::emotion, "st-b"), b"b's face".to_vec()).wait().expect("put");
         std::thread::sleep(Duration::from_secs(1));
+        // Stopped before anything is asserted, so that a failure cannot leave the learner running.
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        learner.join().expect("learner thread").expect("learner")
+        (learner.join().expect("learner thread").expect("learner"), own_policy, others_policy)
     });
+    assert!(own_policy, "lab-a gets its own subject's policy");
+    assert!(!others_policy, "lab-a got the policy of lab-b's subject");
     assert_eq!(b_emotions.recv_timeout(Duration::from_secs(2)).expect("lab-b's own emotion sample"), b"b's face");
     assert!(b_emotions.try_recv().is_err(), "lab-a's put on lab-b's emotion key got through");
     assert!(b_policies_at_a.try_recv().is_err(), "lab-a read the policy of lab-b's subject");
