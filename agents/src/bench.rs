@@ -11,7 +11,7 @@ use tch::Device;
 use crate::a2c::{A2c, A2cConfig, A2cError};
 use crate::autopilot::train_env::{HoverTrainEnv, StartMix};
 use crate::replay::Transition;
-use crate::sac::{Sac, SacConfig, SacError};
+use crate::sac::{ActionSpace, Sac, SacConfig, SacError};
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SacRate {
@@ -24,8 +24,9 @@ pub struct SacRate {
     pub gflop_per_step: f64,
     pub achieved_gflop_per_s: f64,
     /// The work of SB3's step for the same shape (it also back-propagates the actor's loss into
-    /// the critics' weights), for comparing like with like.
-    pub sb3_gflop_per_step: f64,
+    /// the critics' weights), for comparing like with like; `None` for the binary action space,
+    /// which SB3's SAC does not have.
+    pub sb3_gflop_per_step: Option<f64>,
     /// What plain matrix products of the step's layer shapes reach on this machine, measured in
     /// the same run on the same threads: the ceiling for this step's arithmetic.
     pub matmul_gflop_per_s: f64,
@@ -79,8 +80,14 @@ fn mlp_flops(sizes: &[i64], batch: f64) -> f64 {
 }
 
 /// (ours, SB3's) FLOPs of one SAC gradient step. A backward pass through a layer costs its
-/// forward twice (input and weight gradients) or once (input gradients only).
-pub fn sac_step_flops(config: &SacConfig) -> (f64, f64) {
+/// forward twice (input and weight gradients) or once (input gradients only). The target's
+/// critics are REDQ's subset when it draws one (`target_critics` of `critics`).
+///
+/// The binary step (`ActionSpace::Binary`) sums each expectation over both actions instead of
+/// sampling one: the target critics run on both next actions and the critics, without
+/// gradients, on both current ones, and the actor's loss does not reach the critics. SB3's SAC
+/// has no binary action space, hence `None`.
+pub fn sac_step_flops(config: &SacConfig) -> (f64, Option<f64>) {
     let batch = config.batch_size as f64;
     let (obs, act) = (config.obs_dim as i64, config.act_dim as i64);
     let mut actor_sizes = vec![obs];
@@ -90,10 +97,17 @@ pub fn sac_step_flops(config: &SacConfig) -> (f64, f64) {
     let mut critic_sizes = vec![obs + act];
     critic_sizes.extend_from_slice(&config.hidden);
     critic_sizes.push(1);
-    let critics = config.critics as f64 * mlp_flops(&critic_sizes, batch);
+    let one_critic = mlp_flops(&critic_sizes, batch);
+    let critics = config.critics as f64 * one_critic;
+    let target = config.target_critics.min(config.critics) as f64 * one_critic;
+    if config.action_space == ActionSpace::Binary {
+        // actor(s) with grad + actor(s') + actor bwd; target on both next actions + critics
+        // fwd/bwd + critics on both actions.
+        return (4.0 * actor + 2.0 * target + 3.0 * critics + 2.0 * critics, None);
+    }
     // actor(s) with grad + actor(s') + target critics + critics fwd/bwd + critics on a_pi + actor bwd.
-    let common = actor + actor + critics + 3.0 * critics + critics + 2.0 * actor;
-    (common + critics, common + 2.0 * critics)
+    let common = actor + actor + target + 3.0 * critics + critics + 2.0 * actor;
+    (common + critics, Some(common + 2.0 * critics))
 }
 
 /// Gradient steps per second over `gradient_steps` steps (rounded up to tens, after 20 untimed
@@ -143,7 +157,7 @@ pub fn sac_rate(config: SacConfig, threads: usize, gradient_steps: u64) -> Resul
         gradient_steps_per_s: rate,
         gflop_per_step: ours / 1e9,
         achieved_gflop_per_s: achieved,
-        sb3_gflop_per_step: sb3 / 1e9,
+        sb3_gflop_per_step: sb3.map(|f| f / 1e9),
         matmul_gflop_per_s: matmul,
         fraction_of_matmul_peak: if matmul > 0.0 { achieved / matmul } else { 0.0 },
     })
@@ -184,8 +198,31 @@ mod tests {
     #[test]
     fn the_sac_step_of_the_blending_shape_is_about_0_6_gflop_as_sb3_runs_it() {
         let (ours, sb3) = sac_step_flops(&SacConfig::default());
+        let sb3 = sb3.expect("SB3 has the continuous step");
         assert!((sb3 / 1e9 - 0.626).abs() < 0.01, "{sb3}");
         assert!(ours < sb3);
+    }
+
+    /// The study's binary learner, [7 -> 64 -> 64] with ten critics at batch 128 and a target of
+    /// two: counted by hand, 4 actor passes of 1.196 MFLOP and 5.4 ensemble passes of 11.96.
+    #[test]
+    fn the_binary_step_counts_both_actions_and_the_target_subset() {
+        let config = SacConfig {
+            obs_dim: 7,
+            act_dim: 1,
+            hidden: vec![64, 64],
+            batch_size: 128,
+            critics: 10,
+            target_critics: 2,
+            action_space: ActionSpace::Binary,
+            ..SacConfig::default()
+        };
+        let (ours, sb3) = sac_step_flops(&config);
+        assert_eq!(sb3, None);
+        let actor = 128.0 * 2.0 * (7.0 * 64.0 + 64.0 * 64.0 + 2.0 * 64.0);
+        let ensemble = 10.0 * 128.0 * 2.0 * (8.0 * 64.0 + 64.0 * 64.0 + 64.0);
+        assert!((ours - (4.0 * actor + 5.4 * ensemble)).abs() < 1.0, "{ours}");
+        assert!((ours / 1e6 - 69.4).abs() < 0.1, "{ours}");
     }
 
     #[test]

@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod determinism;
 pub mod flat_params;
 pub mod nets;
+pub mod numerics;
 pub mod optim;
 pub mod pilot;
 pub mod probes;

@@ -25,6 +25,7 @@ use state::{CriticEnsemble, binary_decision, binary_draw};
 
 impl Sac {
     pub fn new(config: SacConfig, device: Device) -> Result<Self, SacError> {
+        crate::numerics::ensure()?;
         if config.obs_dim == 0 || config.act_dim == 0 || config.batch_size == 0 {
             return Err(SacError::Config("obs_dim, act_dim and batch_size must be at least 1".into()));
         }

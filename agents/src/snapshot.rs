@@ -23,6 +23,8 @@ pub enum SnapshotError {
     Dimensions { got_obs: usize, got_act: usize, want_obs: usize, want_act: usize },
     #[error("observation has {got} values, the policy takes {want}")]
     Observation { got: usize, want: usize },
+    #[error(transparent)]
+    Numerics(#[from] crate::numerics::NumericsError),
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -117,6 +119,7 @@ pub fn encode_snapshot(mut header: SnapshotHeader, tensors: &[(String, Tensor)])
 
 /// Parses a snapshot of `kind`; returns its header and its tensors (on the CPU).
 pub fn decode_snapshot(bytes: &[u8], kind: &str) -> Result<(SnapshotHeader, Vec<(String, Tensor)>), SnapshotError> {
+    crate::numerics::ensure()?;
     let bad = |m: String| SnapshotError::Malformed(m);
     if bytes.len() < 8 || &bytes[..4] != SNAPSHOT_MAGIC {
         return Err(bad("does not start with BLPS".into()));

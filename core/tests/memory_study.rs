@@ -1,8 +1,8 @@
 //! A whole lockstep study, stations and learner, without a network: the session logic and the
 //! agent checked at the core's own layer.
 
-use blendlab_core::memory::{MemoryLearner, run_seed, run_study_in_memory};
-use blendlab_core::session::{StationError, run_session};
+use blendlab_core::run::memory::{MemoryLearner, run_seed, run_study_in_memory};
+use blendlab_core::run::session::{StationError, run_session};
 use blendlab_core::study::Study;
 
 /// Three subjects, two of them pooled into one agent (the lockstep order matters), two seeds.
@@ -66,7 +66,7 @@ fn a_lockstep_study_runs_without_a_network_and_every_transition_is_learnt_once()
 fn the_same_file_gives_the_same_numbers_whatever_the_seed_threads() {
     let one = run_study_in_memory(&study(), 1).expect("one thread");
     let two = run_study_in_memory(&study(), 2).expect("two threads");
-    let subjects = |r: &blendlab_core::results::StudyResults| serde_json::to_value(&r.subjects).expect("json");
+    let subjects = |r: &blendlab_core::run::results::StudyResults| serde_json::to_value(&r.subjects).expect("json");
     assert_eq!(subjects(&one), subjects(&two));
     assert_eq!(one.subjects.len(), 3);
     assert_eq!(one.subjects[0].learner_seeds, vec![3, 4]);

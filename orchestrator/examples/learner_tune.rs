@@ -32,13 +32,13 @@ use blendlab_agents::sac::{Sac, SacConfig};
 use blendlab_agents::snapshot::Policy;
 use blendlab_core::learning_signal::potential::LanderPotential;
 use blendlab_core::learning_signal::{LearningSignal, WindowOutcome, learning_reward};
-use blendlab_core::protocol::{ACT_DIM, OBS_DIM};
-use blendlab_core::results::median;
+use blendlab_core::run::results::median;
 use blendlab_core::study::LearnerSection;
 use blendlab_core::subjects::baselines::{TrialSettings, estimate, profile_baselines, trial_seed};
 use blendlab_core::subjects::policy_eval::{DecisionCounts, evaluate_decider};
 use blendlab_core::subjects::trial::BlendingTrial;
 use blendlab_core::subjects::{SubjectProfile, load_profiles};
+use blendlab_core::wire::protocol::{ACT_DIM, OBS_DIM};
 use blendlab_env::rng::Rng;
 use blendlab_perception::separability::Logistic;
 

@@ -13,8 +13,8 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use zenoh::Wait as _;
 
-use blendlab_core::protocol::{self, StudyKeys, limits};
-use blendlab_core::time::unix_now_s;
+use blendlab_core::wire::protocol::{self, StudyKeys, limits};
+use blendlab_core::wire::time::unix_now_s;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ClockRequest {

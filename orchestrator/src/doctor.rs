@@ -60,6 +60,7 @@ fn finding(part: &'static str, required: bool, result: Result<String, String>) -
 pub async fn examine(options: &DoctorOptions) -> DoctorReport {
     let findings = vec![
         finding("libtorch", true, libtorch()),
+        finding("numerics", true, numerics()),
         finding("cuda", options.learner_gpu, cuda()),
         finding("opencv", true, opencv()),
         finding("haar cascade", true, cascade(&options.cascade)),
@@ -70,6 +71,18 @@ pub async fn examine(options: &DoctorOptions) -> DoctorReport {
         finding("disk", true, disk(&options.data_dir, options.min_free_disk_gib)),
     ];
     DoctorReport { passed: findings.iter().all(|f| f.ok || !f.required), findings }
+}
+
+/// The numeric path this process fixed (the binary fixes it before anything else): whether a
+/// lockstep study's numbers here are the ones every other x86-64 machine with AVX2 gets.
+fn numerics() -> Result<String, String> {
+    let path = blendlab_agents::numerics::ensure().map_err(|e| e.to_string())?;
+    let cuda = if tch::Cuda::is_available() {
+        "; a CUDA learner is not pinned (cuBLAS chooses its kernels by GPU): its numbers are that GPU's"
+    } else {
+        ""
+    };
+    Ok(format!("{}{cuda}", path.describe()))
 }
 
 fn canonical(path: &Path) -> PathBuf {

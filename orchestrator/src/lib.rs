@@ -2,6 +2,7 @@
 //! station and learner services, the orchestrator, telemetry, and the `blendlab` binary's
 //! commands. The only crate that depends on tokio, Zenoh, Rerun and Prometheus.
 
+pub mod bench;
 pub mod clock;
 pub mod defaults;
 pub mod doctor;

@@ -13,6 +13,11 @@ use clap::{Parser, Subcommand};
     about = "Human-in-the-loop policy-blending studies: stations, a SAC learner and an orchestrator over Zenoh"
 )]
 struct Cli {
+    /// libtorch's kernels: `portable` (the default) pins them so that a lockstep study gives the
+    /// same numbers on every x86-64 CPU with AVX2; `fast` leaves them to this CPU (faster GEMM,
+    /// this CPU's numbers), and results record which. Default: $BLENDLAB_NUMERICS, else portable.
+    #[arg(long, global = true, value_name = "MODE")]
+    numerics: Option<blendlab_agents::numerics::NumericsMode>,
     #[command(subcommand)]
     command: Command,
 }
@@ -81,6 +86,12 @@ fn main() -> ExitCode {
     let quiet = std::env::args().any(|a| a == "--json");
     cli::logging::init(quiet);
     let parsed = Cli::parse();
+    // Before anything computes with libtorch: its kernels are chosen at its first operation.
+    let numerics = parsed.numerics.map_or_else(blendlab_agents::numerics::NumericsMode::from_env, Ok);
+    if let Err(e) = numerics.and_then(blendlab_agents::numerics::pin) {
+        eprintln!("blendlab: error: {e}");
+        return ExitCode::from(2);
+    }
     let result = match parsed.command {
         Command::Doctor(args) => with_runtime(cli::checks::run_doctor(args)),
         Command::Smoke(args) => with_runtime(cli::checks::run_smoke(args)),

@@ -82,8 +82,8 @@ pub fn local_config() -> Result<zenoh::Config, NetError> {
 /// A TCP port on 127.0.0.1 that was free a moment ago. Another process may take it before we
 /// bind it again; callers that can retry should.
 /// The Zenoh priority of a stream's puts, from its lane in the key table.
-pub fn priority(stream: blendlab_core::keyspace::Stream) -> zenoh::qos::Priority {
-    use blendlab_core::keyspace::Lane;
+pub fn priority(stream: blendlab_core::wire::keyspace::Stream) -> zenoh::qos::Priority {
+    use blendlab_core::wire::keyspace::Lane;
     match stream.spec().lane {
         Lane::Loop => zenoh::qos::Priority::DataHigh,
         Lane::Control => zenoh::qos::Priority::Data,

@@ -1,15 +1,15 @@
 //! TLS, user/password authentication and access control for a study's Zenoh network, from the
 //! study file's `[deployment]` settings (`studies/secure-example.toml` is a shipped example).
 //!
-//! Who may do what (the access-control rules) is `blendlab_core::access`; this module puts it,
+//! Who may do what (the access-control rules) is `blendlab_core::study::access`; this module puts it,
 //! TLS and authentication into Zenoh's configuration.
 
 use std::path::Path;
 
 use crate::net::NetError;
 
-use blendlab_core::access::{StationScopes, router_acl};
-use blendlab_core::deployment::DeploymentSection;
+use blendlab_core::study::access::{StationScopes, router_acl};
+use blendlab_core::study::deployment::DeploymentSection;
 
 /// A client's credentials, read from a file of one `user:password` line.
 #[derive(Clone, PartialEq, Eq)]

@@ -343,6 +343,86 @@ fn agents_bench_measures_both_learners() {
     assert!(fraction > 0.0 && fraction.is_finite(), "the step against plain matmuls: {report}");
 }
 
+/// `cmd` without any kernel or numerics setting of this test's environment.
+fn without_kernel_env(cmd: &mut Command) {
+    for name in ["ATEN_CPU_CAPABILITY", "MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "BLENDLAB_NUMERICS"] {
+        cmd.env_remove(name);
+    }
+}
+
+/// The side-by-side bench's fast rows run on the kernels a fast process of its own picks on
+/// this CPU, not on the portable settings its portable parent put in the environment (which
+/// on an AVX-512 Xeon timed AVX2 kernels under the fast name).
+#[test]
+fn numerics_side_by_side_times_the_fast_path_on_this_cpus_own_kernels() {
+    let sac = ["--sac-only", "--sac-steps", "20", "--sac-hidden", "16", "--json"];
+    let mut alone = blendlab(&[&["--numerics", "fast", "agents", "bench"][..], &sac[..]].concat());
+    without_kernel_env(&mut alone);
+    let (out, text) = run(&mut alone);
+    assert!(out.status.success(), "{text}");
+    let alone: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {text}"));
+    let mut both = blendlab(&[
+        "--numerics",
+        "portable",
+        "agents",
+        "bench",
+        "--numerics-side-by-side",
+        "--duration-s",
+        "0.2",
+        "--sac-steps",
+        "20",
+        "--sac-hidden",
+        "16",
+        "--json",
+    ]);
+    without_kernel_env(&mut both);
+    let (out, text) = run(&mut both);
+    assert!(out.status.success(), "{text}");
+    let both: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {text}"));
+    assert_eq!(both["numerics"]["mode"], "portable", "{both}");
+    let fast = &both["sac_other_numerics"]["numerics"];
+    assert_eq!(fast["mode"], "fast", "{both}");
+    for key in ["aten_cpu_capability", "mkl_branch"] {
+        assert!(alone["numerics"][key].is_string(), "{key}: {alone}");
+        assert_eq!(fast[key], alone["numerics"][key], "{key}: side by side {both}, alone {alone}");
+    }
+    assert!(both["sac_other_numerics"]["sac"][0]["blendlab"]["gradient_steps_per_s"].as_f64() > Some(0.0), "{both}");
+}
+
+/// The study's learners at the study's own settings: the recommended binary ensemble and the
+/// two beside it, each with its FLOPs, ceiling and the gradient steps the protocol asks of it.
+#[test]
+fn agents_bench_of_a_study_measures_each_of_its_learners_at_its_shapes() {
+    let paper = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../studies/paper.toml");
+    let report = json_of(&["agents", "bench", "--study", paper.to_str().expect("utf8"), "--sac-steps", "20", "--json"]);
+    let learners = report["learners"].as_array().unwrap_or_else(|| panic!("no learners: {report}"));
+    let names: Vec<&str> = learners.iter().filter_map(|l| l["learner"].as_str()).collect();
+    assert_eq!(names, ["learner", "calibrated", "paper"], "the primary, then results.json's order: {report}");
+    let recommended = &learners[0];
+    assert_eq!(recommended["action_space"], "binary", "{report}");
+    assert_eq!((recommended["critics"].as_u64(), recommended["target_critics"].as_u64()), (Some(10), Some(2)));
+    assert_eq!(recommended["rate"]["hidden"], serde_json::json!([64, 64]));
+    assert_eq!(recommended["rate"]["batch_size"], 128);
+    assert!(recommended["rate"]["sb3_gflop_per_step"].is_null(), "SB3 has no binary SAC: {report}");
+    let gflop = recommended["rate"]["gflop_per_step"].as_f64().expect("gflop_per_step");
+    assert!((gflop - 0.0694).abs() < 0.0005, "4 actor and 5.4 ensemble passes: {gflop}");
+    // 6 subjects x 5 seeds x (341 transitions x 5 + 3 x 500 offline).
+    assert_eq!(recommended["gradient_steps_in_study"], 6 * 5 * (341 * 5 + 1500), "{report}");
+    assert_eq!(learners[1]["gradient_steps_in_study"], 6 * 3 * (341 * 5 + 1500), "three seeds: {report}");
+    for l in learners {
+        assert_eq!(l["rate"]["gradient_steps"], 20, "{report}");
+        assert_eq!(l["rate"]["threads"], 1, "the study's torch_threads: {report}");
+        for key in ["gradient_steps_per_s", "fraction_of_matmul_peak", "matmul_gflop_per_s"] {
+            let v = l["rate"][key].as_f64().unwrap_or(f64::NAN);
+            assert!(v > 0.0 && v.is_finite(), "{key}: {report}");
+        }
+        let seconds = l["learner_s_in_study"].as_f64().unwrap_or(f64::NAN);
+        assert!(seconds > 0.0 && seconds.is_finite(), "{report}");
+    }
+    let (out, text) = run(&mut blendlab(&["agents", "bench", "--study", "/nonexistent/study.toml"]));
+    assert!(!out.status.success() && text.contains("/nonexistent/study.toml"), "{text}");
+}
+
 /// Real stations against a real learner over a real router: every transition sent arrives
 /// once, and every figure the scale bench promises is a number.
 #[test]

@@ -5,9 +5,9 @@ use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use blendlab_core::protocol::{self, StationStatusBody, StudyKeys, limits};
 use blendlab_core::study::Study;
-use blendlab_core::time::unix_now_s;
+use blendlab_core::wire::protocol::{self, StationStatusBody, StudyKeys, limits};
+use blendlab_core::wire::time::unix_now_s;
 use blendlab_orchestrator::jobs::run::run_stations_with_metrics;
 use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
 use blendlab_orchestrator::net;
@@ -137,7 +137,7 @@ fn a_learner_killed_mid_trial_and_restarted_loses_and_doubles_nothing() {
     let killed_at = Instant::now();
     std::thread::sleep(Duration::from_secs(3));
     let second = blendlab(&learner_args, true);
-    let sessions: Vec<blendlab_core::record::SessionResult> =
+    let sessions: Vec<blendlab_core::wire::record::SessionResult> =
         serde_json::from_str(&finish(station, Duration::from_secs(120))).expect("station --json");
     let report: serde_json::Value =
         serde_json::from_str(&finish(second, Duration::from_secs(60))).expect("learner --json");
@@ -312,7 +312,7 @@ fn fly_with_faults(
     session: &zenoh::Session,
     study: &Study,
     faults: LinkFaults,
-) -> Vec<Result<blendlab_core::record::SessionResult, String>> {
+) -> Vec<Result<blendlab_core::wire::record::SessionResult, String>> {
     std::thread::scope(|scope| {
         let handles: Vec<_> = study
             .subjects
@@ -324,7 +324,7 @@ fn fly_with_faults(
                     let id = blendlab_core::run::session_id(subject);
                     let link = ZenohStationLink::open(session, study, subject, &id, None).expect("link");
                     let mut link = link.with_faults(faults);
-                    blendlab_core::session::run_session(study, subject, &autopilot, &mut link)
+                    blendlab_core::run::session::run_session(study, subject, &autopilot, &mut link)
                         .map_err(|e| e.to_string())
                 })
             })
@@ -382,9 +382,10 @@ fn a_station_that_dies_after_its_last_transition_ends_the_learner_with_its_name(
     assert!(results[0].as_ref().is_err_and(|e| e.contains("died")), "{results:?}");
     assert!(results[1].is_ok(), "{results:?}");
     // Nothing lost: the checkpoint written on the way out holds every transition p0 sent.
-    let settings = blendlab_core::agent::AgentSettings::from_study(&study, "p0");
-    let agent = blendlab_core::agent::AgentLearner::restore("p0", settings, &dir.path().join("p0"), tch::Device::Cpu)
-        .expect("restore")
-        .expect("p0's checkpoint");
+    let settings = blendlab_core::run::agent::AgentSettings::from_study(&study, "p0");
+    let agent =
+        blendlab_core::run::agent::AgentLearner::restore("p0", settings, &dir.path().join("p0"), tch::Device::Cpu)
+            .expect("restore")
+            .expect("p0's checkpoint");
     assert_eq!(agent.status(Default::default()).transitions_ingested, 6);
 }

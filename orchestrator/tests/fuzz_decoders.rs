@@ -4,11 +4,11 @@
 
 use blendlab_agents::sac::{Sac, SacConfig};
 use blendlab_agents::snapshot::Policy;
-use blendlab_core::protocol::{
+use blendlab_core::study::{PAPER_STUDY, Study};
+use blendlab_core::wire::protocol::{
     self, ControlBody, DecisionBody, EmotionBody, Envelope, GameStateBody, LearnerStatusBody, PolicyHeader,
     StationStatusBody, TransitionBody, limits,
 };
-use blendlab_core::study::{PAPER_STUDY, Study};
 use blendlab_env::rng::Rng;
 use blendlab_orchestrator::clock::ClockRequest;
 use serde::Serialize;
@@ -162,8 +162,8 @@ fn no_input_makes_a_decoder_panic() {
         controller: "autopilot".into(),
         trial_reward: -3.0,
         outcome: Some("crash".into()),
-        scene: Some(blendlab_core::protocol::SceneBody {
-            scene_version: blendlab_core::protocol::SCENE_VERSION,
+        scene: Some(blendlab_core::wire::protocol::SceneBody {
+            scene_version: blendlab_core::wire::protocol::SCENE_VERSION,
             episode: 2,
             terrain: Some(vec![[0.0, 2.0], [2.0, 2.1], [4.0, 3.3]]),
             hull: vec![[9.5, 4.0], [10.5, 4.0], [10.4, 4.5]],
@@ -246,7 +246,7 @@ fn no_input_makes_a_decoder_panic() {
         state: "running".into(),
         session: Some("p01-a1".into()),
         subject: Some("p01".into()),
-        stages: vec![blendlab_core::record::StageRecord {
+        stages: vec![blendlab_core::wire::record::StageRecord {
             stage: 0,
             training_reward: Some(-3.0),
             evaluation_rewards: vec![1.0, 2.0],

@@ -10,7 +10,7 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use blendlab_core::study::Study;
-use blendlab_core::study_state::{AttemptOutcome, SessionStatus, StudyState};
+use blendlab_core::study_dir::state::{AttemptOutcome, SessionStatus, StudyState};
 use blendlab_orchestrator::net;
 use zenoh::Wait as _;
 
@@ -210,7 +210,9 @@ fn a_six_subject_study_runs_across_three_station_processes_and_reports() {
     assert!(seeds.len() >= 3, "the shipped study reports over at least three learner seeds: {seeds:?}");
     let mut cluster = Cluster::start(Path::new(STUDY));
     let orchestrator = cluster.orchestrator(Path::new(STUDY));
-    finish(orchestrator, Duration::from_secs(600));
+    // 601 s beside the demo's test on a 2-core AVX-512 Xeon (portable numerics): twice that,
+    // under the 1800 s at which nextest kills the test and leaves its children running.
+    finish(orchestrator, Duration::from_secs(1500));
     let (state, learner) = check_complete(&mut cluster, &study);
     let stations: std::collections::BTreeSet<&str> =
         state.sessions.iter().flat_map(|s| s.attempts.iter().map(|a| a.station.as_str())).collect();
@@ -355,7 +357,7 @@ fn an_orchestrator_killed_mid_study_resumes_and_counts_every_session_once() {
     let results: serde_json::Value =
         serde_json::from_slice(&std::fs::read(cluster.study_dir().join("results.json")).expect("results"))
             .expect("json");
-    let memory = blendlab_core::memory::run_study_in_memory(&study, 2).expect("the study over memory");
+    let memory = blendlab_core::run::memory::run_study_in_memory(&study, 2).expect("the study over memory");
     for (orchestrated, alone) in results["subjects"].as_array().expect("subjects").iter().zip(&memory.subjects) {
         let means: Vec<f64> = orchestrated["stage_means"]
             .as_array()
@@ -514,8 +516,8 @@ fn async_a_station_killed_while_the_learner_is_down_loses_nothing_and_its_subjec
     let client = zenoh::open(net::client_config(&[cluster.endpoint.clone()], Duration::from_secs(5)).expect("cfg"))
         .wait()
         .expect("client");
-    let keys = blendlab_core::protocol::StudyKeys::new(study.id()).expect("keys");
-    let shutdown = serde_json::to_vec(&blendlab_core::protocol::ControlBody::Shutdown).expect("json");
+    let keys = blendlab_core::wire::protocol::StudyKeys::new(study.id()).expect("keys");
+    let shutdown = serde_json::to_vec(&blendlab_core::wire::protocol::ControlBody::Shutdown).expect("json");
     client.put(keys.control("learner").expect("key"), shutdown).wait().expect("shutdown");
     let learner = cluster.learner_report();
     let _ = client.close().wait();

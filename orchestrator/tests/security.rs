@@ -8,8 +8,8 @@ use std::process::Command;
 use std::sync::mpsc::{Receiver, channel};
 use std::time::Duration;
 
-use blendlab_core::deployment::DeploymentSection;
-use blendlab_core::protocol::StudyKeys;
+use blendlab_core::study::deployment::DeploymentSection;
+use blendlab_core::wire::protocol::StudyKeys;
 use blendlab_orchestrator::net;
 use blendlab_orchestrator::net_security::{Credentials, secure_client, secure_router};
 use zenoh::Wait as _;
@@ -273,8 +273,8 @@ fn a_deployment_that_names_only_some_roles_still_starts_its_router() {
 
 #[test]
 fn a_station_user_bound_to_its_station_cannot_write_for_another_or_read_its_policy() {
-    use blendlab_core::deployment::StationUsers;
     use blendlab_core::study::Study;
+    use blendlab_core::study::deployment::StationUsers;
     use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
 
     let dir = tempfile::tempdir().expect("tempdir");
@@ -301,7 +301,7 @@ fn a_station_user_bound_to_its_station_cannot_write_for_another_or_read_its_poli
     };
     let endpoint = format!("tls/127.0.0.1:{}", net::free_local_port().expect("port"));
     let mut config = net::router_config(std::slice::from_ref(&endpoint)).expect("config");
-    let scopes = blendlab_core::access::station_scopes(&study);
+    let scopes = blendlab_core::study::access::station_scopes(&study);
     secure_router(&deployment, &mut config, study.id(), &scopes).expect("secure router");
     let router = zenoh::open(config).wait().expect("router");
     let join = |user: &str, password: &str| {
@@ -316,7 +316,7 @@ fn a_station_user_bound_to_its_station_cannot_write_for_another_or_read_its_poli
         join("orchestrator", "or-s3cret"),
     );
     let keys = StudyKeys::new(study.id()).expect("keys");
-    let key = |f: fn(&StudyKeys, &str) -> Result<String, blendlab_core::keyspace::KeyError>, id: &str| {
+    let key = |f: fn(&StudyKeys, &str) -> Result<String, blendlab_core::wire::keyspace::KeyError>, id: &str| {
         f(&keys, id).expect("key")
     };
     // The orchestrator reads every stream: what reaches it on b's emotion key reached the router.

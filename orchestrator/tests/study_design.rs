@@ -229,14 +229,15 @@ fn a_sweep_on_the_workers_equals_the_sweep_in_one_process_even_with_a_worker_kil
 fn wait_for_a_job_on(endpoint: &str, worker: &str) {
     use zenoh::Wait as _;
     let client = common::client(endpoint);
-    let keys = blendlab_core::protocol::StudyKeys::new("two-subjects").expect("keys");
+    let keys = blendlab_core::wire::protocol::StudyKeys::new("two-subjects").expect("keys");
     let key = keys.worker_command(worker).expect("key");
-    let ask = serde_json::to_vec(&blendlab_core::protocol::WorkerCommand::State).expect("json");
+    let ask = serde_json::to_vec(&blendlab_core::wire::protocol::WorkerCommand::State).expect("json");
     let started = std::time::Instant::now();
     loop {
         let replies = client.get(&key).payload(ask.clone()).timeout(Duration::from_secs(2)).wait().expect("get");
         let state = replies.recv().ok().and_then(|r| r.result().ok().map(|s| s.payload().to_bytes().into_owned()));
-        let state: Option<blendlab_core::protocol::WorkerState> = state.and_then(|b| serde_json::from_slice(&b).ok());
+        let state: Option<blendlab_core::wire::protocol::WorkerState> =
+            state.and_then(|b| serde_json::from_slice(&b).ok());
         if state.is_some_and(|s| s.state == "running" && s.session.is_some_and(|j| j.starts_with('v'))) {
             break;
         }

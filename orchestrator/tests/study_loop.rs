@@ -7,9 +7,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use blendlab_core::protocol::{self, StudyKeys};
-use blendlab_core::record::SessionResult;
 use blendlab_core::study::Study;
+use blendlab_core::wire::protocol::{self, StudyKeys};
+use blendlab_core::wire::record::SessionResult;
 use blendlab_orchestrator::jobs::run::{InProcessOptions, run_in_process, run_stations};
 use blendlab_orchestrator::net;
 use common::{blendlab, client, finish, learner_thread, router};
@@ -63,9 +63,9 @@ fn a_lockstep_study_gives_the_same_numbers_in_one_process_and_in_four() {
     // The same file without a network, stations and agents joined by memory, against the
     // in-process Zenoh run, in this one process.
     let study = Study::parse(&std::fs::read_to_string(file).expect("read"), file, None).expect("study");
-    let memory = blendlab_core::memory::run_study_in_memory(&study, 1).expect("the study over memory");
+    let memory = blendlab_core::run::memory::run_study_in_memory(&study, 1).expect("the study over memory");
     let (zenoh, _) = run_in_process(&study, &InProcessOptions::default(), &|_| {}).expect("the study over Zenoh");
-    let json = |r: &blendlab_core::results::StudyResults| serde_json::to_value(&r.subjects).expect("JSON");
+    let json = |r: &blendlab_core::run::results::StudyResults| serde_json::to_value(&r.subjects).expect("JSON");
     assert_eq!(json(&memory), json(&zenoh), "memory and Zenoh transports give the same numbers, bit for bit");
     assert_eq!(memory.median_stage_means, zenoh.median_stage_means);
     let sessions = |r: &serde_json::Value| {

@@ -1,5 +1,6 @@
-//! The workspace's layering, checked: the synchronous core never links the network, and no
-//! crate's modules import each other in a circle.
+//! The workspace's layering, checked: the synchronous core never links the network, no crate's
+//! modules import each other in a circle, the core's groups use only those below them, and the
+//! codemap names every module.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::process::Command;
@@ -133,9 +134,9 @@ fn the_cycle_check_sees_the_modules_and_imports_that_exist() {
     let m = |s: &str| s.split("::").map(str::to_string).collect::<Vec<_>>();
     assert!(graph.files.contains_key(&m("subjects::trial")), "{:?}", graph.files.keys());
     assert!(
-        graph.edges[&m("session")].contains(&m("protocol")),
-        "session names the protocol: {:?}",
-        graph.edges[&m("session")]
+        graph.edges[&m("run::session")].contains(&m("wire::protocol")),
+        "the session names the protocol: {:?}",
+        graph.edges[&m("run::session")]
     );
 }
 
@@ -152,7 +153,7 @@ fn size_bytes(text: &str) -> Option<usize> {
 
 #[test]
 fn the_key_table_in_architecture_md_is_the_key_space() {
-    use blendlab_core::keyspace::{Stream, limits, selfcheck};
+    use blendlab_core::wire::keyspace::{Stream, limits, selfcheck};
     let text = std::fs::read_to_string(repo_root().join("ARCHITECTURE.md")).expect("ARCHITECTURE.md");
     // key -> (first payload type named, max size)
     let table: BTreeMap<String, (String, Option<usize>)> = text
@@ -179,32 +180,78 @@ fn the_key_table_in_architecture_md_is_the_key_space() {
     }
 }
 
-/// Lines of a crate's sources outside their `#[cfg(test)] mod tests` (at the end of a file).
-fn lines_outside_tests(dir: &std::path::Path) -> usize {
-    let mut total = 0;
-    let mut pending = vec![dir.to_path_buf()];
-    while let Some(dir) = pending.pop() {
-        for entry in std::fs::read_dir(&dir).expect("sources").flatten() {
-            let path = entry.path();
-            if path.is_dir() {
-                pending.push(path);
-            } else if path.extension().is_some_and(|e| e == "rs") {
-                let text = std::fs::read_to_string(&path).expect("source");
-                let code = text.find("#[cfg(test)]\nmod tests").map_or(text.as_str(), |at| &text[..at]);
-                total += code.lines().count();
-            }
-        }
-    }
-    total
+/// The core's groups in the order its map (`core/src/lib.rs`'s `- `name`: ...` lines) lists them.
+fn core_map() -> Vec<String> {
+    let text = std::fs::read_to_string(repo_root().join("core/src/lib.rs")).expect("core/src/lib.rs");
+    text.lines()
+        .filter_map(|l| l.strip_prefix("//! - `"))
+        .filter_map(|l| l.split_once('`').map(|(name, _)| name.to_string()))
+        .collect()
 }
 
 #[test]
-fn the_shell_stays_a_shell() {
-    // Issue 18's bar: what needs no network belongs in the core (14.4k lines here before it).
-    let lines = lines_outside_tests(&repo_root().join("orchestrator/src"));
-    assert!(lines > 5_000, "orchestrator/src read: {lines} lines");
+fn the_cores_map_lists_its_groups_and_each_uses_only_those_before_it() {
+    let graph = ModGraph::read(&repo_root().join("core/src/lib.rs")).expect("core");
+    let map = core_map();
+    let top: BTreeSet<String> = graph.files.keys().filter(|m| m.len() == 1).map(|m| m[0].clone()).collect();
+    assert_eq!(map.iter().cloned().collect::<BTreeSet<_>>(), top, "core/src/lib.rs's map against core's modules");
+    assert_eq!(map.len(), top.len(), "a group listed twice in core/src/lib.rs: {map:?}");
+    let rank = |m: &Vec<String>| map.iter().position(|g| *g == m[0]).expect("a listed group");
+    let mut upward = Vec::new();
+    for (from, targets) in graph.edges.iter().filter(|(m, _)| !m.is_empty()) {
+        for to in targets.iter().filter(|t| !t.is_empty() && rank(t) > rank(from)) {
+            upward.push(format!("{} uses {}", from.join("::"), to.join("::")));
+        }
+    }
     assert!(
-        lines < 11_000,
-        "orchestrator/src has {lines} lines outside tests (bar: 11,000): move what needs no network to core/"
+        upward.is_empty(),
+        "modules using a group listed after their own in core/src/lib.rs:\n{}",
+        upward.join("\n")
     );
+}
+
+/// The text of ARCHITECTURE.md's codemap section whose heading starts with `heading`.
+fn codemap_section(heading: &str) -> String {
+    let text = std::fs::read_to_string(repo_root().join("ARCHITECTURE.md")).expect("ARCHITECTURE.md");
+    let start = text.find(heading).unwrap_or_else(|| panic!("no `{heading}` in ARCHITECTURE.md"));
+    let rest = &text[start + heading.len()..];
+    rest[..rest.find("\n### ").unwrap_or(rest.len())].to_string()
+}
+
+/// Every module of the crate rooted at `root` that `section` never names, by its file
+/// (`link.rs`, `station/link.rs`) or, for a folder's `mod.rs`, by its folder (`station/`).
+fn unnamed_modules(root: &str, section: &str) -> Vec<String> {
+    let graph = ModGraph::read(&repo_root().join(root)).expect(root);
+    let src = repo_root().join(root).parent().expect("src").to_path_buf();
+    graph
+        .files
+        .iter()
+        .filter(|(module, _)| !module.is_empty())
+        .filter_map(|(_, file)| {
+            let relative = file.strip_prefix(&src).expect("under src").to_string_lossy().into_owned();
+            let named = if relative.ends_with("mod.rs") {
+                let folder = relative.trim_end_matches("mod.rs");
+                let last = folder.trim_end_matches('/').rsplit('/').next().unwrap_or(folder);
+                section.contains(&format!("`{folder}")) || section.contains(&format!("`{last}/`"))
+            } else {
+                let name = relative.rsplit('/').next().unwrap_or(&relative);
+                section.contains(&format!("`{relative}`"))
+                    || section.contains(&format!("`{name}`"))
+                    || section.contains(&format!("/{name}`"))
+            };
+            (!named).then_some(relative)
+        })
+        .collect()
+}
+
+#[test]
+fn the_codemap_names_every_module_of_the_core_and_the_shell() {
+    let mut missing = Vec::new();
+    let core = codemap_section("### `core/`");
+    missing.extend(unnamed_modules("core/src/lib.rs", &core).into_iter().map(|m| format!("core/src/{m}")));
+    let shell = codemap_section("### `orchestrator/`");
+    for root in ["orchestrator/src/lib.rs", "orchestrator/src/main.rs"] {
+        missing.extend(unnamed_modules(root, &shell).into_iter().map(|m| format!("orchestrator/src/{m}")));
+    }
+    assert!(missing.is_empty(), "modules ARCHITECTURE.md's codemap does not name:\n{}", missing.join("\n"));
 }

@@ -130,6 +130,7 @@ pub struct A2c {
 
 impl A2c {
     pub fn new(config: A2cConfig, device: Device) -> Result<Self, A2cError> {
+        crate::numerics::ensure().map_err(SnapshotError::from)?;
         let bad = |m: &str| Err(A2cError::Config(m.into()));
         if config.obs_dim == 0 || config.action_space.head_size() == 0 || config.n_steps == 0 {
             return bad("obs_dim, the action space and n_steps must be at least 1");

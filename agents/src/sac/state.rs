@@ -110,6 +110,8 @@ pub enum SacError {
     Observation { got: usize, want: usize },
     #[error(transparent)]
     Replay(#[from] ReplayError),
+    #[error(transparent)]
+    Numerics(#[from] crate::numerics::NumericsError),
 }
 
 /// The losses of one gradient step.

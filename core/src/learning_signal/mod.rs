@@ -33,7 +33,7 @@ pub mod potential;
 
 use serde::{Deserialize, Serialize};
 
-use crate::protocol::TransitionBody;
+use crate::wire::protocol::TransitionBody;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

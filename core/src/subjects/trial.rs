@@ -264,7 +264,7 @@ impl BlendingTrial {
     }
 
     /// The game as a viewer draws it; the terrain only with `with_terrain` (a lander's first state).
-    pub fn scene(&self, with_terrain: bool) -> Option<crate::protocol::SceneBody> {
+    pub fn scene(&self, with_terrain: bool) -> Option<crate::wire::protocol::SceneBody> {
         let scene = self.play.lander().scene()?;
         let mm = |v: f64| (v * 1000.0).round() / 1000.0;
         let points = |p: &[(f64, f64)]| p.iter().map(|(x, y)| [mm(*x), mm(*y)]).collect::<Vec<_>>();
@@ -272,8 +272,8 @@ impl BlendingTrial {
         let t = &scene.terrain;
         let terrain =
             with_terrain.then(|| t.chunk_x_m.iter().zip(&t.smooth_y_m).map(|(x, y)| [mm(*x), mm(*y)]).collect());
-        Some(crate::protocol::SceneBody {
-            scene_version: crate::protocol::SCENE_VERSION,
+        Some(crate::wire::protocol::SceneBody {
+            scene_version: crate::wire::protocol::SCENE_VERSION,
             episode: self.play.episode(),
             terrain,
             hull: points(hull),

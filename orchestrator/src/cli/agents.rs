@@ -1,6 +1,7 @@
-//! `blendlab agents bench`: learner throughput, with Stable-Baselines3 side by side.
+//! `blendlab agents bench`: learner throughput, with Stable-Baselines3 side by side, or the
+//! learners of a study file at the study's own shapes (`--study`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Duration;
 
@@ -9,14 +10,17 @@ use clap::{Args, Subcommand};
 use serde::Serialize;
 
 use blendlab_agents::bench::{A2cRate, SacRate, a2c_rate, sac_rate};
-use blendlab_agents::sac::SacConfig;
+use blendlab_agents::sac::{ActionSpace, SacConfig};
+use blendlab_core::run::agent::AgentSettings;
+use blendlab_core::study::Study;
 
 use super::spinner;
 
 #[derive(Debug, Subcommand)]
 pub enum AgentsCommand {
     /// SAC gradient steps/s (batch 256, 7 -> 1) and A2C env steps/s while training, on one core
-    /// and on all; `--sb3` runs Stable-Baselines3 on the same shapes in the same run.
+    /// and on all; `--sb3` runs Stable-Baselines3 on the same shapes in the same run; `--study
+    /// FILE` measures that study's learners instead, at its shapes.
     Bench(BenchArgs),
 }
 
@@ -41,6 +45,19 @@ pub struct BenchArgs {
     sb3: bool,
     #[arg(long, value_name = "DIR", default_value = ".venv-sb3")]
     sb3_venv: PathBuf,
+    /// Also time the SAC rows under the other numeric path (`--numerics portable` and `fast`),
+    /// in a child process started right after this one's rows: what portability costs.
+    #[arg(long)]
+    numerics_side_by_side: bool,
+    /// Only the SAC rows (the child of `--numerics-side-by-side`).
+    #[arg(long, hide = true)]
+    sac_only: bool,
+    /// Measure this study file's learners instead (its `[learner]` and every `[learners.NAME]`):
+    /// each at its own layers, critics, target subset, batch and action space, on its
+    /// `torch_threads`, with the plain matrix products of its shapes timed in the same run as its
+    /// ceiling, and the gradient steps the study's protocol asks of it.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["sb3", "numerics_side_by_side", "sac_only"])]
+    study: Option<PathBuf>,
     #[arg(long)]
     json: bool,
 }
@@ -114,7 +131,33 @@ fn sb3_rate(python: Option<&PathBuf>, args: &[String]) -> anyhow::Result<Option<
     Ok(Some(report["rate"].as_f64().context("the Stable-Baselines3 benchmark printed no rate")?))
 }
 
+/// The SAC rows of this bench under the other numeric path: a child process, since a process
+/// fixes its path once, before libtorch computes.
+fn other_numerics_rows(
+    args: &BenchArgs,
+    mode: blendlab_agents::numerics::NumericsMode,
+) -> anyhow::Result<serde_json::Value> {
+    use blendlab_agents::numerics::NumericsMode;
+    let other = if mode == NumericsMode::Portable { NumericsMode::Fast } else { NumericsMode::Portable };
+    let exe = std::env::current_exe().context("finding this binary to run the other numeric path")?;
+    let mut child = std::process::Command::new(&exe);
+    if other == NumericsMode::Fast {
+        blendlab_agents::numerics::restore_given_kernel_env(&mut child);
+    }
+    let out = child
+        .args(["--numerics", other.name(), "agents", "bench", "--sac-only", "--json"])
+        .args(["--sac-steps", &args.sac_steps.to_string(), "--sac-hidden", &args.sac_hidden.join(";")])
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .with_context(|| format!("running {} --numerics {other} agents bench", exe.display()))?;
+    anyhow::ensure!(out.status.success(), "the {other} numerics bench failed ({})", out.status);
+    serde_json::from_slice(&out.stdout).context("the other numerics bench printed no JSON")
+}
+
 fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
+    if let Some(file) = &args.study {
+        return study_bench(file, args.sac_steps, args.json);
+    }
     let duration = Duration::from_secs_f64(args.duration_s);
     let all = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
     let thread_counts: Vec<usize> = if all > 1 { vec![1, all] } else { vec![1] };
@@ -142,6 +185,18 @@ fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
             sac_rows.push(Row { blendlab: ours, sb3, ratio_vs_sb3: ratio });
         }
     }
+    let numerics = blendlab_agents::numerics::ensure()?;
+    if args.sac_only {
+        spin.finish_and_clear();
+        println!("{}", serde_json::to_string(&serde_json::json!({ "numerics": numerics, "sac": sac_rows }))?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    let other = if args.numerics_side_by_side {
+        spin.set_message("SAC under the other numeric path");
+        Some(other_numerics_rows(&args, numerics.mode)?)
+    } else {
+        None
+    };
     let mut a2c_rows: Vec<Row<A2cRate>> = Vec::new();
     for &threads in &thread_counts {
         spin.set_message(format!("A2C on {threads} thread(s)"));
@@ -155,9 +210,14 @@ fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
         a2c_rows.push(Row { blendlab: ours, sb3, ratio_vs_sb3: ratio });
     }
     spin.finish_and_clear();
-    let profile = if cfg!(debug_assertions) { "dev" } else { "release" };
+    let profile = build_profile();
     if args.json {
-        let report = serde_json::json!({ "build_profile": profile, "sac": sac_rows, "a2c": a2c_rows });
+        let mut report = serde_json::json!({
+            "build_profile": profile, "numerics": numerics, "sac": sac_rows, "a2c": a2c_rows
+        });
+        if let Some(other) = &other {
+            report["sac_other_numerics"] = other.clone();
+        }
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(ExitCode::SUCCESS);
     }
@@ -165,7 +225,7 @@ fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
         (Some(s), Some(r)) => format!("  SB3 {s:>8.1}  ratio {r:.2}x"),
         _ => String::new(),
     };
-    println!("blendlab agents bench ({profile} build)");
+    println!("blendlab agents bench ({profile} build; numerics {})", numerics.describe());
     for row in &sac_rows {
         let r = &row.blendlab;
         println!(
@@ -182,6 +242,20 @@ fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
             vs(row.sb3, row.ratio_vs_sb3)
         );
     }
+    if let Some(other) = &other {
+        println!("  under numerics {}:", other["numerics"]["mode"].as_str().unwrap_or("?"));
+        for r in other["sac"].as_array().into_iter().flatten().map(|row| &row["blendlab"]) {
+            println!(
+                "  SAC {} batch {} on {} thread(s): {:>8.1} gradient steps/s ({:.0}% of plain matmuls' {:.1} GFLOP/s)",
+                r["hidden"],
+                r["batch_size"],
+                r["threads"],
+                r["gradient_steps_per_s"].as_f64().unwrap_or(f64::NAN),
+                100.0 * r["fraction_of_matmul_peak"].as_f64().unwrap_or(f64::NAN),
+                r["matmul_gflop_per_s"].as_f64().unwrap_or(f64::NAN),
+            );
+        }
+    }
     for row in &a2c_rows {
         let r = &row.blendlab;
         println!(
@@ -190,6 +264,108 @@ fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
             r.threads,
             r.env_steps_per_s,
             vs(row.sb3, row.ratio_vs_sb3)
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// What `--json` reports as `build_profile`: a dev build's rates are not a release build's.
+fn build_profile() -> &'static str {
+    if cfg!(debug_assertions) { "dev" } else { "release" }
+}
+
+/// One learner of a study, measured at the study's settings.
+#[derive(Debug, Serialize)]
+struct StudyLearnerRate {
+    /// `learner` for the study's `[learner]`, else NAME of `[learners.NAME]` (the keys of
+    /// results.json).
+    learner: String,
+    action_space: ActionSpace,
+    critics: usize,
+    target_critics: usize,
+    bootstrap_critics: bool,
+    gradient_steps_per_transition: usize,
+    rate: SacRate,
+    /// Gradient steps the study's protocol asks of this learner in one run: every agent, every
+    /// learner seed, online (one batch of `gradient_steps_per_transition` per transition from the
+    /// `learning_starts_transitions`-th on) and offline (`offline_gradient_steps` per trial).
+    gradient_steps_in_study: u64,
+    /// `gradient_steps_in_study` at the measured rate: the learner's part of a run, in seconds of
+    /// one process on `rate.threads` threads.
+    learner_s_in_study: f64,
+}
+
+fn study_bench(file: &Path, gradient_steps: u64, json: bool) -> anyhow::Result<ExitCode> {
+    let study = Study::load(file)?;
+    let numerics = blendlab_agents::numerics::ensure()?;
+    let mut learners: Vec<(String, Study)> = vec![("learner".to_string(), study.clone())];
+    for (name, _) in &study.compared {
+        let only = study.with_learner(name).with_context(|| format!("{}: no learner `{name}`", file.display()))?;
+        learners.push((name.clone(), only));
+    }
+    let agent =
+        study.agents().into_iter().next().with_context(|| format!("{}: the study has no subjects", file.display()))?;
+    let spin = spinner(!json, "measuring");
+    let mut rows = Vec::new();
+    for (name, learner_study) in &learners {
+        let config = AgentSettings::from_study(learner_study, &agent).sac;
+        let threads = usize::try_from(learner_study.file.learner.torch_threads.max(1)).unwrap_or(1);
+        spin.set_message(format!(
+            "{name}: SAC {:?} x{} critics, batch {}",
+            config.hidden, config.critics, config.batch_size
+        ));
+        let rate = sac_rate(config.clone(), threads, gradient_steps)?;
+        let steps = learner_study
+            .agents()
+            .iter()
+            .map(|a| AgentSettings::from_study(learner_study, a).gradient_steps_per_run())
+            .sum::<u64>()
+            * learner_study.learner_seeds().len() as u64;
+        rows.push(StudyLearnerRate {
+            learner: name.clone(),
+            action_space: config.action_space,
+            critics: config.critics,
+            target_critics: config.target_critics.min(config.critics),
+            bootstrap_critics: config.bootstrap_critics,
+            gradient_steps_per_transition: config.gradient_steps_per_env_step,
+            learner_s_in_study: steps as f64 / rate.gradient_steps_per_s,
+            gradient_steps_in_study: steps,
+            rate,
+        });
+    }
+    spin.finish_and_clear();
+    let profile = build_profile();
+    if json {
+        let report = serde_json::json!({
+            "build_profile": profile,
+            "numerics": numerics,
+            "study": { "id": study.id(), "file": file.display().to_string() },
+            "learners": rows,
+        });
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!("blendlab agents bench --study {} ({profile} build; numerics {})", file.display(), numerics.describe());
+    for r in &rows {
+        let rate = &r.rate;
+        println!(
+            "  {}: {:?} SAC {:?} x{} critics (target {}), batch {}, {} thread(s): {:>7.1} gradient steps/s, \
+             {:.4} GFLOP/step, {:>5.2} GFLOP/s ({:.0}% of plain matmuls' {:.1} at these shapes); \
+             {} gradient steps in the study: {:.0} s",
+            r.learner,
+            r.action_space,
+            rate.hidden,
+            r.critics,
+            r.target_critics,
+            rate.batch_size,
+            rate.threads,
+            rate.gradient_steps_per_s,
+            rate.gflop_per_step,
+            rate.achieved_gflop_per_s,
+            100.0 * rate.fraction_of_matmul_peak,
+            rate.matmul_gflop_per_s,
+            r.gradient_steps_in_study,
+            r.learner_s_in_study,
         );
     }
     Ok(ExitCode::SUCCESS)

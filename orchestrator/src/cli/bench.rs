@@ -36,7 +36,10 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         let text = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
         let report: Value = serde_json::from_str(&text)
             .with_context(|| format!("{}: not a `blendlab bench --json` object", file.display()))?;
-        print!("{}", blendlab_core::bench_table::table(&report).with_context(|| format!("{}", file.display()))?);
+        print!(
+            "{}",
+            blendlab_orchestrator::bench::table::table(&report).with_context(|| format!("{}", file.display()))?
+        );
         return Ok(ExitCode::SUCCESS);
     }
     let exe = std::env::current_exe().context("finding this binary")?;
@@ -70,13 +73,13 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         "cpu": cpu_model(),
         "load_average_before": load_before,
         "load_average_after": load_average(),
-        "ratios": blendlab_core::bench_table::ratios(&benches),
+        "ratios": blendlab_orchestrator::bench::table::ratios(&benches),
         "benches": benches,
     });
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        print!("{}", blendlab_core::bench_table::table(&report)?);
+        print!("{}", blendlab_orchestrator::bench::table::table(&report)?);
     }
     Ok(ExitCode::SUCCESS)
 }

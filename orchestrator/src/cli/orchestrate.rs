@@ -9,10 +9,10 @@ use std::sync::atomic::AtomicBool;
 use anyhow::{Context as _, bail};
 use clap::{Args, Subcommand};
 
-use blendlab_core::cross_subject::run_job;
+use blendlab_core::findings::cross_subject::run_job;
 use blendlab_core::study::{CrossSubjectJob, CrossSubjectKind, Study};
 use blendlab_core::study_dir::StudyDir;
-use blendlab_core::study_state::{SessionStatus, StudyState};
+use blendlab_core::study_dir::state::{SessionStatus, StudyState};
 use blendlab_orchestrator::net;
 use blendlab_orchestrator::scheduler::{Progress, run_orchestrator};
 
@@ -141,7 +141,7 @@ fn connect(args: &OrchestratorArgs, study: &Study) -> anyhow::Result<zenoh::Sess
         &study.file.deployment,
         &mut config,
         study.id(),
-        &blendlab_core::access::station_scopes(study),
+        &blendlab_core::study::access::station_scopes(study),
     )?;
     zenoh::Wait::wait(zenoh::open(config))
         .map_err(|e| anyhow::anyhow!("opening a router on {}: {e}", args.listen.join(", ")))
@@ -167,7 +167,7 @@ pub async fn orchestrator(args: OrchestratorArgs) -> anyhow::Result<ExitCode> {
             }
             Progress::Stage { subject, stage } => say(format!("{subject}: stage {} recorded", stage + 1)),
             Progress::Ended { subject, session, outcome, reason } => {
-                if matches!(outcome, blendlab_core::study_state::AttemptOutcome::Done) {
+                if matches!(outcome, blendlab_core::study_dir::state::AttemptOutcome::Done) {
                     bar.inc(1);
                 }
                 say(format!(
@@ -305,10 +305,10 @@ pub fn eval(command: EvalCommand) -> anyhow::Result<ExitCode> {
 pub fn replay(command: ReplayCommand) -> anyhow::Result<ExitCode> {
     let ReplayCommand::Counterfactual(args) = command;
     let dir = StudyDir::new(&args.study);
-    let policy = blendlab_core::counterfactual::load_policy(&args.policy).map_err(anyhow::Error::msg)?;
+    let policy = blendlab_core::findings::counterfactual::load_policy(&args.policy).map_err(anyhow::Error::msg)?;
     let spinner = super::spinner(!args.json && args.rerun, "re-flying the session under the new policy");
-    let report =
-        blendlab_core::counterfactual::replay(&dir, &args.session, &policy, args.rerun).map_err(anyhow::Error::msg)?;
+    let report = blendlab_core::findings::counterfactual::replay(&dir, &args.session, &policy, args.rerun)
+        .map_err(anyhow::Error::msg)?;
     spinner.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string(&report)?);

@@ -10,8 +10,8 @@ use std::time::Duration;
 use anyhow::{Context as _, bail};
 use clap::Args;
 
-use blendlab_core::access::station_scopes;
 use blendlab_core::study::Study;
+use blendlab_core::study::access::station_scopes;
 use blendlab_orchestrator::jobs::run::run_stations_durable;
 use blendlab_orchestrator::learner::service::{LearnerOptions, run_learner};
 use blendlab_orchestrator::net;

@@ -7,7 +7,7 @@ use std::time::Duration;
 use anyhow::Context as _;
 use clap::{Args, Subcommand};
 
-use blendlab_core::results::StudyResults;
+use blendlab_core::run::results::StudyResults;
 use blendlab_core::study::Study;
 use blendlab_orchestrator::jobs::run::{InProcessOptions, run_in_process};
 
@@ -133,7 +133,7 @@ pub struct StudySweepArgs {
     /// `protocol.decisions_per_trial=60,120`, `subjects.0.profile=smiler,stoic`); several give
     /// the grid of every combination, the first varying slowest.
     #[arg(long = "set", value_name = "KEY=V1,V2,...", required = true)]
-    set: Vec<blendlab_core::sweep::Axis>,
+    set: Vec<blendlab_core::design::sweep::Axis>,
     /// Run the variants' seed jobs on the station workers of this router (`station --worker ID
     /// --study FILE`), as many at once as there are workers; the numbers are the same as here.
     #[arg(long, value_name = "ENDPOINT")]
@@ -385,13 +385,13 @@ fn run_into(
 
 /// results.json, the resolved study.toml and the report of a run into `out`; the report's path.
 fn write_run(study: &Study, out: &std::path::Path, results: &StudyResults) -> anyhow::Result<PathBuf> {
-    blendlab_core::report::write_run(out, study, results)
+    blendlab_core::findings::report::write_run(out, study, results)
         .map_err(|e| anyhow::anyhow!("writing into {}: {e}", out.display()))
 }
 
 /// `study sweep`: every variant checked before any runs, then each run as `study run` runs it.
 fn sweep(args: &StudySweepArgs) -> anyhow::Result<ExitCode> {
-    use blendlab_core::sweep::{SweepReport, grid, summarise, variant_study, write_sweep};
+    use blendlab_core::design::sweep::{SweepReport, grid, summarise, variant_study, write_sweep};
     let text = std::fs::read_to_string(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
     let source = args.file.display().to_string();
     let variants = grid(&args.set);
@@ -412,10 +412,10 @@ fn sweep(args: &StudySweepArgs) -> anyhow::Result<ExitCode> {
             rows.push(summarise(variant, study, &results, Some(t.elapsed().as_secs_f64()), &dir));
         }
     } else {
-        use blendlab_core::job_pool::JobPool;
-        let planned = blendlab_core::sweep::pool_jobs(&variants, &studies)?;
+        use blendlab_core::run::job_pool::JobPool;
+        let planned = blendlab_core::design::sweep::pool_jobs(&variants, &studies)?;
         let session = super::parts::client(&args.connect, &studies[0], args.credentials.as_deref())?;
-        let keys = blendlab_core::protocol::StudyKeys::new(&id)?;
+        let keys = blendlab_core::wire::protocol::StudyKeys::new(&id)?;
         let mut pool = JobPool::new(planned.clone());
         bar.set_length(planned.len() as u64);
         let o = &studies[0].file.orchestrator;
@@ -429,7 +429,7 @@ fn sweep(args: &StudySweepArgs) -> anyhow::Result<ExitCode> {
         let _ = zenoh::Wait::wait(session.close());
         let (sessions, records) = pool.finish().context("the pool ended with jobs missing")?;
         for (variant, study) in variants.iter().zip(&studies) {
-            let mut results = blendlab_core::sweep::variant_results(study, variant, &planned, &sessions)
+            let mut results = blendlab_core::design::sweep::variant_results(study, variant, &planned, &sessions)
                 .map_err(anyhow::Error::msg)?;
             let dir = out.join(variant.dir_name());
             results.out_dir = Some(dir.display().to_string());
@@ -449,12 +449,12 @@ fn sweep(args: &StudySweepArgs) -> anyhow::Result<ExitCode> {
     };
     let path =
         write_sweep(&out, &report).map_err(|e| anyhow::anyhow!("writing the sweep into {}: {e}", out.display()))?;
-    print_page(args.output.json, &report, &blendlab_core::sweep::sweep_markdown(&report), &path, "sweep")
+    print_page(args.output.json, &report, &blendlab_core::design::sweep::sweep_markdown(&report), &path, "sweep")
 }
 
 /// `study power`: the pool flown once as `study run` flies it, then resampled.
 fn power(args: &StudyPowerArgs) -> anyhow::Result<ExitCode> {
-    use blendlab_core::power::{
+    use blendlab_core::design::power::{
         PowerReport, PowerSettings, TEST, analyse, pool_study, smallest_for_80_percent, write_power,
     };
     let settings = PowerSettings { subjects: args.subjects.clone(), alpha: args.alpha, studies: args.studies };
@@ -485,7 +485,7 @@ fn power(args: &StudyPowerArgs) -> anyhow::Result<ExitCode> {
     };
     let path =
         write_power(&out, &report).map_err(|e| anyhow::anyhow!("writing the analysis into {}: {e}", out.display()))?;
-    print_page(args.output.json, &report, &blendlab_core::power::power_markdown(&report), &path, "power")
+    print_page(args.output.json, &report, &blendlab_core::design::power::power_markdown(&report), &path, "power")
 }
 
 pub fn print_results(results: &StudyResults, json: bool) -> anyhow::Result<()> {

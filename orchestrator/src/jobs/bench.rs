@@ -17,10 +17,10 @@ use super::run::RunError;
 use crate::learner::service::{LearnerOptions, run_learner};
 use crate::net;
 use crate::station::emotion_slot::EmotionSlot;
-use blendlab_core::latency::{LatencyStats, summarise};
-use blendlab_core::protocol::{self, EmotionBody, Envelope, StudyKeys};
 use blendlab_core::study::Study;
-use blendlab_core::time::unix_now_s;
+use blendlab_core::wire::latency::{LatencyStats, summarise};
+use blendlab_core::wire::protocol::{self, EmotionBody, Envelope, StudyKeys};
+use blendlab_core::wire::time::unix_now_s;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct LoopLatency {
@@ -123,14 +123,14 @@ pub fn run(samples: usize, decisions: u32, hidden: &[i64], durable_outbox: bool)
     for session in [perception, station, learner_session, router] {
         let _ = session.close().wait();
     }
-    let merge = |pick: &dyn Fn(&blendlab_core::record::SessionResult) -> &LatencyStats| -> LatencyStats {
+    let merge = |pick: &dyn Fn(&blendlab_core::wire::record::SessionResult) -> &LatencyStats| -> LatencyStats {
         // Sessions report summaries; the bench keeps the worse of the two stations.
         sessions.iter().map(pick).max_by(|a, b| a.p99_ms.total_cmp(&b.p99_ms)).cloned().unwrap_or_default()
     };
     let frame_bytes = {
-        let agent = blendlab_core::agent::AgentLearner::new(
+        let agent = blendlab_core::run::agent::AgentLearner::new(
             "b1",
-            blendlab_core::agent::AgentSettings::from_study(&study, "b1"),
+            blendlab_core::run::agent::AgentSettings::from_study(&study, "b1"),
             tch::Device::Cpu,
         )
         .map_err(|e| RunError::Thread(e.to_string()))?;

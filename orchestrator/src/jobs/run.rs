@@ -15,18 +15,18 @@ use crate::net;
 use crate::station::link::{ZenohStationLink, open_outbox};
 use crate::telemetry::Metrics;
 use crate::telemetry::viz::VizBridge;
-use blendlab_core::record::SessionResult;
-use blendlab_core::results::StudyResults;
+use blendlab_core::run::results::StudyResults;
+use blendlab_core::run::session::run_session;
 use blendlab_core::run::{SeedRun, StudyRunError, run_study, session_id};
-use blendlab_core::session::run_session;
 use blendlab_core::study::{Pace, ResolvedSubject, Study};
+use blendlab_core::wire::record::SessionResult;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
     #[error("{0}")]
     Net(#[from] net::NetError),
     #[error("{0}")]
-    Station(#[from] blendlab_core::session::StationError),
+    Station(#[from] blendlab_core::run::session::StationError),
     #[error("{0}")]
     Learner(#[from] crate::learner::service::LearnerError),
     #[error("{0}")]
@@ -123,7 +123,7 @@ pub fn run_stations_staggered(
                     std::thread::sleep(start_offset(subject));
                     let result = run_session(study, subject, &autopilot, &mut link);
                     if let Err(e) = &result {
-                        blendlab_core::session::end_failed_session(&mut link, study, subject, e);
+                        blendlab_core::run::session::end_failed_session(&mut link, study, subject, e);
                     }
                     let result = result?;
                     progress(&result);
@@ -195,6 +195,7 @@ pub fn run_in_process(
         |run: SeedRun<'_>, seeded: &Study| run_one_seed(seeded, &seed_options(run, seeded.file.learner.seed), progress);
     let (mut results, mut learners) = run_study(study, options.threads, &run_seed)?;
     results.wall_s = started.elapsed().as_secs_f64();
+    results.provenance = Some(blendlab_core::run::results::RunProvenance::of(study));
     let learner = learners.swap_remove(0);
     results.learner = serde_json::to_value(&learner.counts).unwrap_or_default();
     Ok((results, learner))

@@ -14,8 +14,8 @@ use zenoh::Wait as _;
 
 use super::bench::{client, loopback_router};
 use super::run::{RunError, run_stations_staggered};
+use crate::bench::cpu::{CpuSampler, process_cpu_s};
 use crate::learner::service::{LearnerOptions, run_learner};
-use blendlab_core::cpu::{CpuSampler, process_cpu_s};
 use blendlab_core::study::{ResolvedSubject, Study};
 use blendlab_core::subjects::builtin_profiles;
 
@@ -161,8 +161,9 @@ pub fn run(stations: usize, settings: &ScaleSettings) -> Result<ScaleRow, RunErr
 
     let sent: u64 = sessions.iter().map(|s| s.decisions).sum();
     let ingested: u64 = report.agents.iter().map(|a| a.transitions_ingested).sum();
-    let worst =
-        |pick: &dyn Fn(&blendlab_core::record::SessionResult) -> f64| sessions.iter().map(pick).fold(0.0_f64, f64::max);
+    let worst = |pick: &dyn Fn(&blendlab_core::wire::record::SessionResult) -> f64| {
+        sessions.iter().map(pick).fold(0.0_f64, f64::max)
+    };
     // Sessions report summaries: the p99 over deliveries is bounded by the worst station's.
     Ok(ScaleRow {
         stations,

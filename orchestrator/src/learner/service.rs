@@ -14,17 +14,17 @@ use zenoh::Wait as _;
 use zenoh::qos::CongestionControl;
 
 use crate::telemetry::Metrics;
-use blendlab_core::agent::{AgentError, AgentForgot, AgentLearner, AgentSettings};
-use blendlab_core::end_watch::EndWatch;
-use blendlab_core::latency::{LatencyStats, summarise};
-use blendlab_core::time::unix_now_s;
+use blendlab_core::run::agent::{AgentError, AgentForgot, AgentLearner, AgentSettings};
+use blendlab_core::run::end_watch::EndWatch;
+use blendlab_core::wire::latency::{LatencyStats, summarise};
+use blendlab_core::wire::time::unix_now_s;
 
 const MAX_LATENCY_SAMPLES: usize = 1_000_000;
-use blendlab_core::protocol::{
+use blendlab_core::study::{Study, Timing};
+use blendlab_core::wire::protocol::{
     self, AckBody, ControlBody, Envelope, LearnerStatusBody, RegisterBody, StationStatusBody, StudyKeys,
     TransitionBody, WireError, limits,
 };
-use blendlab_core::study::{Study, Timing};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LearnerError {
@@ -176,7 +176,7 @@ impl Worker {
         self.session
             .put(&key, frame.clone())
             .congestion_control(CongestionControl::Block)
-            .priority(crate::net::priority(blendlab_core::keyspace::Stream::Policy))
+            .priority(crate::net::priority(blendlab_core::wire::keyspace::Stream::Policy))
             .wait()
             .map_err(|e| LearnerError::Zenoh(format!("put on {key}: {e}")))?;
         if let Ok(mut frames) = self.shared.frames.lock() {
@@ -191,7 +191,7 @@ impl Worker {
         let _ = self
             .session
             .put(&key, serde_json::to_vec(&status).unwrap_or_default())
-            .priority(crate::net::priority(blendlab_core::keyspace::Stream::LearnerStatus))
+            .priority(crate::net::priority(blendlab_core::wire::keyspace::Stream::LearnerStatus))
             .wait();
         if self.agent.finished()
             && let Ok(mut finished) = self.shared.finished.lock()
@@ -246,7 +246,7 @@ impl Worker {
             let put = self
                 .session
                 .put(&key, serde_json::to_vec(&ack).unwrap_or_default())
-                .priority(crate::net::priority(blendlab_core::keyspace::Stream::Ack));
+                .priority(crate::net::priority(blendlab_core::wire::keyspace::Stream::Ack));
             if put.wait().is_ok() {
                 self.acked.insert(stream, through);
             }
@@ -765,7 +765,7 @@ fn watch_stations_alive(
     let alive_keys = keys.clone();
     session
         .liveliness()
-        .declare_subscriber(keys.all(blendlab_core::keyspace::Stream::StationAlive))
+        .declare_subscriber(keys.all(blendlab_core::wire::keyspace::Stream::StationAlive))
         .history(true)
         .callback(move |sample| {
             let Some(station) = alive_keys.parse(sample.key_expr().as_str()).and_then(|k| k.id) else { return };

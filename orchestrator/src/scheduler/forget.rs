@@ -11,10 +11,10 @@ use zenoh::Wait as _;
 use zenoh::query::{ConsolidationMode, QueryTarget};
 
 use super::OrchestratorError;
-use blendlab_core::protocol::{self, ForgetReply, ForgetRequest, StudyKeys};
 use blendlab_core::study_dir::StudyDir;
-use blendlab_core::study_state::{ForgottenSubject, SessionState, SessionStatus, StudyState};
-use blendlab_core::time::unix_now_s;
+use blendlab_core::study_dir::state::{ForgottenSubject, SessionState, SessionStatus, StudyState};
+use blendlab_core::wire::protocol::{self, ForgetReply, ForgetRequest, StudyKeys};
+use blendlab_core::wire::time::unix_now_s;
 
 /// What one `forget` did.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -110,7 +110,7 @@ pub fn forget_subject(
     let report_rewritten = state.complete && dir.results().exists();
     if report_rewritten {
         let study = blendlab_core::study::Study::load(&dir.study_file()).map_err(|e| fail(e.to_string()))?;
-        blendlab_core::report::finish_study(&study, dir, &state).map_err(fail)?;
+        blendlab_core::findings::report::finish_study(&study, dir, &state).map_err(fail)?;
     }
     Ok(ForgetOutcome {
         report_rewritten,

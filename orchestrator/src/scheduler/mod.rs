@@ -3,7 +3,7 @@
 //! session whose station disappears (from its interrupted trial, per the study's policy), and
 //! persists everything in the study directory so that a restarted orchestrator resumes the
 //! study without losing or repeating a session. `state.rs` is what it persists, `recorder.rs`
-//! records every stream; at the end it writes the results and the report (`blendlab_core::report`).
+//! records every stream; at the end it writes the results and the report (`blendlab_core::findings::report`).
 
 pub mod forget;
 pub mod pool;
@@ -18,10 +18,12 @@ use std::time::{Duration, Instant};
 use blendlab_env::rng::Rng;
 use zenoh::Wait as _;
 
-use blendlab_core::protocol::{ControlBody, StudyKeys, WorkerCommand, WorkerState, limits};
 use blendlab_core::study::{SessionOrder, StationLossPolicy, Study};
-use blendlab_core::study_state::{Attempt, AttemptOutcome, SessionState, SessionStatus, StudyState, write_atomically};
-use blendlab_core::time::unix_now_s;
+use blendlab_core::study_dir::state::{
+    Attempt, AttemptOutcome, SessionState, SessionStatus, StudyState, write_atomically,
+};
+use blendlab_core::wire::protocol::{ControlBody, StudyKeys, WorkerCommand, WorkerState, limits};
+use blendlab_core::wire::time::unix_now_s;
 
 use blendlab_core::study_dir::{StudyDir, StudyDirError};
 
@@ -33,7 +35,7 @@ pub enum OrchestratorError {
     #[error("{0}")]
     Study(String),
     #[error(transparent)]
-    State(#[from] blendlab_core::study_state::StateError),
+    State(#[from] blendlab_core::study_dir::state::StateError),
     #[error("orchestrator: {0}")]
     Zenoh(String),
     #[error("{0}")]
@@ -88,7 +90,7 @@ pub fn open_state(study: &Study, dir: &StudyDir) -> Result<StudyState, Orchestra
     let sessions =
         order.iter().filter_map(|id| study.subject(id)).flat_map(|s| SessionState::planned(study, s)).collect();
     let state = StudyState {
-        format_version: blendlab_core::study_state::STATE_FORMAT_VERSION,
+        format_version: blendlab_core::study_dir::state::STATE_FORMAT_VERSION,
         study: study.id().into(),
         started_unix_s: unix_now_s(),
         orchestrator_starts: 1,
@@ -289,7 +291,7 @@ pub(crate) fn alive_workers(session: &zenoh::Session, keys: &StudyKeys) -> Resul
     while let Ok(reply) = replies.recv() {
         if let Ok(sample) = reply.result()
             && let Some(key) = keys.parse(sample.key_expr().as_str())
-            && key.stream == blendlab_core::keyspace::Stream::WorkerAlive
+            && key.stream == blendlab_core::wire::keyspace::Stream::WorkerAlive
             && let Some(id) = key.id
         {
             alive.insert(id.to_string());
@@ -361,7 +363,7 @@ pub fn run_orchestrator(
     }
     recorder.finish();
     if o.state.remaining() == 0 {
-        blendlab_core::report::finish_study(study, &o.dir, &o.state).map_err(OrchestratorError::Finish)?;
+        blendlab_core::findings::report::finish_study(study, &o.dir, &o.state).map_err(OrchestratorError::Finish)?;
         o.state.complete = true;
         o.save()?;
         if study.file.orchestrator.shutdown_learner_at_end
@@ -397,7 +399,7 @@ mod tests {
                     [[subjects]]\nid = \"b\"\nprofile = \"stoic\"\n";
         let study = Study::parse(text, "pins.toml", None).expect("study");
         let mut state = StudyState {
-            format_version: blendlab_core::study_state::STATE_FORMAT_VERSION,
+            format_version: blendlab_core::study_dir::state::STATE_FORMAT_VERSION,
             study: "pins".into(),
             started_unix_s: 0.0,
             orchestrator_starts: 1,

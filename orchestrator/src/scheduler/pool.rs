@@ -6,8 +6,8 @@
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
-use blendlab_core::job_pool::JobPool;
-use blendlab_core::protocol::{StudyKeys, WorkerCommand};
+use blendlab_core::run::job_pool::JobPool;
+use blendlab_core::wire::protocol::{StudyKeys, WorkerCommand};
 
 use super::{OrchestratorError, alive_workers, ask};
 

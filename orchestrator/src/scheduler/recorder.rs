@@ -19,8 +19,8 @@ use std::time::{Duration, Instant};
 
 use zenoh::Wait as _;
 
-use blendlab_core::keyspace::Stream;
-use blendlab_core::protocol::{self, StudyKeys, valid_id};
+use blendlab_core::wire::keyspace::Stream;
+use blendlab_core::wire::protocol::{self, StudyKeys, valid_id};
 
 /// Files open at once; a flood of made-up session ids cannot exhaust descriptors.
 const MAX_OPEN_FILES: usize = 512;
@@ -56,7 +56,7 @@ impl Recorder {
             .append(true)
             .open(&starts)
             .map_err(|e| format!("{}: {e}", starts.display()))?;
-        let _ = writeln!(log, "{}", serde_json::json!({"t_unix_s": blendlab_core::time::unix_now_s()}));
+        let _ = writeln!(log, "{}", serde_json::json!({"t_unix_s": blendlab_core::wire::time::unix_now_s()}));
         let (tx, rx) = sync_channel::<Message>(1 << 16);
         let dropped = Arc::new(AtomicU64::new(0));
         let subscriber = {
@@ -215,7 +215,7 @@ fn repair_torn_lines(dir: &Path) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use blendlab_core::recordings::read_lines;
+    use blendlab_core::study_dir::recordings::read_lines;
 
     #[test]
     fn messages_go_to_their_session_and_hostile_ids_nowhere() {

@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use crate::net::{self, NetError, zenoh_err};
-use blendlab_core::protocol::{self, SelfcheckEcho, SelfcheckPing};
+use blendlab_core::wire::protocol::{self, SelfcheckEcho, SelfcheckPing};
 use serde::Serialize;
 
 const WAIT: Duration = Duration::from_secs(10);

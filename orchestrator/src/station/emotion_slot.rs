@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use blendlab_perception::emotion::EMOTION_CLASSES;
 use zenoh::Wait as _;
 
-use blendlab_core::protocol::{self, EmotionBody, Envelope, StudyKeys, limits};
+use blendlab_core::wire::protocol::{self, EmotionBody, Envelope, StudyKeys, limits};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SlotSample {

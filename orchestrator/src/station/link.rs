@@ -17,14 +17,14 @@ use crate::clock::{ClockOffset, ClockSync};
 use crate::net;
 use crate::station::viewers::ViewerPublisher;
 use crate::telemetry::Metrics;
-use blendlab_core::keyspace::Stream as Wire;
-use blendlab_core::protocol::{
+use blendlab_core::run::session::{StationError, StationLink};
+use blendlab_core::study::{EmotionSource, ResolvedSubject, Study};
+use blendlab_core::wire::keyspace::Stream as Wire;
+use blendlab_core::wire::protocol::{
     self, DecisionBody, EmotionBody, Envelope, GameStateBody, PolicyHeader, StationStatusBody, StudyKeys,
     TransitionBody,
 };
-use blendlab_core::session::{StationError, StationLink};
-use blendlab_core::study::{EmotionSource, ResolvedSubject, Study};
-use blendlab_core::time::unix_now_s;
+use blendlab_core::wire::time::unix_now_s;
 
 type Frame = (PolicyHeader, Vec<u8>);
 
@@ -214,7 +214,7 @@ impl ZenohStationLink {
         } else {
             None
         };
-        let viewer = |stream: Stream, key: Result<String, blendlab_core::keyspace::KeyError>, reliable: bool| {
+        let viewer = |stream: Stream, key: Result<String, blendlab_core::wire::keyspace::KeyError>, reliable: bool| {
             let key = key.map_err(|e| fail(e.to_string()))?;
             ViewerPublisher::declare(session, key, stream.wire(), reliable).map_err(fail)
         };

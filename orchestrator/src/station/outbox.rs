@@ -29,7 +29,7 @@
 //! cut off when the directory is opened again; any other unreadable line is an error naming
 //! the file and line, never skipped.
 
-use blendlab_core::keyspace::Stream;
+use blendlab_core::wire::keyspace::Stream;
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
 use std::io::Write as _;
@@ -43,7 +43,7 @@ use zenoh::Wait as _;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
-use blendlab_core::protocol::{self, StudyKeys, valid_id};
+use blendlab_core::wire::protocol::{self, StudyKeys, valid_id};
 
 #[derive(Debug, thiserror::Error)]
 pub enum OutboxError {

@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use zenoh::Wait as _;
 use zenoh::qos::CongestionControl;
 
-use blendlab_core::keyspace::Stream;
+use blendlab_core::wire::keyspace::Stream;
 
 use crate::net;
 

@@ -12,10 +12,10 @@ use zenoh::Wait as _;
 
 use super::link::{ZenohStationLink, open_outbox};
 use crate::telemetry::Metrics;
-use blendlab_core::protocol::{self, StudyKeys, WorkerCommand, WorkerState, limits, valid_id};
-use blendlab_core::session::{FrontEnd, Headless, StationError, run_session_with};
+use blendlab_core::run::session::{FrontEnd, Headless, StationError, run_session_with};
+use blendlab_core::run::worker::{Assignment, answer_command, idle};
 use blendlab_core::study::Study;
-use blendlab_core::worker::{Assignment, answer_command, idle};
+use blendlab_core::wire::protocol::{self, StudyKeys, WorkerCommand, WorkerState, limits, valid_id};
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
@@ -226,7 +226,7 @@ impl Flight<'_> {
         subject: &blendlab_core::study::ResolvedSubject,
         session_id: &str,
         first_stage: u32,
-    ) -> Result<blendlab_core::record::SessionResult, StationError> {
+    ) -> Result<blendlab_core::wire::record::SessionResult, StationError> {
         let flown = match &self.human {
             Some(_) => super::human::HumanWorker::study(study),
             None => study.clone(),
@@ -247,7 +247,7 @@ impl Flight<'_> {
             Some(p) => p,
             None => &mut headless,
         };
-        let mut record_stage = |stage: &blendlab_core::record::StageRecord| {
+        let mut record_stage = |stage: &blendlab_core::wire::record::StageRecord| {
             if let Ok(mut state) = self.shared.state.lock() {
                 state.stages.push(stage.clone());
             }
@@ -266,7 +266,7 @@ impl Flight<'_> {
             ));
         }
         if let Err(e) = &result {
-            blendlab_core::session::end_failed_session(&mut link, &flown, subject, e);
+            blendlab_core::run::session::end_failed_session(&mut link, &flown, subject, e);
         }
         result
     }

@@ -25,12 +25,12 @@ use std::sync::mpsc::{Receiver, sync_channel};
 
 use zenoh::Wait as _;
 
-use blendlab_core::keyspace::Stream;
-use blendlab_core::protocol::{
+use blendlab_core::study::Study;
+use blendlab_core::wire::keyspace::Stream;
+use blendlab_core::wire::protocol::{
     self, DecisionBody, EmotionBody, Envelope, GameStateBody, LearnerStatusBody, StationStatusBody, StudyKeys,
     TransitionBody, limits,
 };
-use blendlab_core::study::Study;
 
 #[derive(Debug, thiserror::Error)]
 pub enum VizError {
@@ -336,7 +336,7 @@ impl Logger {
             return Ok(());
         }
         let Ok(l) = serde_json::from_slice::<LearnerStatusBody>(bytes) else { return Ok(()) };
-        let now = hlc_s.unwrap_or_else(blendlab_core::time::unix_now_s);
+        let now = hlc_s.unwrap_or_else(blendlab_core::wire::time::unix_now_s);
         self.rec.set_timestamp_secs_since_epoch("time", now);
         let root = format!("{study}/learner/{}", l.agent);
         for (name, value) in [
@@ -403,7 +403,7 @@ fn rgb([r, g, b]: [u8; 3]) -> rerun::Color {
 pub fn log_scene(
     rec: &rerun::RecordingStream,
     root: &str,
-    scene: &blendlab_core::protocol::SceneBody,
+    scene: &blendlab_core::wire::protocol::SceneBody,
     human: bool,
     disturbed: bool,
     fog_changed: bool,
@@ -472,7 +472,7 @@ const CHUNK_OF_PAD: usize = 5;
 
 /// The main engine's flame out of the hull's bottom, a side engine's out of its side, each as
 /// long as its throttle.
-fn flames(scene: &blendlab_core::protocol::SceneBody) -> Vec<Vec<[f32; 2]>> {
+fn flames(scene: &blendlab_core::wire::protocol::SceneBody) -> Vec<Vec<[f32; 2]>> {
     // The hull polygon is Gymnasium's LANDER_POLY: top-left, left, bottom-left, bottom-right, right, top-right.
     let h = &scene.hull;
     if h.len() != 6 {

@@ -12,7 +12,7 @@ use opencv::{imgcodecs, imgproc};
 use serde::{Deserialize, Serialize};
 
 use super::camera::FaceCrop;
-use blendlab_core::protocol::DecisionBody;
+use blendlab_core::wire::protocol::DecisionBody;
 
 #[derive(Debug, thiserror::Error)]
 pub enum FaceRecordError {
@@ -54,7 +54,7 @@ pub fn subject_dir(root: &Path, subject: &str) -> PathBuf {
 /// Deletes every face record of `subject` under `root`; how many files went.
 pub fn forget(root: &Path, subject: &str) -> Result<u64, FaceRecordError> {
     let dir = subject_dir(root, subject);
-    if !blendlab_core::protocol::valid_id(subject) || !dir.exists() {
+    if !blendlab_core::wire::protocol::valid_id(subject) || !dir.exists() {
         return Ok(0);
     }
     let mut files = 0;

@@ -23,10 +23,10 @@ use serde::Serialize;
 use self::camera::{CameraThread, PerceiverFactory};
 use self::face_record::FaceRecorder;
 use self::window::{GameWindow, Hud, Screen, ScreenshotPlan, WindowStats};
-use blendlab_core::protocol::DecisionBody;
-use blendlab_core::session::{FrontEnd, StationError, StepView};
+use blendlab_core::run::session::{FrontEnd, StationError, StepView};
 use blendlab_core::subjects::keyboard::{KeyboardPilot, Keys};
 use blendlab_core::subjects::trial::{BlendingTrial, Operator};
+use blendlab_core::wire::protocol::DecisionBody;
 
 /// How a human station (or `play`) runs. Defaults: `blendlab station --help`.
 #[derive(Debug, Clone)]
@@ -59,7 +59,7 @@ pub struct FrameTimes {
 
 impl FrameTimes {
     pub fn of(samples_ms: &[f64]) -> Self {
-        use blendlab_core::latency::{nearest_rank, sorted_finite};
+        use blendlab_core::wire::latency::{nearest_rank, sorted_finite};
         let sorted = sorted_finite(samples_ms);
         if sorted.is_empty() {
             return Self::default();
@@ -342,7 +342,7 @@ impl FrontEnd for HumanFrontEnd {
         }
         let face = self.camera.as_ref().and_then(CameraThread::newest_face);
         if let Some(recorder) = &mut self.recorder
-            && let Err(e) = recorder.record(decision, disturbed, face.as_ref(), blendlab_core::time::unix_now_s())
+            && let Err(e) = recorder.record(decision, disturbed, face.as_ref(), blendlab_core::wire::time::unix_now_s())
         {
             tracing::warn!("{e}");
         }
@@ -404,7 +404,7 @@ pub fn play(
     let steps = (options.duration_s * options.steps_per_s).round() as u64;
     let outcome = (|| {
         front.before_trial("training", 0, 0)?;
-        let mut pacer = blendlab_core::session::Pacer::real_time(options.steps_per_s);
+        let mut pacer = blendlab_core::run::session::Pacer::real_time(options.steps_per_s);
         for _ in 0..steps {
             let step = trial.step(false, &autopilot).map_err(|e| fail(e.to_string()))?;
             let view = StepView {
@@ -441,7 +441,7 @@ pub fn run_human_session(
     perceiver: PerceiverFactory,
     outbox_dir: Option<PathBuf>,
     metrics: Option<Arc<crate::telemetry::Metrics>>,
-) -> Result<(blendlab_core::record::SessionResult, HumanReport), StationError> {
+) -> Result<(blendlab_core::wire::record::SessionResult, HumanReport), StationError> {
     let fail = |m: String| StationError::Link { station: subject.station.clone(), message: m };
     if options.source.is_none() {
         return Err(fail("a human station needs a camera (--source camera:N, video:FILE or images:DIR)".into()));
@@ -455,10 +455,17 @@ pub fn run_human_session(
     let mut front = session_front_end(session, &study, subject, session_id, options, perceiver)?;
     let _forget = serve_forget(session, &study, &subject.station, face_root, front.recording_stopped.clone())
         .map_err(|e| fail(e.to_string()))?;
-    let result =
-        blendlab_core::session::run_session_with(&study, subject, &autopilot, &mut link, 0, &mut |_| {}, &mut front);
+    let result = blendlab_core::run::session::run_session_with(
+        &study,
+        subject,
+        &autopilot,
+        &mut link,
+        0,
+        &mut |_| {},
+        &mut front,
+    );
     if let Err(e) = &result {
-        blendlab_core::session::end_failed_session(&mut link, &study, subject, e);
+        blendlab_core::run::session::end_failed_session(&mut link, &study, subject, e);
     }
     let report = front.finish();
     result.map(|r| (r, report))
@@ -474,25 +481,25 @@ fn serve_forget(
     recording_stopped: Arc<std::sync::atomic::AtomicBool>,
 ) -> Result<zenoh::query::Queryable<()>, zenoh::Error> {
     use zenoh::Wait as _;
-    let keys = blendlab_core::protocol::StudyKeys::new(study.id()).map_err(|e| e.to_string())?;
+    let keys = blendlab_core::wire::protocol::StudyKeys::new(study.id()).map_err(|e| e.to_string())?;
     let (study_id, machine) = (study.id().to_string(), format!("station/{station}"));
     session
         .declare_queryable(keys.forget())
         .callback(move |query| {
             let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-            let answer = blendlab_core::protocol::ForgetRequest::decode(&study_id, &bytes).and_then(|request| {
+            let answer = blendlab_core::wire::protocol::ForgetRequest::decode(&study_id, &bytes).and_then(|request| {
                 recording_stopped.store(true, Ordering::Relaxed);
                 let files = match &face_root {
                     Some(root) => face_record::forget(root, &request.subject).map_err(|e| e.to_string())?,
                     None => 0,
                 };
-                Ok(blendlab_core::protocol::ForgetReply {
-                    protocol_version: blendlab_core::protocol::PROTOCOL_VERSION,
+                Ok(blendlab_core::wire::protocol::ForgetReply {
+                    protocol_version: blendlab_core::wire::protocol::PROTOCOL_VERSION,
                     study: study_id.clone(),
                     machine: machine.clone(),
                     subject: request.subject,
                     files_removed: files,
-                    ..blendlab_core::protocol::ForgetReply::default()
+                    ..blendlab_core::wire::protocol::ForgetReply::default()
                 })
             });
             let _ = match answer {

@@ -15,8 +15,8 @@ use std::sync::OnceLock;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::cross_subject::JobReport;
-use crate::results::{StudyResults, SubjectResult};
+use crate::findings::cross_subject::JobReport;
+use crate::run::results::{StudyResults, SubjectResult};
 use crate::subjects::baselines::Estimate;
 
 /// Where Debian's `fonts-dejavu-core` puts the face the plots are lettered in.
@@ -476,10 +476,10 @@ fn draw_scale<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>) -> Result<(), S
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cross_subject::Cell;
+    use crate::findings::cross_subject::Cell;
 
     fn demo_results() -> StudyResults {
-        let text = include_str!("../tests/fixtures/demo-results-two-subjects.json");
+        let text = include_str!("../../tests/fixtures/demo-results-two-subjects.json");
         serde_json::from_str(text).expect("a demo's results.json")
     }
 

@@ -13,8 +13,8 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::plots::Plot;
-use crate::results::{StudyResults, SubjectResult};
+use crate::findings::plots::Plot;
+use crate::run::results::{StudyResults, SubjectResult};
 use crate::stats::{Estimate, Over};
 use crate::study::{Study, StudyError};
 
@@ -195,7 +195,7 @@ pub fn variant_study(
 
 /// Every seed job of every variant, for the workers (`study sweep --connect`): the variants must
 /// keep the file's study id (the workers' key space) and fit a worker command.
-pub fn pool_jobs(variants: &[Variant], studies: &[Study]) -> Result<Vec<crate::job_pool::PoolJob>, SweepError> {
+pub fn pool_jobs(variants: &[Variant], studies: &[Study]) -> Result<Vec<crate::run::job_pool::PoolJob>, SweepError> {
     let mut jobs = Vec::new();
     let id = studies.first().map(|s| s.id().to_string()).unwrap_or_default();
     for (variant, study) in variants.iter().zip(studies) {
@@ -207,16 +207,16 @@ pub fn pool_jobs(variants: &[Variant], studies: &[Study]) -> Result<Vec<crate::j
             )));
         }
         let toml = study.resolved_toml();
-        if toml.len() > crate::protocol::limits::COMMAND - 512 {
+        if toml.len() > crate::wire::protocol::limits::COMMAND - 512 {
             return Err(fail(format!(
                 "a resolved study file of {} bytes is too long for a worker command",
                 toml.len()
             )));
         }
         let learners: Vec<Option<String>> = crate::run::learner_studies(study).into_iter().map(|(l, _)| l).collect();
-        for run in crate::protocol::SeedJob::all(study) {
+        for run in crate::wire::protocol::SeedJob::all(study) {
             let l = learners.iter().position(|x| *x == run.learner).unwrap_or(0);
-            jobs.push(crate::job_pool::PoolJob {
+            jobs.push(crate::run::job_pool::PoolJob {
                 id: format!("v{:02}-l{l}-s{}", variant.index, run.seed),
                 variant: variant.index,
                 study_toml: toml.clone(),
@@ -233,11 +233,11 @@ pub fn pool_jobs(variants: &[Variant], studies: &[Study]) -> Result<Vec<crate::j
 pub fn variant_results(
     study: &Study,
     variant: &Variant,
-    jobs: &[crate::job_pool::PoolJob],
-    sessions: &[Vec<crate::record::SessionResult>],
+    jobs: &[crate::run::job_pool::PoolJob],
+    sessions: &[Vec<crate::wire::record::SessionResult>],
 ) -> Result<StudyResults, String> {
     let baselines = crate::run::study_baselines(study).map_err(|e| e.to_string())?;
-    let by_learner: Vec<Vec<Vec<crate::record::SessionResult>>> = crate::run::learner_studies(study)
+    let by_learner: Vec<Vec<Vec<crate::wire::record::SessionResult>>> = crate::run::learner_studies(study)
         .into_iter()
         .map(|(learner, s)| {
             s.learner_seeds()
@@ -302,7 +302,7 @@ pub struct SweepReport {
     /// With `--connect`: every seed job, the workers it was given to and the one whose results
     /// were taken (each job once).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub jobs: Vec<crate::job_pool::JobRecord>,
+    pub jobs: Vec<crate::run::job_pool::JobRecord>,
 }
 
 /// A scored subject's normalised score on a resample of seeds and trials: its mean gain over
@@ -330,7 +330,7 @@ pub fn separable_median(results: &StudyResults, seed: u64) -> Option<MedianInter
     if n_seeds == 0 || n_trials == 0 {
         return None;
     }
-    let median = crate::results::median(&scored.iter().filter_map(|s| s.normalised_score).collect::<Vec<_>>());
+    let median = crate::run::results::median(&scored.iter().filter_map(|s| s.normalised_score).collect::<Vec<_>>());
     let mut rng = Rng::derived(seed, BOOTSTRAP_STREAM);
     let mut medians = Vec::with_capacity(BOOTSTRAP_RESAMPLES);
     for _ in 0..BOOTSTRAP_RESAMPLES {
@@ -338,7 +338,7 @@ pub fn separable_median(results: &StudyResults, seed: u64) -> Option<MedianInter
         let trials: Vec<usize> = (0..n_trials).map(|_| rng.integers(0, n_trials as i64) as usize).collect();
         let scores: Vec<f64> = scored.iter().filter_map(|s| resampled_score(s, &seeds, &trials)).collect();
         if !scores.is_empty() {
-            medians.push(crate::results::median(&scores));
+            medians.push(crate::run::results::median(&scores));
         }
     }
     medians.sort_by(f64::total_cmp);
@@ -469,14 +469,14 @@ impl Plot for SweepPlot<'_> {
             .draw()
             .map_err(|e| e.to_string())?;
         let marks = points.iter().map(|(i, m)| (*i as f64 + 1.0, m.median, m.low, m.high));
-        crate::plots::interval_marks(&mut chart, marks, 0.0, (0.5, n as f64 + 0.5))
+        crate::findings::plots::interval_marks(&mut chart, marks, 0.0, (0.5, n as f64 + 0.5))
     }
 }
 
 /// Writes `sweep.json`, `sweep.md`, `sweep.html` (its plot inline) and `plots/sweep.{svg,png}`
 /// into `dir`; returns the markdown's path.
 pub fn write_sweep(dir: &Path, report: &SweepReport) -> Result<PathBuf, String> {
-    crate::report::write_page(
+    crate::findings::report::write_page(
         dir,
         "sweep",
         &format!("sweep of {}", report.study),

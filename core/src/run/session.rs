@@ -12,13 +12,15 @@ use blendlab_env::Outcome;
 use blendlab_env::rng::Rng;
 use blendlab_perception::synthetic_face::FaceSample;
 
-use crate::latency::{LatencyStats, summarise};
-use crate::protocol::{ACT_DIM, DecisionBody, GameStateBody, OBS_DIM, PolicyHeader, StationStatusBody, TransitionBody};
-use crate::record::{SessionResult, StageRecord, push_stage};
 use crate::study::{EmotionSource, Pace, ResolvedSubject, Study, Timing, TrainingSessions};
 use crate::subjects::baselines::trial_seed;
 use crate::subjects::trial::BlendingTrial;
-use crate::time::unix_now_s;
+use crate::wire::latency::{LatencyStats, summarise};
+use crate::wire::protocol::{
+    ACT_DIM, DecisionBody, GameStateBody, OBS_DIM, PolicyHeader, StationStatusBody, TransitionBody,
+};
+use crate::wire::record::{SessionResult, StageRecord, push_stage};
+use crate::wire::time::unix_now_s;
 
 /// Random streams of a session, apart from the trials' own.
 const ACTION_STREAM: u64 = 0xAC7;

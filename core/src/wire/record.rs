@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::latency::LatencyStats;
+use crate::wire::latency::LatencyStats;
 
 /// What a finished session reports.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]

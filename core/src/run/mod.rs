@@ -2,19 +2,34 @@
 //! evaluation trials, one run per learner seed (seeds and each subject's baselines `threads`
 //! jobs at a time; each seed's numbers depend on the seeds alone), and the results merged over
 //! the seeds. The transport is the caller's:
-//! `blendlab study run` runs each seed over an in-process Zenoh session, [`crate::memory`] over
+//! `blendlab study run` runs each seed over an in-process Zenoh session, [`crate::run::memory`] over
 //! memory, and the two give the same numbers.
+//!
+//! Its parts: a station's session behind its link and front-end traits (`session`), a learner's
+//! agent (`agent`) and the directory its checkpoint is swapped into whole (`durable`), the study
+//! without a network (`memory`), the results it merges over seeds and scores against the
+//! baselines (`results`), a station worker's command rules (`worker`), a sweep's jobs on the
+//! workers (`job_pool`) and what a learner has heard of each session's end (`end_watch`).
+
+pub mod agent;
+pub mod durable;
+pub mod end_watch;
+pub mod job_pool;
+pub mod memory;
+pub mod results;
+pub mod session;
+pub mod worker;
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use blendlab_agents::autopilot::builtin_policy;
 use blendlab_perception::separability::face_separability;
 
-use crate::protocol::SeedJob;
-use crate::record::SessionResult;
-use crate::results::{StudyResults, merge_seeds};
+use crate::run::results::{StudyResults, merge_seeds};
 use crate::study::{ResolvedSubject, Study};
 use crate::subjects::baselines::{ProfileBaselines, TrialSettings, profile_baselines};
+use crate::wire::protocol::SeedJob;
+use crate::wire::record::SessionResult;
 
 #[derive(Debug, thiserror::Error)]
 pub enum StudyRunError {
@@ -24,6 +39,8 @@ pub enum StudyRunError {
     Autopilot(String),
     #[error("{0}")]
     Thread(String),
+    #[error(transparent)]
+    Numerics(#[from] blendlab_agents::numerics::NumericsError),
 }
 
 /// When each station starts flying after its link is open: all at once when `aligned`, else
@@ -239,6 +256,6 @@ pub fn study_results(
         .collect();
     let timing = format!("{:?}", study.file.study.timing).to_lowercase();
     let mut results = StudyResults::new(study.id(), &timing, subjects);
-    results.learning_signal = Some(crate::results::LearningSignalProvenance::of(study));
+    results.learning_signal = Some(crate::run::results::LearningSignalProvenance::of(study));
     results
 }

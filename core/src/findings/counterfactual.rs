@@ -10,15 +10,15 @@ use blendlab_agents::sac::Sac;
 use blendlab_agents::snapshot::Policy;
 use serde::Serialize;
 
-use crate::protocol::{ACT_DIM, OBS_DIM};
-use crate::protocol::{Envelope, TransitionBody};
-use crate::recordings::read_lines;
 use crate::run::evaluation_settings;
-use crate::session::training_seed_block;
+use crate::run::session::training_seed_block;
 use crate::study::Study;
 use crate::study_dir::StudyDir;
+use crate::study_dir::recordings::read_lines;
 use crate::subjects::baselines::TrialSettings;
 use crate::subjects::policy_eval::evaluate_policy;
+use crate::wire::protocol::{ACT_DIM, OBS_DIM};
+use crate::wire::protocol::{Envelope, TransitionBody};
 
 /// Disagreements listed in a report; the counts cover all of them.
 const MAX_LISTED: usize = 1000;
@@ -118,7 +118,7 @@ fn rerun_session(
 ) -> Result<Rerun, String> {
     let s = study.subject(subject).ok_or_else(|| format!("no subject `{subject}` in {}", study.source))?;
     // The recorded session's own: with several learner seeds, its seed's session streams.
-    let recorded = crate::study_state::StudyState::load(&dir.state())
+    let recorded = crate::study_dir::state::StudyState::load(&dir.state())
         .ok()
         .flatten()
         .and_then(|state| state.sessions.into_iter().find(|x| x.attempts.iter().any(|a| a.session == session)));

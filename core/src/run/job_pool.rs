@@ -10,9 +10,9 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::protocol::SeedJob;
-use crate::protocol::{WorkerCommand, WorkerState};
-use crate::record::SessionResult;
+use crate::wire::protocol::SeedJob;
+use crate::wire::protocol::{WorkerCommand, WorkerState};
+use crate::wire::record::SessionResult;
 
 /// One seed job of one variant.
 #[derive(Debug, Clone)]
@@ -153,7 +153,7 @@ mod tests {
             session: Some(session.into()),
             state: state.into(),
             job_results: Some(vec![SessionResult::default(); results]),
-            ..crate::worker::idle("s", "w")
+            ..crate::run::worker::idle("s", "w")
         }
     }
 

@@ -16,16 +16,16 @@ use blendlab_agents::snapshot::Policy;
 use blendlab_env::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::AgentSettings;
-use crate::protocol::{ACT_DIM, OBS_DIM};
-use crate::protocol::{Envelope, TransitionBody};
-use crate::recordings::read_lines;
-use crate::results::{normalised, normalised_interval};
+use crate::run::agent::AgentSettings;
 use crate::run::evaluation_settings;
+use crate::run::results::{normalised, normalised_interval};
 use crate::stats::{Estimate, crossed};
 use crate::study::{CrossSubjectJob, CrossSubjectKind, Study};
+use crate::study_dir::recordings::read_lines;
 use crate::subjects::baselines::ProfileBaselines;
 use crate::subjects::policy_eval::evaluate_policy;
+use crate::wire::protocol::{ACT_DIM, OBS_DIM};
+use crate::wire::protocol::{Envelope, TransitionBody};
 
 const FOLD_STREAM: u64 = 0xF01D;
 

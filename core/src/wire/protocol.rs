@@ -1,12 +1,12 @@
 //! The wire protocol: every Zenoh key expression and message type blendlab puts on the network.
 //!
-//! The keys are spelled in [`crate::keyspace`] only (re-exported here for the messages' users);
+//! The keys are spelled in [`crate::wire::keyspace`] only (re-exported here for the messages' users);
 //! messages are versioned JSON (serde_json). A Python user of Zenoh reads our streams from the
 //! table in `ARCHITECTURE.md`, which a test checks against the key space.
 
 use serde::{Deserialize, Serialize};
 
-pub use crate::keyspace::{KeyError, ROOT, StudyKeys, limits, selfcheck, valid_id};
+pub use crate::wire::keyspace::{KeyError, ROOT, StudyKeys, limits, selfcheck, valid_id};
 
 /// Version of the message schemas below; bumped on any incompatible change.
 pub const PROTOCOL_VERSION: u32 = 1;
@@ -415,13 +415,13 @@ pub struct WorkerState {
     pub subject: Option<String>,
     /// Stages the session has finished so far (training trial and evaluation block).
     #[serde(default)]
-    pub stages: Vec<crate::record::StageRecord>,
+    pub stages: Vec<crate::wire::record::StageRecord>,
     /// On `done`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub result: Option<Box<crate::record::SessionResult>>,
+    pub result: Option<Box<crate::wire::record::SessionResult>>,
     /// On `done` of a `RunJob`: every subject's session, in the study's order.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub job_results: Option<Vec<crate::record::SessionResult>>,
+    pub job_results: Option<Vec<crate::wire::record::SessionResult>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }

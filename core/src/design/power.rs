@@ -17,8 +17,8 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::plots::Plot;
-use crate::results::{StudyResults, SubjectResult};
+use crate::findings::plots::Plot;
+use crate::run::results::{StudyResults, SubjectResult};
 use crate::study::{Study, StudyError};
 
 const POWER_STREAM: u64 = 0x90E5;
@@ -246,7 +246,7 @@ pub fn analyse(
                 low,
                 high,
                 studies: settings.studies,
-                median_mean_advantage: crate::results::median(&m),
+                median_mean_advantage: crate::run::results::median(&m),
             }
         })
         .collect();
@@ -321,13 +321,13 @@ impl Plot for PowerPlot<'_> {
         let line: Vec<(f64, f64)> = self.0.curve.iter().map(|p| (p.subjects as f64, p.power)).collect();
         chart.draw_series(LineSeries::new(line, colour.stroke_width(2))).map_err(|e| e.to_string())?;
         let marks = self.0.curve.iter().map(|p| (p.subjects as f64, p.power, p.low, p.high));
-        crate::plots::interval_marks(&mut chart, marks, 0.8, (0.0, largest * 1.05))
+        crate::findings::plots::interval_marks(&mut chart, marks, 0.8, (0.0, largest * 1.05))
     }
 }
 
 /// Writes `power.json`, `power.md`, `power.html` and `plots/power.{svg,png}` into `dir`.
 pub fn write_power(dir: &Path, report: &PowerReport) -> Result<PathBuf, String> {
-    crate::report::write_page(
+    crate::findings::report::write_page(
         dir,
         "power",
         &format!("power of {}", report.study),

@@ -1,4 +1,6 @@
-//! Study files: what a study runs, declared in TOML.
+//! Study files: what a study runs, declared in TOML. Its `[deployment]` section (`deployment`)
+//! and the access rules a deployment's roles get, derived from the key space (`access`), are
+//! its children.
 //!
 //! Every field has a default, documented here and only here (the `Default` impls below);
 //! `studies/paper.toml` spells all of them out for the paper's protocol, and `blendlab demo` runs
@@ -35,6 +37,9 @@
 //!              # worker (orchestrated: pin the sessions to this station worker; default: any)
 //! ```
 
+pub mod access;
+pub mod deployment;
+
 use std::path::{Path, PathBuf};
 
 use blendlab_agents::sac::ActionSpace;
@@ -45,12 +50,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::learning_signal::LearningSignal;
 use crate::learning_signal::potential::LanderPotential;
-use crate::protocol::valid_id;
 use crate::subjects::{SubjectProfile, builtin_profiles, load_profiles};
+use crate::wire::protocol::valid_id;
 
 pub const STUDY_FORMAT_VERSION: u32 = 1;
 /// The paper's protocol with the six built-in subjects: what `blendlab demo` runs.
-pub const PAPER_STUDY: &str = include_str!("../../studies/paper.toml");
+pub const PAPER_STUDY: &str = include_str!("../../../studies/paper.toml");
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -447,7 +452,7 @@ pub struct StudyFile {
     /// TLS, authentication and access control of the study's network (paths relative to the
     /// study file); absent: plain TCP, no authentication (one machine, or a trusted network).
     #[serde(default, skip_serializing_if = "is_default_deployment")]
-    pub deployment: crate::deployment::DeploymentSection,
+    pub deployment: crate::study::deployment::DeploymentSection,
     #[serde(default)]
     pub orchestrator: OrchestratorSection,
     pub subjects: Vec<SubjectEntry>,
@@ -455,8 +460,8 @@ pub struct StudyFile {
     pub cross_subject: Vec<CrossSubjectJob>,
 }
 
-fn is_default_deployment(d: &crate::deployment::DeploymentSection) -> bool {
-    *d == crate::deployment::DeploymentSection::default()
+fn is_default_deployment(d: &crate::study::deployment::DeploymentSection) -> bool {
+    *d == crate::study::deployment::DeploymentSection::default()
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -798,7 +803,7 @@ impl Locator<'_> {
 }
 
 /// The deployment's files are relative to the study file.
-fn resolve_deployment_paths(d: &mut crate::deployment::DeploymentSection, dir: &Path) {
+fn resolve_deployment_paths(d: &mut crate::study::deployment::DeploymentSection, dir: &Path) {
     for path in [
         &mut d.tls_root_ca_file,
         &mut d.tls_router_certificate_file,
@@ -1109,7 +1114,7 @@ mod tests {
         assert_eq!(names, ["a-seed4", "b-seed4", "a-seed7", "b-seed7"]);
         assert_eq!((agents[3].agent.as_str(), agents[3].seed), ("b", 7));
         assert_eq!(two.with_learner_seed(7).seeded_agent("a", 7), "a", "a one-seed run names agents plainly");
-        let planned = crate::study_state::SessionState::planned(&two, &two.subjects[0]);
+        let planned = crate::study_dir::state::SessionState::planned(&two, &two.subjects[0]);
         let ids: Vec<(String, String)> = planned.iter().map(|s| (s.agent.clone(), s.next_attempt_id())).collect();
         assert_eq!(ids, [("a-seed4".into(), "a-seed4-a1".into()), ("a-seed7".into(), "a-seed7-a1".into())]);
         let long = "s".repeat(60);
@@ -1122,7 +1127,7 @@ mod tests {
 
     #[test]
     fn a_learner_seed_flies_its_own_session_only_when_the_protocol_says_so() {
-        use crate::session::training_seed_block;
+        use crate::run::session::training_seed_block;
         let shared = Study::paper().expect("paper");
         let block = |study: &Study, seed: u64| training_seed_block(&study.with_learner_seed(seed), &study.subjects[0]);
         assert_eq!(block(&shared, 1), block(&shared, 2), "shared: one session per subject");
@@ -1218,7 +1223,7 @@ mod tests {
         let pinned = base.replace("profile = \"expressive\"\n", "profile = \"expressive\"\nworker = \"w1\"\n");
         let worker = Study::parse(&format!("{pinned}station_users = {{ lab-a = [\"w1\"] }}\n"), "ok.toml", None)
             .expect("bound to the worker its subject is pinned to");
-        assert_eq!(crate::access::station_scopes(&worker).get("w1"), Some(&vec!["a".to_string()]));
+        assert_eq!(crate::study::access::station_scopes(&worker).get("w1"), Some(&vec!["a".to_string()]));
         let e = error(&format!("{base}station_users = {{ lab-a = [\"st-zz\"] }}\n"));
         assert!(e.starts_with("bad.toml:9:") && e.contains("lab-a") && e.contains("st-zz"), "{e}");
     }

@@ -1,5 +1,5 @@
 //! A study without a network: every station and the learner's agents in one process, joined
-//! by memory instead of Zenoh. The stations run the same session code ([`crate::session`]) and
+//! by memory instead of Zenoh. The stations run the same session code ([`crate::run::session`]) and
 //! the agents the same [`AgentLearner`] as over the network; what the network adds (envelopes,
 //! the outbox, acknowledgements, resends, liveliness, clocks) is left out, so a lockstep study
 //! gives the numbers it gives over Zenoh, bit for bit. For tests of the session logic, and for a
@@ -12,15 +12,15 @@ use std::time::{Duration, Instant};
 use blendlab_agents::autopilot::builtin_policy;
 use blendlab_perception::synthetic_face::FaceSample;
 
-use crate::agent::{AgentLearner, AgentSettings};
-use crate::protocol::{
+use crate::run::agent::{AgentLearner, AgentSettings};
+use crate::run::results::StudyResults;
+use crate::run::session::{StationError, StationLink, run_session};
+use crate::run::{StudyRunError, run_study, session_id};
+use crate::study::{ResolvedSubject, Study};
+use crate::wire::protocol::{
     self, DecisionBody, GameStateBody, LearnerStatusBody, PolicyHeader, StationStatusBody, TransitionBody,
 };
-use crate::record::SessionResult;
-use crate::results::StudyResults;
-use crate::run::{StudyRunError, run_study, session_id};
-use crate::session::{StationError, StationLink, run_session};
-use crate::study::{ResolvedSubject, Study};
+use crate::wire::record::SessionResult;
 
 /// One agent as the stations see it: the learner and the frame it published last.
 #[derive(Debug)]
@@ -245,14 +245,17 @@ pub fn run_seed(study: &Study) -> Result<(Vec<SessionResult>, Vec<LearnerStatusB
 /// The whole study over memory, once per learner seed, `threads` seeds at a time; results as
 /// `blendlab study run` gives them (its wall time, learner counts and latencies aside).
 pub fn run_study_in_memory(study: &Study, threads: usize) -> Result<StudyResults, StudyRunError> {
+    // Before the thread count: MKL fixes its code branch at its first call.
+    blendlab_agents::numerics::ensure()?;
     tch::set_num_threads(study.file.learner.torch_threads);
     let started = Instant::now();
     let (mut results, _) = run_study(study, threads, &|_, seeded: &Study| run_seed(seeded))?;
     results.wall_s = started.elapsed().as_secs_f64();
+    results.provenance = Some(crate::run::results::RunProvenance::of(study));
     Ok(results)
 }
 
-impl crate::protocol::SeedJob {
+impl crate::wire::protocol::SeedJob {
     /// Runs the job over memory: the sessions `run_study`'s seed gives, bit for bit (lockstep).
     pub fn run(&self, study: &Study) -> Result<Vec<SessionResult>, StudyRunError> {
         let learner_study = match &self.learner {

@@ -1,6 +1,10 @@
 //! A study directory (`blendlab orchestrate --dir`): where each of its files lives, and the lock
 //! that lets one process at a time change it. Below the scheduler and the report, which both
-//! read and write it.
+//! read and write it. Its children: the orchestrator's persisted state (`state`) and the
+//! recorder's streams read back (`recordings`).
+
+pub mod recordings;
+pub mod state;
 
 use std::path::{Path, PathBuf};
 

@@ -2,7 +2,7 @@
 //! [`Stream::spec`]). Key builders, wildcard patterns, the access-control patterns of
 //! `net_security`, and the parser that recorders and viewers use ([`StudyKeys::parse`]) all
 //! derive from it; the key table in `ARCHITECTURE.md` is checked against it by a test. The
-//! messages on these keys are in [`crate::protocol`].
+//! messages on these keys are in [`crate::wire::protocol`].
 
 /// Root of every key blendlab publishes under.
 pub const ROOT: &str = "blendlab";
@@ -99,7 +99,7 @@ pub enum Lane {
 pub struct StreamSpec {
     /// The key with `<study>` and at most one id placeholder (`<station>`, `<agent>`, ...).
     pub template: &'static str,
-    /// The payload's type in [`crate::protocol`] (`Envelope<..>` where the envelope carries it).
+    /// The payload's type in [`crate::wire::protocol`] (`Envelope<..>` where the envelope carries it).
     pub payload: &'static str,
     /// Largest payload, bytes (none for liveliness tokens).
     pub max_bytes: Option<usize>,

@@ -8,16 +8,16 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use crate::cross_subject::{JobReport, run_job};
-use crate::record::SessionResult;
-use crate::results::{StudyResults, SubjectResult, merge_seeds};
+use crate::findings::cross_subject::{JobReport, run_job};
+use crate::run::results::{StudyResults, SubjectResult, merge_seeds};
 use crate::run::study_baselines;
 use crate::stats::Estimate;
 use crate::study::Study;
 use crate::study_dir::StudyDir;
-use crate::study_state::{AttemptOutcome, SessionStatus, StudyState};
+use crate::study_dir::state::{AttemptOutcome, SessionStatus, StudyState};
+use crate::wire::record::SessionResult;
 
-use crate::plots::{CrossSubjectMap, LearningCurves, ScoreVsAuc, write_plot};
+use crate::findings::plots::{CrossSubjectMap, LearningCurves, ScoreVsAuc, write_plot};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct SessionSummary {
@@ -66,8 +66,9 @@ pub fn finish_study(study: &Study, dir: &StudyDir, state: &StudyState) -> Result
     }
     let timing = format!("{:?}", study.file.study.timing).to_lowercase();
     let mut results = StudyResults::new(study.id(), &timing, subjects);
-    results.wall_s = crate::time::unix_now_s() - state.started_unix_s;
-    results.learning_signal = Some(crate::results::LearningSignalProvenance::of(study));
+    results.wall_s = crate::wire::time::unix_now_s() - state.started_unix_s;
+    results.provenance = Some(crate::run::results::RunProvenance::of(study));
+    results.learning_signal = Some(crate::run::results::LearningSignalProvenance::of(study));
     results.out_dir = Some(dir.root.display().to_string());
     let mut cross_subject = Vec::new();
     let withdrawn: Vec<&str> = state.forgotten.iter().map(|f| f.subject.as_str()).collect();
@@ -425,7 +426,7 @@ pub(crate) fn write_page(
     title: &str,
     value: &impl Serialize,
     markdown: &str,
-    plot: &impl crate::plots::Plot,
+    plot: &impl crate::findings::plots::Plot,
 ) -> Result<std::path::PathBuf, String> {
     let write = |path: &Path, bytes: &[u8]| std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()));
     let plots = dir.join("plots");

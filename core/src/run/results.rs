@@ -4,9 +4,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::record::SessionResult;
 use crate::stats::{crossed, crossed_ratio};
 use crate::subjects::baselines::{Estimate, ProfileBaselines, Strategy, estimate};
+use crate::wire::record::SessionResult;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SubjectResult {
@@ -237,6 +237,43 @@ pub struct StudyResults {
     /// subjects and evaluation trials.
     #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     pub learners: std::collections::BTreeMap<String, StudyResults>,
+    /// What computed these numbers: the numeric path, the CPU and the libtorch (on the top-level
+    /// results of a run; the learners beside it ran in the same processes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub provenance: Option<RunProvenance>,
+}
+
+/// The software and numeric path a run's numbers came from. Two runs of one study file whose
+/// provenance has the same `numerics.mode` (portable), the same `numerics.identical_on` and the
+/// same versions give the same numbers bit for bit (lockstep timing).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunProvenance {
+    pub blendlab_version: String,
+    pub libtorch_version: Option<String>,
+    pub cpu_model: Option<String>,
+    /// `null` where the process never fixed one (it computed nothing with libtorch).
+    pub numerics: Option<blendlab_agents::numerics::NumericPath>,
+    /// `[learner] device`: a CUDA learner's kernels are cuBLAS's, chosen by the GPU and not
+    /// pinned, so its numbers are that GPU's (`numerics.identical_on` says so).
+    pub learner_device: String,
+}
+
+impl RunProvenance {
+    /// This process's for `study`: the numeric path it fixed, its CPU, the libtorch it mapped.
+    pub fn of(study: &crate::study::Study) -> Self {
+        let learner_device = study.file.learner.device.clone();
+        let mut numerics = blendlab_agents::numerics::current();
+        if let Some(path) = numerics.as_mut().filter(|_| learner_device.starts_with("cuda")) {
+            path.identical_on = format!("this GPU model only: a CUDA learner is not pinned ({learner_device})");
+        }
+        Self {
+            blendlab_version: env!("CARGO_PKG_VERSION").into(),
+            libtorch_version: blendlab_agents::torch_runtime::torch_runtime().version,
+            cpu_model: blendlab_agents::numerics::cpu_model(),
+            numerics,
+            learner_device,
+        }
+    }
 }
 
 /// Where a result's learning signal came from.
@@ -289,6 +326,7 @@ impl StudyResults {
             learner: serde_json::Value::Null,
             learning_signal: None,
             learners: std::collections::BTreeMap::new(),
+            provenance: None,
         }
     }
 

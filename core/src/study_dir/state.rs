@@ -8,7 +8,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::record::{SessionResult, StageRecord};
+use crate::wire::record::{SessionResult, StageRecord};
 
 pub const STATE_FORMAT_VERSION: u32 = 1;
 
@@ -115,7 +115,7 @@ impl SessionState {
         result.evaluation_policy_versions.clear();
         result.training_rewards.clear();
         for record in self.stages.values() {
-            crate::record::push_stage(&mut result, record);
+            crate::wire::record::push_stage(&mut result, record);
         }
         Some(result)
     }
@@ -144,7 +144,7 @@ pub struct ForgottenSubject {
     pub at_unix_s: f64,
     pub sessions: Vec<String>,
     pub recording_files_removed: u64,
-    pub machines: Vec<crate::protocol::ForgetReply>,
+    pub machines: Vec<crate::wire::protocol::ForgetReply>,
     pub agents_marked: Vec<String>,
 }
 

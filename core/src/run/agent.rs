@@ -15,9 +15,9 @@ use serde::{Deserialize, Serialize};
 use tch::Device;
 
 use crate::learning_signal::{LearningSignal, learning_reward};
-pub use crate::protocol::PartialTrial;
-use crate::protocol::{self, ACT_DIM, LearnerStatusBody, OBS_DIM, PolicyHeader, TransitionBody};
 use crate::study::{Study, Timing};
+pub use crate::wire::protocol::PartialTrial;
+use crate::wire::protocol::{self, ACT_DIM, LearnerStatusBody, OBS_DIM, PolicyHeader, TransitionBody};
 
 /// Why writing a checkpoint failed, whatever the step.
 #[derive(Debug)]
@@ -113,6 +113,16 @@ impl AgentSettings {
             contributors: study.contributors(agent).iter().map(|s| s.id.clone()).collect(),
         }
     }
+
+    /// Gradient steps a whole run asks of this agent: one batch of `gradient_steps_per_env_step`
+    /// per transition from the `learning_starts_steps`-th on, and `offline_gradient_steps` after
+    /// each training trial. What a learner bench multiplies its rate by.
+    pub fn gradient_steps_per_run(&self) -> u64 {
+        let transitions = self.contributors.len() as u64 * u64::from(self.training_trials) * self.decisions_per_trial;
+        let trained = (transitions + 1).saturating_sub(self.sac.learning_starts_steps.max(1));
+        trained * self.sac.gradient_steps_per_env_step as u64
+            + u64::from(self.training_trials) * u64::from(self.offline_gradient_steps)
+    }
 }
 
 /// What survives a restart besides the SAC checkpoint (`learner.json`).
@@ -194,7 +204,7 @@ pub struct AgentLearner {
 }
 
 fn now_unix_ms() -> u64 {
-    (crate::time::unix_now_s() * 1e3) as u64
+    (crate::wire::time::unix_now_s() * 1e3) as u64
 }
 
 impl AgentLearner {
@@ -594,7 +604,7 @@ impl AgentLearner {
             warmup: self.sac.env_steps() < self.settings.sac.learning_starts_steps,
             transitions_ingested: self.progress.ingested,
             gradient_steps: self.sac.gradient_steps(),
-            published_unix_s: crate::time::unix_now_s(),
+            published_unix_s: crate::wire::time::unix_now_s(),
             learner_started_unix_ms: self.started_unix_ms,
         }
     }
@@ -633,7 +643,7 @@ impl AgentLearner {
         };
         // Weights, replay, sidecar and progress from the same moment, or the previous
         // checkpoint whole: a learner killed mid-save must restart from one of them.
-        crate::durable::replace_dir(dir, |staging| -> Result<(), SaveError> {
+        crate::run::durable::replace_dir(dir, |staging| -> Result<(), SaveError> {
             self.sac.save_checkpoint(staging).map_err(|e| SaveError(e.to_string()))?;
             let mut progress = self.progress.clone();
             progress.pending = self.pending.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
@@ -655,7 +665,7 @@ impl AgentLearner {
     ) -> Result<Option<Self>, AgentError> {
         let fail =
             |reason: String| AgentError::Checkpoint { agent: name.into(), path: dir.display().to_string(), reason };
-        crate::durable::recover(dir).map_err(|e| fail(format!("recovering an interrupted save: {e}")))?;
+        crate::run::durable::recover(dir).map_err(|e| fail(format!("recovering an interrupted save: {e}")))?;
         let progress_path = dir.join("learner.json");
         if !progress_path.exists() {
             return Ok(None);
@@ -738,6 +748,11 @@ mod tests {
             offer(&mut second, d, "a");
         }
         assert_eq!(first.sac.policy_snapshot(), second.sac.policy_snapshot());
+        let owed = first.owed_gradient_steps();
+        first.pay_gradient_steps(owed).expect("paid");
+        // 2 subjects x 2 trials x 5 decisions, the 3rd on trained twice (18 x 2), 2 x 7 offline.
+        assert_eq!(first.settings.gradient_steps_per_run(), 50);
+        assert_eq!(first.gradient_steps(), first.settings.gradient_steps_per_run());
         let header = first.header("t", 0);
         assert_eq!((header.ingested_through, header.offline_done_trials), (Some(9), 2));
         assert!(first.finished());

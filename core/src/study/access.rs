@@ -13,9 +13,9 @@
 
 use std::collections::BTreeMap;
 
-use crate::deployment::DeploymentSection;
-use crate::keyspace::{KeyError, Stream, StudyKeys};
 use crate::study::Study;
+use crate::study::deployment::DeploymentSection;
+use crate::wire::keyspace::{KeyError, Stream, StudyKeys};
 
 /// What each station may read: station id to the agents (by their names on the learner, each
 /// learner seed's copy) its subjects feed.
@@ -179,7 +179,7 @@ pub fn router_acl(
     if all.is_empty() {
         return Ok(None);
     }
-    if let Some(bad) = all.iter().find(|u| !crate::keyspace::valid_id(u)) {
+    if let Some(bad) = all.iter().find(|u| !crate::wire::keyspace::valid_id(u)) {
         return Err(AccessError::BadUser(bad.clone()));
     }
     let keys = StudyKeys::new(study)?;
@@ -231,7 +231,7 @@ pub fn router_acl(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::deployment::StationUsers;
+    use crate::study::deployment::StationUsers;
 
     fn scopes() -> StationScopes {
         [("st-a".to_string(), vec!["a".to_string()]), ("st-b".to_string(), vec!["b".to_string()])].into()

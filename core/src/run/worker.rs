@@ -3,7 +3,7 @@
 //! rules (one session at a time, kept until released, only the study's subjects and seeds) are
 //! tested without a router; `orchestrator::station::worker` serves it.
 
-use crate::protocol::{self, WorkerCommand, WorkerState, valid_id};
+use crate::wire::protocol::{self, WorkerCommand, WorkerState, valid_id};
 
 /// What the orchestrator handed a worker to run.
 #[derive(Debug, Clone)]
@@ -12,7 +12,7 @@ pub enum Assignment {
     /// where the study has several.
     Session { session: String, subject: String, first_stage: u32, learner_seed: Option<u64> },
     /// One learner seed's whole run of a sweep variant, over memory in the worker's process.
-    Job { job: String, study: Box<crate::study::Study>, run: crate::protocol::SeedJob },
+    Job { job: String, study: Box<crate::study::Study>, run: crate::wire::protocol::SeedJob },
 }
 
 impl PartialEq for Assignment {
@@ -159,7 +159,7 @@ mod tests {
         let job = |toml: &str| WorkerCommand::RunJob {
             job: "v01-s1".into(),
             study_toml: toml.into(),
-            run: crate::protocol::SeedJob { learner: None, seed: 1 },
+            run: crate::wire::protocol::SeedJob { learner: None, seed: 1 },
         };
         let other = "[study]\nid = \"other\"\n[[subjects]]\nid = \"s01\"\nprofile = \"stoic\"\n";
         let mut fresh = idle("fog", "w1");
