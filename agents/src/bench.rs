@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use blendlab_env::LanderConfig;
 use blendlab_env::rng::Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tch::Device;
 
 use crate::a2c::{A2c, A2cConfig, A2cError};
@@ -13,7 +13,7 @@ use crate::autopilot::train_env::{HoverTrainEnv, StartMix};
 use crate::replay::Transition;
 use crate::sac::{ActionSpace, Sac, SacConfig, SacError};
 
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SacRate {
     pub hidden: Vec<i64>,
     pub batch_size: usize,

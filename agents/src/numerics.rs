@@ -223,7 +223,9 @@ fn fix(mode: NumericsMode) -> Result<NumericPath, NumericsError> {
         // MKL reads these at its first call; the call below is what pins it in this process, the
         // variables keep its children's MKL where this one's is.
         set_env("MKL_CBWR", "COMPATIBLE");
-        std::env::var("MKL_ENABLE_INSTRUCTIONS").is_ok().then(|| remove_env("MKL_ENABLE_INSTRUCTIONS"));
+        if std::env::var_os("MKL_ENABLE_INSTRUCTIONS").is_some() {
+            remove_env("MKL_ENABLE_INSTRUCTIONS");
+        }
         if let Some(status) = libtorch::mkl_cbwr_set(MKL_CBWR_COMPATIBLE)
             && status != MKL_CBWR_SUCCESS
         {

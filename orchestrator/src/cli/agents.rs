@@ -7,9 +7,10 @@ use std::time::Duration;
 
 use anyhow::Context as _;
 use clap::{Args, Subcommand};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use blendlab_agents::bench::{A2cRate, SacRate, a2c_rate, sac_rate};
+use blendlab_agents::numerics::{NumericPath, NumericsMode};
 use blendlab_agents::sac::{ActionSpace, SacConfig};
 use blendlab_core::run::agent::AgentSettings;
 use blendlab_core::study::Study;
@@ -118,7 +119,7 @@ else:
     print(json.dumps({"rate": steps / (time.perf_counter() - start), "steps": steps}))
 "#;
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, Deserialize)]
 struct Row<T> {
     blendlab: T,
     sb3: Option<f64>,
@@ -131,13 +132,16 @@ fn sb3_rate(python: Option<&PathBuf>, args: &[String]) -> anyhow::Result<Option<
     Ok(Some(report["rate"].as_f64().context("the Stable-Baselines3 benchmark printed no rate")?))
 }
 
+/// What `--sac-only` prints: the SAC rows and the numeric path they ran on.
+#[derive(Debug, Serialize, Deserialize)]
+struct SacRows {
+    numerics: NumericPath,
+    sac: Vec<Row<SacRate>>,
+}
+
 /// The SAC rows of this bench under the other numeric path: a child process, since a process
 /// fixes its path once, before libtorch computes.
-fn other_numerics_rows(
-    args: &BenchArgs,
-    mode: blendlab_agents::numerics::NumericsMode,
-) -> anyhow::Result<serde_json::Value> {
-    use blendlab_agents::numerics::NumericsMode;
+fn other_numerics_rows(args: &BenchArgs, mode: NumericsMode) -> anyhow::Result<SacRows> {
     let other = if mode == NumericsMode::Portable { NumericsMode::Fast } else { NumericsMode::Portable };
     let exe = std::env::current_exe().context("finding this binary to run the other numeric path")?;
     let mut child = std::process::Command::new(&exe);
@@ -151,7 +155,33 @@ fn other_numerics_rows(
         .output()
         .with_context(|| format!("running {} --numerics {other} agents bench", exe.display()))?;
     anyhow::ensure!(out.status.success(), "the {other} numerics bench failed ({})", out.status);
-    serde_json::from_slice(&out.stdout).context("the other numerics bench printed no JSON")
+    serde_json::from_slice(&out.stdout).context("the other numerics bench printed no SAC rows")
+}
+
+/// A row's SB3 figure and ratio for people; empty without `--sb3`.
+fn vs(sb3: Option<f64>, ratio: Option<f64>) -> String {
+    match (sb3, ratio) {
+        (Some(s), Some(r)) => format!("  SB3 {s:>8.1}  ratio {r:.2}x"),
+        _ => String::new(),
+    }
+}
+
+/// One SAC row for people.
+fn print_sac_row(row: &Row<SacRate>) {
+    let r = &row.blendlab;
+    let vs = vs(row.sb3, row.ratio_vs_sb3);
+    println!(
+        "  SAC {:?} batch {} on {} thread(s): {:>8.1} gradient steps/s, {:.3} GFLOP/step, {:>5.1} GFLOP/s \
+         ({:.0}% of plain matmuls' {:.1}){vs}",
+        r.hidden,
+        r.batch_size,
+        r.threads,
+        r.gradient_steps_per_s,
+        r.gflop_per_step,
+        r.achieved_gflop_per_s,
+        100.0 * r.fraction_of_matmul_peak,
+        r.matmul_gflop_per_s,
+    );
 }
 
 fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
@@ -188,7 +218,7 @@ fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
     let numerics = blendlab_agents::numerics::ensure()?;
     if args.sac_only {
         spin.finish_and_clear();
-        println!("{}", serde_json::to_string(&serde_json::json!({ "numerics": numerics, "sac": sac_rows }))?);
+        println!("{}", serde_json::to_string(&SacRows { numerics, sac: sac_rows })?);
         return Ok(ExitCode::SUCCESS);
     }
     let other = if args.numerics_side_by_side {
@@ -216,45 +246,16 @@ fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
             "build_profile": profile, "numerics": numerics, "sac": sac_rows, "a2c": a2c_rows
         });
         if let Some(other) = &other {
-            report["sac_other_numerics"] = other.clone();
+            report["sac_other_numerics"] = serde_json::to_value(other)?;
         }
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(ExitCode::SUCCESS);
     }
-    let vs = |sb3: Option<f64>, ratio: Option<f64>| match (sb3, ratio) {
-        (Some(s), Some(r)) => format!("  SB3 {s:>8.1}  ratio {r:.2}x"),
-        _ => String::new(),
-    };
     println!("blendlab agents bench ({profile} build; numerics {})", numerics.describe());
-    for row in &sac_rows {
-        let r = &row.blendlab;
-        println!(
-            "  SAC {:?} batch {} on {} thread(s): {:>8.1} gradient steps/s, {:.3} GFLOP/step, {:>5.1} GFLOP/s \
-             ({:.0}% of plain matmuls' {:.1}){}",
-            r.hidden,
-            r.batch_size,
-            r.threads,
-            r.gradient_steps_per_s,
-            r.gflop_per_step,
-            r.achieved_gflop_per_s,
-            100.0 * r.fraction_of_matmul_peak,
-            r.matmul_gflop_per_s,
-            vs(row.sb3, row.ratio_vs_sb3)
-        );
-    }
+    sac_rows.iter().for_each(print_sac_row);
     if let Some(other) = &other {
-        println!("  under numerics {}:", other["numerics"]["mode"].as_str().unwrap_or("?"));
-        for r in other["sac"].as_array().into_iter().flatten().map(|row| &row["blendlab"]) {
-            println!(
-                "  SAC {} batch {} on {} thread(s): {:>8.1} gradient steps/s ({:.0}% of plain matmuls' {:.1} GFLOP/s)",
-                r["hidden"],
-                r["batch_size"],
-                r["threads"],
-                r["gradient_steps_per_s"].as_f64().unwrap_or(f64::NAN),
-                100.0 * r["fraction_of_matmul_peak"].as_f64().unwrap_or(f64::NAN),
-                r["matmul_gflop_per_s"].as_f64().unwrap_or(f64::NAN),
-            );
-        }
+        println!("  under numerics {}:", other.numerics.mode);
+        other.sac.iter().for_each(print_sac_row);
     }
     for row in &a2c_rows {
         let r = &row.blendlab;

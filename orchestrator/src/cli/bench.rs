@@ -70,7 +70,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
     let report = json!({
         "build_profile": if cfg!(debug_assertions) { "dev (env, physics, agents, perception and core at opt-level 3)" } else { "release" },
         "cores": std::thread::available_parallelism().map_or(1, usize::from),
-        "cpu": cpu_model(),
+        "cpu": blendlab_agents::numerics::cpu_model(),
         "load_average_before": load_before,
         "load_average_after": load_average(),
         "ratios": blendlab_orchestrator::bench::table::ratios(&benches),
@@ -110,16 +110,4 @@ fn load_average() -> Value {
     std::fs::read_to_string("/proc/loadavg").ok().map_or(Value::Null, |text| {
         json!(text.split_whitespace().take(3).filter_map(|v| v.parse::<f64>().ok()).collect::<Vec<_>>())
     })
-}
-
-fn cpu_model() -> Value {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|text| {
-            text.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split_once(':'))
-                .map(|(_, m)| m.trim().to_string())
-        })
-        .map_or(Value::Null, Value::String)
 }
