@@ -4,6 +4,7 @@
 //!
 //! - `wire`: the protocol's messages, key space, records, latencies and clock.
 //! - `stats`: estimates, intervals and the bootstrap behind every figure.
+//! - `cpu_split`: where a run's CPU time goes, by thread kind and by computation.
 //! - `subjects`: the synthetic operators, their trials and the baselines they are scored against.
 //! - `learning_signal`: what a learner is paid for a decision (the potential and its fit).
 //! - `study`: the study file, its schema and defaults, its deployment and the access rules.
@@ -18,6 +19,8 @@
 pub mod wire;
 
 pub mod stats;
+
+pub mod cpu_split;
 
 pub mod subjects;
 

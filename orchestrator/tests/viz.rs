@@ -118,6 +118,33 @@ fn check_demo_figures(results: &serde_json::Value) {
     );
 }
 
+/// Where the demo's CPU time went (issue 40): every part of both views present as a number,
+/// each view covering the process (its `other` the rest), and the parts that must have run
+/// charged: the learner's threads and their gradient steps, the stations, the baselines, the
+/// autopilot, the game and the synthetic subject.
+fn check_cpu_split(results: &serde_json::Value) {
+    let split = &results["cpu_split"];
+    let process_cpu_s = number(&split["process_cpu_s"], "cpu_split.process_cpu_s");
+    assert!(process_cpu_s > 0.0, "{split}");
+    let views = [
+        ("threads", &["learner_threads", "stations", "baselines", "other"][..]),
+        ("work", &["gradient_steps", "autopilot", "game", "synthetic_pilot", "synthetic_face", "other"][..]),
+    ];
+    for (view, parts) in views {
+        let mut shares = 0.0;
+        for part in parts {
+            let cpu_s = number(&split[view][part]["cpu_s"], &format!("cpu_split.{view}.{part}.cpu_s"));
+            let share = number(&split[view][part]["share"], &format!("cpu_split.{view}.{part}.share"));
+            assert!((0.0..=1.01).contains(&share) && cpu_s >= 0.0, "{view}.{part}: {split}");
+            assert!(*part == "other" || cpu_s > 0.0, "nothing charged to {view}.{part}: {split}");
+            shares += share;
+        }
+        assert!((0.999..1.05).contains(&shares), "{view}'s shares add up to {shares}: {split}");
+    }
+    // The study is the learner's: its gradient steps are most of the demo, wherever it runs.
+    assert!(number(&split["work"]["gradient_steps"]["share"], "gradient_steps") > 0.3, "{split}");
+}
+
 /// The demo as the README runs it, once: its JSON contract, every headline bar, its report, and
 /// its recording read back by the Rerun CLI.
 #[test]
@@ -149,6 +176,7 @@ fn the_demo_meets_its_bars_and_records_every_signal() {
     assert!(results["median_normalised_score"].is_number(), "{results}");
     check_learner_bars(&results);
     check_demo_figures(&results);
+    check_cpu_split(&results);
     let median_of = |key: &str| {
         let mut v: Vec<f64> = subjects.iter().map(|s| s[key]["mean"].as_f64().expect("mean")).collect();
         v.sort_by(f64::total_cmp);

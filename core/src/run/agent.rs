@@ -14,6 +14,7 @@ use blendlab_agents::sac::{Sac, SacConfig, SacError, SacLosses};
 use serde::{Deserialize, Serialize};
 use tch::Device;
 
+use crate::cpu_split::{Part, charged};
 use crate::learning_signal::{LearningSignal, learning_reward};
 use crate::study::{Study, Timing};
 pub use crate::wire::protocol::PartialTrial;
@@ -416,8 +417,8 @@ impl AgentLearner {
         if steps == 0 {
             return Ok(());
         }
-        let losses =
-            self.sac.update(steps as usize).map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
+        let losses = charged(Part::GradientSteps, || self.sac.update(steps as usize))
+            .map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
         if let Some(last) = losses.last() {
             self.last_losses = Some(*last);
         }
@@ -580,8 +581,8 @@ impl AgentLearner {
         if self.sac.replay().is_empty() {
             return Ok(());
         }
-        let losses =
-            self.sac.update(steps as usize).map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
+        let losses = charged(Part::GradientSteps, || self.sac.update(steps as usize))
+            .map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
         if let Some(last) = losses.last() {
             self.last_losses = Some(*last);
         }

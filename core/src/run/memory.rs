@@ -249,8 +249,10 @@ pub fn run_study_in_memory(study: &Study, threads: usize) -> Result<StudyResults
     blendlab_agents::numerics::ensure()?;
     tch::set_num_threads(study.file.learner.torch_threads);
     let started = Instant::now();
+    let meter = crate::cpu_split::Meter::start();
     let (mut results, _) = run_study(study, threads, &|_, seeded: &Study| run_seed(seeded))?;
     results.wall_s = started.elapsed().as_secs_f64();
+    results.cpu_split = Some(meter.split());
     results.provenance = Some(crate::run::results::RunProvenance::of(study));
     Ok(results)
 }

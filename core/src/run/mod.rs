@@ -172,7 +172,12 @@ pub fn run_study<T: Send, E: Send + From<StudyRunError>>(
                                 let run = SeedRun { learner: name.as_deref(), seed_index: i };
                                 Done::Seed(l, i, run_seed(run, &learner_study.with_learner_seed(seeds[l][i])))
                             }
-                            Job::Baselines(k) => Done::Baselines(k, Box::new(subject_baselines(study, k))),
+                            Job::Baselines(k) => Done::Baselines(
+                                k,
+                                Box::new(crate::cpu_split::charged(crate::cpu_split::Part::Baselines, || {
+                                    subject_baselines(study, k)
+                                })),
+                            ),
                         });
                     }
                     done

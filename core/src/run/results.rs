@@ -241,6 +241,9 @@ pub struct StudyResults {
     /// results of a run; the learners beside it ran in the same processes).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub provenance: Option<RunProvenance>,
+    /// Where the run's CPU time went (on the top-level results of a run; timing, not a result).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu_split: Option<crate::cpu_split::CpuSplit>,
 }
 
 /// The software and numeric path a run's numbers came from. Two runs of one study file whose
@@ -327,6 +330,7 @@ impl StudyResults {
             learning_signal: None,
             learners: std::collections::BTreeMap::new(),
             provenance: None,
+            cpu_split: None,
         }
     }
 

@@ -435,7 +435,9 @@ pub fn run_session_with<L: StationLink>(
     on_stage: &mut dyn FnMut(&StageRecord),
     front: &mut dyn FrontEnd,
 ) -> Result<SessionResult, StationError> {
-    let outcome = session_body(study, subject, autopilot, link, first_stage, on_stage, front);
+    let outcome = crate::cpu_split::charged(crate::cpu_split::Part::Stations, || {
+        session_body(study, subject, autopilot, link, first_stage, on_stage, front)
+    });
     if let Err(StationError::Aborted { .. }) = &outcome {
         let left = link.settle(Duration::from_secs_f64(study.file.station.final_ack_timeout_s))?;
         if left > 0 {

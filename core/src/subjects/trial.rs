@@ -15,6 +15,7 @@ use blendlab_perception::synthetic_face::{LatentState, SyntheticFace};
 
 use super::SubjectProfile;
 use super::error::SubjectError;
+use crate::cpu_split::{Laps, Part, STEP_SAMPLE_EVERY};
 
 /// How long after a landing or a crash the face shows it.
 const AFTERMATH_S: f64 = 2.0;
@@ -291,16 +292,25 @@ impl BlendingTrial {
 
     /// One step with the autopilot or the person flying.
     pub fn step(&mut self, autopilot_flies: bool, autopilot: &A2cPolicy) -> Result<TrialStep, SubjectError> {
+        let mut laps = self.step.is_multiple_of(STEP_SAMPLE_EVERY).then(|| Laps::sampled(STEP_SAMPLE_EVERY));
+        let mut lap = |part| {
+            if let Some(laps) = laps.as_mut() {
+                laps.lap(part);
+            }
+        };
         let obs = self.play.obs();
         // The person keeps watching (and pressing) while the autopilot flies.
         let human = self.pilot.act(&obs, !self.fogged(), self.step);
+        lap(Part::SyntheticPilot);
         let action = if autopilot_flies {
             let a = discrete_actions(autopilot, &obs).map_err(|e| SubjectError::Autopilot(e.to_string()))?;
+            lap(Part::Autopilot);
             Action::Discrete(a.first().copied().unwrap_or(0))
         } else {
             human
         };
         let step = self.play.step(action)?;
+        lap(Part::Game);
         self.step += 1;
         let outcome = step.step.info.outcome;
         let disturbance = step.step.info.disturbance;
@@ -322,6 +332,7 @@ impl BlendingTrial {
         let latent = self.latent(autopilot_flies);
         self.latent = latent;
         let samples = self.face.advance(self.time_s(), latent);
+        lap(Part::SyntheticFace);
         for sample in &samples {
             if let Some(p) = sample.probs {
                 self.newest_probs = p.0;

@@ -493,6 +493,9 @@ pub fn print_results(results: &StudyResults, json: bool) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(results)?);
     } else {
         print!("{}", results.tables());
+        if let Some(split) = &results.cpu_split {
+            println!("{}", split.describe());
+        }
     }
     Ok(())
 }

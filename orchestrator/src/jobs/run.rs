@@ -176,6 +176,7 @@ pub fn run_in_process(
     progress: &(dyn Fn(&SessionResult) + Sync),
 ) -> Result<(StudyResults, LearnerReport), RunError> {
     let started = Instant::now();
+    let meter = blendlab_core::cpu_split::Meter::start();
     tch::set_num_threads(study.file.learner.torch_threads);
     let several = study.learner_seeds().len() > 1;
     let seed_options = |run: SeedRun<'_>, seed: u64| {
@@ -195,6 +196,7 @@ pub fn run_in_process(
         |run: SeedRun<'_>, seeded: &Study| run_one_seed(seeded, &seed_options(run, seeded.file.learner.seed), progress);
     let (mut results, mut learners) = run_study(study, options.threads, &run_seed)?;
     results.wall_s = started.elapsed().as_secs_f64();
+    results.cpu_split = Some(meter.split());
     results.provenance = Some(blendlab_core::run::results::RunProvenance::of(study));
     let learner = learners.swap_remove(0);
     results.learner = serde_json::to_value(&learner.counts).unwrap_or_default();

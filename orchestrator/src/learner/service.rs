@@ -610,7 +610,9 @@ fn start_agents(
                     if background {
                         lower_priority();
                     }
-                    serve(group, rx)
+                    blendlab_core::cpu_split::charged(blendlab_core::cpu_split::Part::LearnerThreads, || {
+                        serve(group, rx)
+                    })
                 })
                 .map_err(|e| LearnerError::Zenoh(e.to_string()))?,
         );
