@@ -458,7 +458,8 @@ fn bench_table_renders_a_saved_report_and_says_what_was_not_measured() {
         "build_profile": "release", "cores": 2, "cpu": "test cpu", "load_average_before": [0.1, 0.2, 0.3],
         "load_average_after": [1.0, 0.5, 0.4],
         "ratios": { "lander_vs_gymnasium": 6.5, "sac_256x256_1_thread_vs_sb3": null, "study_lost": 0, "study_stations": 64,
-                    "study_ingest_p99_ms": 7.04, "study_aligned_ingest_p99_ms": 31.0 },
+                    "study_ingest_p99_ms": 7.04, "study_aligned_ingest_p99_ms": 31.0,
+                    "demo_threads_2_wall_s": 249.4, "demo_gradient_steps_share": 0.784 },
     });
     std::fs::write(&file, report.to_string()).expect("write");
     let (out, text) = run(&mut blendlab(&["bench", "--table", file.to_str().expect("utf8")]));
@@ -468,6 +469,9 @@ fn bench_table_renders_a_saved_report_and_says_what_was_not_measured() {
     assert!(text.contains("phases of their own | 7.0 | < 20 |"), "{text}");
     assert!(text.contains("(worst case) | 31.0 | reported |"), "{text}");
     assert!(text.contains("release build, 2 cores, test cpu"), "{text}");
+    assert!(text.contains("--threads 2 | 249 | <= 180 |"), "{text}");
+    assert!(text.contains("gradient steps | 0.78 | reported |"), "{text}");
+    assert!(text.contains("autopilot's network | not measured | reported |"), "{text}");
     std::fs::write(&file, "{}").expect("write");
     let (out, text) = run(&mut blendlab(&["bench", "--table", file.to_str().expect("utf8")]));
     assert_eq!(out.status.code(), Some(2), "{text}");

@@ -47,6 +47,10 @@ pub fn ratios(b: &serde_json::Map<String, Value>) -> Value {
         "study_aligned_lost": aligned.as_ref().map_or(Value::Null, |s| s["lost"].clone()),
         "study_aligned_ingest_p99_ms": aligned.as_ref().map_or(Value::Null, |s| s["ingest_p99_ms"].clone()),
         "demo_threads_2_vs_1": over(b.get("demo_threads_1").map(|d| d["wall_s"].clone()), b.get("demo_threads_2").map(|d| d["wall_s"].clone())),
+        "demo_threads_2_wall_s": b.get("demo_threads_2").map_or(Value::Null, |d| d["wall_s"].clone()),
+        // Where the demo's CPU went (its `cpu_split`): the learners' share, the autopilot's.
+        "demo_gradient_steps_share": b.get("demo_threads_2").map_or(Value::Null, |d| d["cpu_split"]["work"]["gradient_steps"]["share"].clone()),
+        "demo_autopilot_share": b.get("demo_threads_2").map_or(Value::Null, |d| d["cpu_split"]["work"]["autopilot"]["share"].clone()),
     })
 }
 
@@ -81,6 +85,9 @@ pub fn table(report: &Value) -> Result<String, BenchTableError> {
             "reported",
         ),
         ("demo wall time, --threads 1 vs --threads 2", figure("demo_threads_2_vs_1", 2) + "x", ">= 1.6x"),
+        ("demo wall time (s), --threads 2", figure("demo_threads_2_wall_s", 0), "<= 180"),
+        ("demo CPU time in the learners' gradient steps", figure("demo_gradient_steps_share", 2), "reported"),
+        ("demo CPU time in the autopilot's network", figure("demo_autopilot_share", 3), "reported"),
     ];
     let mut out = format!(
         "Measured by `blendlab bench --json` ({} build, {} cores, {}; load average {} before, {} after; study bench at {} stations).\n\n| figure | measured | goal |\n|---|---|---|\n",
