@@ -581,12 +581,7 @@ impl AgentLearner {
         if self.sac.replay().is_empty() {
             return Ok(());
         }
-        let losses = charged(Part::GradientSteps, || self.sac.update(steps as usize))
-            .map_err(|source| AgentError::Sac { agent: self.name.clone(), source })?;
-        if let Some(last) = losses.last() {
-            self.last_losses = Some(*last);
-        }
-        Ok(())
+        self.train(u64::from(steps))
     }
 
     pub fn bump_version(&mut self) {
