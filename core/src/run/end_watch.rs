@@ -3,6 +3,11 @@
 //! without its end being heard is overdue once `grace` has passed, and the learner stops with a
 //! message naming each such subject and what it did hear. A station that registers again (a
 //! re-run) clears it.
+//!
+//! An end is heard twice: as a broadcast status (for every watcher) and as the station's query
+//! for its acknowledgement. The learner must not stop between the two: a station whose query
+//! finds no learner waits out its whole acknowledgement timeout. So an end heard only as a
+//! broadcast lets the learner stop once its station has gone or `grace` has passed.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::time::{Duration, Instant};
@@ -17,6 +22,10 @@ struct Heard {
     transitions: u64,
     last_state: Option<String>,
     ended: bool,
+    /// When the end was first heard.
+    ended_at: Option<Instant>,
+    /// The station has the acknowledgement it waits for.
+    acknowledged: bool,
 }
 
 #[derive(Debug)]
@@ -49,11 +58,21 @@ impl EndWatch {
         self.entry(subject, agent).transitions += 1;
     }
 
-    /// A status of `subject`'s session; `done` and `failed` end it.
-    pub fn status(&mut self, subject: &str, agent: &str, state: &str) {
+    /// A status of `subject`'s session, broadcast, heard at `now`; `done` and `failed` end it.
+    pub fn status(&mut self, subject: &str, agent: &str, state: &str, now: Instant) {
         let heard = self.entry(subject, agent);
         heard.last_state = Some(state.into());
-        heard.ended |= matches!(state, "done" | "failed");
+        if matches!(state, "done" | "failed") && !heard.ended {
+            heard.ended = true;
+            heard.ended_at = Some(now);
+        }
+    }
+
+    /// The final status of `subject`'s session came as the station's query and was answered.
+    pub fn end_acknowledged(&mut self, subject: &str, agent: &str, state: &str, now: Instant) {
+        self.status(subject, agent, state, now);
+        let heard = self.entry(subject, agent);
+        heard.acknowledged |= heard.ended;
     }
 
     /// `station`'s liveliness token appeared (`alive`) or went.
@@ -65,9 +84,16 @@ impl EndWatch {
         }
     }
 
-    /// Every expected subject's end is heard.
-    pub fn all_ended(&self) -> bool {
-        self.expected.iter().all(|k| self.heard.get(k).is_some_and(|h| h.ended))
+    /// Every expected subject's end is heard and no station still waits for its acknowledgement
+    /// at `now` (see the module's comment).
+    pub fn all_ended(&self, now: Instant) -> bool {
+        self.expected.iter().all(|k| {
+            self.heard.get(k).is_some_and(|h| {
+                let station_gone = h.station.as_ref().is_some_and(|s| self.gone_since.contains_key(s));
+                let waited_out = h.ended_at.is_some_and(|at| now.saturating_duration_since(at) >= self.grace);
+                h.ended && (h.acknowledged || station_gone || waited_out)
+            })
+        })
     }
 
     /// The subjects whose station left more than `grace` before `now` without their end being
@@ -125,17 +151,17 @@ mod tests {
         w.registered("a", "a", "st-a", "a-1");
         w.registered("b", "b", "st-b", "b-1");
         w.transition("b", "b");
-        w.status("b", "b", "evaluating");
-        w.status("a", "a", "done");
+        w.status("b", "b", "evaluating", t0);
+        w.status("a", "a", "done", t0);
         w.station_alive("st-a", false, t0);
         w.station_alive("st-b", false, t0);
         assert!(w.overdue(t0 + Duration::from_secs(4)).is_none(), "within the grace");
         let message = w.overdue(t0 + Duration::from_secs(6)).expect("b is overdue");
         assert!(message.contains("subject `b`") && message.contains("st-b") && message.contains("1 transitions"));
         assert!(message.contains("`evaluating`") && !message.contains("subject `a`"), "{message}");
-        assert!(!w.all_ended());
-        w.status("b", "b", "failed");
-        assert!(w.all_ended() && w.overdue(t0 + Duration::from_secs(60)).is_none());
+        assert!(!w.all_ended(t0));
+        w.status("b", "b", "failed", t0);
+        assert!(w.all_ended(t0) && w.overdue(t0 + Duration::from_secs(60)).is_none(), "both stations gone");
     }
 
     #[test]
@@ -149,6 +175,32 @@ mod tests {
         w.station_alive("st-a", false, t0);
         w.registered("a", "a", "w2", "a-2");
         assert!(w.overdue(t0 + Duration::from_secs(60)).is_none(), "re-run elsewhere");
-        assert!(!w.all_ended(), "never ended; a subject never registered is not overdue either");
+        assert!(!w.all_ended(t0), "never ended; a subject never registered is not overdue either");
+    }
+
+    /// The race that held stations for their whole acknowledgement timeout: the last station's
+    /// broadcast end reached the learner, which stopped before that station's query came.
+    #[test]
+    fn a_broadcast_end_waits_for_its_acknowledgement_while_the_station_is_there() {
+        let mut w = watch();
+        let t0 = Instant::now();
+        w.registered("a", "a", "st-a", "a-1");
+        w.registered("b", "b", "st-b", "b-1");
+        w.end_acknowledged("a", "a", "done", t0);
+        w.status("b", "b", "done", t0);
+        assert!(!w.all_ended(t0 + Duration::from_secs(1)), "st-b is still there, waiting for its answer");
+        assert!(w.all_ended(t0 + Duration::from_secs(5)), "after the grace the station has stopped waiting");
+        w.end_acknowledged("b", "b", "done", t0 + Duration::from_secs(1));
+        assert!(w.all_ended(t0 + Duration::from_secs(1)), "answered");
+        let mut gone = watch();
+        gone.registered("a", "a", "st-a", "a-1");
+        gone.registered("b", "b", "st-b", "b-1");
+        gone.end_acknowledged("a", "a", "done", t0);
+        gone.status("b", "b", "done", t0);
+        gone.station_alive("st-b", false, t0);
+        assert!(gone.all_ended(t0), "a station that has gone waits for nothing");
+        let mut unended = watch();
+        unended.end_acknowledged("a", "a", "evaluating", t0);
+        assert!(!unended.entry("a", "a").acknowledged, "only an end is acknowledged");
     }
 }

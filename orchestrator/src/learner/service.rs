@@ -134,6 +134,8 @@ enum Inbound {
     Transition(String, Vec<u8>),
     Control(String, Vec<u8>),
     Status(String, Vec<u8>),
+    /// A station's final status, asked as a query and already answered.
+    EndAcknowledged(String, Vec<u8>),
     /// A registration the register queryable passed on: (subject, agent, station, session).
     Registered([String; 4]),
     /// A station's liveliness token appeared (`true`) or went.
@@ -505,7 +507,7 @@ pub fn run_learner(
     while !stop.load(Ordering::Relaxed) {
         if options.until_done {
             let finished = shared.finished.lock().map(|f| f.len()).unwrap_or(0);
-            if finished == dispatcher.inboxes.len() && dispatcher.ends.all_ended() {
+            if finished == dispatcher.inboxes.len() && dispatcher.ends.all_ended(std::time::Instant::now()) {
                 break;
             }
             unended = dispatcher.ends.overdue(std::time::Instant::now());
@@ -738,7 +740,6 @@ fn declare_end_heard(
             let from_key = status_keys.parse(key).and_then(|k| k.id).map(str::to_string);
             let answer = match envelope {
                 Ok(e) if from_key.as_deref() == Some(e.station.as_str()) && e.body.is_final() => {
-                    let _ = heard.send(Inbound::Status(key.to_string(), bytes));
                     Ok(protocol::EndAckBody {
                         protocol_version: protocol::PROTOCOL_VERSION,
                         study: study_id.clone(),
@@ -749,10 +750,17 @@ fn declare_end_heard(
                 Ok(_) => Err("an end of session is a `done` or `failed` status on its own station's key".to_string()),
                 Err(e) => Err(e.to_string()),
             };
-            let _ = match answer {
-                Ok(ack) => query.reply(query.key_expr().clone(), serde_json::to_vec(&ack).unwrap_or_default()).wait(),
-                Err(reason) => query.reply_err(reason).wait(),
-            };
+            // Answered before the dispatcher hears of it: once every end is acknowledged the
+            // learner may stop, and its queryable with it.
+            match answer {
+                Ok(ack) => {
+                    let _ = query.reply(query.key_expr().clone(), serde_json::to_vec(&ack).unwrap_or_default()).wait();
+                    let _ = heard.send(Inbound::EndAcknowledged(key.to_string(), bytes));
+                }
+                Err(reason) => {
+                    let _ = query.reply_err(reason).wait();
+                }
+            }
         })
         .wait()
         .map_err(zerr("declaring the end-of-session queryable"))
@@ -828,7 +836,8 @@ impl Dispatcher {
         match message {
             Inbound::Transition(key, bytes) => self.transition(&key, &bytes),
             Inbound::Control(key, bytes) => return self.control(&key, &bytes),
-            Inbound::Status(key, bytes) => self.status(&key, &bytes),
+            Inbound::Status(key, bytes) => self.status(&key, &bytes, false),
+            Inbound::EndAcknowledged(key, bytes) => self.status(&key, &bytes, true),
             Inbound::Registered([subject, agent, station, session]) => {
                 self.ends.registered(&subject, &agent, &station, &session);
             }
@@ -892,9 +901,11 @@ impl Dispatcher {
         Flow::Continue
     }
 
-    fn status(&mut self, key: &str, bytes: &[u8]) {
+    fn status(&mut self, key: &str, bytes: &[u8], acknowledged: bool) {
+        let now = std::time::Instant::now();
         match protocol::decode::<StationStatusBody>(self.study.id(), bytes, limits::STATUS) {
-            Ok(envelope) => self.ends.status(&envelope.subject, &envelope.body.agent, &envelope.body.state),
+            Ok(e) if acknowledged => self.ends.end_acknowledged(&e.subject, &e.body.agent, &e.body.state, now),
+            Ok(e) => self.ends.status(&e.subject, &e.body.agent, &e.body.state, now),
             Err(e) => self.shared.reject(e.reason(), key, &e.to_string()),
         }
     }

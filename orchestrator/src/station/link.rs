@@ -356,8 +356,16 @@ impl ZenohStationLink {
             session: self.session_id.clone(),
             first_trial: self.first_trial,
         };
-        let payload = serde_json::to_vec(&body).unwrap_or_default();
-        let Ok(replies) = self.session.get(&key).payload(payload).timeout(timeout).wait() else { return };
+        // Once registered, a plain get: the queryable answers its newest frame itself, without
+        // a registration on the agent's thread for every re-ask of a waiting station.
+        let payload = if self.registered.load(Ordering::Relaxed) {
+            Vec::new()
+        } else {
+            serde_json::to_vec(&body).unwrap_or_default()
+        };
+        let get = self.session.get(&key).timeout(timeout);
+        let get = if payload.is_empty() { get } else { get.payload(payload) };
+        let Ok(replies) = get.wait() else { return };
         while let Ok(reply) = replies.recv() {
             match reply.result() {
                 Ok(sample) => {
@@ -557,12 +565,15 @@ impl StationLink for ZenohStationLink {
             if left.is_zero() {
                 return Ok(false);
             }
+            let asked_at = Instant::now();
             if self.faults.drop_final_statuses > 0 {
                 self.faults.drop_final_statuses -= 1;
-                std::thread::sleep(wait.min(left));
             } else if self.ask_end_heard(&key, &bytes, wait.min(left)) {
                 return Ok(true);
             }
+            // A query that finds no learner fails at once: asking again at once would spin
+            // on the network for the whole timeout.
+            std::thread::sleep(wait.min(left).saturating_sub(asked_at.elapsed()));
             wait = (wait * 2).min(Duration::from_secs(5));
         }
     }
