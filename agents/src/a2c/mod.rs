@@ -4,6 +4,7 @@
 //! networks with orthogonal init, truncated episodes bootstrapped from V(last observation).
 //! Every random draw (weights, action samples) comes from the agent's own seeded generator.
 
+mod host_policy;
 pub mod policy;
 pub mod rollout;
 pub mod vec_env;
@@ -368,10 +369,16 @@ fn is_policy_variable(name: &str) -> bool {
     !VALUE_PREFIXES.iter().any(|p| name.starts_with(p))
 }
 
-fn obs_batch(obs: &[f32], obs_dim: usize, device: Device) -> Result<Tensor, A2cError> {
+/// A batch of whole observation rows, at least one.
+fn check_obs(obs: &[f32], obs_dim: usize) -> Result<(), A2cError> {
     if obs.is_empty() || !obs.len().is_multiple_of(obs_dim) {
         return Err(A2cError::Observation { got: obs.len(), obs_dim });
     }
+    Ok(())
+}
+
+fn obs_batch(obs: &[f32], obs_dim: usize, device: Device) -> Result<Tensor, A2cError> {
+    check_obs(obs, obs_dim)?;
     Ok(Tensor::from_slice(obs).view([(obs.len() / obs_dim) as i64, obs_dim as i64]).to_device(device))
 }
 
@@ -387,6 +394,8 @@ pub struct A2cPolicy {
     _vs: nn::VarStore,
     net: ActorCritic,
     device: Device,
+    /// A discrete policy on CPU flies through its host forward (see `host_policy`).
+    host: Option<host_policy::HostPolicy>,
 }
 
 impl A2cPolicy {
@@ -404,7 +413,9 @@ impl A2cPolicy {
         let vs = nn::VarStore::new(device);
         let net = ActorCritic::new(&vs.root(), obs_dim as i64, &header.hidden, space, 0.0);
         load_into(&named_variables(&vs, is_policy_variable), &tensors)?;
-        Ok(Self { header, space, _vs: vs, net, device })
+        let host =
+            (device == Device::Cpu && matches!(space, ActionSpace::Discrete { .. })).then(|| net.host_policy(obs_dim));
+        Ok(Self { header, space, _vs: vs, net, device, host })
     }
 
     pub fn header(&self) -> &SnapshotHeader {
@@ -417,6 +428,15 @@ impl A2cPolicy {
 
     /// The most likely action for each observation row (`width` values per row).
     pub fn act(&self, obs: &[f32]) -> Result<Vec<f32>, A2cError> {
+        match &self.host {
+            Some(host) => check_obs(obs, self.header.obs_dim).map(|()| host.act(obs)),
+            None => self.act_libtorch(obs),
+        }
+    }
+
+    /// The most likely actions through libtorch (a continuous policy, a GPU's; the reference the
+    /// host forward is checked against).
+    fn act_libtorch(&self, obs: &[f32]) -> Result<Vec<f32>, A2cError> {
         let obs = obs_batch(obs, self.header.obs_dim, self.device)?;
         Ok(to_vec(&tch::no_grad(|| self.net.dist(&obs).mode())))
     }

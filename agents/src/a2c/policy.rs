@@ -61,6 +61,11 @@ impl ActorCritic {
         orthogonal_init(&self.value, 1.0, rng);
     }
 
+    /// The policy network and head on host memory (`host_policy`), for flying on CPU.
+    pub(crate) fn host_policy(&self, obs_dim: usize) -> super::host_policy::HostPolicy {
+        super::host_policy::HostPolicy::new(self.pi.layers(), &self.action, obs_dim)
+    }
+
     /// Every hidden layer, the last included, is followed by tanh (SB3's `mlp_extractor`).
     pub(crate) fn value(&self, obs: &Tensor) -> Tensor {
         self.value.forward(&self.vf.forward(obs).tanh()).squeeze_dim(1)

@@ -145,3 +145,40 @@ fn an_env_of_other_shape_is_refused() {
     let err = agent.learn(&mut env, 10, |_| {}).expect_err("3 vs 4");
     assert!(matches!(err, A2cError::EnvMismatch { .. }), "{err}");
 }
+
+/// The host forward against libtorch's on the committed autopilot: the same action for every
+/// observation (none of these ties within rounding), logits equal to rounding. Observations
+/// over the lander's whole range, and many near the hover the autopilot holds, where its
+/// choices are closest.
+#[test]
+fn the_host_forward_chooses_what_libtorch_chooses() {
+    let policy = crate::autopilot::builtin_policy(Device::Cpu).expect("the committed autopilot");
+    assert!(policy.host.is_some(), "a discrete policy on CPU flies through its host forward");
+    let mut rng = Rng::new(40);
+    let obs: Vec<f32> = (0..20_000)
+        .flat_map(|row| {
+            let spread = if row % 2 == 0 { 1.5 } else { 0.05 };
+            let mut o: Vec<f32> = (0..6).map(|_| rng.uniform(-spread, spread) as f32).collect();
+            o.extend((0..2).map(|_| f32::from(rng.unit() < 0.2)));
+            o
+        })
+        .collect();
+    assert_eq!(policy.act(&obs).expect("host"), policy.act_libtorch(&obs).expect("libtorch"));
+
+    let host = policy.host.as_ref().expect("host");
+    let log_probs = match tch::no_grad(|| policy.net.dist(&obs_batch(&obs, 8, Device::Cpu).expect("batch"))) {
+        policy::Dist::Categorical { log_probs } => to_vec(&log_probs),
+        other => panic!("the autopilot is discrete: {other:?}"),
+    };
+    let mut scratch = [Vec::new(), Vec::new()];
+    let mut worst = 0.0_f64;
+    for (row, want) in obs.chunks_exact(8).zip(log_probs.chunks_exact(4)) {
+        let logits: Vec<f64> = host.logits(row, &mut scratch).into_iter().map(f64::from).collect();
+        let max = logits.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let lse = max + logits.iter().map(|l| (l - max).exp()).sum::<f64>().ln();
+        for (l, w) in logits.iter().zip(want) {
+            worst = worst.max((l - lse - f64::from(*w)).abs());
+        }
+    }
+    assert!(worst < 1e-4, "host log-probabilities differ from libtorch's by up to {worst}");
+}
