@@ -507,10 +507,11 @@ pub fn run_learner(
     while !stop.load(Ordering::Relaxed) {
         if options.until_done {
             let finished = shared.finished.lock().map(|f| f.len()).unwrap_or(0);
-            if finished == dispatcher.inboxes.len() && dispatcher.ends.all_ended(std::time::Instant::now()) {
+            let now = std::time::Instant::now();
+            if finished == dispatcher.inboxes.len() && dispatcher.ends.all_ended(now) {
                 break;
             }
-            unended = dispatcher.ends.overdue(std::time::Instant::now());
+            unended = dispatcher.ends.overdue(now);
             if unended.is_some() {
                 break;
             }

@@ -348,23 +348,22 @@ impl ZenohStationLink {
     /// Registers this session with the learner's queryable and takes the policy it answers.
     fn register(&self, timeout: Duration) {
         let Ok(key) = self.keys.register(&self.agent) else { return };
-        let body = protocol::RegisterBody {
-            protocol_version: protocol::PROTOCOL_VERSION,
-            study: self.study_id.clone(),
-            station: self.station.clone(),
-            subject: self.subject.clone(),
-            session: self.session_id.clone(),
-            first_trial: self.first_trial,
-        };
+        let get = self.session.get(&key).timeout(timeout);
         // Once registered, a plain get: the queryable answers its newest frame itself, without
         // a registration on the agent's thread for every re-ask of a waiting station.
-        let payload = if self.registered.load(Ordering::Relaxed) {
-            Vec::new()
+        let get = if self.registered.load(Ordering::Relaxed) {
+            get
         } else {
-            serde_json::to_vec(&body).unwrap_or_default()
+            let body = protocol::RegisterBody {
+                protocol_version: protocol::PROTOCOL_VERSION,
+                study: self.study_id.clone(),
+                station: self.station.clone(),
+                subject: self.subject.clone(),
+                session: self.session_id.clone(),
+                first_trial: self.first_trial,
+            };
+            get.payload(serde_json::to_vec(&body).unwrap_or_default())
         };
-        let get = self.session.get(&key).timeout(timeout);
-        let get = if payload.is_empty() { get } else { get.payload(payload) };
         let Ok(replies) = get.wait() else { return };
         while let Ok(reply) = replies.recv() {
             match reply.result() {
