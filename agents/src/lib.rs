@@ -6,6 +6,7 @@ pub mod a2c;
 pub mod autopilot;
 pub mod bench;
 pub mod checkpoint;
+pub mod dense;
 pub mod determinism;
 pub mod flat_params;
 pub mod nets;

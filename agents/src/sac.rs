@@ -14,6 +14,7 @@ use crate::nets::{init_like_pytorch, normal};
 use crate::optim::{Adam, AdamConfig};
 use crate::replay::{ReplayBuffer, Transition};
 
+mod binary_fused;
 mod fused;
 mod state;
 
@@ -227,7 +228,10 @@ impl Sac {
 
     fn gradient_step(&mut self) -> Result<SacLosses, SacError> {
         if self.fused_step {
-            return self.fused_gradient_step();
+            return match self.config.action_space {
+                ActionSpace::Continuous => self.fused_gradient_step(),
+                ActionSpace::Binary => self.binary_fused_step(),
+            };
         }
         if self.config.action_space == ActionSpace::Binary {
             return self.binary_gradient_step();

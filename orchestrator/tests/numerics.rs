@@ -1,7 +1,10 @@
 //! The same study file gives the same numbers whatever kernels the CPU (or the environment)
 //! would choose: a short study that diverges between libtorch's kernel paths, run under every
 //! path this machine can force, bit for bit equal on the portable path, and different on the
-//! fast one (which is what makes the first assertion mean something on this machine).
+//! fast one (which is what makes the first assertion mean something on this machine). The
+//! fast paths' differences are looked for in its continuous `learners.paper`, whose products are
+//! libtorch's: the binary learner's are `dense`'s, which no kernel path changes (its optimiser,
+//! Polyak step and acting still go through ATen's kernels, so its fast runs may differ too).
 
 use std::process::Command;
 
@@ -36,6 +39,14 @@ batch_size = 128
 learning_starts_transitions = 10
 seeds = [1]
 torch_threads = 1
+
+[learners.paper]
+learning_signal = "window_reward"
+action_space = "continuous"
+initial_temperature = 1.0
+critics = 2
+bootstrap_critics = false
+deviation_pessimism = 0.0
 
 [[subjects]]
 id = "s03"
@@ -78,6 +89,14 @@ learning_starts_transitions = 20
 seeds = [1]
 torch_threads = 1
 
+[learners.paper]
+learning_signal = "window_reward"
+action_space = "continuous"
+initial_temperature = 1.0
+critics = 2
+bootstrap_critics = false
+deviation_pessimism = 0.0
+
 [[subjects]]
 id = "s03"
 profile = "noisy-detections"
@@ -107,14 +126,49 @@ fn forced_paths() -> Vec<(&'static str, KernelEnv)> {
     paths
 }
 
-/// What one run of the study left: its figures (every subject's per-seed stage means, evaluation
+/// What one run of the study left, for the binary learner (`[learner]`) and the continuous
+/// one (`learners.paper`) apart: their figures (every subject's per-seed stage means, evaluation
 /// rewards and training rewards), every agent's trained weights (`sac.safetensors`, whose last
-/// bits show any difference in a product long before a decision flips) and its provenance.
+/// bits show any difference in a product long before a decision flips), and its provenance.
 #[derive(Debug)]
 struct Run {
+    binary: Learned,
+    continuous: Learned,
+    provenance: serde_json::Value,
+}
+
+#[derive(Debug, PartialEq)]
+struct Learned {
     figures: serde_json::Value,
     weights: std::collections::BTreeMap<String, Vec<u8>>,
-    provenance: serde_json::Value,
+}
+
+fn figures(subjects: &serde_json::Value) -> serde_json::Value {
+    let figures: Vec<serde_json::Value> = subjects
+        .as_array()
+        .expect("subjects")
+        .iter()
+        .map(|s| {
+            for key in ["stage_means_by_seed", "evaluation_rewards_by_seed", "training_rewards"] {
+                assert!(s[key].as_array().is_some_and(|v| !v.is_empty()), "{key} missing in {s}");
+            }
+            serde_json::json!([s["stage_means_by_seed"], s["evaluation_rewards_by_seed"], s["training_rewards"]])
+        })
+        .collect();
+    serde_json::Value::Array(figures)
+}
+
+/// Every `sac.safetensors` under `dir`, by its path there.
+fn checkpoints(dir: &std::path::Path, root: &std::path::Path, out: &mut std::collections::BTreeMap<String, Vec<u8>>) {
+    for entry in std::fs::read_dir(dir).expect("a checkpoint directory") {
+        let path = entry.expect("checkpoint entry").path();
+        if path.is_dir() {
+            checkpoints(&path, root, out);
+        } else if path.file_name().is_some_and(|n| n == "sac.safetensors") {
+            let name = path.strip_prefix(root).expect("under the root").to_string_lossy().into_owned();
+            out.insert(name, std::fs::read(&path).expect("an agent's sac.safetensors"));
+        }
+    }
 }
 
 fn run(study: &std::path::Path, mode: &str, env: &[(&str, &str)]) -> Run {
@@ -128,28 +182,18 @@ fn run(study: &std::path::Path, mode: &str, env: &[(&str, &str)]) -> Run {
     let output = command.output().expect("blendlab study run");
     assert!(output.status.success(), "study run ({mode}, {env:?}): {}", String::from_utf8_lossy(&output.stderr));
     let results: serde_json::Value = serde_json::from_slice(&output.stdout).expect("one JSON object");
-    let figures: Vec<serde_json::Value> = results["subjects"]
-        .as_array()
-        .expect("subjects")
-        .iter()
-        .map(|s| {
-            for key in ["stage_means_by_seed", "evaluation_rewards_by_seed", "training_rewards"] {
-                assert!(s[key].as_array().is_some_and(|v| !v.is_empty()), "{key} missing in {s}");
-            }
-            serde_json::json!([s["stage_means_by_seed"], s["evaluation_rewards_by_seed"], s["training_rewards"]])
-        })
-        .collect();
-    let checkpoints = out.path().join("checkpoints");
-    let weights: std::collections::BTreeMap<String, Vec<u8>> = std::fs::read_dir(&checkpoints)
-        .expect("the run's checkpoints")
-        .map(|agent| {
-            let agent = agent.expect("checkpoint entry").path();
-            let bytes = std::fs::read(agent.join("sac.safetensors")).expect("an agent's sac.safetensors");
-            (agent.file_name().expect("name").to_string_lossy().into_owned(), bytes)
-        })
-        .collect();
-    assert!(!weights.is_empty(), "no agent checkpoint in {}", checkpoints.display());
-    Run { figures: serde_json::Value::Array(figures), weights, provenance: results["provenance"].clone() }
+    let root = out.path().join("checkpoints");
+    let mut weights = std::collections::BTreeMap::new();
+    checkpoints(&root, &root, &mut weights);
+    // The extra learner's checkpoints lie under its name.
+    let (continuous, binary): (std::collections::BTreeMap<_, _>, _) =
+        weights.into_iter().partition(|(name, _)| name.starts_with("paper"));
+    assert!(!binary.is_empty() && !continuous.is_empty(), "checkpoints of both learners in {}", root.display());
+    Run {
+        binary: Learned { figures: figures(&results["subjects"]), weights: binary },
+        continuous: Learned { figures: figures(&results["learners"]["paper"]["subjects"]), weights: continuous },
+        provenance: results["provenance"].clone(),
+    }
 }
 
 /// Every (mode, path) run, two at a time (the test has both cores).
@@ -166,8 +210,9 @@ fn run_all(study: &std::path::Path, jobs: &[(&str, KernelEnv)]) -> Vec<Run> {
 }
 
 /// Runs `study` under every forced path, portable and fast: the portable runs must be equal bit
-/// for bit (figures and trained weights), and the fast ones must differ somewhere, in their
-/// figures when `figures_diverge`, else in their weights.
+/// for bit (figures and trained weights) for both learners, and the continuous learner's fast
+/// ones must differ somewhere, in their figures when
+/// `figures_diverge`, else in their weights.
 fn check_kernel_paths(study: &str, figures_diverge: bool) {
     let dir = tempfile::tempdir().expect("tempdir");
     let study_file = dir.path().join("study.toml");
@@ -189,24 +234,32 @@ fn check_kernel_paths(study: &str, figures_diverge: bool) {
         assert!(reference.provenance[key].is_string(), "{key}: {}", reference.provenance);
     }
     for (name, run) in names.iter().zip(portable).skip(1) {
-        assert_eq!(run.figures, reference.figures, "portable figures under the {name} kernel path differ");
-        assert!(run.weights == reference.weights, "portable weights under the {name} kernel path differ");
+        for (learner, got, want) in
+            [("binary", &run.binary, &reference.binary), ("continuous", &run.continuous, &reference.continuous)]
+        {
+            assert_eq!(got.figures, want.figures, "portable {learner} figures under the {name} kernel path differ");
+            assert!(got.weights == want.weights, "portable {learner} weights under the {name} kernel path differ");
+        }
         let overridden = run.provenance["numerics"]["overridden_env"].as_array().map_or(0, Vec::len);
         assert!(overridden > 0, "the {name} path's environment was not recorded as set aside: {}", run.provenance);
     }
 
-    // Left to the CPU, the same study computes other numbers on at least one of these paths:
-    // the environment really forces the kernels, and they change this study.
+    // Left to the CPU, the continuous learner computes other numbers on at least one of these
+    // paths: the environment really forces the kernels, and they change this study.
     assert_eq!(fast[0].provenance["numerics"]["mode"], "fast");
     let differs = |run: &Run| {
-        if figures_diverge { run.figures != fast[0].figures } else { run.weights != fast[0].weights }
+        if figures_diverge {
+            run.continuous.figures != fast[0].continuous.figures
+        } else {
+            run.continuous.weights != fast[0].continuous.weights
+        }
     };
     let differing: Vec<&str> =
         names.iter().zip(fast).skip(1).filter(|(_, run)| differs(run)).map(|(n, _)| *n).collect();
     assert!(
         !differing.is_empty(),
         "no forced kernel path changed the fast path's numbers ({figures_diverge}): {:?}",
-        fast[0].figures
+        fast[0].continuous.figures
     );
 }
 

@@ -92,14 +92,14 @@ fn check_demo_figures(results: &serde_json::Value) {
     let scores = |r: &serde_json::Value| -> Vec<Option<f64>> {
         r["subjects"].as_array().into_iter().flatten().map(|s| s["normalised_score"].as_f64()).collect()
     };
-    assert_eq!(results["median_normalised_score_separable"].as_f64(), Some(0.7562445339723293));
+    assert_eq!(results["median_normalised_score_separable"].as_f64(), Some(0.7652827376495649));
     let platform = [
         1.0116606375211081,
-        0.8611295843270117,
-        0.6513594836176468,
-        0.4520080124474116,
-        0.05532734290356965,
-        0.007587686949259309,
+        0.8623880966689601,
+        0.6681773786301697,
+        0.4038892443380431,
+        0.05648887401070731,
+        -6.821914336455187e-05,
     ];
     assert_eq!(scores(results), platform.map(Some).to_vec(), "normalised scores, in the study's subject order");
     let paper = &results["learners"]["paper"];

@@ -17,14 +17,14 @@
 
 use tch::{Device, Kind, Tensor};
 
-use super::state::{ActionSpace, Actor, CriticEnsemble, LOG_STD_MAX, LOG_STD_MIN, Sac, SacError, SacLosses};
+use super::state::{Actor, CriticEnsemble, LOG_STD_MAX, LOG_STD_MIN, Sac, SacError, SacLosses};
 use crate::nets::normal_values;
 
-/// Whether this agent's step can take the fused path: CPU, continuous actions, at least one
-/// hidden layer, biases everywhere (what `Sac::new` builds).
+/// Whether this agent's step can take a fused path (this one for continuous actions,
+/// `binary_fused`'s for binary): CPU, at least one hidden layer, biases everywhere (what
+/// `Sac::new` builds).
 pub(super) fn supports(sac: &Sac) -> bool {
     sac.device == Device::Cpu
-        && sac.config.action_space == ActionSpace::Continuous
         && !sac.config.hidden.is_empty()
         && sac.actor.body.layers().iter().chain([&sac.actor.mean, &sac.actor.log_std]).all(|l| l.bs.is_some())
 }
@@ -34,7 +34,7 @@ fn tensor(values: &[f32], rows: usize, cols: usize) -> Tensor {
 }
 
 /// The values of a contiguous f32 CPU tensor.
-fn host(t: &Tensor) -> Vec<f32> {
+pub(super) fn host(t: &Tensor) -> Vec<f32> {
     let n = t.numel();
     let mut out = vec![0.0_f32; n];
     t.contiguous().copy_data(&mut out, n);
@@ -42,7 +42,7 @@ fn host(t: &Tensor) -> Vec<f32> {
 }
 
 /// Rows of `a` (width `wa`) beside rows of `b` (width `wb`): a critic's input.
-fn side_by_side(a: &[f32], wa: usize, b: &[f32], wb: usize, rows: usize) -> Vec<f32> {
+pub(super) fn side_by_side(a: &[f32], wa: usize, b: &[f32], wb: usize, rows: usize) -> Vec<f32> {
     let mut out = Vec::with_capacity(rows * (wa + wb));
     for r in 0..rows {
         out.extend_from_slice(&a[r * wa..(r + 1) * wa]);
@@ -52,7 +52,7 @@ fn side_by_side(a: &[f32], wa: usize, b: &[f32], wb: usize, rows: usize) -> Vec<
 }
 
 /// The first `keep` of every `width` values per row.
-fn leading_columns(values: &[f32], width: usize, keep: usize) -> Vec<f32> {
+pub(super) fn leading_columns(values: &[f32], width: usize, keep: usize) -> Vec<f32> {
     if keep == width {
         return values.to_vec();
     }
@@ -394,7 +394,7 @@ impl Sac {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use blendlab_env::rng::Rng;
     use tch::Device;
 
@@ -403,7 +403,7 @@ mod tests {
 
     /// An agent with 600 transitions of random data whose rewards depend on the action, so that
     /// every gradient is non-trivial.
-    fn filled(config: &SacConfig) -> Sac {
+    pub(in crate::sac) fn filled(config: &SacConfig) -> Sac {
         let mut agent = Sac::new(config.clone(), Device::Cpu).expect("agent");
         let mut rng = Rng::new(11);
         let stored = config.obs_dim + config.privileged_dim;
@@ -441,6 +441,43 @@ mod tests {
         (a - b).abs() <= relative * a.abs().max(b.abs()) + 1e-6
     }
 
+    /// Six steps of each config, fused against autograd: losses (and the temperature) to
+    /// rounding, and every gradient of the first step; a parameter `unread` names must have none
+    /// on either side.
+    pub(in crate::sac) fn matches_autograd(configs: &[SacConfig], unread: impl Fn(&str) -> bool) {
+        for (c, config) in configs.iter().enumerate() {
+            let mut fused = filled(config);
+            let mut reference = filled(config);
+            assert!(fused.fused_step, "config {c}: the fused step applies on CPU");
+            reference.use_autograd_step();
+            for step in 0..6 {
+                let (f, r) = (fused.update(1).expect("fused")[0], reference.update(1).expect("autograd")[0]);
+                let tolerance = if step == 0 { 1e-5 } else { 1e-3 };
+                for (what, a, b) in [
+                    ("critic", f.critic, r.critic),
+                    ("actor", f.actor, r.actor),
+                    ("alpha", f.alpha, r.alpha),
+                    ("temperature", f.alpha_value, r.alpha_value),
+                ] {
+                    assert!(close(a, b, tolerance), "config {c} step {step}: {what} loss {a} against autograd's {b}");
+                }
+                if step == 0 {
+                    for ((name, a), (_, b)) in gradients(&fused).into_iter().zip(gradients(&reference)) {
+                        let scale = b.iter().fold(0.0_f32, |m, v| m.max(v.abs()));
+                        let worst = a.iter().zip(&b).fold(0.0_f32, |m, (x, y)| m.max((x - y).abs()));
+                        if unread(&name) {
+                            assert!(scale == 0.0 && worst == 0.0, "config {c}: {name}, never read, has a gradient");
+                            continue;
+                        }
+                        assert!(scale > 0.0, "config {c}: {name} has no gradient");
+                        assert!(worst <= 1e-4 * scale, "config {c}: {name} differs by {worst} (largest {scale})");
+                    }
+                }
+            }
+            assert_eq!(fused.gradient_steps(), reference.gradient_steps());
+        }
+    }
+
     #[test]
     fn the_fused_step_matches_autograd() {
         let base = SacConfig { batch_size: 64, ..Default::default() };
@@ -457,35 +494,6 @@ mod tests {
             },
             SacConfig { fixed_alpha: Some(0.2), gamma: 0.9, ..base.clone() },
         ];
-        for (c, config) in configs.iter().enumerate() {
-            let mut fused = filled(config);
-            let mut reference = filled(config);
-            assert!(fused.fused_step, "config {c}: the fused step applies on CPU");
-            reference.use_autograd_step();
-            for step in 0..6 {
-                let (f, r) = (fused.update(1).expect("fused")[0], reference.update(1).expect("autograd")[0]);
-                let tolerance = if step == 0 { 1e-5 } else { 1e-3 };
-                for (what, a, b) in
-                    [("critic", f.critic, r.critic), ("actor", f.actor, r.actor), ("alpha", f.alpha, r.alpha)]
-                {
-                    assert!(close(a, b, tolerance), "config {c} step {step}: {what} loss {a} against autograd's {b}");
-                }
-                if step == 0 {
-                    for ((name, a), (_, b)) in gradients(&fused).into_iter().zip(gradients(&reference)) {
-                        let scale = b.iter().fold(0.0_f32, |m, v| m.max(v.abs()));
-                        let worst = a.iter().zip(&b).fold(0.0_f32, |m, (x, y)| m.max((x - y).abs()));
-                        assert!(scale > 0.0, "config {c}: {name} has no gradient");
-                        assert!(worst <= 1e-4 * scale, "config {c}: {name} differs by {worst} (largest {scale})");
-                    }
-                }
-            }
-            assert_eq!(fused.gradient_steps(), reference.gradient_steps());
-        }
-    }
-
-    #[test]
-    fn a_binary_agent_keeps_the_autograd_step() {
-        let config = SacConfig { action_space: crate::sac::ActionSpace::Binary, ..Default::default() };
-        assert!(!Sac::new(config, Device::Cpu).expect("agent").fused_step);
+        matches_autograd(&configs, |_| false);
     }
 }
