@@ -28,15 +28,31 @@ pub struct SacRate {
     /// which SB3's SAC does not have.
     pub sb3_gflop_per_step: Option<f64>,
     /// What plain matrix products of the step's layer shapes reach on this machine, measured in
-    /// the same run on the same threads: the ceiling for this step's arithmetic.
+    /// the same run on the same threads, through the products the step itself runs on: the
+    /// ceiling for this step's arithmetic.
     pub matmul_gflop_per_s: f64,
+    /// Whose products the ceiling timed: `libtorch` (the autograd and continuous steps) or
+    /// `dense` (the binary step on CPU, `crate::dense`).
+    #[serde(default)]
+    pub ceiling_products: String,
     /// `achieved_gflop_per_s / matmul_gflop_per_s`: how much of the step is arithmetic.
     pub fraction_of_matmul_peak: f64,
 }
 
+/// Whose matrix products a CPU gradient step of `config` runs on: the binary step's are
+/// `crate::dense`'s, every other step's libtorch's.
+pub fn step_products(config: &SacConfig) -> &'static str {
+    if config.action_space == ActionSpace::Binary && !config.hidden.is_empty() { "dense" } else { "libtorch" }
+}
+
 /// GFLOP/s of the forward products `[batch, in] x [in, out]` of every layer of the actor and
-/// the critics (stacked as the step stacks them), one after another, for about `duration`.
+/// the critics, one after another, for about `duration`, through the products the step runs on
+/// (`step_products`): libtorch's with the critics stacked as the autograd step stacks them, or
+/// `dense`'s one critic at a time as the binary step runs them.
 pub fn matmul_gflop_per_s(config: &SacConfig, duration: Duration) -> f64 {
+    if step_products(config) == "dense" {
+        return dense_gflop_per_s(config, duration);
+    }
     let batch = config.batch_size as i64;
     let (obs, act) = (config.obs_dim as i64, config.act_dim as i64);
     let widths = |first: i64, last: i64| {
@@ -65,13 +81,48 @@ pub fn matmul_gflop_per_s(config: &SacConfig, duration: Duration) -> f64 {
             let _ = a.mm(b);
         }
     };
+    best_rate(flops, duration, round)
+}
+
+fn dense_gflop_per_s(config: &SacConfig, duration: Duration) -> f64 {
+    let batch = config.batch_size;
+    let (obs, act) = (config.obs_dim, config.act_dim);
+    let widths = |first: usize, last: usize| {
+        let mut w = vec![first];
+        w.extend(config.hidden.iter().map(|&h| h as usize));
+        w.push(last);
+        w
+    };
+    let actor = widths(obs, 2 * act).windows(2).map(|w| (w[0], w[1])).collect::<Vec<_>>();
+    let critic = widths(obs + act, 1).windows(2).map(|w| (w[0], w[1])).collect::<Vec<_>>();
+    let shapes: Vec<(usize, usize)> =
+        actor.into_iter().chain(std::iter::repeat_n(critic, config.critics).flatten()).collect();
+    let mut operands: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> =
+        shapes.iter().map(|&(k, n)| (vec![1.0; batch * k], vec![1.0; k * n], vec![0.0; batch * n])).collect();
+    let flops: f64 = shapes.iter().map(|&(k, n)| 2.0 * (batch * k * n) as f64).sum();
+    let round = || {
+        for ((a, b, c), &(k, n)) in operands.iter_mut().zip(&shapes) {
+            crate::dense::product(crate::dense::Strided::rows(a, k), b, k, batch, n, c);
+        }
+    };
+    best_rate(flops, duration, round)
+}
+
+/// GFLOP/s of `round` (`flops` per call) in the best of five windows of `duration / 5`: a
+/// ceiling, so the window a shared machine's neighbours took least from (one window over the
+/// whole of a 0.2 s measurement read 49.5 and 87.3 GFLOP/s in two runs a minute apart).
+fn best_rate(flops: f64, duration: Duration, mut round: impl FnMut()) -> f64 {
     round();
-    let (started, mut rounds) = (Instant::now(), 0_u64);
-    while started.elapsed() < duration {
-        round();
-        rounds += 1;
-    }
-    rounds as f64 * flops / started.elapsed().as_secs_f64() / 1e9
+    (0..5)
+        .map(|_| {
+            let (started, mut rounds) = (Instant::now(), 0_u64);
+            while started.elapsed() < duration / 5 || rounds == 0 {
+                round();
+                rounds += 1;
+            }
+            rounds as f64 * flops / started.elapsed().as_secs_f64() / 1e9
+        })
+        .fold(0.0, f64::max)
 }
 
 /// Forward FLOPs of one MLP over `batch` rows.
@@ -149,6 +200,7 @@ pub fn sac_rate(config: SacConfig, threads: usize, gradient_steps: u64) -> Resul
     let (ours, sb3) = sac_step_flops(&config);
     let matmul = matmul_gflop_per_s(&config, elapsed / 5);
     let achieved = rate * ours / 1e9;
+    let ceiling_products = step_products(&config).to_string();
     Ok(SacRate {
         hidden: config.hidden,
         batch_size: config.batch_size,
@@ -159,6 +211,7 @@ pub fn sac_rate(config: SacConfig, threads: usize, gradient_steps: u64) -> Resul
         achieved_gflop_per_s: achieved,
         sb3_gflop_per_step: sb3.map(|f| f / 1e9),
         matmul_gflop_per_s: matmul,
+        ceiling_products,
         fraction_of_matmul_peak: if matmul > 0.0 { achieved / matmul } else { 0.0 },
     })
 }

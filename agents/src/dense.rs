@@ -89,16 +89,46 @@ fn block<const R: usize, const C: usize>(
 ) {
     let mut acc = [[0.0_f32; C]; R];
     for p in 0..depth {
-        let b_row: &[f32; C] = b[p * cols + n..][..C].try_into().expect("a block of b");
+        // By value: the row stays in registers across the block's rows.
+        let b_row: [f32; C] = b[p * cols + n..][..C].try_into().expect("a block of b");
         for (r, acc_row) in acc.iter_mut().enumerate() {
             let x = a.at(m + r, p);
-            for (sum, &y) in acc_row.iter_mut().zip(b_row) {
+            for (sum, &y) in acc_row.iter_mut().zip(&b_row) {
                 *sum += x * y;
             }
         }
     }
     for (r, acc_row) in acc.iter().enumerate() {
         c[(m + r) * cols + n..][..C].copy_from_slice(acc_row);
+    }
+}
+
+/// Column `n` of `c` for the `R` rows from `m`: `block::<R, 1>`'s sums, with `a`'s rows (or,
+/// transposed, its steps) read as slices, not value by value through the strides.
+#[inline(always)]
+fn column<const R: usize>(a: Strided<'_>, b: &[f32], depth: usize, cols: usize, (m, n): (usize, usize), c: &mut [f32]) {
+    let mut acc = [0.0_f32; R];
+    if a.depth_stride == 1 {
+        let a_rows: [&[f32]; R] = std::array::from_fn(|r| &a.values[(m + r) * a.row_stride..][..depth]);
+        for p in 0..depth {
+            let y = b[p * cols + n];
+            for (sum, row) in acc.iter_mut().zip(&a_rows) {
+                *sum += row[p] * y;
+            }
+        }
+    } else if a.row_stride == 1 {
+        for p in 0..depth {
+            let y = b[p * cols + n];
+            let x: [f32; R] = a.values[p * a.depth_stride + m..][..R].try_into().expect("a column of a");
+            for (sum, x) in acc.iter_mut().zip(x) {
+                *sum += x * y;
+            }
+        }
+    } else {
+        return block::<R, 1>(a, b, depth, cols, (m, n), c);
+    }
+    for (r, sum) in acc.iter().enumerate() {
+        c[(m + r) * cols + n] = *sum;
     }
 }
 
@@ -125,7 +155,7 @@ fn product_blocks<const R: usize, const C: usize>(
     let edge_rows = rows - rows % EDGE_ROWS;
     for n in full_cols..cols {
         for m in (0..edge_rows).step_by(EDGE_ROWS) {
-            block::<EDGE_ROWS, 1>(a, b, depth, cols, (m, n), c);
+            column::<EDGE_ROWS>(a, b, depth, cols, (m, n), c);
         }
         for m in edge_rows..rows {
             block::<1, 1>(a, b, depth, cols, (m, n), c);

@@ -121,6 +121,16 @@ fn strip_comments(text: &str) -> String {
         .join("\n")
 }
 
+/// `text` after a leading `pub`, `pub(crate)`, `pub(super)` or `pub(in path)`.
+fn without_visibility(text: &str) -> &str {
+    let Some(after) = text.strip_prefix("pub") else { return text };
+    let after = after.trim_start();
+    match after.strip_prefix('(') {
+        Some(inner) => inner.find(')').map_or(after, |close| inner[close + 1..].trim_start()),
+        None => after,
+    }
+}
+
 /// Drops every module marked `#[cfg(test)]` (its braces counted, strings taken as they come).
 fn strip_test_modules(text: &str) -> String {
     let mut out = String::with_capacity(text.len());
@@ -129,7 +139,7 @@ fn strip_test_modules(text: &str) -> String {
         out.push_str(&rest[..at]);
         let after = &rest[at + "#[cfg(test)]".len()..];
         let trimmed = after.trim_start();
-        let is_module = trimmed.starts_with("mod ") || trimmed.starts_with("pub mod ");
+        let is_module = without_visibility(trimmed).starts_with("mod ");
         let Some(open) = after.find('{').filter(|_| is_module) else {
             rest = after;
             continue;
@@ -325,6 +335,14 @@ mod tests {
         let stripped = strip_test_modules(text);
         assert!(!stripped.contains("crate::x"), "{stripped}");
         assert!(stripped.contains("fn c()"), "{stripped}");
+        for visibility in ["pub ", "pub(super) ", "pub(crate) ", "pub(in crate::sac) "] {
+            let text = format!("#[cfg(test)]\n{visibility}mod tests {{\n    use crate::x::y;\n}}\nfn c() {{}}\n");
+            let stripped = strip_test_modules(&text);
+            assert!(!stripped.contains("crate::x"), "{visibility}: {stripped}");
+            assert!(stripped.contains("fn c()"), "{visibility}: {stripped}");
+        }
+        let kept = strip_test_modules("#[cfg(test)]\npub fn helper() { crate::x::y(); }\n");
+        assert!(kept.contains("crate::x"), "a test-only function is not a module: {kept}");
     }
 
     #[test]

@@ -138,9 +138,7 @@ impl HostNet {
                 );
                 // ReLU's backward from its output, as autograd's threshold_backward.
                 for (d, &h) in d_x.iter_mut().zip(x) {
-                    if h <= 0.0 {
-                        *d = 0.0;
-                    }
+                    *d = if h <= 0.0 { 0.0 } else { *d };
                 }
                 d_z = d_x;
             }

@@ -351,7 +351,7 @@ fn study_bench(file: &Path, gradient_steps: u64, json: bool) -> anyhow::Result<E
         let rate = &r.rate;
         println!(
             "  {}: {:?} SAC {:?} x{} critics (target {}), batch {}, {} thread(s): {:>7.1} gradient steps/s, \
-             {:.4} GFLOP/step, {:>5.2} GFLOP/s ({:.0}% of plain matmuls' {:.1} at these shapes); \
+             {:.4} GFLOP/step, {:>5.2} GFLOP/s ({:.0}% of plain {} matmuls' {:.1} at these shapes); \
              {} gradient steps in the study: {:.0} s",
             r.learner,
             r.action_space,
@@ -364,6 +364,7 @@ fn study_bench(file: &Path, gradient_steps: u64, json: bool) -> anyhow::Result<E
             rate.gflop_per_step,
             rate.achieved_gflop_per_s,
             100.0 * rate.fraction_of_matmul_peak,
+            rate.ceiling_products,
             rate.matmul_gflop_per_s,
             r.gradient_steps_in_study,
             r.learner_s_in_study,
