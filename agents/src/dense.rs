@@ -232,6 +232,23 @@ mod tests {
                 let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(&portable), bits(&want), "portable kernel at {rows}x{depth}x{cols}");
                 assert_eq!(bits(&chosen), bits(&want), "run-time kernel at {rows}x{depth}x{cols}");
+                // Every wide kernel this CPU can run, not only the one it picks.
+                #[cfg(target_arch = "x86_64")]
+                #[allow(unsafe_code)]
+                {
+                    let mut wide = vec![f32::NAN; rows * cols];
+                    if std::is_x86_feature_detected!("avx2") {
+                        // SAFETY: the CPU has AVX2, checked just above.
+                        unsafe { product_avx2(a, &b, depth, rows, cols, &mut wide) };
+                        assert_eq!(bits(&wide), bits(&want), "AVX2 kernel at {rows}x{depth}x{cols}");
+                    }
+                    if std::is_x86_feature_detected!("avx512f") {
+                        wide.fill(f32::NAN);
+                        // SAFETY: the CPU has AVX-512F, checked just above.
+                        unsafe { product_avx512(a, &b, depth, rows, cols, &mut wide) };
+                        assert_eq!(bits(&wide), bits(&want), "AVX-512 kernel at {rows}x{depth}x{cols}");
+                    }
+                }
             }
         }
     }
