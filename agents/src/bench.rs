@@ -39,18 +39,12 @@ pub struct SacRate {
     pub fraction_of_matmul_peak: f64,
 }
 
-/// Whose matrix products a CPU gradient step of `config` runs on: the binary step's are
-/// `crate::dense`'s, every other step's libtorch's.
-pub fn step_products(config: &SacConfig) -> &'static str {
-    if config.action_space == ActionSpace::Binary && !config.hidden.is_empty() { "dense" } else { "libtorch" }
-}
-
 /// GFLOP/s of the forward products `[batch, in] x [in, out]` of every layer of the actor and
 /// the critics, one after another, for about `duration`, through the products the step runs on
-/// (`step_products`): libtorch's with the critics stacked as the autograd step stacks them, or
-/// `dense`'s one critic at a time as the binary step runs them.
-pub fn matmul_gflop_per_s(config: &SacConfig, duration: Duration) -> f64 {
-    if step_products(config) == "dense" {
+/// (`products`, `Sac::step_products`): libtorch's with the critics stacked as the autograd step
+/// stacks them, or `dense`'s one critic at a time as the binary step runs them.
+pub fn matmul_gflop_per_s(config: &SacConfig, products: &str, duration: Duration) -> f64 {
+    if products == "dense" {
         return dense_gflop_per_s(config, duration);
     }
     let batch = config.batch_size as i64;
@@ -198,9 +192,9 @@ pub fn sac_rate(config: SacConfig, threads: usize, gradient_steps: u64) -> Resul
     let elapsed = started.elapsed();
     let rate = steps as f64 / elapsed.as_secs_f64();
     let (ours, sb3) = sac_step_flops(&config);
-    let matmul = matmul_gflop_per_s(&config, elapsed / 5);
+    let ceiling_products = agent.step_products().to_string();
+    let matmul = matmul_gflop_per_s(&config, &ceiling_products, elapsed / 5);
     let achieved = rate * ours / 1e9;
-    let ceiling_products = step_products(&config).to_string();
     Ok(SacRate {
         hidden: config.hidden,
         batch_size: config.batch_size,

@@ -108,6 +108,12 @@ impl Sac {
         self.fused_step = false;
     }
 
+    /// Whose matrix products this agent's gradient steps run on: `dense` (the binary step on
+    /// CPU) or `libtorch` (every other step).
+    pub fn step_products(&self) -> &'static str {
+        if self.fused_step && self.config.action_space == ActionSpace::Binary { "dense" } else { "libtorch" }
+    }
+
     pub fn config(&self) -> &SacConfig {
         &self.config
     }
