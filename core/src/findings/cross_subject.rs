@@ -17,8 +17,8 @@ use blendlab_env::rng::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::run::agent::AgentSettings;
-use crate::run::evaluation_settings;
 use crate::run::results::{normalised, normalised_interval};
+use crate::run::{cores, evaluation_settings, map_in_threads};
 use crate::stats::{Estimate, crossed};
 use crate::study::{CrossSubjectJob, CrossSubjectKind, Study};
 use crate::study_dir::recordings::read_lines;
@@ -130,26 +130,33 @@ pub fn run_job(
     let gradient_steps = job.gradient_steps.unwrap_or(personal_budget.min(u64::from(u32::MAX)) as u32);
     let mut settings = evaluation_settings(study);
     settings.trials = job.evaluation_trials.unwrap_or(p.evaluation_trials);
-    let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu).map_err(|e| e.to_string())?;
     let transitions = subjects.iter().map(|s| (s.clone(), data.get(s).map_or(0, |t| t.len() as u64))).collect();
     let seeds = study.learner_seeds();
+    let folds = folds(job, &subjects, study.file.study.seed);
+    // Every fold agent (fold x learner seed) trained and flown on its fold's test subjects, one
+    // per core at a time: each is seeded by its fold and seed alone.
+    let flown = map_in_threads(study, cores(), folds.len() * seeds.len(), |i| {
+        let (f, seed) = (i / seeds.len(), seeds[i % seeds.len()]);
+        let (train, test) = &folds[f];
+        let policy = train_fold(study, &data, train, (index, f), seed, gradient_steps)?;
+        // Per job: a libtorch module is not shared between threads.
+        let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu).map_err(|e| e.to_string())?;
+        test.iter()
+            .map(|subject| {
+                let s = study.subject(subject).ok_or_else(|| format!("no subject `{subject}`"))?;
+                evaluate_policy(&s.profile, &autopilot, &policy, &settings, study.file.station.stale_emotion_s)
+                    .map_err(|e| format!("{subject}: {e}"))
+            })
+            .collect::<Result<Vec<(Vec<f64>, f64)>, String>>()
+    })
+    .into_iter()
+    .collect::<Result<Vec<_>, String>>()?;
     let mut cells = Vec::new();
-    for (f, (train, test)) in folds(job, &subjects, study.file.study.seed).into_iter().enumerate() {
-        let mut policies = Vec::new();
-        for &seed in &seeds {
-            policies.push(train_fold(study, &data, &train, (index, f), seed, gradient_steps)?);
-        }
-        for subject in &test {
-            let s = study.subject(subject).ok_or_else(|| format!("no subject `{subject}`"))?;
-            let mut by_seed = Vec::new();
-            let mut human = Vec::new();
-            for policy in &policies {
-                let (rewards, fraction) =
-                    evaluate_policy(&s.profile, &autopilot, policy, &settings, study.file.station.stale_emotion_s)
-                        .map_err(|e| format!("{subject}: {e}"))?;
-                by_seed.push(rewards);
-                human.push(fraction);
-            }
+    for (f, (train, test)) in folds.iter().enumerate() {
+        let by_fold_seed = &flown[f * seeds.len()..(f + 1) * seeds.len()];
+        for (t, subject) in test.iter().enumerate() {
+            let (by_seed, human): (Vec<Vec<f64>>, Vec<f64>) =
+                by_fold_seed.iter().map(|per_subject| per_subject[t].clone()).unzip();
             let base = study.subjects.iter().position(|x| &x.id == subject).and_then(|i| baselines.get(i));
             cells.push(cell(
                 train.clone(),

@@ -83,8 +83,46 @@ pub fn evaluation_settings(study: &Study) -> TrialSettings {
 }
 
 /// Every subject's baselines on the study's evaluation trials (the ones its stations fly).
+/// Every subject's baselines, one subject per core at a time (each a job of its own).
 pub fn study_baselines(study: &Study) -> Result<Vec<ProfileBaselines>, StudyRunError> {
-    (0..study.subjects.len()).map(|k| subject_baselines(study, k)).collect()
+    map_in_threads(study, cores(), study.subjects.len(), |k| subject_baselines(study, k)).into_iter().collect()
+}
+
+/// This machine's cores, as the standard library counts them (1 when it cannot tell).
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
+}
+
+/// `job(0), .., job(count - 1)` on up to `threads` threads, each taking the next job left, the
+/// results in job order: a job's numbers depend on its index and seeds alone, never on the thread
+/// that ran it. Each thread runs libtorch with the study's `torch_threads`: OpenMP's team size is
+/// a thread's own, and on a thread that never set it (a tokio worker, the orchestrator's) libtorch
+/// takes one thread per core whose idle members spin between its small parallel regions, a core's
+/// worth of CPU spent on nothing (measured in the orchestrator's cross-subject jobs).
+pub fn map_in_threads<T: Send>(study: &Study, threads: usize, count: usize, job: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    let next = AtomicUsize::new(0);
+    let torch_threads = study.file.learner.torch_threads;
+    let mut done: Vec<(usize, T)> = std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..threads.clamp(1, count.max(1)))
+            .map(|_| {
+                scope.spawn(|| {
+                    tch::set_num_threads(torch_threads);
+                    let mut done = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        if i >= count {
+                            break done;
+                        }
+                        done.push((i, job(i)));
+                    }
+                })
+            })
+            .collect();
+        // A job that panicked panics here too, as it would have on the calling thread.
+        workers.into_iter().flat_map(|w| w.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
+    });
+    done.sort_by_key(|(i, _)| *i);
+    done.into_iter().map(|(_, t)| t).collect()
 }
 
 /// Subject `k`'s baselines: independent of every other subject's, so they are a job of their own.

@@ -90,9 +90,8 @@ impl Recorder {
     }
 }
 
-/// Where a message on `key` is recorded, and the line to write; `None` for what is not a
-/// study stream (or is malformed: a recorder records, it does not judge).
-/// Where a message goes and the line it becomes; `None`: nowhere (a transition already recorded,
+/// Where a message goes and the line it becomes; `None`: nowhere (what is not a study stream, a
+/// malformed message: a recorder records, it does not judge; a transition already recorded,
 /// resent by a station that had not heard its acknowledgement, is recorded once).
 fn route(
     dir: &Path,
@@ -108,13 +107,13 @@ fn route(
         if payload.len() > MAX_LINE_BYTES {
             return None;
         }
-        let value: serde_json::Value = serde_json::from_slice(payload).ok()?;
-        let session = value.get("session")?.as_str().filter(|s| valid_id(s))?;
-        if parsed.stream == Stream::Transition && !seen.accept(id, session, value.get("seq")?.as_u64()?) {
+        let envelope: Envelope = serde_json::from_slice(payload).ok()?;
+        let session = Some(envelope.session.as_ref()).filter(|s| valid_id(s))?;
+        if parsed.stream == Stream::Transition && !seen.accept(id, session, envelope.seq?) {
             return None;
         }
-        let line = serde_json::to_vec(&value).ok()?;
-        return Some((dir.join("sessions").join(session).join(format!("{leaf}.jsonl")), line));
+        let path = dir.join("sessions").join(session).join(format!("{leaf}.jsonl"));
+        return Some((path, as_line(payload)?));
     }
     match parsed.stream {
         Stream::Policy => {
@@ -122,11 +121,31 @@ fn route(
             Some((dir.join("learner").join(id).join("policy.jsonl"), serde_json::to_vec(&header).ok()?))
         }
         Stream::LearnerStatus | Stream::Register if payload.len() <= MAX_LINE_BYTES => {
-            let value: serde_json::Value = serde_json::from_slice(payload).ok()?;
-            Some((dir.join("learner").join(id).join(format!("{leaf}.jsonl")), serde_json::to_vec(&value).ok()?))
+            serde_json::from_slice::<serde::de::IgnoredAny>(payload).ok()?;
+            Some((dir.join("learner").join(id).join(format!("{leaf}.jsonl")), as_line(payload)?))
         }
         _ => None,
     }
+}
+
+/// What the recorder reads of a station's message: where it belongs. Every other field is
+/// skipped, not built (the recorder sees every message of a study: building each as a
+/// `serde_json::Value` and writing it out again was most of the orchestrator's CPU).
+#[derive(serde::Deserialize)]
+struct Envelope<'a> {
+    #[serde(borrow)]
+    session: std::borrow::Cow<'a, str>,
+    seq: Option<u64>,
+}
+
+/// A valid JSON message as one line: the bytes as published when they hold no line break (a
+/// compact message never does), else the message written out again compactly.
+fn as_line(payload: &[u8]) -> Option<Vec<u8>> {
+    if payload.iter().any(|&b| b == b'\n' || b == b'\r') {
+        let value: serde_json::Value = serde_json::from_slice(payload).ok()?;
+        return serde_json::to_vec(&value).ok();
+    }
+    Some(payload.to_vec())
 }
 
 fn write_loop(dir: &Path, study: &str, rx: &Receiver<Message>, dropped: &AtomicU64) {
@@ -231,6 +250,21 @@ mod tests {
         assert!(route(dir, &keys, key, br#"{"session":"../../etc"}"#, seen).is_none());
         assert!(route(dir, &keys, key, b"not json", seen).is_none());
         assert!(route(dir, &keys, "blendlab/x/station/st-a", body, seen).is_none());
+        assert!(route(dir, &keys, key, br#"{"session":"s01-a1"}"#, seen).is_none(), "a transition without a seq");
+        assert!(route(dir, &keys, key, br#"{"session":"s01-a1","seq":5} trailing"#, seen).is_none());
+    }
+
+    #[test]
+    fn a_message_is_recorded_as_published_on_one_line() {
+        let dir = Path::new("/rec");
+        let keys = StudyKeys::new("x").expect("keys");
+        let seen = &mut protocol::SeqTracker::default();
+        let key = "blendlab/x/station/st-a/decision";
+        let compact = br#"{"seq":1,"session":"s01-a1","x":[1.5e-3,2]}"#;
+        assert_eq!(route(dir, &keys, key, compact, seen).expect("routed").1, compact.to_vec());
+        let pretty = b"{\n  \"session\": \"s01-a1\",\r\n  \"x\": [1, 2]\n}";
+        let (_, line) = route(dir, &keys, key, pretty, seen).expect("routed");
+        assert_eq!(line, br#"{"session":"s01-a1","x":[1,2]}"#.to_vec());
     }
 
     #[test]
