@@ -137,7 +137,23 @@ fn only_credentialed_roles_get_in_and_each_only_where_it_belongs() {
     let (_ls, learner_statuses) = listen(&learner, &status);
     let (_e, viewer_emotions) = listen(&viewer, &emotion);
     let (_s, viewer_statuses) = listen(&viewer, &status);
-    std::thread::sleep(Duration::from_millis(500));
+    // Every subscription is live at the router before anything is judged: a put ahead of its
+    // subscriber's declaration is lost, not late, and a fixed 500 ms wait was not always enough
+    // beside other tests on two cores. Each session declares in order, so the status subscribers
+    // (each session's last) hearing the station means the ones before them are in place too.
+    let probe = Duration::from_secs(20);
+    let started = std::time::Instant::now();
+    let mut heard = [false; 2];
+    while !heard.iter().all(|&h| h) {
+        assert!(started.elapsed() < probe, "the subscriptions did not reach the router within {probe:?}");
+        station.put(&status, b"probe".to_vec()).wait().expect("put");
+        for (h, rx) in heard.iter_mut().zip([&learner_statuses, &viewer_statuses]) {
+            *h |= rx.recv_timeout(Duration::from_millis(100)).is_ok();
+        }
+    }
+    for rx in [&learner_statuses, &viewer_statuses] {
+        while rx.recv_timeout(Duration::from_millis(300)).is_ok() {}
+    }
 
     viewer.put(&transition, b"forged".to_vec()).wait().expect("the put itself is local");
     viewer.put(&control, b"{\"command\":\"shutdown\"}".to_vec()).wait().expect("put");
