@@ -149,6 +149,7 @@ pub fn run_job(
             })
             .collect::<Result<Vec<(Vec<f64>, f64)>, String>>()
     })
+    .map_err(|e| e.to_string())?
     .into_iter()
     .collect::<Result<Vec<_>, String>>()?;
     let mut cells = Vec::new();

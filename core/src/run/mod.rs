@@ -85,7 +85,7 @@ pub fn evaluation_settings(study: &Study) -> TrialSettings {
 /// Every subject's baselines on the study's evaluation trials (the ones its stations fly).
 /// Every subject's baselines, one subject per core at a time (each a job of its own).
 pub fn study_baselines(study: &Study) -> Result<Vec<ProfileBaselines>, StudyRunError> {
-    map_in_threads(study, cores(), study.subjects.len(), |k| subject_baselines(study, k)).into_iter().collect()
+    map_in_threads(study, cores(), study.subjects.len(), |k| subject_baselines(study, k))?.into_iter().collect()
 }
 
 /// This machine's cores, as the standard library counts them (1 when it cannot tell).
@@ -99,7 +99,12 @@ pub fn cores() -> usize {
 /// a thread's own, and on a thread that never set it (a tokio worker, the orchestrator's) libtorch
 /// takes one thread per core whose idle members spin between its small parallel regions, a core's
 /// worth of CPU spent on nothing (measured in the orchestrator's cross-subject jobs).
-pub fn map_in_threads<T: Send>(study: &Study, threads: usize, count: usize, job: impl Fn(usize) -> T + Sync) -> Vec<T> {
+pub fn map_in_threads<T: Send>(
+    study: &Study,
+    threads: usize,
+    count: usize,
+    job: impl Fn(usize) -> T + Sync,
+) -> Result<Vec<T>, StudyRunError> {
     let next = AtomicUsize::new(0);
     let torch_threads = study.file.learner.torch_threads;
     let mut done: Vec<(usize, T)> = std::thread::scope(|scope| {
@@ -118,11 +123,16 @@ pub fn map_in_threads<T: Send>(study: &Study, threads: usize, count: usize, job:
                 })
             })
             .collect();
-        // A job that panicked panics here too, as it would have on the calling thread.
-        workers.into_iter().flat_map(|w| w.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
-    });
+        workers
+            .into_iter()
+            .map(|w| w.join().map_err(|_| StudyRunError::Thread("a study job's thread panicked".into())))
+            .collect::<Result<Vec<_>, _>>()
+    })?
+    .into_iter()
+    .flatten()
+    .collect();
     done.sort_by_key(|(i, _)| *i);
-    done.into_iter().map(|(_, t)| t).collect()
+    Ok(done.into_iter().map(|(_, t)| t).collect())
 }
 
 /// Subject `k`'s baselines: independent of every other subject's, so they are a job of their own.
@@ -167,8 +177,9 @@ enum Job {
 }
 
 enum Done<T, E> {
-    Seed(usize, usize, Result<(Vec<SessionResult>, T), E>),
-    Baselines(usize, Box<Result<ProfileBaselines, StudyRunError>>),
+    /// A learner's (its index in `learner_studies`) seed run.
+    Seed(usize, Result<(Vec<SessionResult>, T), E>),
+    Baselines(Box<Result<ProfileBaselines, StudyRunError>>),
 }
 
 /// The study once for each of its learners: the primary first, then `[learners.*]` by name.
@@ -194,51 +205,28 @@ pub fn run_study<T: Send, E: Send + From<StudyRunError>>(
         .flat_map(|l| (0..seeds[l].len()).map(move |i| Job::Seed(l, i)))
         .chain((0..study.subjects.len()).map(Job::Baselines))
         .collect();
-    let next = AtomicUsize::new(0);
-    let done: Vec<Done<T, E>> = std::thread::scope(|scope| {
-        let workers: Vec<_> = (0..threads.clamp(1, jobs.len().max(1)))
-            .map(|_| {
-                scope.spawn(|| {
-                    // Per thread in libtorch: without it a job's small GEMMs (the autopilot's,
-                    // every step of a baseline) run on every core, MKL's default.
-                    tch::set_num_threads(study.file.learner.torch_threads);
-                    let mut done = Vec::new();
-                    while let Some(job) = jobs.get(next.fetch_add(1, Ordering::Relaxed)) {
-                        done.push(match *job {
-                            Job::Seed(l, i) => {
-                                let (name, learner_study) = &learners[l];
-                                let run = SeedRun { learner: name.as_deref(), seed_index: i };
-                                Done::Seed(l, i, run_seed(run, &learner_study.with_learner_seed(seeds[l][i])))
-                            }
-                            Job::Baselines(k) => Done::Baselines(
-                                k,
-                                Box::new(crate::cpu_split::charged(crate::cpu_split::Part::Baselines, || {
-                                    subject_baselines(study, k)
-                                })),
-                            ),
-                        });
-                    }
-                    done
-                })
-            })
-            .collect();
-        workers
-            .into_iter()
-            .map(|w| w.join().map_err(|_| StudyRunError::Thread("a study job's thread panicked".into())))
-            .collect::<Result<Vec<_>, _>>()
-            .map(|done| done.into_iter().flatten().collect())
+    let done = map_in_threads(study, threads, jobs.len(), |j| match jobs[j] {
+        Job::Seed(l, i) => {
+            let (name, learner_study) = &learners[l];
+            let run = SeedRun { learner: name.as_deref(), seed_index: i };
+            Done::Seed(l, run_seed(run, &learner_study.with_learner_seed(seeds[l][i])))
+        }
+        Job::Baselines(k) => {
+            Done::Baselines(Box::new(crate::cpu_split::charged(crate::cpu_split::Part::Baselines, || {
+                subject_baselines(study, k)
+            })))
+        }
     })?;
+    // In job order: every learner's seeds in order, then every subject's baselines.
     let (mut runs, mut baselines) = (Vec::new(), Vec::new());
     for job in done {
         match job {
-            Done::Seed(l, i, run) => runs.push(((l, i), run)),
-            Done::Baselines(k, b) => baselines.push((k, b)),
+            Done::Seed(l, run) => runs.push(run.map(|r| (l, r))),
+            Done::Baselines(b) => baselines.push(*b),
         }
     }
-    runs.sort_by_key(|(key, _)| *key);
-    baselines.sort_by_key(|(k, _)| *k);
-    let runs = runs.into_iter().map(|(key, run)| run.map(|r| (key.0, r))).collect::<Result<Vec<_>, E>>()?;
-    let baselines = baselines.into_iter().map(|(_, b)| *b).collect::<Result<Vec<_>, _>>()?;
+    let runs = runs.into_iter().collect::<Result<Vec<_>, E>>()?;
+    let baselines = baselines.into_iter().collect::<Result<Vec<_>, _>>()?;
     let mut extras = Vec::new();
     let mut by_learner: Vec<Vec<Vec<SessionResult>>> = (0..learners.len()).map(|_| Vec::new()).collect();
     for (l, (sessions, extra)) in runs {
