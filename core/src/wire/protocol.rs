@@ -315,15 +315,83 @@ pub fn decode<T: serde::de::DeserializeOwned>(
     if payload.len() > max {
         return Err(WireError::Oversized { len: payload.len(), max });
     }
+    // Every station message is decoded by the learner, the recorder and the viewer bridge: read
+    // the two fields that come first in the checks, skipping the rest unbuilt, then the message
+    // straight from the bytes. Building a `serde_json::Value` of the whole message and
+    // deserialising the message from it took most of the viewer bridge's time.
+    match serde_json::from_slice::<Checked>(payload) {
+        Ok(checked) => {
+            checked.judge(study)?;
+            serde_json::from_slice(payload).map_err(|e| WireError::Schema(e.to_string()))
+        }
+        // Valid JSON that is not an object (`[1]`, `5`): the general path gives it the reason it
+        // always had.
+        Err(e) if e.is_data() => decode_through_value(study, payload),
+        Err(e) => Err(WireError::NotJson(e.to_string())),
+    }
+}
+
+/// The fields a message is judged by before its schema; all others are skipped, not built.
+/// Read from an object only (a derived struct would take `[1, "fog"]` too); a key given twice
+/// passes here, its last value judged, and is refused by the message's schema.
+#[derive(Default)]
+struct Checked {
+    protocol_version: Option<serde_json::Value>,
+    study: Option<serde_json::Value>,
+}
+
+impl<'de> Deserialize<'de> for Checked {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(field_identifier, rename_all = "snake_case")]
+        enum Field {
+            ProtocolVersion,
+            Study,
+            #[serde(other)]
+            Other,
+        }
+        struct ObjectOnly;
+        impl<'de> serde::de::Visitor<'de> for ObjectOnly {
+            type Value = Checked;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("a message object")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<Checked, A::Error> {
+                let mut checked = Checked::default();
+                while let Some(field) = map.next_key::<Field>()? {
+                    match field {
+                        Field::ProtocolVersion => checked.protocol_version = Some(map.next_value()?),
+                        Field::Study => checked.study = Some(map.next_value()?),
+                        Field::Other => {
+                            map.next_value::<serde::de::IgnoredAny>()?;
+                        }
+                    }
+                }
+                Ok(checked)
+            }
+        }
+        deserializer.deserialize_map(ObjectOnly)
+    }
+}
+
+impl Checked {
+    fn judge(&self, study: &str) -> Result<(), WireError> {
+        let version = self.protocol_version.as_ref().and_then(serde_json::Value::as_u64).unwrap_or(0);
+        if version != u64::from(PROTOCOL_VERSION) {
+            return Err(WireError::WrongVersion { got: version });
+        }
+        let got = self.study.as_ref().and_then(serde_json::Value::as_str).unwrap_or_default();
+        if got != study {
+            return Err(WireError::UnknownStudy { got: got.into(), want: study.into() });
+        }
+        Ok(())
+    }
+}
+
+fn decode_through_value<T: serde::de::DeserializeOwned>(study: &str, payload: &[u8]) -> Result<Envelope<T>, WireError> {
     let value: serde_json::Value = serde_json::from_slice(payload).map_err(|e| WireError::NotJson(e.to_string()))?;
-    let version = value.get("protocol_version").and_then(serde_json::Value::as_u64).unwrap_or(0);
-    if version != u64::from(PROTOCOL_VERSION) {
-        return Err(WireError::WrongVersion { got: version });
-    }
-    let got = value.get("study").and_then(serde_json::Value::as_str).unwrap_or_default();
-    if got != study {
-        return Err(WireError::UnknownStudy { got: got.into(), want: study.into() });
-    }
+    let field = |name: &str| value.get(name).cloned();
+    Checked { protocol_version: field("protocol_version"), study: field("study") }.judge(study)?;
     serde_json::from_value(value).map_err(|e| WireError::Schema(e.to_string()))
 }
 
@@ -659,8 +727,22 @@ mod tests {
         let old =
             String::from_utf8(bytes.clone()).expect("utf8").replace("\"protocol_version\":1", "\"protocol_version\":0");
         assert_eq!(reason(old.as_bytes(), "fog"), "wrong_version");
-        let broken = String::from_utf8(bytes).expect("utf8").replace("\"reward\":-3.0", "\"reward\":\"lots\"");
+        let broken = String::from_utf8(bytes.clone()).expect("utf8").replace("\"reward\":-3.0", "\"reward\":\"lots\"");
         assert_eq!(reason(broken.as_bytes(), "fog"), "schema");
+        // JSON that is not a message object: judged by its (missing) version, as it always was.
+        for not_an_object in [&b"5"[..], b"[1, 2]", b"\"text\"", b"null"] {
+            assert_eq!(reason(not_an_object, "fog"), "wrong_version", "{:?}", String::from_utf8_lossy(not_an_object));
+        }
+        let text = String::from_utf8(bytes).expect("utf8");
+        assert_eq!(reason(format!("{text} trailing").as_bytes(), "fog"), "not_json");
+        assert_eq!(reason(&text.as_bytes()[..text.len() - 1], "fog"), "not_json", "cut short");
+        let as_text = text.replace("\"protocol_version\":1", "\"protocol_version\":\"1\"");
+        assert_eq!(reason(as_text.as_bytes(), "fog"), "wrong_version", "a version must be a number");
+        let study_number = text.replace("\"study\":\"fog\"", "\"study\":7");
+        assert_eq!(reason(study_number.as_bytes(), "fog"), "unknown_study");
+        // A key given twice is refused by the schema (a `serde_json::Value` kept the last silently).
+        let twice = text.replacen('{', "{\"study\":\"other\",", 1);
+        assert_eq!(reason(twice.as_bytes(), "fog"), "schema");
     }
 
     #[test]
