@@ -14,4 +14,6 @@ timed "clippy" cargo clippy --locked --workspace --all-targets -- -D warnings
 nextest=(.fixtures/tools/cargo-nextest nextest)
 build_tests() { "${nextest[@]}" list --locked --workspace >/dev/null; }
 timed "build tests" build_tests
-timed "tests" "${nextest[@]}" run --locked --workspace --no-tests=fail
+# One test slot more than the cores: the tests that fly stations in real time or wait out a
+# timeout with the cores idle; the whole-study tests still take every slot (.config/nextest.toml).
+timed "tests" "${nextest[@]}" run --locked --workspace --no-tests=fail --test-threads "$(( $(nproc) + 1 ))"
