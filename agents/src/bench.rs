@@ -31,8 +31,8 @@ pub struct SacRate {
     /// the same run on the same threads, through the products the step itself runs on: the
     /// ceiling for this step's arithmetic.
     pub matmul_gflop_per_s: f64,
-    /// Whose products the ceiling timed: `libtorch` (the autograd and continuous steps) or
-    /// `dense` (the binary step on CPU, `crate::dense`).
+    /// Whose products the ceiling timed: `dense` (either fused step, on CPU, `crate::dense`) or
+    /// `libtorch` (the autograd step).
     #[serde(default)]
     pub ceiling_products: String,
     /// `achieved_gflop_per_s / matmul_gflop_per_s`: how much of the step is arithmetic.
@@ -42,7 +42,7 @@ pub struct SacRate {
 /// GFLOP/s of the forward products `[batch, in] x [in, out]` of every layer of the actor and
 /// the critics, one after another, for about `duration`, through the products the step runs on
 /// (`products`, `Sac::step_products`): libtorch's with the critics stacked as the autograd step
-/// stacks them, or `dense`'s one critic at a time as the binary step runs them.
+/// stacks them, or `dense`'s one critic at a time as the fused steps run them.
 pub fn matmul_gflop_per_s(config: &SacConfig, products: &str, duration: Duration) -> f64 {
     if products == "dense" {
         return dense_gflop_per_s(config, duration);

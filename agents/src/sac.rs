@@ -16,6 +16,7 @@ use crate::replay::{ReplayBuffer, Transition};
 
 mod binary_fused;
 mod fused;
+mod host_net;
 mod state;
 
 mod bootstrap;
@@ -108,10 +109,10 @@ impl Sac {
         self.fused_step = false;
     }
 
-    /// Whose matrix products this agent's gradient steps run on: `dense` (the binary step on
-    /// CPU) or `libtorch` (every other step).
+    /// Whose matrix products this agent's gradient steps run on: `dense` (either fused step,
+    /// on CPU) or `libtorch` (the autograd step).
     pub fn step_products(&self) -> &'static str {
-        if self.fused_step && self.config.action_space == ActionSpace::Binary { "dense" } else { "libtorch" }
+        if self.fused_step { "dense" } else { "libtorch" }
     }
 
     pub fn config(&self) -> &SacConfig {

@@ -406,10 +406,10 @@ fn agents_bench_of_a_study_measures_each_of_its_learners_at_its_shapes() {
     assert!(recommended["rate"]["sb3_gflop_per_step"].is_null(), "SB3 has no binary SAC: {report}");
     let gflop = recommended["rate"]["gflop_per_step"].as_f64().expect("gflop_per_step");
     assert!((gflop - 0.0694).abs() < 0.0005, "4 actor and 5.4 ensemble passes: {gflop}");
-    // Each learner's ceiling is timed through the products its step runs on.
-    assert_eq!(recommended["rate"]["ceiling_products"], "dense", "{report}");
-    for other in &learners[1..] {
-        assert_eq!(other["rate"]["ceiling_products"], "libtorch", "a continuous step: {report}");
+    // Each learner's ceiling is timed through the products its step runs on: both fused steps'
+    // are `dense`'s.
+    for l in learners {
+        assert_eq!(l["rate"]["ceiling_products"], "dense", "{report}");
     }
     // 6 subjects x 5 seeds x (341 transitions x 5 + 3 x 500 offline).
     assert_eq!(recommended["gradient_steps_in_study"], 6 * 5 * (341 * 5 + 1500), "{report}");

@@ -2,9 +2,10 @@
 //! would choose: a short study that diverges between libtorch's kernel paths, run under every
 //! path this machine can force, bit for bit equal on the portable path, and different on the
 //! fast one (which is what makes the first assertion mean something on this machine). The
-//! fast paths' differences are looked for in its continuous `learners.paper`, whose products are
-//! libtorch's: the binary learner's are `dense`'s, which no kernel path changes (its optimiser,
-//! Polyak step and acting still go through ATen's kernels, so its fast runs may differ too).
+//! fast paths' differences are looked for in its continuous `learners.paper`. Both learners'
+//! gradient steps take their products from `dense`, which no kernel path changes, but their
+//! Polyak steps and their acting still go through ATen's and MKL's kernels, and a continuous
+//! action's last bits go into the replay as they are.
 
 use std::process::Command;
 

@@ -103,14 +103,20 @@ fn check_demo_figures(results: &serde_json::Value) {
     ];
     assert_eq!(scores(results), platform.map(Some).to_vec(), "normalised scores, in the study's subject order");
     let paper = &results["learners"]["paper"];
-    assert_eq!(paper["median_normalised_score_separable"].as_f64(), Some(0.47769765330417174), "{paper}");
+    assert_eq!(paper["median_normalised_score_separable"].as_f64(), Some(0.4802587888535729), "{paper}");
     assert_eq!(
         paper["median_stage_means"],
-        serde_json::json!([-6.94239740443685, -17.28860397899412, -18.56419151134833]),
+        serde_json::json!([-6.584555577463153, -18.470961364296492, -18.332802123432508]),
         "learners.paper median stage means"
     );
-    let before =
-        [1.004279011645265, 0.8998616967912877, 0.055533609817055754, -0.00433316698124612, 0.003737725723546995, 0.0];
+    let before = [
+        1.0042292591378177,
+        0.8998616967912877,
+        0.06065588091585818,
+        -0.004331172016558995,
+        0.0009113535726330866,
+        0.0,
+    ];
     assert_eq!(
         scores(paper),
         before.map(Some).to_vec(),

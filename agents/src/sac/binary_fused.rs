@@ -12,172 +12,12 @@
 //! draws in their order, so the two agree to rounding: `the_binary_step_matches_autograd` checks
 //! losses and gradients.
 
-use tch::Tensor;
-
 use super::bootstrap;
-use super::fused::{host, leading_columns, side_by_side};
-use super::state::{BINARY_TARGET_ENTROPY, CriticEnsemble, Sac, SacError, SacLosses};
-use crate::dense::{self, Strided};
-
-/// How a network stores each layer's weight.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Layout {
-    /// `[inputs][outputs]`: the critic ensemble's batched layers.
-    InputsByOutputs,
-    /// `[outputs][inputs]`: libtorch's `Linear`.
-    OutputsByInputs,
-}
-
-/// One layer on host memory, its weight as the forward pass reads it, `[inputs][outputs]`.
-struct HostLayer {
-    forward: Vec<f32>,
-    bias: Vec<f32>,
-    inputs: usize,
-    outputs: usize,
-}
-
-impl HostLayer {
-    fn new(weight: &[f32], bias: &[f32], inputs: usize, outputs: usize, layout: Layout) -> Self {
-        let forward = match layout {
-            Layout::InputsByOutputs => weight.to_vec(),
-            Layout::OutputsByInputs => dense::transpose(weight, outputs, inputs),
-        };
-        Self { forward, bias: bias.to_vec(), inputs, outputs }
-    }
-
-    /// The weight as the backward pass reads it, `[outputs][inputs]` (most nets read here
-    /// only run forward, so it is made when asked for).
-    fn backward_weight(&self) -> Vec<f32> {
-        dense::transpose(&self.forward, self.inputs, self.outputs)
-    }
-}
-
-/// An MLP, ReLU after every layer but the last.
-struct HostNet {
-    layers: Vec<HostLayer>,
-    layout: Layout,
-}
-
-/// Every layer's output for `rows` inputs: ReLU'd for hidden layers, raw for the last.
-struct Tape {
-    outputs: Vec<Vec<f32>>,
-}
-
-impl Tape {
-    fn last(&self) -> &[f32] {
-        self.outputs.last().map_or(&[], Vec::as_slice)
-    }
-
-    fn into_last(mut self) -> Vec<f32> {
-        self.outputs.pop().unwrap_or_default()
-    }
-}
-
-/// A layer's weight and bias gradients, in the network's own layout.
-struct LayerGradient {
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-}
-
-impl HostNet {
-    fn forward(&self, input: &[f32], rows: usize) -> Tape {
-        let mut outputs: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
-        let last = self.layers.len() - 1;
-        for (i, layer) in self.layers.iter().enumerate() {
-            let x = if i == 0 { input } else { &outputs[i - 1] };
-            let mut z = vec![0.0_f32; rows * layer.outputs];
-            dense::product(Strided::rows(x, layer.inputs), &layer.forward, layer.inputs, rows, layer.outputs, &mut z);
-            for row in z.chunks_exact_mut(layer.outputs) {
-                for (v, b) in row.iter_mut().zip(&layer.bias) {
-                    *v += b;
-                    if i < last {
-                        *v = v.max(0.0);
-                    }
-                }
-            }
-            outputs.push(z);
-        }
-        Tape { outputs }
-    }
-
-    /// Every layer's gradients for the tape's first `rows` rows, from dL/d(last output).
-    fn backward(&self, input: &[f32], tape: &Tape, d_output: Vec<f32>, rows: usize) -> Vec<LayerGradient> {
-        let mut gradients = Vec::with_capacity(self.layers.len());
-        let mut d_z = d_output;
-        for (i, layer) in self.layers.iter().enumerate().rev() {
-            let x = if i == 0 { &input[..rows * layer.inputs] } else { &tape.outputs[i - 1][..rows * layer.inputs] };
-            let mut weight = vec![0.0_f32; layer.inputs * layer.outputs];
-            match self.layout {
-                Layout::InputsByOutputs => dense::product(
-                    Strided::transposed(x, layer.inputs),
-                    &d_z,
-                    rows,
-                    layer.inputs,
-                    layer.outputs,
-                    &mut weight,
-                ),
-                Layout::OutputsByInputs => dense::product(
-                    Strided::transposed(&d_z, layer.outputs),
-                    x,
-                    rows,
-                    layer.outputs,
-                    layer.inputs,
-                    &mut weight,
-                ),
-            }
-            gradients.push(LayerGradient { weight, bias: dense::column_sums(&d_z, layer.outputs) });
-            if i > 0 {
-                let mut d_x = vec![0.0_f32; rows * layer.inputs];
-                dense::product(
-                    Strided::rows(&d_z, layer.outputs),
-                    &layer.backward_weight(),
-                    layer.outputs,
-                    rows,
-                    layer.inputs,
-                    &mut d_x,
-                );
-                // ReLU's backward from its output, as autograd's threshold_backward.
-                for (d, &h) in d_x.iter_mut().zip(x) {
-                    *d = if h <= 0.0 { 0.0 } else { *d };
-                }
-                d_z = d_x;
-            }
-        }
-        gradients.reverse();
-        gradients
-    }
-}
-
-/// Every critic of an ensemble on host memory.
-fn read_ensemble(ensemble: &CriticEnsemble) -> Vec<HostNet> {
-    let weights: Vec<(Vec<f32>, Vec<i64>)> = ensemble.weights.iter().map(|w| (host(w), w.size())).collect();
-    let biases: Vec<Vec<f32>> = ensemble.biases.iter().map(host).collect();
-    let critics = weights.first().map_or(0, |(_, size)| size[0] as usize);
-    (0..critics)
-        .map(|k| HostNet {
-            layers: weights
-                .iter()
-                .zip(&biases)
-                .map(|((w, size), b)| {
-                    let (inputs, outputs) = (size[1] as usize, size[2] as usize);
-                    let weight = &w[k * inputs * outputs..(k + 1) * inputs * outputs];
-                    HostLayer::new(weight, &b[k * outputs..(k + 1) * outputs], inputs, outputs, Layout::InputsByOutputs)
-                })
-                .collect(),
-            layout: Layout::InputsByOutputs,
-        })
-        .collect()
-}
-
-/// Writes every critic's gradients into the ensemble's (flat) gradient buffers.
-fn write_ensemble_gradients(ensemble: &CriticEnsemble, per_critic: &[Vec<LayerGradient>]) {
-    for (l, (w, b)) in ensemble.weights.iter().zip(&ensemble.biases).enumerate() {
-        let weight: Vec<f32> = per_critic.iter().flat_map(|g| g[l].weight.iter().copied()).collect();
-        let bias: Vec<f32> = per_critic.iter().flat_map(|g| g[l].bias.iter().copied()).collect();
-        w.grad().copy_(&Tensor::from_slice(&weight).view(w.size().as_slice()));
-        b.grad().copy_(&Tensor::from_slice(&bias).view(b.size().as_slice()));
-    }
-}
+use super::host_net::{
+    LayerGradient, leading_columns, read_actor, read_ensemble, side_by_side, write_actor_gradients,
+    write_ensemble_gradients,
+};
+use super::state::{BINARY_TARGET_ENTROPY, Sac, SacError, SacLosses};
 
 /// PyTorch's log_sigmoid: min(x, 0) - log1p(exp(-|x|)).
 fn log_sigmoid(x: f32) -> f32 {
@@ -194,18 +34,6 @@ fn with_action(obs: &[f32], width: usize, action: f32, rows: usize) -> Vec<f32> 
 }
 
 impl Sac {
-    /// The actor's body and its mean head (the binary policy's logit) on host memory.
-    fn read_binary_actor(&self) -> HostNet {
-        let linear = |layer: &tch::nn::Linear| {
-            let size = layer.ws.size();
-            let (outputs, inputs) = (size[0] as usize, size[1] as usize);
-            let bias = layer.bs.as_ref().map_or_else(|| vec![0.0; outputs], host);
-            HostLayer::new(&host(&layer.ws), &bias, inputs, outputs, Layout::OutputsByInputs)
-        };
-        let layers = self.actor.body.layers().iter().chain([&self.actor.mean]).map(linear).collect();
-        HostNet { layers, layout: Layout::OutputsByInputs }
-    }
-
     pub(super) fn binary_fused_step(&mut self) -> Result<SacLosses, SacError> {
         let batch = self.replay.sample_rows(self.config.batch_size, &mut self.rng)?;
         let (rows, critics) = (batch.rows, self.config.critics);
@@ -216,7 +44,7 @@ impl Sac {
         tch::no_grad(|| {
             // Both passes of the actor before its update, as one: the observations, then the
             // next observations.
-            let actor = self.read_binary_actor();
+            let actor = read_actor(&self.actor, &[&self.actor.mean]);
             let mut actor_input = leading_columns(&batch.obs, stored_dim, obs_dim);
             actor_input.extend(leading_columns(&batch.next_obs, stored_dim, obs_dim));
             let actor_tape = actor.forward(&actor_input, 2 * rows);
@@ -337,13 +165,7 @@ impl Sac {
     /// The body's and the mean head's gradients into the actor's buffers; the log-std head,
     /// which a binary policy never reads, gets zero.
     fn write_binary_actor_gradients(&self, gradients: &[LayerGradient]) {
-        let layers = self.actor.body.layers().iter().chain([&self.actor.mean]);
-        for (layer, gradient) in layers.zip(gradients) {
-            layer.ws.grad().copy_(&Tensor::from_slice(&gradient.weight).view(layer.ws.size().as_slice()));
-            if let Some(b) = &layer.bs {
-                b.grad().copy_(&Tensor::from_slice(&gradient.bias));
-            }
-        }
+        write_actor_gradients(&self.actor, &[&self.actor.mean], gradients);
         let _ = self.actor.log_std.ws.grad().zero_();
         if let Some(b) = &self.actor.log_std.bs {
             let _ = b.grad().zero_();

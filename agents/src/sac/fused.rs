@@ -1,13 +1,12 @@
 //! The continuous SAC gradient step on CPU with its gradients written out by hand instead of
-//! recorded by autograd.
+//! recorded by autograd, on host memory: every product through `dense` (`host_net`), libtorch
+//! left only the optimisers' and the Polyak step's updates of the flat buffers.
 //!
-//! Why: at the study's shapes (batch 256, hidden [256, 256]) the matrix products took about 60%
-//! of an autograd step. Most of the rest was per-operation cost: recording the graph, running
-//! its engine, accumulating each gradient into the flat buffer, and some 40 operations on
-//! `[batch, act_dim]` tensors (the squashed Gaussian, its log-probability, the losses) that
-//! cost far more to dispatch than to compute. Here the products and the `[batch, hidden]` passes
-//! stay libtorch operations, writing straight into the flat gradient buffers, and everything of
-//! width `act_dim` or 1 is a loop over host memory.
+//! Why: at the study's shapes (two critics of [64, 64], batch 128) a step is some 40 small
+//! products and twice as many operations on `[batch, act_dim]` tensors that cost far more to
+//! dispatch than to compute; and libtorch's products are MKL's, whose rounding differs between
+//! its kernel branches, so the paper and calibrated learners' numbers depended on the CPU.
+//! `dense`'s give one sequence of f32 operations per output on every CPU.
 //!
 //! The formulas are the ones autograd differentiates (`Actor::sample`, `critic_step`, the actor
 //! loss), in f32 and in its order, so the two paths agree to rounding:
@@ -15,9 +14,13 @@
 //! autograd step's, in its order. CUDA keeps autograd: host loops there would be device round
 //! trips.
 
-use tch::{Device, Kind, Tensor};
+use tch::Device;
 
-use super::state::{Actor, CriticEnsemble, LOG_STD_MAX, LOG_STD_MIN, Sac, SacError, SacLosses};
+use super::host_net::{
+    HostNet, Tape, leading_columns, read_actor, read_ensemble, side_by_side, write_actor_gradients,
+    write_ensemble_gradients,
+};
+use super::state::{LOG_STD_MAX, LOG_STD_MIN, Sac, SacError, SacLosses};
 use crate::nets::normal_values;
 
 /// Whether this agent's step can take a fused path (this one for continuous actions,
@@ -27,36 +30,6 @@ pub(super) fn supports(sac: &Sac) -> bool {
     sac.device == Device::Cpu
         && !sac.config.hidden.is_empty()
         && sac.actor.body.layers().iter().chain([&sac.actor.mean, &sac.actor.log_std]).all(|l| l.bs.is_some())
-}
-
-fn tensor(values: &[f32], rows: usize, cols: usize) -> Tensor {
-    Tensor::from_slice(values).view([rows as i64, cols as i64])
-}
-
-/// The values of a contiguous f32 CPU tensor.
-pub(super) fn host(t: &Tensor) -> Vec<f32> {
-    let n = t.numel();
-    let mut out = vec![0.0_f32; n];
-    t.contiguous().copy_data(&mut out, n);
-    out
-}
-
-/// Rows of `a` (width `wa`) beside rows of `b` (width `wb`): a critic's input.
-pub(super) fn side_by_side(a: &[f32], wa: usize, b: &[f32], wb: usize, rows: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(rows * (wa + wb));
-    for r in 0..rows {
-        out.extend_from_slice(&a[r * wa..(r + 1) * wa]);
-        out.extend_from_slice(&b[r * wb..(r + 1) * wb]);
-    }
-    out
-}
-
-/// The first `keep` of every `width` values per row.
-pub(super) fn leading_columns(values: &[f32], width: usize, keep: usize) -> Vec<f32> {
-    if keep == width {
-        return values.to_vec();
-    }
-    values.chunks_exact(width).flat_map(|row| &row[..keep]).copied().collect()
 }
 
 /// PyTorch's softplus (beta 1, threshold 20) and the factor its backward multiplies by.
@@ -72,40 +45,22 @@ fn softplus_slope(x: f32) -> f32 {
     }
 }
 
-/// The actor's forward pass: the input of every body layer, the ReLU output the heads read,
-/// and the heads' raw values (`log_std` before its clamp).
-struct ActorTape {
-    layer_inputs: Vec<Tensor>,
-    features: Tensor,
+/// The actor's heads for every row of its tape: the mean, and `log_std` before its clamp.
+struct Heads {
     mean: Vec<f32>,
     log_std_raw: Vec<f32>,
 }
 
-fn linear(layer: &tch::nn::Linear, x: &Tensor) -> Tensor {
-    match &layer.bs {
-        Some(b) => b.addmm(x, &layer.ws.tr()),
-        None => x.mm(&layer.ws.tr()),
+impl Heads {
+    /// From the joined last layer of [`read_actor`]`(.., [mean, log_std])`.
+    fn split(tape: &Tape, act_dim: usize) -> Self {
+        let (mut mean, mut log_std_raw) = (Vec::new(), Vec::new());
+        for row in tape.last().chunks_exact(2 * act_dim) {
+            mean.extend_from_slice(&row[..act_dim]);
+            log_std_raw.extend_from_slice(&row[act_dim..]);
+        }
+        Self { mean, log_std_raw }
     }
-}
-
-/// A head's output; one with a single output as a matrix-vector product (see `is_column`).
-fn head(layer: &tch::nn::Linear, x: &Tensor) -> Tensor {
-    match &layer.bs {
-        Some(b) if layer.ws.size()[0] == 1 => b.addmv(x, &layer.ws.view([-1])),
-        _ => linear(layer, x),
-    }
-}
-
-fn actor_forward(actor: &Actor, obs: Tensor) -> ActorTape {
-    let mut layer_inputs = Vec::with_capacity(actor.body.layers().len());
-    let mut h = obs;
-    for layer in actor.body.layers() {
-        let mut z = linear(layer, &h);
-        let _ = z.relu_();
-        layer_inputs.push(std::mem::replace(&mut h, z));
-    }
-    let (mean, log_std_raw) = (host(&head(&actor.mean, &h)), host(&head(&actor.log_std, &h)));
-    ActorTape { layer_inputs, features: h, mean, log_std_raw }
 }
 
 /// A reparameterised squashed-Gaussian sample, as `Actor::sample` computes it, and what its
@@ -122,7 +77,7 @@ struct Squashed {
 }
 
 /// The sample for rows `first..first + noise.len() / act_dim` of the tape.
-fn squash(tape: &ActorTape, first: usize, noise: Vec<f32>, act_dim: usize) -> Squashed {
+fn squash(tape: &Heads, first: usize, noise: Vec<f32>, act_dim: usize) -> Squashed {
     let half_log_two_pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
     let n = noise.len();
     let (mut pre_tanh, mut action) = (Vec::with_capacity(n), Vec::with_capacity(n));
@@ -163,111 +118,20 @@ fn squash_backward(s: &Squashed, d_action: &[f32], d_logp: &[f32], act_dim: usiz
     (d_mean, d_log_std)
 }
 
-/// Back-propagates the heads' gradients for the tape's first `rows` rows through the actor
-/// into its gradient buffer.
-fn actor_backward(actor: &Actor, tape: &ActorTape, d_mean: &[f32], d_log_std: &[f32], rows: usize, act_dim: usize) {
-    let (d_mean, d_log_std) = (tensor(d_mean, rows, act_dim), tensor(d_log_std, rows, act_dim));
-    let features = tape.features.narrow(0, 0, rows as i64);
-    for (head, d) in [(&actor.mean, &d_mean), (&actor.log_std, &d_log_std)] {
-        let _ = d.tr().mm_out(&head.ws.grad(), &features);
-        if let Some(b) = &head.bs {
-            let _ = d.sum_intlist_out(&b.grad(), [0_i64].as_slice(), false, Kind::Float);
+/// dL/d(action) `[B, act_dim]`, summed over the critics in their order, for dL/dQ `d_q`
+/// (`[N][B]`); the critics' weights get no gradient (the actor's loss needs dQ/da only).
+fn action_gradient(critics: &[HostNet], tapes: &[Tape], d_q: &[f32], rows: usize, act_dim: usize) -> Vec<f32> {
+    let mut d_action = vec![0.0_f32; rows * act_dim];
+    for (k, (net, tape)) in critics.iter().zip(tapes).enumerate() {
+        let d_input = net.input_gradient(tape, d_q[k * rows..(k + 1) * rows].to_vec(), rows);
+        let width = d_input.len() / rows;
+        for (d, row) in d_action.chunks_exact_mut(act_dim).zip(d_input.chunks_exact(width)) {
+            for (d, &g) in d.iter_mut().zip(&row[width - act_dim..]) {
+                *d += g;
+            }
         }
     }
-    let mut d_h = d_mean.mm(&actor.mean.ws);
-    let _ = d_h.addmm_(&d_log_std, &actor.log_std.ws);
-    let _ = features.threshold_backward_grad_input(&d_h, &d_h, 0.0);
-    let layers = actor.body.layers();
-    for (i, layer) in layers.iter().enumerate().rev() {
-        let input = &tape.layer_inputs[i].narrow(0, 0, rows as i64);
-        let _ = d_h.tr().mm_out(&layer.ws.grad(), input);
-        if let Some(b) = &layer.bs {
-            let _ = d_h.sum_intlist_out(&b.grad(), [0_i64].as_slice(), false, Kind::Float);
-        }
-        if i > 0 {
-            d_h = d_h.mm(&layer.ws);
-            let _ = input.threshold_backward_grad_input(&d_h, &d_h, 0.0);
-        }
-    }
-}
-
-/// The critics' forward pass on `[B, D]` inputs: Q `[N, B, 1]` and every layer's input.
-fn critic_forward(critics: &CriticEnsemble, input: &Tensor) -> (Tensor, Vec<Tensor>) {
-    let n = critics.weights[0].size()[0];
-    let mut layer_inputs = Vec::with_capacity(critics.weights.len());
-    let mut h = input.unsqueeze(0).expand([n, -1, -1], false);
-    let last = critics.weights.len() - 1;
-    for (i, (w, b)) in critics.weights.iter().zip(&critics.biases).enumerate() {
-        let mut z = if is_column(w) {
-            (&h * w.transpose(1, 2)).sum_dim_intlist([-1_i64].as_slice(), true, Kind::Float) + b
-        } else {
-            b.baddbmm(&h, w, 1.0, 1.0)
-        };
-        if i < last {
-            let _ = z.relu_();
-        }
-        layer_inputs.push(std::mem::replace(&mut h, z));
-    }
-    (h, layer_inputs)
-}
-
-/// A critic layer with one output (the Q head). As a batched product its matrices are
-/// `[B, H] x [H, 1]`, which MKL runs at a twentieth of its rate (42 us at H = 256, two critics,
-/// against 23 us for a product and a sum); so are its gradients, `[H, B] x [B, 1]` (51 us, where
-/// `[1, B] x [B, H]` into the same memory takes 11) and `[B, 1] x [1, H]` (18 us, 12 broadcast).
-fn is_column(weight: &Tensor) -> bool {
-    weight.size().last() == Some(&1)
-}
-
-/// dL/d(last layer's input) for every layer from the top, calling `at_layer(i, input, d_z)`
-/// with each layer's pre-activation gradient; stops below layer `lowest`.
-fn critic_backward(
-    critics: &CriticEnsemble,
-    layer_inputs: &[Tensor],
-    d_q: Tensor,
-    lowest: usize,
-    mut at_layer: impl FnMut(usize, &Tensor, &Tensor),
-) -> Tensor {
-    let mut d_z = d_q;
-    for i in (lowest..critics.weights.len()).rev() {
-        at_layer(i, &layer_inputs[i], &d_z);
-        if i > lowest {
-            let w = &critics.weights[i];
-            d_z = if is_column(w) { &d_z * w.transpose(1, 2) } else { d_z.bmm(&w.transpose(1, 2)) };
-            let _ = layer_inputs[i].threshold_backward_grad_input(&d_z, &d_z, 0.0);
-        }
-    }
-    d_z
-}
-
-/// Writes the critics' weight and bias gradients for dL/dQ = `d_q`.
-fn critic_weight_gradients(critics: &CriticEnsemble, layer_inputs: &[Tensor], d_q: Tensor) {
-    let _ = critic_backward(critics, layer_inputs, d_q, 0, |i, input, d_z| {
-        let (w, grad) = (&critics.weights[i], critics.weights[i].grad());
-        if is_column(w) {
-            // `[N, H, 1]` and `[N, 1, H]` are the same memory.
-            let size = w.size();
-            let _ = d_z.transpose(1, 2).bmm_out(&grad.view([size[0], 1, size[1]]), input);
-        } else {
-            let _ = input.transpose(1, 2).bmm_out(&grad, d_z);
-        }
-        let _ = d_z.sum_intlist_out(&critics.biases[i].grad(), [1_i64].as_slice(), true, Kind::Float);
-    });
-}
-
-/// dL/d(action) `[B, act_dim]`, summed over the critics, for dL/dQ = `d_q`; the critics'
-/// weights get no gradient (the actor's loss needs dQ/da only).
-fn critic_action_gradient(critics: &CriticEnsemble, layer_inputs: &[Tensor], d_q: Tensor, act_dim: usize) -> Vec<f32> {
-    let d_z = critic_backward(critics, layer_inputs, d_q, 0, |_, _, _| {});
-    let w = &critics.weights[0];
-    let action_rows = w.narrow(1, w.size()[1] - act_dim as i64, act_dim as i64);
-    let per_critic = if act_dim == 1 {
-        // A `[B, H] x [H, 1]` product again (see `is_column`).
-        (&d_z * action_rows).sum_dim_intlist([-1_i64].as_slice(), true, Kind::Float)
-    } else {
-        d_z.bmm(&action_rows.transpose(1, 2))
-    };
-    host(&per_critic.sum_dim_intlist([0_i64].as_slice(), false, Kind::Float))
+    d_action
 }
 
 impl Sac {
@@ -282,74 +146,70 @@ impl Sac {
         tch::no_grad(|| {
             // Both passes of the actor before its update, as one: the observations, then the
             // next observations.
+            let actor = read_actor(&self.actor, &[&self.actor.mean, &self.actor.log_std]);
             let mut actor_obs = leading_columns(&batch.obs, stored_dim, obs_dim);
             actor_obs.extend(leading_columns(&batch.next_obs, stored_dim, obs_dim));
-            let tape = actor_forward(&self.actor, tensor(&actor_obs, 2 * rows, obs_dim));
-            let pi = squash(&tape, 0, noise, act_dim);
+            let actor_tape = actor.forward(&actor_obs, 2 * rows);
+            let heads = Heads::split(&actor_tape, act_dim);
+            let pi = squash(&heads, 0, noise, act_dim);
             let mean_logp_term = pi.logp.iter().map(|&l| f64::from(l) + target_entropy).sum::<f64>() / rows as f64;
             let (alpha, alpha_loss) =
                 tch::with_grad(|| self.temperature_step(|log_alpha| -(log_alpha * mean_logp_term)));
             let alpha_value = alpha.double_value(&[]) as f32;
 
-            let subset = self.target_subset_indices();
-            let next = squash(&tape, rows, next_noise, act_dim);
-            let next_input = tensor(
-                &side_by_side(&batch.next_obs, stored_dim, &next.action, act_dim, rows),
-                rows,
-                stored_dim + act_dim,
-            );
-            let next_q = host(&critic_forward(&self.target, &next_input).0);
+            let subset = self.target_subset_indices().unwrap_or_else(|| (0..self.config.critics).collect());
+            let next = squash(&heads, rows, next_noise, act_dim);
+            let next_input = side_by_side(&batch.next_obs, stored_dim, &next.action, act_dim, rows);
+            let targets = read_ensemble(&self.target);
+            let next_q: Vec<Vec<f32>> =
+                subset.iter().map(|&k| targets[k].forward(&next_input, rows).into_last()).collect();
             let gamma = self.config.gamma as f32;
             let target: Vec<f32> = (0..rows)
                 .map(|r| {
-                    let q = match &subset {
-                        Some(indices) => indices.iter().map(|&n| next_q[n * rows + r]).fold(f32::INFINITY, f32::min),
-                        None => next_q.iter().skip(r).step_by(rows).copied().fold(f32::INFINITY, f32::min),
-                    };
+                    let q = next_q.iter().map(|q| q[r]).fold(f32::INFINITY, f32::min);
                     batch.rewards[r] + (1.0 - batch.terminated[r]) * gamma * (q - alpha_value * next.logp[r])
                 })
                 .collect();
 
-            let critics = self.config.critics;
-            let input = tensor(
-                &side_by_side(&batch.obs, stored_dim, &batch.actions, act_dim, rows),
-                rows,
-                stored_dim + act_dim,
-            );
-            let (q, layer_inputs) = critic_forward(&self.critics, &input);
-            let q = host(&q);
+            let input = side_by_side(&batch.obs, stored_dim, &batch.actions, act_dim, rows);
             let mut critic_loss = 0.0_f64;
-            let d_q: Vec<f32> = q
+            let gradients: Vec<_> = read_ensemble(&self.critics)
                 .iter()
-                .enumerate()
-                .map(|(i, &q)| {
-                    let error = q - target[i % rows];
-                    critic_loss += f64::from(error * error) / rows as f64;
-                    error / rows as f32
+                .map(|net| {
+                    let tape = net.forward(&input, rows);
+                    let d_q: Vec<f32> = tape
+                        .last()
+                        .iter()
+                        .zip(&target)
+                        .map(|(&q, &t)| {
+                            let error = q - t;
+                            critic_loss += f64::from(error * error) / rows as f64;
+                            error / rows as f32
+                        })
+                        .collect();
+                    net.backward(&input, &tape, d_q, rows)
                 })
                 .collect();
-            critic_weight_gradients(
-                &self.critics,
-                &layer_inputs,
-                Tensor::from_slice(&d_q).view([critics as i64, rows as i64, 1]),
-            );
+            write_ensemble_gradients(&self.critics, &gradients);
             self.critic_opt.step();
 
-            let pi_input =
-                tensor(&side_by_side(&batch.obs, stored_dim, &pi.action, act_dim, rows), rows, stored_dim + act_dim);
-            let (q_pi, layer_inputs) = critic_forward(&self.critics, &pi_input);
-            let (q_pi, d_q_pi) = self.actor_value_and_weights(&host(&q_pi), rows);
-            let d_action = critic_action_gradient(
-                &self.critics,
-                &layer_inputs,
-                Tensor::from_slice(&d_q_pi).view([critics as i64, rows as i64, 1]),
-                act_dim,
-            );
+            let pi_input = side_by_side(&batch.obs, stored_dim, &pi.action, act_dim, rows);
+            let critics = read_ensemble(&self.critics);
+            let tapes: Vec<Tape> = critics.iter().map(|net| net.forward(&pi_input, rows)).collect();
+            let q_pi: Vec<f32> = tapes.iter().flat_map(|t| t.last().iter().copied()).collect();
+            let (q_pi, d_q_pi) = self.actor_value_and_weights(&q_pi, rows);
+            let d_action = action_gradient(&critics, &tapes, &d_q_pi, rows, act_dim);
             let actor_loss =
                 pi.logp.iter().zip(&q_pi).map(|(&l, &q)| f64::from(alpha_value * l - q)).sum::<f64>() / rows as f64;
             let d_logp = vec![alpha_value / rows as f32; rows];
             let (d_mean, d_log_std) = squash_backward(&pi, &d_action, &d_logp, act_dim);
-            actor_backward(&self.actor, &tape, &d_mean, &d_log_std, rows, act_dim);
+            let d_heads: Vec<f32> = d_mean
+                .chunks_exact(act_dim)
+                .zip(d_log_std.chunks_exact(act_dim))
+                .flat_map(|(m, s)| m.iter().chain(s).copied())
+                .collect();
+            let actor_gradients = actor.backward(&actor_obs, &actor_tape, d_heads, rows);
+            write_actor_gradients(&self.actor, &[&self.actor.mean, &self.actor.log_std], &actor_gradients);
             self.actor_opt.step();
             self.polyak();
             self.gradient_steps += 1;
@@ -431,7 +291,7 @@ pub(super) mod tests {
             let mut named: Vec<_> = vs.variables().into_iter().collect();
             named.sort_by(|a, b| a.0.cmp(&b.0));
             for (name, p) in named {
-                out.push((format!("{label}.{name}"), super::host(&p.grad())));
+                out.push((format!("{label}.{name}"), crate::sac::host_net::host(&p.grad())));
             }
         }
         out
