@@ -14,7 +14,7 @@
 
 use super::bootstrap;
 use super::host_net::{
-    LayerGradient, leading_columns, read_actor, read_ensemble, side_by_side, write_actor_gradients,
+    LayerGradient, leading_columns, read_actor, read_ensemble, read_members, side_by_side, write_actor_gradients,
     write_ensemble_gradients,
 };
 use super::state::{BINARY_TARGET_ENTROPY, Sac, SacError, SacLosses};
@@ -61,10 +61,10 @@ impl Sac {
             let alpha_value = alpha.double_value(&[]) as f32;
 
             let subset = self.target_subset_indices().unwrap_or_else(|| (0..critics).collect());
-            let targets = read_ensemble(&self.target);
+            let targets = read_members(&self.target, &subset);
             let [next_plus, next_minus] = [1.0, -1.0].map(|a| {
                 let input = with_action(&batch.next_obs, stored_dim, a, rows);
-                let q: Vec<Vec<f32>> = subset.iter().map(|&k| targets[k].forward(&input, rows).into_last()).collect();
+                let q: Vec<Vec<f32>> = targets.iter().map(|target| target.forward(&input, rows).into_last()).collect();
                 (0..rows).map(|r| q.iter().map(|q| q[r]).fold(f32::INFINITY, f32::min)).collect::<Vec<f32>>()
             });
             let gamma = self.config.gamma as f32;

@@ -17,7 +17,7 @@
 use tch::Device;
 
 use super::host_net::{
-    HostNet, Tape, leading_columns, read_actor, read_ensemble, side_by_side, write_actor_gradients,
+    HostNet, Tape, leading_columns, read_actor, read_ensemble, read_members, side_by_side, write_actor_gradients,
     write_ensemble_gradients,
 };
 use super::state::{LOG_STD_MAX, LOG_STD_MIN, Sac, SacError, SacLosses};
@@ -123,7 +123,7 @@ fn squash_backward(s: &Squashed, d_action: &[f32], d_logp: &[f32], act_dim: usiz
 fn action_gradient(critics: &[HostNet], tapes: &[Tape], d_q: &[f32], rows: usize, act_dim: usize) -> Vec<f32> {
     let mut d_action = vec![0.0_f32; rows * act_dim];
     for (k, (net, tape)) in critics.iter().zip(tapes).enumerate() {
-        let d_input = net.input_gradient(tape, d_q[k * rows..(k + 1) * rows].to_vec(), rows);
+        let d_input = net.input_gradient(tape, &d_q[k * rows..(k + 1) * rows], rows);
         let width = d_input.len() / rows;
         for (d, row) in d_action.chunks_exact_mut(act_dim).zip(d_input.chunks_exact(width)) {
             for (d, &g) in d.iter_mut().zip(&row[width - act_dim..]) {
@@ -160,9 +160,10 @@ impl Sac {
             let subset = self.target_subset_indices().unwrap_or_else(|| (0..self.config.critics).collect());
             let next = squash(&heads, rows, next_noise, act_dim);
             let next_input = side_by_side(&batch.next_obs, stored_dim, &next.action, act_dim, rows);
-            let targets = read_ensemble(&self.target);
-            let next_q: Vec<Vec<f32>> =
-                subset.iter().map(|&k| targets[k].forward(&next_input, rows).into_last()).collect();
+            let next_q: Vec<Vec<f32>> = read_members(&self.target, &subset)
+                .iter()
+                .map(|target| target.forward(&next_input, rows).into_last())
+                .collect();
             let gamma = self.config.gamma as f32;
             let target: Vec<f32> = (0..rows)
                 .map(|r| {

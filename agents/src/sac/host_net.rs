@@ -152,8 +152,8 @@ impl HostNet {
 
     /// dL/d(input) for the tape's first `rows` rows, from dL/d(last output), and no weight
     /// gradients (the actor's loss needs a critic's slope in its action only).
-    pub(super) fn input_gradient(&self, tape: &Tape, d_output: Vec<f32>, rows: usize) -> Vec<f32> {
-        let mut d_z = d_output;
+    pub(super) fn input_gradient(&self, tape: &Tape, d_output: &[f32], rows: usize) -> Vec<f32> {
+        let mut d_z = d_output.to_vec();
         for (i, layer) in self.layers.iter().enumerate().rev() {
             let d_x = layer_input_gradient(layer, &d_z, rows);
             d_z = if i == 0 { d_x } else { through_relu(d_x, &tape.outputs[i - 1][..rows * layer.inputs]) };
@@ -186,11 +186,18 @@ fn through_relu(mut d_x: Vec<f32>, h: &[f32]) -> Vec<f32> {
 
 /// Every critic of an ensemble on host memory.
 pub(super) fn read_ensemble(ensemble: &CriticEnsemble) -> Vec<HostNet> {
+    let critics = ensemble.weights.first().map_or(0, |w| w.size()[0] as usize);
+    read_members(ensemble, &(0..critics).collect::<Vec<_>>())
+}
+
+/// The critics `members` of an ensemble on host memory, in that order (a REDQ target reads
+/// the two of its subset, not all ten).
+pub(super) fn read_members(ensemble: &CriticEnsemble, members: &[usize]) -> Vec<HostNet> {
     let weights: Vec<(Vec<f32>, Vec<i64>)> = ensemble.weights.iter().map(|w| (host(w), w.size())).collect();
     let biases: Vec<Vec<f32>> = ensemble.biases.iter().map(host).collect();
-    let critics = weights.first().map_or(0, |(_, size)| size[0] as usize);
-    (0..critics)
-        .map(|k| HostNet {
+    members
+        .iter()
+        .map(|&k| HostNet {
             layers: weights
                 .iter()
                 .zip(&biases)
