@@ -38,6 +38,7 @@ use blendlab_core::subjects::baselines::{TrialSettings, estimate, profile_baseli
 use blendlab_core::subjects::policy_eval::{DecisionCounts, evaluate_decider};
 use blendlab_core::subjects::trial::BlendingTrial;
 use blendlab_core::subjects::{SubjectProfile, load_profiles};
+use blendlab_core::wire::protocol::AutopilotWindow;
 use blendlab_core::wire::protocol::{ACT_DIM, OBS_DIM};
 use blendlab_env::rng::Rng;
 use blendlab_perception::separability::Logistic;
@@ -125,7 +126,9 @@ fn parse() -> Args {
         signal: l.learning_signal,
         price: l.autopilot_step_price,
         lcb: None,
-        potential: (l.learning_signal == LearningSignal::PotentialShaped)
+        potential: l
+            .learning_signal
+            .uses_potential()
             .then(|| LanderPotential::builtin().expect("the built-in potential")),
     };
     for arg in std::env::args().skip(1) {
@@ -208,6 +211,10 @@ fn paid_window(
     let phi = |t: &BlendingTrial| args.potential.as_ref().map_or(0.0, |p| p.value(&t.lander_obs()));
     let start = phi(trial);
     let disturbed = trial.disturbed();
+    let autopilot_window = args.signal.needs_autopilot_window().then(|| {
+        let (reward, end) = trial.autopilot_window(steps, autopilot).expect("the autopilot's window");
+        AutopilotWindow { reward, potential_end: args.potential.as_ref().map_or(0.0, |p| p.value(&end)) }
+    });
     let mut reward = 0.0;
     let mut autopilot_steps = 0;
     for _ in 0..steps {
@@ -223,6 +230,7 @@ fn paid_window(
         trial_end,
         human,
         disturbed,
+        autopilot_window,
     };
     learning_reward(args.signal, args.price, &outcome)
 }

@@ -80,6 +80,47 @@ fn check_learner_bars(results: &serde_json::Value) {
         }
         number(&r["median_normalised_score_separable"], learner);
     }
+    for (learner, r) in [
+        ("primary", results),
+        ("paper", &results["learners"]["paper"]),
+        ("calibrated", &results["learners"]["calibrated"]),
+    ] {
+        check_per_session_ratio(learner, r);
+    }
+}
+
+/// Every learner's per-session ratio (issue 39): present, its interval around its mean, one
+/// value per learner seed, each the seed's separable median over the face ceiling's.
+fn check_per_session_ratio(learner: &str, r: &serde_json::Value) {
+    let ratio = &r["per_session_ratio"];
+    let what = |k: &str| format!("{learner}: per_session_ratio.{k}");
+    let (mean, low, high) = (
+        number(&ratio["mean"], &what("mean")),
+        number(&ratio["low"], &what("low")),
+        number(&ratio["high"], &what("high")),
+    );
+    assert!(low <= mean && mean <= high, "{learner}: {ratio}");
+    let seeds = r["subjects"][0]["learner_seeds"].as_array().map(Vec::len);
+    let by_session: Vec<f64> =
+        ratio["by_session"].as_array().into_iter().flatten().map(|v| number(v, &what("by_session"))).collect();
+    assert_eq!(Some(by_session.len()), seeds, "{learner}: {ratio}");
+    let ceiling = number(&r["median_face_ceiling_score_separable"], &what("ceiling"));
+    let separable: Vec<&serde_json::Value> = r["subjects"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter(|s| s["separable"] == true && s["normalised_score"].is_number())
+        .collect();
+    for (k, got) in by_session.iter().enumerate() {
+        let mut scores: Vec<f64> =
+            separable.iter().map(|s| number(&s["normalised_scores_by_seed"][k], &what("seed score"))).collect();
+        scores.sort_by(f64::total_cmp);
+        let n = scores.len();
+        let median = if n % 2 == 1 { scores[n / 2] } else { (scores[n / 2 - 1] + scores[n / 2]) / 2.0 };
+        assert!((got - median / ceiling).abs() < 1e-9, "{learner}: seed {k}: {got} against {median} / {ceiling}");
+    }
+    let mean_of = by_session.iter().sum::<f64>() / by_session.len() as f64;
+    assert!((mean - mean_of).abs() < 1e-9, "{learner}: {ratio}");
 }
 
 /// The demo's figures, exactly: on the portable numeric path (the default, recorded in the

@@ -14,7 +14,7 @@ use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::findings::plots::Plot;
-use crate::run::results::{StudyResults, SubjectResult};
+use crate::run::results::{StudyResults, SubjectResult, resampled_score};
 use crate::stats::{Estimate, Over};
 use crate::study::{Study, StudyError};
 
@@ -303,21 +303,6 @@ pub struct SweepReport {
     /// were taken (each job once).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub jobs: Vec<crate::run::job_pool::JobRecord>,
-}
-
-/// A scored subject's normalised score on a resample of seeds and trials: its mean gain over
-/// the better floor against the oracle's mean room, both over the drawn trials.
-fn resampled_score(s: &SubjectResult, seeds: &[usize], trials: &[usize]) -> Option<f64> {
-    let (mut gain, mut room) = (0.0, 0.0);
-    for &t in trials {
-        let floor = *s.better_floor_trials.get(t)?;
-        room += s.oracle_trials.get(t)? - floor;
-        for &k in seeds {
-            gain += s.evaluation_rewards_by_seed.get(k)?.get(t)? - floor;
-        }
-    }
-    let (gain, room) = (gain / (seeds.len() * trials.len()) as f64, room / trials.len() as f64);
-    (room > 1e-9).then_some(gain / room)
 }
 
 /// The separable set's median normalised score with its 95% percentile-bootstrap interval over

@@ -2,9 +2,10 @@
 //! `report.html`) and as PNG beside it (for places that do not render SVG). Text is drawn with
 //! Debian's DejaVu Sans (`fonts-dejavu-core`, which `scripts/setup.sh` installs).
 //!
-//! - learning curves: per subject and learner, the mean evaluation reward after each training
-//!   stage with its 95% interval as a band (labelled with what it is over: learner seeds and
-//!   evaluation trials; no band over fewer than three values), and every reference as a line;
+//! - learning curves: per subject and learner, the normalised score after each training stage
+//!   (0 = the better fixed policy, 1 = the oracle) with its 95% interval as a band (labelled with
+//!   what it is over: learner seeds and evaluation trials; no band over fewer than three values),
+//!   the face ceiling as a line, one legend under the panels;
 //! - the normalised score against the face's in-play AUC, one point per subject and learner with
 //!   its interval, the face ceiling's score beside them;
 //! - each cross-subject job as an annotated heat map of normalised scores with a colour scale.
@@ -98,26 +99,53 @@ fn text(size: u32) -> TextStyle<'static> {
     ("sans-serif", size).into_font().color(&BLACK)
 }
 
-/// The references, their colours and their names in the legend.
-fn references(s: &SubjectResult) -> Vec<(&'static str, RGBColor, Estimate)> {
-    let mut refs = vec![
-        ("oracle", RGBColor(0, 130, 0), s.oracle.clone()),
-        ("always human", RGBColor(200, 120, 0), s.always_human.clone()),
-        ("always autopilot", RGBColor(0, 90, 200), s.always_autopilot.clone()),
-        ("random", RGBColor(130, 130, 130), s.random.clone()),
-    ];
-    if let Some(face) = s.face_ceiling.clone() {
-        refs.push(("face ceiling", RGBColor(170, 0, 170), face));
+/// The references drawn on the normalised scale: 0 is the better fixed policy, 1 the oracle,
+/// and the face ceiling where the subject has one. Random and the worse fixed policy are left
+/// off: they sit far below 0 and would set the scale.
+fn references(s: &SubjectResult) -> Vec<(RGBColor, f64)> {
+    let mut refs = vec![(ORACLE_COLOUR, 1.0), (FLOOR_COLOUR, 0.0)];
+    if let Some(face) = s.face_ceiling.as_ref().and_then(|f| Scale::of(s).map(|k| k.score(f.mean))) {
+        refs.push((CEILING_COLOUR, face));
     }
     refs
 }
 
-/// Learning curves with 95% bands, one panel per subject: the study's primary learner and each
-/// of its `[learners.*]`, every reference as a line.
+const ORACLE_COLOUR: RGBColor = RGBColor(0, 130, 0);
+const FLOOR_COLOUR: RGBColor = RGBColor(0, 90, 200);
+const CEILING_COLOUR: RGBColor = RGBColor(170, 0, 170);
+
+/// A subject's normalised scale: 0 at the better of always-human and always-autopilot, 1 at
+/// the oracle; `None` where the oracle is not above the floor.
+#[derive(Debug, Clone, Copy)]
+struct Scale {
+    floor: f64,
+    span: f64,
+}
+
+impl Scale {
+    fn of(s: &SubjectResult) -> Option<Self> {
+        let floor = s.always_human.mean.max(s.always_autopilot.mean);
+        let span = s.oracle.mean - floor;
+        (span > 1e-9).then_some(Self { floor, span })
+    }
+
+    fn score(&self, reward: f64) -> f64 {
+        (reward - self.floor) / self.span
+    }
+}
+
+/// Learning curves on the normalised scale (0 = the better fixed policy, 1 = the oracle, the
+/// face ceiling as a line), one panel per subject: the study's primary learner and each of its
+/// `[learners.*]` with 95% bands, one legend for every panel below them, off the data.
 #[derive(Debug)]
 pub struct LearningCurves<'a>(pub &'a StudyResults);
 
 const PANEL_PX: (u32, u32) = (420, 300);
+/// The legend's row under the panels.
+const LEGEND_ROW_PX: u32 = 22;
+/// A panel's vertical range at most: a subject with little headroom would otherwise stretch it
+/// past reading.
+const SCALE_LIMITS: (f64, f64) = (-2.0, 2.0);
 
 /// The learners' colours: the primary's first, then each compared learner's by name.
 const LEARNER_COLOURS: [RGBColor; 4] =
@@ -143,29 +171,60 @@ fn band_over(e: &Estimate) -> String {
     }
 }
 
+/// The legend's entries: each learner (with what its band is over), then the references.
+fn legend_entries(results: &StudyResults) -> Vec<(String, RGBColor, u32)> {
+    let mut entries: Vec<(String, RGBColor, u32)> = learners(results)
+        .into_iter()
+        .map(|(name, colour, r)| {
+            let first = r.subjects.iter().find_map(|s| s.stages.first());
+            let label = match first {
+                Some(e) if has_band(e) => format!("{name} (95% band over {})", band_over(e)),
+                _ => format!("{name} (no band: fewer than 3 values)"),
+            };
+            (label, colour, 2)
+        })
+        .collect();
+    entries.push(("oracle (1)".into(), ORACLE_COLOUR, 1));
+    entries.push(("better fixed policy (0): the better of always human and always autopilot".into(), FLOOR_COLOUR, 1));
+    entries.push(("face ceiling".into(), CEILING_COLOUR, 1));
+    entries
+}
+
 impl LearningCurves<'_> {
     fn columns(&self) -> usize {
         self.0.subjects.len().clamp(1, 3)
+    }
+
+    fn legend_rows(&self) -> u32 {
+        legend_entries(self.0).len().div_ceil(self.columns()) as u32
     }
 }
 
 impl Plot for LearningCurves<'_> {
     fn size_px(&self) -> (u32, u32) {
         let rows = self.0.subjects.len().div_ceil(self.columns()).max(1);
-        (PANEL_PX.0 * self.columns() as u32, PANEL_PX.1 * rows as u32)
+        (PANEL_PX.0 * self.columns() as u32, PANEL_PX.1 * rows as u32 + LEGEND_ROW_PX * self.legend_rows() + 8)
     }
 
     fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<(), String> {
         area.fill(&WHITE).map_err(|e| e.to_string())?;
         let rows = self.0.subjects.len().div_ceil(self.columns()).max(1);
-        let panels = area.split_evenly((rows, self.columns()));
+        let (panels_area, legend_area) = area.split_vertically(PANEL_PX.1 * rows as u32);
+        let panels = panels_area.split_evenly((rows, self.columns()));
         let learners = learners(self.0);
         for (k, (subject, panel)) in self.0.subjects.iter().zip(panels.iter()).enumerate() {
-            let curves: Vec<(&str, RGBColor, &SubjectResult)> = learners
-                .iter()
-                .filter_map(|(name, colour, r)| r.subjects.get(k).map(|s| (name.as_str(), *colour, s)))
-                .collect();
+            let curves: Vec<(RGBColor, &SubjectResult)> =
+                learners.iter().filter_map(|(_, colour, r)| r.subjects.get(k).map(|s| (*colour, s))).collect();
             draw_curve(subject, &curves, panel).map_err(|e| format!("{}: {e}", subject.subject))?;
+        }
+        let (columns, column_px) = (self.columns(), PANEL_PX.0 as i32);
+        for (i, (label, colour, width)) in legend_entries(self.0).into_iter().enumerate() {
+            let (row, column) = ((i / columns) as i32, (i % columns) as i32);
+            let (x, y) = (12 + column * column_px, 4 + row * LEGEND_ROW_PX as i32 + LEGEND_ROW_PX as i32 / 2);
+            legend_area
+                .draw(&PathElement::new([(x, y), (x + 22, y)], colour.stroke_width(width + 1)))
+                .map_err(|e| e.to_string())?;
+            legend_area.draw(&Text::new(label, (x + 28, y - 6), text(11))).map_err(|e| e.to_string())?;
         }
         Ok(())
     }
@@ -178,81 +237,87 @@ fn has_band(e: &Estimate) -> bool {
 
 fn draw_curve<DB: DrawingBackend>(
     s: &SubjectResult,
-    curves: &[(&str, RGBColor, &SubjectResult)],
+    curves: &[(RGBColor, &SubjectResult)],
     area: &DrawingArea<DB, Shift>,
 ) -> Result<(), String> {
     let stages = s.stages.len().max(1);
+    let Some(scale) = Scale::of(s) else {
+        let caption = format!(
+            "{} ({}): the oracle is not above the better fixed policy; nothing to normalise",
+            s.subject, s.name
+        );
+        return area.draw(&Text::new(caption, (10, 20), text(11))).map_err(|e| e.to_string());
+    };
     let mut values: Vec<f64> = curves
         .iter()
-        .flat_map(|(_, _, c)| c.stages.iter().filter(|e| has_band(e)).flat_map(|e| [e.mean - e.ci95, e.mean + e.ci95]))
+        .flat_map(|(_, c)| {
+            c.stages
+                .iter()
+                .filter(|e| has_band(e))
+                .flat_map(|e| [scale.score(e.mean - e.ci95), scale.score(e.mean + e.ci95)])
+        })
         .filter(|v| v.is_finite())
         .collect();
-    values.extend(curves.iter().flat_map(|(_, _, c)| c.stages.iter().map(|e| e.mean)));
-    values.extend(references(s).iter().map(|(_, _, e)| e.mean));
-    let (lo, hi) = values.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
-    let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (lo.min(0.0) - 1.0, hi.max(0.0) + 1.0) };
+    values.extend(curves.iter().flat_map(|(_, c)| c.stages.iter().map(|e| scale.score(e.mean))));
+    values.extend(references(s).iter().map(|(_, v)| *v));
+    let (lo, hi) = values.iter().fold((0.0_f64, 1.0_f64), |(a, b), v| (a.min(*v), b.max(*v)));
+    let (lo, hi) = (lo.max(SCALE_LIMITS.0), hi.min(SCALE_LIMITS.1));
     let pad = (hi - lo) * 0.08;
+    let headroom = if s.normalised_score.is_some() { "" } else { "; headroom not significant" };
     let mut chart = ChartBuilder::on(area)
-        .caption(format!("{} ({}), in-play AUC {:.2}", s.subject, s.name, s.in_play_auc), text(14))
+        .caption(format!("{} ({}), in-play AUC {:.2}{headroom}", s.subject, s.name, s.in_play_auc), text(14))
         .margin(8)
         .x_label_area_size(28)
-        .y_label_area_size(48)
+        .y_label_area_size(40)
         .build_cartesian_2d(0.5..stages as f64 + 0.5, (lo - pad)..(hi + pad))
         .map_err(|e| e.to_string())?;
     chart
         .configure_mesh()
         .x_labels(stages.min(10))
         .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| {
+            // Rounded first, so that a tick just below zero does not read -0.0.
+            let tenths = (y * 10.0).round() / 10.0;
+            format!("{:.1}", if tenths == 0.0 { 0.0 } else { tenths })
+        })
         .light_line_style(RGBColor(238, 238, 238))
         .x_desc("training stage")
-        .y_desc("reward per 1000 steps")
+        .y_desc("normalised score")
         .label_style(text(10))
         .draw()
         .map_err(|e| e.to_string())?;
     let x = |i: usize| i as f64 + 1.0;
-    for (name, colour, e) in references(s) {
+    let clamp = |v: f64| v.clamp(lo - pad, hi + pad);
+    for (colour, v) in references(s) {
         chart
-            .draw_series(LineSeries::new([(0.5, e.mean), (stages as f64 + 0.5, e.mean)], colour.stroke_width(1)))
-            .map_err(|e| e.to_string())?
-            .label(name)
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour));
+            .draw_series(LineSeries::new([(0.5, v), (stages as f64 + 0.5, v)], colour.stroke_width(1)))
+            .map_err(|e| e.to_string())?;
     }
-    for &(name, colour, c) in curves {
+    for &(colour, c) in curves {
         let band: Vec<(f64, f64)> = c
             .stages
             .iter()
             .enumerate()
             .filter(|(_, e)| has_band(e))
-            .map(|(i, e)| (x(i), e.mean + e.ci95))
-            .chain(c.stages.iter().enumerate().rev().filter(|(_, e)| has_band(e)).map(|(i, e)| (x(i), e.mean - e.ci95)))
+            .map(|(i, e)| (x(i), clamp(scale.score(e.mean + e.ci95))))
+            .chain(
+                c.stages
+                    .iter()
+                    .enumerate()
+                    .rev()
+                    .filter(|(_, e)| has_band(e))
+                    .map(|(i, e)| (x(i), clamp(scale.score(e.mean - e.ci95)))),
+            )
             .collect();
         if band.len() >= 4 {
             chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2)))).map_err(|e| e.to_string())?;
         }
-        let label = match c.stages.first() {
-            Some(e) if has_band(e) => format!("{name} (95% band over {})", band_over(e)),
-            _ => format!("{name} (no band: fewer than 3 values)"),
-        };
-        chart
-            .draw_series(LineSeries::new(
-                c.stages.iter().enumerate().map(|(i, e)| (x(i), e.mean)),
-                colour.stroke_width(2),
-            ))
-            .map_err(|e| e.to_string())?
-            .label(label)
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(2)));
-        chart
-            .draw_series(c.stages.iter().enumerate().map(|(i, e)| Circle::new((x(i), e.mean), 3, colour.filled())))
-            .map_err(|e| e.to_string())?;
+        let points: Vec<(f64, f64)> =
+            c.stages.iter().enumerate().map(|(i, e)| (x(i), clamp(scale.score(e.mean)))).collect();
+        chart.draw_series(LineSeries::new(points.clone(), colour.stroke_width(2))).map_err(|e| e.to_string())?;
+        chart.draw_series(points.into_iter().map(|p| Circle::new(p, 3, colour.filled()))).map_err(|e| e.to_string())?;
     }
-    chart
-        .configure_series_labels()
-        .label_font(text(9))
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK.mix(0.3))
-        .position(SeriesLabelPosition::LowerRight)
-        .draw()
-        .map_err(|e| e.to_string())
+    Ok(())
 }
 
 /// Normalised score against the face's in-play AUC, one point per subject and learner with its
@@ -492,7 +557,7 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let results = demo_results();
         let svg = write_plot(&LearningCurves(&results), dir.path(), "curves").expect("plot");
-        for name in ["oracle", "always human", "always autopilot", "random", "face ceiling", "learner (95% band"] {
+        for name in ["oracle (1)", "better fixed policy (0)", "face ceiling", "learner (95% band"] {
             assert!(svg.contains(name), "legend names {name}");
         }
         // One translucent band per subject: the interval over seeds.

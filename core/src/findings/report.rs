@@ -12,7 +12,7 @@ use crate::findings::cross_subject::{JobReport, run_job};
 use crate::run::results::{StudyResults, SubjectResult, merge_seeds};
 use crate::run::study_baselines;
 use crate::stats::Estimate;
-use crate::study::Study;
+use crate::study::{Study, TrainingSessions};
 use crate::study_dir::StudyDir;
 use crate::study_dir::state::{AttemptOutcome, SessionStatus, StudyState};
 use crate::wire::record::SessionResult;
@@ -195,8 +195,32 @@ fn two_places(v: Option<f64>) -> String {
     v.map_or_else(|| "n/a".into(), |v| format!("{v:.2}"))
 }
 
+/// The per-session ratio in words, saying whether its seeds are sessions.
+fn per_session_text(r: &StudyResults, sessions: TrainingSessions) -> String {
+    let Some(ratio) = &r.per_session_ratio else {
+        return "Per-session ratio: n/a (no scored separable subject with a ceiling above its floor).".into();
+    };
+    let what = match sessions {
+        TrainingSessions::PerLearnerSeed => "each learner seed a training session of its own",
+        TrainingSessions::Shared => {
+            "the learner seeds share one training session per subject, so this counts the learner's luck, not a \
+             session's"
+        }
+    };
+    format!(
+        "Per-session ratio (each learner seed's separable median over the face ceiling's; {what}): {:.2}, 95% \
+         interval [{:.2}, {:.2}] resampling the {} seeds and the {} evaluation trials together; by seed {}.",
+        ratio.mean,
+        ratio.low,
+        ratio.high,
+        ratio.sessions,
+        ratio.evaluation_trials,
+        ratio.by_session.iter().map(|v| format!("{v:.2}")).collect::<Vec<_>>().join(", ")
+    )
+}
+
 /// Table 1 of one learner: every subject's stage means between the references.
-fn table_one(md: &mut String, r: &StudyResults) {
+fn table_one(md: &mut String, r: &StudyResults, sessions: TrainingSessions) {
     let mut header = String::from("| subject | profile | in-play AUC |");
     let mut rule = String::from("|---|---|---|");
     for i in 0..r.median_stage_means.len() {
@@ -229,12 +253,13 @@ fn table_one(md: &mut String, r: &StudyResults) {
         md,
         "\nMedian stage means: {}. Median normalised score: {}; over the separable set {} against a face ceiling of \
          {} ({} subject(s) without measurable headroom: their oracle is not better than their better floor, so no \
-         score).\n",
+         score). {}\n",
         medians.join(" / "),
         two_places(r.median_normalised_score),
         two_places(r.median_normalised_score_separable),
         two_places(r.median_face_ceiling_score_separable),
-        r.subjects_without_headroom
+        r.subjects_without_headroom,
+        per_session_text(r, sessions)
     );
 }
 
@@ -269,7 +294,21 @@ fn side_by_side(md: &mut String, r: &StudyResults) {
     for l in r.learners.values() {
         let _ = write!(line, " {} |", two_places(l.median_normalised_score_separable));
     }
-    let _ = writeln!(md, "{line}\n\nNormalised score after the last stage, with its interval.\n");
+    let ratio = |r: &StudyResults| {
+        r.per_session_ratio
+            .as_ref()
+            .map_or_else(|| "n/a".into(), |p| format!("{:.2} [{:.2}, {:.2}]", p.mean, p.low, p.high))
+    };
+    let _ = write!(line, "\n| per-session ratio | | 1 | {} |", ratio(r));
+    for l in r.learners.values() {
+        let _ = write!(line, " {} |", ratio(l));
+    }
+    let _ = writeln!(
+        md,
+        "{line}\n\nNormalised score after the last stage, with its interval; the per-session ratio is each learner \
+         seed's separable median over the face ceiling's, its mean with a 95% interval over the seeds and the \
+         evaluation trials.\n"
+    );
 }
 
 fn report_markdown(report: &Report<'_>) -> String {
@@ -306,16 +345,16 @@ fn report_markdown(report: &Report<'_>) -> String {
         "## Table 1: {} (primary), mean evaluation reward per 1000 steps after each training stage\n",
         learner_label(r)
     );
-    table_one(&mut md, r);
+    table_one(&mut md, r, p.training_sessions);
     for (name, l) in &r.learners {
         let _ = writeln!(md, "## Table 1: {name}, {}\n", learner_label(l));
-        table_one(&mut md, l);
+        table_one(&mut md, l, p.training_sessions);
     }
     let _ = writeln!(
         md,
-        "![learning curves](plots/learning_curves.svg)\n\nLearning curves: each learner's mean with its 95% interval \
-         as a band (over what, in its legend; no band over fewer than three values), every reference as a line (PNG \
-         beside each SVG in `plots/`).\n"
+        "![learning curves](plots/learning_curves.svg)\n\nLearning curves: each learner's normalised score after each \
+         stage (0 = the better fixed policy, 1 = the oracle) with its 95% interval as a band (over what, in the \
+         legend; no band over fewer than three values), the face ceiling as a line (PNG beside each SVG in `plots/`).\n"
     );
     let _ = writeln!(md, "![normalised score against in-play AUC](plots/score_vs_auc.svg)\n");
     if !report.sessions.is_empty() {

@@ -21,6 +21,17 @@
 //!   advantage of its decision over the rest of the trial: the landing streak's value arrives in
 //!   the window that built it, which a learner with a short horizon can use. The actor still
 //!   reads the face alone; the game state stays at the station.
+//! - `autopilot_relative`: `potential_shaped` less what the same would have paid for the
+//!   autopilot's window on the same noise. At each decision the station, which runs the game,
+//!   flies the autopilot's window on a copy of it from the decision instant (the same landers,
+//!   wind and fog draws; never the person's, whose counterfactual is unknown) and sends its
+//!   reward and end potential with the transition. A window the autopilot flew is then paid
+//!   exactly 0, and one the person flew their shaped difference from the autopilot there: the
+//!   window's advantage of the person over the known policy, with the randomness the two share
+//!   (a gust, a lander's start, the fog's timing) taken out. A control variate: its mean is the
+//!   advantage `potential_shaped`'s critic has to estimate, its variance far smaller. Policies
+//!   rank as under `potential_shaped` only where the next windows' values do not depend on the
+//!   decision (the learner's short horizon assumes the same).
 //! - `disturbance_label`: supervised, not reinforcement, learning through the same agent. The
 //!   experiment software knows when the fog is on, so a real study can label its training trials:
 //!   a decision is paid +1 when it gave the person a clear window or the autopilot a disturbed one
@@ -33,7 +44,7 @@ pub mod potential;
 
 use serde::{Deserialize, Serialize};
 
-use crate::wire::protocol::TransitionBody;
+use crate::wire::protocol::{AutopilotWindow, TransitionBody};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -41,6 +52,7 @@ pub enum LearningSignal {
     WindowReward,
     TimePriced,
     PotentialShaped,
+    AutopilotRelative,
     DisturbanceLabel,
 }
 
@@ -50,8 +62,20 @@ impl LearningSignal {
             Self::WindowReward => "window_reward",
             Self::TimePriced => "time_priced",
             Self::PotentialShaped => "potential_shaped",
+            Self::AutopilotRelative => "autopilot_relative",
             Self::DisturbanceLabel => "disturbance_label",
         }
+    }
+
+    /// The signal pays a window against the autopilot's on the same noise, which the station
+    /// must fly and send (`TransitionBody::autopilot_window`).
+    pub fn needs_autopilot_window(self) -> bool {
+        self == Self::AutopilotRelative
+    }
+
+    /// The signal adds the lander potential, so the study must have one.
+    pub fn uses_potential(self) -> bool {
+        matches!(self, Self::PotentialShaped | Self::AutopilotRelative)
     }
 }
 
@@ -70,6 +94,8 @@ pub struct WindowOutcome {
     /// The decision gave the person the window, and the disturbance was on when it was taken.
     pub human: bool,
     pub disturbed: bool,
+    /// The autopilot's window from the same instant on the same noise, where the station sent it.
+    pub autopilot_window: Option<AutopilotWindow>,
 }
 
 impl From<&TransitionBody> for WindowOutcome {
@@ -82,18 +108,26 @@ impl From<&TransitionBody> for WindowOutcome {
             trial_end: body.truncated,
             human: body.action.first().is_some_and(|a| *a > 0.0),
             disturbed: body.disturbed,
+            autopilot_window: body.autopilot_window,
         }
     }
 }
 
-/// The learner's reward for a window, before its `reward_scale`.
+/// The learner's reward for a window, before its `reward_scale`. `autopilot_relative` without
+/// the autopilot's window is an error the caller reports ([`LearningSignal::needs_autopilot_window`]);
+/// here it pays `potential_shaped`'s.
 pub fn learning_reward(signal: LearningSignal, autopilot_step_price: f64, window: &WindowOutcome) -> f64 {
+    let shaped = |reward: f64, potential_end: f64| {
+        let end = if window.trial_end { 0.0 } else { potential_end };
+        reward + end - window.potential_start
+    };
     match signal {
         LearningSignal::WindowReward => window.reward,
         LearningSignal::TimePriced => window.reward - autopilot_step_price * f64::from(window.autopilot_steps),
-        LearningSignal::PotentialShaped => {
-            let end = if window.trial_end { 0.0 } else { window.potential_end };
-            window.reward + end - window.potential_start
+        LearningSignal::PotentialShaped => shaped(window.reward, window.potential_end),
+        LearningSignal::AutopilotRelative => {
+            let own = shaped(window.reward, window.potential_end);
+            window.autopilot_window.map_or(own, |a| own - shaped(a.reward, a.potential_end))
         }
         LearningSignal::DisturbanceLabel => {
             if window.human != window.disturbed {
@@ -118,6 +152,7 @@ mod tests {
             trial_end,
             human: true,
             disturbed: false,
+            autopilot_window: None,
         }
     }
 
@@ -149,6 +184,26 @@ mod tests {
         assert!((shaped - (rewards.iter().sum::<f64>() - potentials[0])).abs() < 1e-9, "{shaped}");
     }
 
+    /// The autopilot's own window is paid nothing; the person's, its shaped difference from the
+    /// autopilot's, the trial's end worth nothing in either.
+    #[test]
+    fn autopilot_relative_pays_the_difference_from_the_autopilots_window() {
+        let same = WindowOutcome {
+            autopilot_window: Some(AutopilotWindow { reward: 12.5, potential_end: 80.0 }),
+            ..window(12.5, 50, 30.0, 80.0, false)
+        };
+        assert_eq!(learning_reward(LearningSignal::AutopilotRelative, 0.0, &same), 0.0);
+        let person = WindowOutcome {
+            autopilot_window: Some(AutopilotWindow { reward: 2.0, potential_end: 60.0 }),
+            ..window(-10.0, 0, 30.0, 95.0, false)
+        };
+        assert_eq!(learning_reward(LearningSignal::AutopilotRelative, 0.0, &person), (-10.0 + 95.0) - (2.0 + 60.0));
+        let last = WindowOutcome { trial_end: true, ..person };
+        assert_eq!(learning_reward(LearningSignal::AutopilotRelative, 0.0, &last), -10.0 - 2.0);
+        assert!(LearningSignal::AutopilotRelative.needs_autopilot_window());
+        assert!(!LearningSignal::PotentialShaped.needs_autopilot_window());
+    }
+
     #[test]
     fn the_calibrated_signal_pays_a_decision_by_the_disturbance_it_was_taken_in() {
         let paid = |human, disturbed| {
@@ -165,6 +220,7 @@ mod tests {
             LearningSignal::WindowReward,
             LearningSignal::TimePriced,
             LearningSignal::PotentialShaped,
+            LearningSignal::AutopilotRelative,
             LearningSignal::DisturbanceLabel,
         ] {
             assert_eq!(serde_json::to_value(s).expect("json"), serde_json::json!(s.name()));

@@ -332,6 +332,21 @@ impl AgentLearner {
         if body.action.iter().any(|a| a.abs() > 1.0) {
             return bad("action outside [-1, 1]".into());
         }
+        if self.settings.learning_signal.needs_autopilot_window() {
+            match &body.autopilot_window {
+                None => {
+                    return bad(format!(
+                        "no autopilot_window: agent `{}` is paid by autopilot_relative, which needs the station to fly \
+                         the autopilot's window on a copy of its game (a station of this study file sends it)",
+                        self.name
+                    ));
+                }
+                Some(w) if !(w.reward.is_finite() && w.potential_end.is_finite()) => {
+                    return bad("autopilot_window: a value is not finite".into());
+                }
+                Some(_) => {}
+            }
+        }
         let total = self.settings.decisions_per_trial * u64::from(self.settings.training_trials);
         if body.decision_index >= total {
             return bad(format!("decision index {} beyond the study's {total}", body.decision_index));
@@ -816,6 +831,32 @@ mod tests {
         nan.reward = f32::NAN;
         assert_eq!(reason("st-a", "a", nan), "bad_transition");
         assert_eq!(reason("st-a", "a", body(10, "a")), "bad_transition");
+    }
+
+    /// An agent paid against the autopilot's window refuses a transition that lacks it, by name,
+    /// and is paid the difference when it comes.
+    #[test]
+    fn autopilot_relative_needs_the_stations_autopilot_window() {
+        let text = "[study]\nid = \"t\"\n[protocol]\ntraining_trials = 2\ndecisions_per_trial = 5\n\
+                    offline_gradient_steps = 3\n[learner]\nhidden = [8]\nbatch_size = 4\n\
+                    learning_signal = \"autopilot_relative\"\n\
+                    [[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n";
+        let study = Study::parse(text, "t.toml", None).expect("study");
+        let agent = AgentLearner::new("a", AgentSettings::from_study(&study, "a"), Device::Cpu).expect("agent");
+        let mut agent = agent;
+        agent.resume("st-x", "a", "a-1", 0).expect("registered");
+        let mut b = body(0, "a");
+        b.agent = "a".into();
+        let refused = agent.check("st-x", "a", "a-1", &b).expect_err("no autopilot window");
+        assert_eq!(refused.reason(), "bad_transition");
+        assert!(refused.to_string().contains("autopilot_window"), "{refused}");
+        b.autopilot_window = Some(crate::wire::protocol::AutopilotWindow { reward: f64::NAN, potential_end: 0.0 });
+        assert!(agent.check("st-x", "a", "a-1", &b).is_err(), "a non-finite window is refused");
+        b.autopilot_window = Some(crate::wire::protocol::AutopilotWindow { reward: 3.0, potential_end: 5.0 });
+        (b.potential_start, b.potential_end) = (1.0, 7.0);
+        agent.check("st-x", "a", "a-1", &b).expect("valid with its window");
+        let own = f64::from(b.reward) + 7.0 - 1.0;
+        assert_eq!(agent.learning_reward(&b), own - (3.0 + 5.0 - 1.0));
     }
 
     #[test]

@@ -2,6 +2,7 @@
 //! training stage) between the subject's baselines on the same evaluation trials, and the
 //! normalised score (0: the better of always-human and always-autopilot, 1: the oracle).
 
+use blendlab_env::rng::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::stats::{crossed, crossed_ratio};
@@ -60,6 +61,10 @@ pub struct SubjectResult {
     pub better_floor_trials: Vec<f64>,
     #[serde(default)]
     pub oracle_trials: Vec<f64>,
+    /// The face ceiling's reward per evaluation trial (empty in results written before it was
+    /// kept), so that an interval over trials can resample the ceiling with the learner.
+    #[serde(default)]
+    pub face_ceiling_trials: Vec<f64>,
     /// After the last stage, the mean over the seeds; `null` where the oracle is not measurably
     /// better than the better floor (see [`normalised`]).
     pub normalised_score: Option<f64>,
@@ -173,6 +178,7 @@ pub fn merge_seeds(runs: &[(u64, &SessionResult)], baselines: &ProfileBaselines,
         evaluation_rewards_by_seed: if stages >= 1 { table(stages - 1) } else { Vec::new() },
         better_floor_trials: floor_trials.to_vec(),
         oracle_trials: baselines.trials(Strategy::Oracle).to_vec(),
+        face_ceiling_trials: baselines.trials(Strategy::FaceCeiling).to_vec(),
         normalised_score: scores.as_ref().map(|s| estimate(s).mean),
         normalised_score_ci95: score_interval.as_ref().map(|e| e.ci95).filter(|c| c.is_finite()),
         normalised_score_interval: score_interval,
@@ -206,6 +212,137 @@ pub fn median(values: &[f64]) -> f64 {
     }
 }
 
+/// Resamples behind [`SessionRatio`]'s interval.
+pub const SESSION_RATIO_RESAMPLES: usize = 2000;
+/// Its resampling generator's seed: the interval is a function of the results alone.
+const SESSION_RATIO_STREAM: u64 = 0x5E55;
+
+/// The per-session ratio: for each learner seed (a session of every subject under
+/// `per_learner_seed`), the separable set's median normalised score over the face ceiling's
+/// median; its mean over the seeds, and a 95% percentile-bootstrap interval that resamples the
+/// seeds and the evaluation trials together (the trials are the same for every seed, so an
+/// interval over seeds alone would leave their luck out), the ceiling recomputed on each
+/// resample's trials.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SessionRatio {
+    pub mean: f64,
+    pub low: f64,
+    pub high: f64,
+    /// Each seed's ratio, in seed order.
+    pub by_session: Vec<f64>,
+    pub sessions: usize,
+    pub evaluation_trials: usize,
+    /// Separable subjects behind each median (the scored ones).
+    pub subjects: usize,
+    pub resamples: usize,
+}
+
+/// A scored subject's normalised score on a resample of seeds and trials: its mean gain over
+/// the better floor against the oracle's mean room, both over the drawn trials; `None` where a
+/// drawn index is missing or the drawn room is empty.
+pub fn resampled_score(s: &SubjectResult, seeds: &[usize], trials: &[usize]) -> Option<f64> {
+    let (mut gain, mut room) = (0.0, 0.0);
+    for &t in trials {
+        let floor = *s.better_floor_trials.get(t)?;
+        room += s.oracle_trials.get(t)? - floor;
+        for &k in seeds {
+            gain += s.evaluation_rewards_by_seed.get(k)?.get(t)? - floor;
+        }
+    }
+    let (gain, room) = (gain / (seeds.len() * trials.len()) as f64, room / trials.len() as f64);
+    (room > 1e-9).then_some(gain / room)
+}
+
+/// The face ceiling's normalised score on the drawn trials; its point figure where its trials
+/// were not kept.
+fn resampled_ceiling(s: &SubjectResult, trials: &[usize]) -> Option<f64> {
+    if s.face_ceiling_trials.is_empty() {
+        return s.face_ceiling_score;
+    }
+    let (mut gain, mut room) = (0.0, 0.0);
+    for &t in trials {
+        let floor = *s.better_floor_trials.get(t)?;
+        room += s.oracle_trials.get(t)? - floor;
+        gain += s.face_ceiling_trials.get(t)? - floor;
+    }
+    (room > 1e-9).then_some(gain / room)
+}
+
+impl SessionRatio {
+    pub fn of(subjects: &[SubjectResult]) -> Option<Self> {
+        let scored: Vec<&SubjectResult> = subjects
+            .iter()
+            .filter(|s| s.separable && s.normalised_score.is_some() && s.face_ceiling_score.is_some())
+            .collect();
+        let first = scored.first()?;
+        let (sessions, trials) = (first.evaluation_rewards_by_seed.len(), first.better_floor_trials.len());
+        if sessions == 0 || trials == 0 {
+            return None;
+        }
+        let ceiling = median(&scored.iter().filter_map(|s| s.face_ceiling_score).collect::<Vec<_>>());
+        if ceiling.is_nan() || ceiling <= 1e-9 {
+            return None;
+        }
+        let by_session: Vec<f64> = (0..sessions)
+            .map(|k| {
+                let scores: Vec<f64> = scored.iter().filter_map(|s| *s.normalised_scores_by_seed.get(k)?).collect();
+                median(&scores) / ceiling
+            })
+            .collect();
+        if by_session.iter().any(|r| !r.is_finite()) {
+            return None;
+        }
+        let mean = by_session.iter().sum::<f64>() / sessions as f64;
+        let mut rng = Rng::derived(SESSION_RATIO_STREAM, 0);
+        let mut means = Vec::with_capacity(SESSION_RATIO_RESAMPLES);
+        for _ in 0..SESSION_RATIO_RESAMPLES {
+            let drawn: Vec<usize> = (0..sessions).map(|_| rng.integers(0, sessions as i64) as usize).collect();
+            let trial_draw: Vec<usize> = (0..trials).map(|_| rng.integers(0, trials as i64) as usize).collect();
+            let ceiling = median(&scored.iter().filter_map(|s| resampled_ceiling(s, &trial_draw)).collect::<Vec<_>>());
+            if ceiling.is_nan() || ceiling <= 1e-9 {
+                continue;
+            }
+            let ratios: Vec<f64> = drawn
+                .iter()
+                .map(|&k| {
+                    let scores: Vec<f64> =
+                        scored.iter().filter_map(|s| resampled_score(s, &[k], &trial_draw)).collect();
+                    median(&scores) / ceiling
+                })
+                .filter(|r| r.is_finite())
+                .collect();
+            if ratios.len() == sessions {
+                means.push(ratios.iter().sum::<f64>() / sessions as f64);
+            }
+        }
+        if means.is_empty() {
+            return None;
+        }
+        means.sort_by(f64::total_cmp);
+        let at = |q: f64| means[((means.len() - 1) as f64 * q).round() as usize];
+        Some(Self {
+            mean,
+            low: at(0.025),
+            high: at(0.975),
+            by_session,
+            sessions,
+            evaluation_trials: trials,
+            subjects: scored.len(),
+            resamples: means.len(),
+        })
+    }
+}
+
+impl std::fmt::Display for SessionRatio {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{:.2} [{:.2}, {:.2}] over {} sessions x {} trials",
+            self.mean, self.low, self.high, self.sessions, self.evaluation_trials
+        )
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StudyResults {
     pub study: String,
@@ -219,6 +356,12 @@ pub struct StudyResults {
     /// The median `face_ceiling_score` over the separable set: what their faces allow.
     #[serde(default)]
     pub median_face_ceiling_score_separable: Option<f64>,
+    /// Each learner seed's separable median over the face ceiling's, with its mean and interval
+    /// over the seeds: under `training_sessions = "per_learner_seed"` a seed is a session of every
+    /// subject, so this is how the learner does for a person who plays again. `null` where no
+    /// separable subject is scored or their ceiling is not above the better floor.
+    #[serde(default)]
+    pub per_session_ratio: Option<SessionRatio>,
     /// Subjects whose oracle is not measurably better than their better floor (score `null`).
     pub subjects_without_headroom: usize,
     /// The median over subjects of each stage's mean reward (the paper's learning curve).
@@ -295,7 +438,7 @@ impl LearningSignalProvenance {
     pub fn of(study: &crate::study::Study) -> Self {
         use crate::learning_signal::LearningSignal;
         let l = &study.file.learner;
-        let shaped = study.potential.as_ref().filter(|_| l.learning_signal == LearningSignal::PotentialShaped);
+        let shaped = study.potential.as_ref().filter(|_| l.learning_signal.uses_potential());
         Self {
             learning_signal: l.learning_signal,
             autopilot_step_price: (l.learning_signal == LearningSignal::TimePriced).then_some(l.autopilot_step_price),
@@ -321,6 +464,7 @@ impl StudyResults {
             median_face_ceiling_score_separable: median_of(
                 subjects.iter().filter(|s| s.separable).filter_map(|s| s.face_ceiling_score),
             ),
+            per_session_ratio: SessionRatio::of(&subjects),
             subjects_without_headroom: subjects.iter().filter(|s| s.normalised_score.is_none()).count(),
             median_stage_means,
             subjects,
@@ -405,10 +549,81 @@ impl StudyResults {
         ));
         out.push_str(&line);
         out.push_str(&format!(
-            "separable set: median normalised {}, median face ceiling {}\n",
+            "separable set: median normalised {}, median face ceiling {}; per-session ratio {}\n",
             score_text(self.median_normalised_score_separable),
-            score_text(self.median_face_ceiling_score_separable)
+            score_text(self.median_face_ceiling_score_separable),
+            self.per_session_ratio.as_ref().map_or_else(|| "n/a".into(), |r| r.to_string())
         ));
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A separable subject on four trials (floor 0, oracle 100, face ceiling 80 on each), each
+    /// learner seed's reward the same on every trial.
+    fn subject(name: &str, separable: bool, by_seed: &[f64]) -> SubjectResult {
+        let text = include_str!("../../tests/fixtures/demo-results-two-subjects.json");
+        let results: serde_json::Value = serde_json::from_str(text).expect("fixture");
+        let mut s = results["subjects"][0].clone();
+        let trials = 4;
+        s["name"] = name.into();
+        s["separable"] = separable.into();
+        s["normalised_score"] = (by_seed.iter().sum::<f64>() / by_seed.len() as f64 / 100.0).into();
+        s["face_ceiling_score"] = 0.8.into();
+        s["normalised_scores_by_seed"] = by_seed.iter().map(|r| r / 100.0).collect::<Vec<_>>().into();
+        s["evaluation_rewards_by_seed"] = by_seed.iter().map(|r| vec![*r; trials]).collect::<Vec<_>>().into();
+        s["better_floor_trials"] = vec![0.0; trials].into();
+        s["oracle_trials"] = vec![100.0; trials].into();
+        s["face_ceiling_trials"] = vec![80.0; trials].into();
+        serde_json::from_value(s).expect("a subject result")
+    }
+
+    #[test]
+    fn the_per_session_ratio_is_each_seeds_separable_median_over_the_ceilings() {
+        let subjects = vec![
+            subject("a", true, &[80.0, 60.0, 100.0]),
+            subject("b", true, &[40.0, 80.0, 60.0]),
+            subject("c", true, &[0.0, 20.0, 40.0]),
+            // Not separable: left out of both medians.
+            subject("d", false, &[-500.0, -500.0, -500.0]),
+        ];
+        let ratio = SessionRatio::of(&subjects).expect("a ratio");
+        let expected = [0.4 / 0.8, 0.6 / 0.8, 0.6 / 0.8];
+        for (got, want) in ratio.by_session.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-12, "{:?}", ratio.by_session);
+        }
+        assert!((ratio.mean - 2.0 / 3.0).abs() < 1e-12, "{}", ratio.mean);
+        assert_eq!((ratio.sessions, ratio.evaluation_trials, ratio.subjects), (3, 4, 3));
+        // The trials are alike, so every resample's mean lies between the sessions' extremes.
+        assert!(ratio.low >= 0.5 - 1e-12 && ratio.high <= 0.75 + 1e-12, "{ratio}");
+        assert!(ratio.low < ratio.mean && ratio.mean < ratio.high, "{ratio}");
+        assert_eq!(ratio.resamples, SESSION_RATIO_RESAMPLES);
+        let results = StudyResults::new("t", "lockstep", subjects.clone());
+        assert_eq!(results.per_session_ratio.as_ref(), Some(&ratio));
+        let json = serde_json::to_value(&results).expect("json");
+        assert!(json["per_session_ratio"]["mean"].as_f64().is_some(), "{}", json["per_session_ratio"]);
+        assert!(results.table().contains("per-session ratio 0.67 ["), "{}", results.table());
+    }
+
+    #[test]
+    fn no_per_session_ratio_without_a_separable_subject_or_a_ceiling() {
+        assert_eq!(SessionRatio::of(&[subject("d", false, &[10.0, 20.0])]), None);
+        let mut blank = subject("a", true, &[10.0, 20.0]);
+        blank.face_ceiling_score = Some(0.0);
+        assert_eq!(SessionRatio::of(&[blank]), None, "a ceiling at the floor has no ratio");
+    }
+
+    /// A trial that moves the face ceiling moves the interval: the ceiling is resampled with
+    /// the learner's trials.
+    #[test]
+    fn the_per_session_interval_counts_the_trials() {
+        let mut s = subject("a", true, &[50.0, 50.0, 50.0]);
+        s.face_ceiling_trials = vec![40.0, 120.0, 60.0, 100.0];
+        s.evaluation_rewards_by_seed = vec![vec![10.0, 90.0, 30.0, 70.0]; 3];
+        let ratio = SessionRatio::of(&[s]).expect("a ratio");
+        assert!(ratio.high - ratio.low > 0.05, "{ratio}");
     }
 }

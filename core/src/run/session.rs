@@ -17,7 +17,7 @@ use crate::subjects::baselines::trial_seed;
 use crate::subjects::trial::BlendingTrial;
 use crate::wire::latency::{LatencyStats, summarise};
 use crate::wire::protocol::{
-    ACT_DIM, DecisionBody, GameStateBody, OBS_DIM, PolicyHeader, StationStatusBody, TransitionBody,
+    ACT_DIM, AutopilotWindow, DecisionBody, GameStateBody, OBS_DIM, PolicyHeader, StationStatusBody, TransitionBody,
 };
 use crate::wire::record::{SessionResult, StageRecord, push_stage};
 use crate::wire::time::unix_now_s;
@@ -641,6 +641,13 @@ impl<L: StationLink> Session<'_, L> {
         result.human_decisions += u64::from(human);
         let potential_start = self.potential(trial);
         let disturbed = trial.disturbed();
+        let autopilot_window = if self.study.file.learner.learning_signal.needs_autopilot_window() {
+            let (reward, end) = trial.autopilot_window(period, self.autopilot).map_err(|e| self.err(e))?;
+            let potential_end = self.study.potential.as_ref().map_or(0.0, |p| p.value(&end));
+            Some(AutopilotWindow { reward, potential_end })
+        } else {
+            None
+        };
         let (reward, autopilot_steps) = self.window(trial, period, !human, "training", t, trial_reward, pacer)?;
         self.link.publish_transition(TransitionBody {
             agent: self.subject.agent.clone(),
@@ -657,6 +664,7 @@ impl<L: StationLink> Session<'_, L> {
             potential_start,
             potential_end: self.potential(trial),
             disturbed,
+            autopilot_window,
         })
     }
 

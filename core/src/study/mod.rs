@@ -20,7 +20,8 @@
 //! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
 //!              # reward_scale, learning_starts_transitions, seed, seeds, torch_threads, device,
 //!              # checkpoint_period_s, action_space = "continuous" | "binary", learning_signal =
-//!              # "potential_shaped" | "window_reward" | "time_priced" | "disturbance_label",
+//!              # "potential_shaped" | "autopilot_relative" | "window_reward" | "time_priced" |
+//!              # "disturbance_label",
 //!              # autopilot_step_price, potential_file, initial_temperature, critics,
 //!              # bootstrap_critics, deviation_pessimism
 //! [learners.NAME] # a learner run beside [learner] on the same trials: any [learner] field,
@@ -264,8 +265,10 @@ pub struct LearnerSection {
     pub deviation_pessimism: f64,
     /// What a decision is paid (`core/src/learning_signal`): `potential_shaped` (the platform's:
     /// the window's reward plus the change in the lander potential over it), `window_reward`
-    /// (the paper's: the window's summed standard reward) or `time_priced` (the window's reward
-    /// less `autopilot_step_price` per step the autopilot flew).
+    /// (the paper's: the window's summed standard reward), `autopilot_relative` (the potential-
+    /// shaped reward less the autopilot's on the same noise, from a window the station flies on a
+    /// copy of its game), `time_priced` (the window's reward less `autopilot_step_price` per step
+    /// the autopilot flew) or `disturbance_label` (the calibrated reference).
     pub learning_signal: LearningSignal,
     /// `time_priced`: standard reward charged for every step the autopilot flies.
     pub autopilot_step_price: f64,
@@ -740,12 +743,11 @@ fn load_potential(
     here: &Locator<'_>,
 ) -> Result<Option<std::sync::Arc<LanderPotential>>, StudyError> {
     let learners = std::iter::once(&file.learner).chain(compared.iter().map(|(_, l)| l));
-    let shaped: Vec<&LearnerSection> =
-        learners.filter(|l| l.learning_signal == LearningSignal::PotentialShaped).collect();
+    let shaped: Vec<&LearnerSection> = learners.filter(|l| l.learning_signal.uses_potential()).collect();
     let Some(first) = shaped.first() else { return Ok(None) };
     let at = || here.line_for("potential_file", 0).or_else(|| here.line_for("learning_signal", 0));
     if shaped.iter().any(|l| l.potential_file != first.potential_file) {
-        return Err(here.at(at(), "every potential_shaped learner of a study must use the same potential_file".into()));
+        return Err(here.at(at(), "every learner paid with the lander potential (potential_shaped, autopilot_relative) must use the same potential_file".into()));
     }
     let p = &file.protocol;
     let (rate, kind, period) = (p.steps_per_s, p.disturbance.kind(), p.decision_period_steps);

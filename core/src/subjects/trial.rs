@@ -347,6 +347,23 @@ impl BlendingTrial {
         Ok(TrialStep { reward: step.step.reward, outcome })
     }
 
+    /// The window the autopilot would fly from here: `steps` steps on a copy of the game alone
+    /// (its landers, terrain, wind and disturbance draws go on exactly as this trial's would
+    /// under the autopilot), returning the summed standard reward and the lander's observation
+    /// at its end. Neither the person nor the face is consulted or advanced, so it needs no
+    /// copy of a person and works whoever flies; the station that runs the game can afford it
+    /// at every decision.
+    pub fn autopilot_window(&self, steps: u32, autopilot: &A2cPolicy) -> Result<(f64, [f32; 8]), SubjectError> {
+        let mut play = self.play.clone();
+        let mut total = 0.0;
+        for _ in 0..steps {
+            let obs = play.obs();
+            let a = discrete_actions(autopilot, &obs).map_err(|e| SubjectError::Autopilot(e.to_string()))?;
+            total += play.step(Action::Discrete(a.first().copied().unwrap_or(0)))?.step.reward;
+        }
+        Ok((total, play.obs()))
+    }
+
     /// `steps` steps with the autopilot or the person flying; the summed standard reward.
     pub fn window(&mut self, steps: u32, autopilot_flies: bool, autopilot: &A2cPolicy) -> Result<f64, SubjectError> {
         let mut total = 0.0;
@@ -377,6 +394,26 @@ mod tests {
             }
         }
         counts
+    }
+
+    /// The autopilot's counterfactual window is what the trial itself would fly under the
+    /// autopilot from that instant, bit for bit, and leaves the trial where it was.
+    #[test]
+    fn the_autopilot_window_is_the_trials_own_under_the_autopilot() {
+        let profiles = builtin_profiles().expect("profiles");
+        let autopilot = blendlab_agents::autopilot::builtin_policy(tch::Device::Cpu).expect("autopilot");
+        let mut trial = BlendingTrial::new(&profiles[0], 10.0, 3.0, 5).expect("trial");
+        for window in 0..12 {
+            let (reward, end) = trial.autopilot_window(50, &autopilot).expect("counterfactual");
+            let before = (trial.game_step(), trial.lander_obs());
+            let mut copy = trial.fork().expect("a synthetic trial forks");
+            let flown = copy.window(50, true, &autopilot).expect("window");
+            assert_eq!(reward.to_bits(), flown.to_bits(), "window {window}");
+            assert_eq!(end, copy.lander_obs(), "window {window}");
+            assert_eq!(before, (trial.game_step(), trial.lander_obs()), "the trial did not move");
+            // Go on with the person flying every other window, so the windows start anywhere.
+            trial.window(50, window % 2 == 0, &autopilot).expect("window");
+        }
     }
 
     #[test]

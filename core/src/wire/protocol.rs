@@ -143,6 +143,20 @@ pub struct TransitionBody {
     /// the label a calibrated learner is paid by; no learner's policy reads it.
     #[serde(default)]
     pub disturbed: bool,
+    /// What the autopilot would have made of the same window, flown by the station on a copy of
+    /// its game from the decision instant (the same landers, wind and fog): what
+    /// `autopilot_relative` subtracts. Sent when the session's learner is paid by it; absent
+    /// otherwise and from stations before it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub autopilot_window: Option<AutopilotWindow>,
+}
+
+/// The autopilot's counterfactual window: its summed standard reward and the lander potential
+/// at its end (0 when the study has no potential).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AutopilotWindow {
+    pub reward: f64,
+    pub potential_end: f64,
 }
 
 /// A station's game, every few steps.
