@@ -261,13 +261,14 @@ fn a_six_subject_study_runs_across_three_station_processes_and_reports() {
     for profile in ["expressive", "smiler", "noisy-detections", "confused-fearful"] {
         assert!(scored.iter().any(|p| p == profile), "{profile} is scored: {scored:?}");
     }
-    // A band says what it is over, and exists over three seeds or more only.
+    // The one legend under the panels says what the learner's bands (one per subject, above)
+    // are over, and a band exists over three seeds or more only.
     let curves = std::fs::read_to_string(cluster.study_dir().join("plots/learning_curves.svg")).expect("curves");
     let bands: Vec<usize> = curves
         .match_indices("band over ")
         .map(|(i, m)| curves[i + m.len()..].split(' ').next().and_then(|n| n.parse().ok()).expect("band over N seeds"))
         .collect();
-    assert_eq!(bands.len(), 6, "a labelled band per subject: {bands:?}");
+    assert_eq!(bands.len(), 1, "the legend labels the learner's band once: {bands:?}");
     assert!(bands.iter().all(|&n| n >= 3), "every band is over at least three seeds: {bands:?}");
 
     // Every stream of every session is on disk, one message per line.
