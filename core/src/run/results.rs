@@ -241,16 +241,9 @@ pub struct SessionRatio {
 /// the better floor against the oracle's mean room, both over the drawn trials; `None` where a
 /// drawn index is missing or the drawn room is empty.
 pub fn resampled_score(s: &SubjectResult, seeds: &[usize], trials: &[usize]) -> Option<f64> {
-    let (mut gain, mut room) = (0.0, 0.0);
-    for &t in trials {
-        let floor = *s.better_floor_trials.get(t)?;
-        room += s.oracle_trials.get(t)? - floor;
-        for &k in seeds {
-            gain += s.evaluation_rewards_by_seed.get(k)?.get(t)? - floor;
-        }
-    }
-    let (gain, room) = (gain / (seeds.len() * trials.len()) as f64, room / trials.len() as f64);
-    (room > 1e-9).then_some(gain / room)
+    let rows: Option<Vec<&[f64]>> =
+        seeds.iter().map(|&k| s.evaluation_rewards_by_seed.get(k).map(Vec::as_slice)).collect();
+    resampled_gain(s, &rows?, trials)
 }
 
 /// The face ceiling's normalised score on the drawn trials; its point figure where its trials
@@ -259,12 +252,21 @@ fn resampled_ceiling(s: &SubjectResult, trials: &[usize]) -> Option<f64> {
     if s.face_ceiling_trials.is_empty() {
         return s.face_ceiling_score;
     }
+    resampled_gain(s, &[&s.face_ceiling_trials], trials)
+}
+
+/// The mean gain of `rows` (rewards per trial) over the better floor against the oracle's mean
+/// room, over the drawn trials.
+fn resampled_gain(s: &SubjectResult, rows: &[&[f64]], trials: &[usize]) -> Option<f64> {
     let (mut gain, mut room) = (0.0, 0.0);
     for &t in trials {
         let floor = *s.better_floor_trials.get(t)?;
         room += s.oracle_trials.get(t)? - floor;
-        gain += s.face_ceiling_trials.get(t)? - floor;
+        for row in rows {
+            gain += row.get(t)? - floor;
+        }
     }
+    let (gain, room) = (gain / (rows.len() * trials.len()) as f64, room / trials.len() as f64);
     (room > 1e-9).then_some(gain / room)
 }
 
