@@ -172,6 +172,21 @@ impl ReplayBuffer {
         Ok(())
     }
 
+    /// Every stored transition's observation, action and reward, oldest first (a full ring's
+    /// oldest row is at `next`).
+    pub fn rows_oldest_first(&self) -> impl Iterator<Item = (&[f32], &[f32], f32)> + '_ {
+        let len = self.len();
+        let start = if len == self.capacity { self.next } else { 0 };
+        (0..len).map(move |k| {
+            let i = (start + k) % len;
+            (
+                &self.obs[i * self.obs_dim..(i + 1) * self.obs_dim],
+                &self.actions[i * self.act_dim..(i + 1) * self.act_dim],
+                self.rewards[i],
+            )
+        })
+    }
+
     /// How many stored transitions came from `source`.
     pub fn count_from(&self, source: u32) -> usize {
         self.sources.iter().filter(|s| **s == source).count()
@@ -353,6 +368,12 @@ mod tests {
         let mut rewards = b.rewards.clone();
         rewards.sort_by(f32::total_cmp);
         assert_eq!(rewards, [2.0, 3.0, 4.0, 5.0]);
+        let oldest_first: Vec<(Vec<f32>, f32, f32)> =
+            b.rows_oldest_first().map(|(o, a, r)| (o.to_vec(), a[0], r)).collect();
+        assert_eq!(
+            oldest_first,
+            (2..6).map(|i| (vec![i as f32, -(i as f32)], i as f32 / 10.0, i as f32)).collect::<Vec<_>>()
+        );
     }
 
     #[test]

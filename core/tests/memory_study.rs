@@ -85,3 +85,29 @@ fn a_station_whose_subject_feeds_another_agent_is_refused_by_name() {
         other => panic!("expected a refused registration, got {other:?}"),
     }
 }
+
+/// With too few windows for any evidence the gate stays shut: every evaluation block is the
+/// autopilot's own flight of the evaluation trials, and the results say so per seed. Paid by the
+/// rollout signal, so the station's rollouts run end to end too.
+#[test]
+fn a_shut_gate_flies_the_autopilot_in_evaluation_and_the_results_say_so() {
+    let text = STUDY
+        .replace(
+            "seeds = [3, 4]",
+            "seeds = [3, 4]\nlearning_signal = \"autopilot_rollout\"\ngate = \"face_predicts_advantage\"",
+        )
+        .replace("agent = \"pool\"\n", "");
+    let study = Study::parse(&text, "gated.toml", None).expect("the study parses");
+    let results = run_study_in_memory(&study, 1).expect("the study runs");
+    for s in &results.subjects {
+        assert_eq!(s.gated_sessions, Some(2), "{}: 12 windows are no evidence", s.subject);
+        assert!(s.gates_by_seed.iter().all(|g| g.gated && g.windows < 20), "{:?}", s.gates_by_seed);
+        for rewards in &s.evaluation_rewards_by_seed {
+            let mean = rewards.iter().sum::<f64>() / rewards.len() as f64;
+            assert!((mean - s.always_autopilot.mean).abs() < 1e-9, "{}: {mean} is not the autopilot's", s.subject);
+        }
+    }
+    let json = serde_json::to_value(&results.subjects[0]).expect("json");
+    assert_eq!(json["gates_by_seed"][1]["gated"], serde_json::json!(true));
+    assert_eq!(json["gates_by_seed"][1]["flies"], serde_json::json!("autopilot"));
+}

@@ -79,6 +79,8 @@ struct Args {
     threshold: f64,
     signal: LearningSignal,
     price: f64,
+    /// `autopilot_rollout`: the autopilot's flight on after each compared window, in steps.
+    rollout_steps: u32,
     /// `lcb=k`: evaluation decides by the critics instead of the actor, the person flying where
     /// the critics' mean advantage of the person less `k` of their spread is above zero.
     lcb: Option<f64>,
@@ -125,6 +127,7 @@ fn parse() -> Args {
         nstep_gamma: 1.0,
         signal: l.learning_signal,
         price: l.autopilot_step_price,
+        rollout_steps: l.autopilot_rollout_steps,
         lcb: None,
         potential: l
             .learning_signal
@@ -211,9 +214,16 @@ fn paid_window(
     let phi = |t: &BlendingTrial| args.potential.as_ref().map_or(0.0, |p| p.value(&t.lander_obs()));
     let start = phi(trial);
     let disturbed = trial.disturbed();
+    // The station's rollout is cut at the trial's end; here only the last window's is.
+    let rollout = args.signal.needs_rollouts().then_some(if trial_end { 0 } else { args.rollout_steps });
     let autopilot_window = args.signal.needs_autopilot_window().then(|| {
-        let (reward, end) = trial.autopilot_window(steps, autopilot).expect("the autopilot's window");
-        AutopilotWindow { reward, potential_end: args.potential.as_ref().map_or(0.0, |p| p.value(&end)) }
+        let (reward, end, continuation) =
+            trial.autopilot_flight(steps, rollout.unwrap_or(0), autopilot).expect("the autopilot's window");
+        AutopilotWindow {
+            reward,
+            potential_end: args.potential.as_ref().map_or(0.0, |p| p.value(&end)),
+            continuation_reward: rollout.map(|_| continuation),
+        }
     });
     let mut reward = 0.0;
     let mut autopilot_steps = 0;
@@ -231,6 +241,8 @@ fn paid_window(
         human,
         disturbed,
         autopilot_window,
+        continuation_reward: rollout
+            .map(|n| trial.autopilot_flight(0, n, autopilot).expect("the autopilot flying on").2),
     };
     learning_reward(args.signal, args.price, &outcome)
 }

@@ -251,6 +251,7 @@ fn no_input_makes_a_decoder_panic() {
             training_reward: Some(-3.0),
             evaluation_rewards: vec![1.0, 2.0],
             policy_version: 4,
+            gate: None,
         }],
         result: None,
         error: None,
@@ -309,6 +310,7 @@ fn no_input_makes_a_decoder_panic() {
         gradient_steps: 0,
         published_unix_s: 0.0,
         learner_started_unix_ms: 1,
+        gate: None,
     };
     let frame = protocol::encode_policy(&header, &snapshot);
     tried += fuzz("policy frame", &frame, 9, |b| {

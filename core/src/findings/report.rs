@@ -219,6 +219,28 @@ fn per_session_text(r: &StudyResults, sessions: TrainingSessions) -> String {
     )
 }
 
+/// How many of each subject's sessions the per-subject gate kept on the better fixed policy
+/// (empty for a learner without a gate).
+fn gate_text(r: &StudyResults) -> String {
+    let gated: Vec<String> = r
+        .subjects
+        .iter()
+        .filter_map(|s| {
+            let n = s.gated_sessions?;
+            let alpha = s.gates_by_seed.first().map_or(f64::NAN, |g| g.alpha);
+            Some(format!("{} {n} of {} (alpha {alpha})", s.subject, s.gates_by_seed.len()))
+        })
+        .collect();
+    if gated.is_empty() {
+        return String::new();
+    }
+    format!(
+        "\nGated sessions (the training windows gave no held-out evidence that the face predicts the person's \
+         advantage, so the autopilot flew the evaluation): {}.\n",
+        gated.join(", ")
+    )
+}
+
 /// Table 1 of one learner: every subject's stage means between the references.
 fn table_one(md: &mut String, r: &StudyResults, sessions: TrainingSessions) {
     let mut header = String::from("| subject | profile | in-play AUC |");
@@ -261,6 +283,7 @@ fn table_one(md: &mut String, r: &StudyResults, sessions: TrainingSessions) {
         r.subjects_without_headroom,
         per_session_text(r, sessions)
     );
+    md.push_str(&gate_text(r));
 }
 
 /// Every learner's normalised score per subject, one column each, the primary first.

@@ -32,6 +32,19 @@
 //!   advantage `potential_shaped`'s critic has to estimate, its variance far smaller. Policies
 //!   rank as under `potential_shaped` only where the next windows' values do not depend on the
 //!   decision (the learner's short horizon assumes the same).
+//! - `autopilot_rollout`: the person's advantage over the autopilot with no fitted potential.
+//!   `autopilot_relative`'s potential is the value of a state to a seeing pilot flying on as a
+//!   good blend would, so it credits a window with progress toward a landing that the windows
+//!   after it, flown by the same learner, may never cash: over the training trials the paper's
+//!   learners were credited 400-500 per 1000 steps more than their trials gained over the
+//!   autopilot, and stoic, whose face says nothing, +21 where its trials lost about 90.
+//!   Here the station flies the autopilot on from both ends (the person's window's and the
+//!   autopilot's counterfactual's) for `autopilot_rollout_steps` on the same noise, and a window
+//!   is paid `(reward + continuation) - (autopilot's reward + its continuation)`: the advantage
+//!   of the person's window over the autopilot's when the autopilot flies on either way
+//!   (truncated at the horizon, and at the trial's end). Choosing the person only where that is
+//!   positive cannot do worse than the autopilot (policy improvement over the safe
+//!   controller). A window the autopilot flew is paid exactly 0, with no rollout flown.
 //! - `disturbance_label`: supervised, not reinforcement, learning through the same agent. The
 //!   experiment software knows when the fog is on, so a real study can label its training trials:
 //!   a decision is paid +1 when it gave the person a clear window or the autopilot a disturbed one
@@ -53,6 +66,7 @@ pub enum LearningSignal {
     TimePriced,
     PotentialShaped,
     AutopilotRelative,
+    AutopilotRollout,
     DisturbanceLabel,
 }
 
@@ -63,6 +77,7 @@ impl LearningSignal {
             Self::TimePriced => "time_priced",
             Self::PotentialShaped => "potential_shaped",
             Self::AutopilotRelative => "autopilot_relative",
+            Self::AutopilotRollout => "autopilot_rollout",
             Self::DisturbanceLabel => "disturbance_label",
         }
     }
@@ -70,7 +85,12 @@ impl LearningSignal {
     /// The signal pays a window against the autopilot's on the same noise, which the station
     /// must fly and send (`TransitionBody::autopilot_window`).
     pub fn needs_autopilot_window(self) -> bool {
-        self == Self::AutopilotRelative
+        matches!(self, Self::AutopilotRelative | Self::AutopilotRollout)
+    }
+
+    /// The station also flies the autopilot on from both windows' ends (`continuation_reward`).
+    pub fn needs_rollouts(self) -> bool {
+        self == Self::AutopilotRollout
     }
 
     /// The signal adds the lander potential, so the study must have one.
@@ -96,6 +116,8 @@ pub struct WindowOutcome {
     pub disturbed: bool,
     /// The autopilot's window from the same instant on the same noise, where the station sent it.
     pub autopilot_window: Option<AutopilotWindow>,
+    /// The autopilot flying on from this window's end (`autopilot_rollout`).
+    pub continuation_reward: Option<f64>,
 }
 
 impl From<&TransitionBody> for WindowOutcome {
@@ -109,6 +131,7 @@ impl From<&TransitionBody> for WindowOutcome {
             human: body.action.first().is_some_and(|a| *a > 0.0),
             disturbed: body.disturbed,
             autopilot_window: body.autopilot_window,
+            continuation_reward: body.continuation_reward,
         }
     }
 }
@@ -128,6 +151,10 @@ pub fn learning_reward(signal: LearningSignal, autopilot_step_price: f64, window
         LearningSignal::AutopilotRelative => {
             let own = shaped(window.reward, window.potential_end);
             window.autopilot_window.map_or(own, |a| own - shaped(a.reward, a.potential_end))
+        }
+        LearningSignal::AutopilotRollout => {
+            let own = window.reward + window.continuation_reward.unwrap_or(0.0);
+            window.autopilot_window.map_or(own, |a| own - (a.reward + a.continuation_reward.unwrap_or(0.0)))
         }
         LearningSignal::DisturbanceLabel => {
             if window.human != window.disturbed {
@@ -153,6 +180,7 @@ mod tests {
             human: true,
             disturbed: false,
             autopilot_window: None,
+            continuation_reward: None,
         }
     }
 
@@ -189,12 +217,12 @@ mod tests {
     #[test]
     fn autopilot_relative_pays_the_difference_from_the_autopilots_window() {
         let same = WindowOutcome {
-            autopilot_window: Some(AutopilotWindow { reward: 12.5, potential_end: 80.0 }),
+            autopilot_window: Some(AutopilotWindow { reward: 12.5, potential_end: 80.0, continuation_reward: None }),
             ..window(12.5, 50, 30.0, 80.0, false)
         };
         assert_eq!(learning_reward(LearningSignal::AutopilotRelative, 0.0, &same), 0.0);
         let person = WindowOutcome {
-            autopilot_window: Some(AutopilotWindow { reward: 2.0, potential_end: 60.0 }),
+            autopilot_window: Some(AutopilotWindow { reward: 2.0, potential_end: 60.0, continuation_reward: None }),
             ..window(-10.0, 0, 30.0, 95.0, false)
         };
         assert_eq!(learning_reward(LearningSignal::AutopilotRelative, 0.0, &person), (-10.0 + 95.0) - (2.0 + 60.0));
@@ -202,6 +230,35 @@ mod tests {
         assert_eq!(learning_reward(LearningSignal::AutopilotRelative, 0.0, &last), -10.0 - 2.0);
         assert!(LearningSignal::AutopilotRelative.needs_autopilot_window());
         assert!(!LearningSignal::PotentialShaped.needs_autopilot_window());
+    }
+
+    /// The rollout signal pays both windows with the autopilot flying on after them, and no
+    /// potential: the person's gentle approach is worth only what the autopilot makes of it.
+    #[test]
+    fn autopilot_rollout_pays_the_windows_with_the_autopilot_flying_on() {
+        let person = WindowOutcome {
+            autopilot_window: Some(AutopilotWindow {
+                reward: 2.0,
+                potential_end: 60.0,
+                continuation_reward: Some(-4.0),
+            }),
+            continuation_reward: Some(-100.5),
+            ..window(15.0, 0, 30.0, 95.0, false)
+        };
+        assert_eq!(learning_reward(LearningSignal::AutopilotRollout, 0.0, &person), (15.0 - 100.5) - (2.0 - 4.0));
+        let same = WindowOutcome {
+            autopilot_window: Some(AutopilotWindow { reward: 7.0, potential_end: 0.0, continuation_reward: Some(0.0) }),
+            continuation_reward: Some(0.0),
+            ..window(7.0, 50, 30.0, 80.0, true)
+        };
+        assert_eq!(learning_reward(LearningSignal::AutopilotRollout, 0.0, &same), 0.0);
+        assert!(
+            LearningSignal::AutopilotRollout.needs_autopilot_window()
+                && LearningSignal::AutopilotRollout.needs_rollouts()
+        );
+        assert!(
+            !LearningSignal::AutopilotRollout.uses_potential() && !LearningSignal::AutopilotRelative.needs_rollouts()
+        );
     }
 
     #[test]
@@ -221,6 +278,7 @@ mod tests {
             LearningSignal::TimePriced,
             LearningSignal::PotentialShaped,
             LearningSignal::AutopilotRelative,
+            LearningSignal::AutopilotRollout,
             LearningSignal::DisturbanceLabel,
         ] {
             assert_eq!(serde_json::to_value(s).expect("json"), serde_json::json!(s.name()));

@@ -16,9 +16,10 @@ use tch::Device;
 
 use crate::cpu_split::{Part, charged};
 use crate::learning_signal::{LearningSignal, learning_reward};
-use crate::study::{Study, Timing};
+use crate::run::gate::{Evidence, verdict};
+use crate::study::{Gate, Study, Timing};
 pub use crate::wire::protocol::PartialTrial;
-use crate::wire::protocol::{self, ACT_DIM, LearnerStatusBody, OBS_DIM, PolicyHeader, TransitionBody};
+use crate::wire::protocol::{self, ACT_DIM, GateVerdict, LearnerStatusBody, OBS_DIM, PolicyHeader, TransitionBody};
 
 /// Why writing a checkpoint failed, whatever the step.
 #[derive(Debug)]
@@ -78,6 +79,9 @@ pub struct AgentSettings {
     pub offline_gradient_steps: u32,
     /// Subject ids of every contributor (any station may fly a subject's session).
     pub contributors: BTreeSet<String>,
+    /// The per-subject gate on the evaluation policy (`core::run::gate`) and its level.
+    pub gate: Gate,
+    pub gate_alpha: f64,
 }
 
 impl AgentSettings {
@@ -112,6 +116,8 @@ impl AgentSettings {
             training_trials: p.training_trials,
             offline_gradient_steps: p.offline_gradient_steps,
             contributors: study.contributors(agent).iter().map(|s| s.id.clone()).collect(),
+            gate: l.gate,
+            gate_alpha: l.gate_alpha,
         }
     }
 
@@ -345,6 +351,20 @@ impl AgentLearner {
                     return bad("autopilot_window: a value is not finite".into());
                 }
                 Some(_) => {}
+            }
+        }
+        if self.settings.learning_signal.needs_rollouts() {
+            let counterfactual = body.autopilot_window.and_then(|w| w.continuation_reward);
+            match (body.continuation_reward, counterfactual) {
+                (Some(own), Some(other)) if own.is_finite() && other.is_finite() => {}
+                (Some(_), Some(_)) => return bad("continuation_reward: a value is not finite".into()),
+                _ => {
+                    return bad(format!(
+                        "no continuation_reward with the transition and its autopilot_window: agent `{}` is paid by \
+                         autopilot_rollout, which needs the station to fly the autopilot on after both windows",
+                        self.name
+                    ));
+                }
             }
         }
         let total = self.settings.decisions_per_trial * u64::from(self.settings.training_trials);
@@ -617,7 +637,30 @@ impl AgentLearner {
             gradient_steps: self.sac.gradient_steps(),
             published_unix_s: crate::wire::time::unix_now_s(),
             learner_started_unix_ms: self.started_unix_ms,
+            gate: self.gate_verdict(),
         }
+    }
+
+    /// The gate's verdict on the replay's windows the person flew (`None` without a gate, or
+    /// before the agent's learning start: stations then act at random anyway).
+    pub fn gate_verdict(&self) -> Option<GateVerdict> {
+        if self.settings.gate == Gate::None || self.sac.env_steps() < self.settings.sac.learning_starts_steps {
+            return None;
+        }
+        // The replay holds what the agent was paid, the person's advantage over the autopilot on a
+        // window the agent gave them (the study insists on a signal that pays it), times the
+        // reward scale.
+        let evidence: Vec<Evidence> = self
+            .sac
+            .replay()
+            .rows_oldest_first()
+            .filter(|(_, action, _)| action.first().is_some_and(|a| *a > 0.0))
+            .map(|(face, _, reward)| Evidence {
+                face: face.to_vec(),
+                advantage: f64::from(reward) / self.settings.reward_scale,
+            })
+            .collect();
+        Some(verdict(&evidence, self.settings.gate_alpha))
     }
 
     /// The current policy as a wire frame (header + snapshot).
@@ -705,6 +748,7 @@ impl AgentLearner {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::wire::protocol::GateChoice;
 
     fn study(timing: &str) -> Study {
         let text = format!(
@@ -833,30 +877,104 @@ mod tests {
         assert_eq!(reason("st-a", "a", body(10, "a")), "bad_transition");
     }
 
+    /// Subject `a`'s own agent, paid by `signal`, with session `a-1` registered from station `st-x`.
+    fn registered_agent_paid_by(signal: &str) -> AgentLearner {
+        let text = format!(
+            "[study]\nid = \"t\"\n[protocol]\ntraining_trials = 2\ndecisions_per_trial = 5\n\
+             offline_gradient_steps = 3\n[learner]\nhidden = [8]\nbatch_size = 4\nlearning_signal = \"{signal}\"\n\
+             [[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n"
+        );
+        let study = Study::parse(&text, "t.toml", None).expect("study");
+        let mut agent = AgentLearner::new("a", AgentSettings::from_study(&study, "a"), Device::Cpu).expect("agent");
+        agent.resume("st-x", "a", "a-1", 0).expect("registered");
+        agent
+    }
+
     /// An agent paid against the autopilot's window refuses a transition that lacks it, by name,
     /// and is paid the difference when it comes.
     #[test]
     fn autopilot_relative_needs_the_stations_autopilot_window() {
-        let text = "[study]\nid = \"t\"\n[protocol]\ntraining_trials = 2\ndecisions_per_trial = 5\n\
-                    offline_gradient_steps = 3\n[learner]\nhidden = [8]\nbatch_size = 4\n\
-                    learning_signal = \"autopilot_relative\"\n\
-                    [[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n";
-        let study = Study::parse(text, "t.toml", None).expect("study");
-        let agent = AgentLearner::new("a", AgentSettings::from_study(&study, "a"), Device::Cpu).expect("agent");
-        let mut agent = agent;
-        agent.resume("st-x", "a", "a-1", 0).expect("registered");
+        let agent = registered_agent_paid_by("autopilot_relative");
         let mut b = body(0, "a");
         b.agent = "a".into();
         let refused = agent.check("st-x", "a", "a-1", &b).expect_err("no autopilot window");
         assert_eq!(refused.reason(), "bad_transition");
         assert!(refused.to_string().contains("autopilot_window"), "{refused}");
-        b.autopilot_window = Some(crate::wire::protocol::AutopilotWindow { reward: f64::NAN, potential_end: 0.0 });
+        b.autopilot_window = Some(crate::wire::protocol::AutopilotWindow {
+            reward: f64::NAN,
+            potential_end: 0.0,
+            continuation_reward: None,
+        });
         assert!(agent.check("st-x", "a", "a-1", &b).is_err(), "a non-finite window is refused");
-        b.autopilot_window = Some(crate::wire::protocol::AutopilotWindow { reward: 3.0, potential_end: 5.0 });
+        b.autopilot_window =
+            Some(crate::wire::protocol::AutopilotWindow { reward: 3.0, potential_end: 5.0, continuation_reward: None });
         (b.potential_start, b.potential_end) = (1.0, 7.0);
         agent.check("st-x", "a", "a-1", &b).expect("valid with its window");
         let own = f64::from(b.reward) + 7.0 - 1.0;
         assert_eq!(agent.learning_reward(&b), own - (3.0 + 5.0 - 1.0));
+    }
+
+    /// An agent paid by the rollout signal needs both continuations, and pays the person's
+    /// window with the autopilot flying on after it against the autopilot's.
+    #[test]
+    fn autopilot_rollout_needs_both_continuations() {
+        let agent = registered_agent_paid_by("autopilot_rollout");
+        let mut b = body(0, "a");
+        b.agent = "a".into();
+        b.autopilot_window = Some(crate::wire::protocol::AutopilotWindow {
+            reward: 3.0,
+            potential_end: 0.0,
+            continuation_reward: Some(-8.0),
+        });
+        let refused = agent.check("st-x", "a", "a-1", &b).expect_err("no continuation of its own");
+        assert!(refused.to_string().contains("continuation_reward"), "{refused}");
+        b.continuation_reward = Some(f64::INFINITY);
+        assert!(agent.check("st-x", "a", "a-1", &b).is_err(), "a non-finite continuation is refused");
+        b.continuation_reward = Some(-40.0);
+        agent.check("st-x", "a", "a-1", &b).expect("valid with both");
+        assert_eq!(agent.learning_reward(&b), (f64::from(b.reward) - 40.0) - (3.0 - 8.0));
+    }
+
+    /// The gate reads the windows the agent gave the person: a face that tracks the advantage
+    /// the station measured against the autopilot opens it, one that does not keeps the better
+    /// fixed policy, and the verdict travels with the policy.
+    #[test]
+    fn the_gate_opens_only_for_a_face_that_predicts_the_persons_advantage() {
+        let text = "[study]\nid = \"t\"\n[protocol]\ntraining_trials = 1\ndecisions_per_trial = 80\n\
+                    offline_gradient_steps = 3\n[learner]\nhidden = [8]\nbatch_size = 4\n\
+                    learning_starts_transitions = 3\ngradient_steps_per_transition = 1\n\
+                    learning_signal = \"autopilot_relative\"\ngate = \"face_predicts_advantage\"\n\
+                    [[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n";
+        let study = Study::parse(text, "t.toml", None).expect("study");
+        let run = |advantage: &dyn Fn(u64, f32) -> f64| {
+            let mut agent = AgentLearner::new("a", AgentSettings::from_study(&study, "a"), Device::Cpu).expect("agent");
+            agent.resume("st-x", "a", "a-1", 0).expect("registered");
+            assert!(agent.header("t", 0).gate.is_none(), "no verdict before the learning start");
+            for d in 0..80 {
+                let fear = ((d * 37) % 11) as f32 / 10.0;
+                let mut b = body(d, "a");
+                b.agent = "a".into();
+                b.obs = vec![fear, 1.0 - fear, 0.0, 0.0, 0.0, 0.0, 0.0];
+                b.action = vec![if d % 4 == 3 { -1.0 } else { 1.0 }];
+                b.reward = 0.0;
+                let autopilot = if b.action[0] > 0.0 { -advantage(d, fear) } else { 0.0 };
+                b.autopilot_window = Some(crate::wire::protocol::AutopilotWindow {
+                    reward: autopilot,
+                    potential_end: 0.0,
+                    continuation_reward: None,
+                });
+                agent.check("st-x", "a", "a-1", &b).expect("valid");
+                agent.offer("st-x", "a", "a-1", d, b).expect("offer");
+            }
+            agent.header("t", 0).gate.expect("a verdict with the policy")
+        };
+        let noise = |d: u64| ((d * 7919) % 13) as f64 - 6.0;
+        let reads = run(&|d, fear| 40.0 - 80.0 * f64::from(fear) + noise(d));
+        assert!(!reads.gated && reads.flies == GateChoice::Learner, "{reads:?}");
+        assert_eq!(reads.windows, 60, "the windows the person flew");
+        let blank = run(&|d, _| -20.0 + 3.0 * noise(d));
+        assert!(blank.gated && blank.flies == GateChoice::Autopilot, "{blank:?}");
+        assert!(blank.mean_advantage.is_some_and(|m| (m + 20.0).abs() < 5.0), "{blank:?}");
     }
 
     #[test]

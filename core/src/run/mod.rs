@@ -8,12 +8,13 @@
 //! Its parts: a station's session behind its link and front-end traits (`session`), a learner's
 //! agent (`agent`) and the directory its checkpoint is swapped into whole (`durable`), the study
 //! without a network (`memory`), the results it merges over seeds and scores against the
-//! baselines (`results`), a station worker's command rules (`worker`), a sweep's jobs on the
+//! baselines (`results`), the per-subject gate on an agent's evaluation policy (`gate`), a station worker's command rules (`worker`), a sweep's jobs on the
 //! workers (`job_pool`) and what a learner has heard of each session's end (`end_watch`).
 
 pub mod agent;
 pub mod durable;
 pub mod end_watch;
+pub mod gate;
 pub mod job_pool;
 pub mod memory;
 pub mod results;

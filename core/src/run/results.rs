@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::stats::{crossed, crossed_ratio};
 use crate::subjects::baselines::{Estimate, ProfileBaselines, Strategy, estimate};
-use crate::wire::record::SessionResult;
+use crate::wire::record::{GateVerdict, SessionResult};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SubjectResult {
@@ -82,6 +82,13 @@ pub struct SubjectResult {
     #[serde(default)]
     pub advantage_over_floor: Option<Estimate>,
     pub normalised_stage_scores: Vec<Option<f64>>,
+    /// The per-subject gate's verdict the last evaluation block flew under, per learner seed in
+    /// `learner_seeds`' order (empty: the learner has no gate).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub gates_by_seed: Vec<GateVerdict>,
+    /// Of those, the sessions whose face gave no evidence: the autopilot flew them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gated_sessions: Option<usize>,
     pub training_rewards: Vec<f64>,
     /// Fraction of training decisions that gave the human control.
     pub human_decision_fraction: f64,
@@ -150,6 +157,11 @@ pub fn merge_seeds(runs: &[(u64, &SessionResult)], baselines: &ProfileBaselines,
             last.iter().zip(&first).map(|(l, f)| l.iter().zip(f).map(|(a, b)| a - b).collect()).collect();
         crossed(&diffs)
     });
+    let gates_by_seed: Vec<GateVerdict> =
+        runs.iter().filter_map(|(_, r)| r.evaluation_gates.last().cloned().flatten()).collect();
+    // A verdict for every seed or none: a learner has a gate or not.
+    let gates_by_seed = if gates_by_seed.len() == runs.len() { gates_by_seed } else { Vec::new() };
+    let gated_sessions = (!gates_by_seed.is_empty()).then(|| gates_by_seed.iter().filter(|g| g.gated).count());
     let mean_of = |f: &dyn Fn(&SessionResult) -> f64| runs.iter().map(|(_, r)| f(r)).sum::<f64>() / n;
     let training_rewards = (0..first.training_rewards.len())
         .map(|k| runs.iter().map(|(_, r)| r.training_rewards.get(k).copied().unwrap_or(f64::NAN)).sum::<f64>() / n)
@@ -185,6 +197,8 @@ pub fn merge_seeds(runs: &[(u64, &SessionResult)], baselines: &ProfileBaselines,
         normalised_scores_by_seed: by_seed,
         advantage_over_floor: advantage,
         normalised_stage_scores,
+        gates_by_seed,
+        gated_sessions,
         training_rewards,
         human_decision_fraction: mean_of(&|r| r.human_decisions as f64 / r.decisions.max(1) as f64),
         stale_steps: runs.iter().map(|(_, r)| r.stale_steps).sum(),
@@ -533,6 +547,9 @@ impl StudyResults {
                 },
                 score_text(s.face_ceiling_score)
             ));
+            if let Some(gated) = s.gated_sessions {
+                line.insert_str(line.len() - 1, &format!("  gated {gated}/{}", s.gates_by_seed.len()));
+            }
             out.push_str(&line);
         }
         let mut line = format!("{:<24} {:>5} ", "median", "");
@@ -620,6 +637,64 @@ mod tests {
 
     /// A trial that moves the face ceiling moves the interval: the ceiling is resampled with
     /// the learner's trials.
+    /// Each seed's last verdict is kept in seed order and the shut ones counted; a learner
+    /// without a gate keeps neither.
+    #[test]
+    fn gated_sessions_are_counted_from_each_seeds_last_verdict() {
+        use crate::subjects::baselines::over_trials;
+        use crate::wire::record::GateChoice;
+        let trials = |v: &[f64]| v.to_vec();
+        let per_trial: Vec<(Strategy, Vec<f64>)> = vec![
+            (Strategy::Oracle, trials(&[100.0, 120.0, 90.0])),
+            (Strategy::AlwaysHuman, trials(&[-500.0, -600.0, -400.0])),
+            (Strategy::AlwaysAutopilot, trials(&[-20.0, -30.0, -25.0])),
+            (Strategy::Random, trials(&[-200.0, -250.0, -150.0])),
+            (Strategy::Hindsight, trials(&[110.0, 125.0, 95.0])),
+            (Strategy::FaceCeiling, trials(&[60.0, 80.0, 50.0])),
+        ];
+        let estimate_of = |s: Strategy| over_trials(&per_trial.iter().find(|(k, _)| *k == s).expect("trials").1);
+        let baselines = ProfileBaselines {
+            name: "stoic".into(),
+            separability_auc: 0.5,
+            in_play_auc: 0.5,
+            oracle: estimate_of(Strategy::Oracle),
+            always_human: estimate_of(Strategy::AlwaysHuman),
+            always_autopilot: estimate_of(Strategy::AlwaysAutopilot),
+            random: estimate_of(Strategy::Random),
+            hindsight: estimate_of(Strategy::Hindsight),
+            face_ceiling: estimate_of(Strategy::FaceCeiling),
+            outcomes: Default::default(),
+            per_trial: per_trial.clone(),
+        };
+        let verdict = |gated: bool| GateVerdict {
+            gated,
+            flies: if gated { GateChoice::Autopilot } else { GateChoice::Learner },
+            windows: 40,
+            correlation: Some(if gated { 0.01 } else { 0.4 }),
+            t_statistic: Some(if gated { 0.06 } else { 2.6 }),
+            mean_advantage: Some(-3.0),
+            alpha: 0.1,
+        };
+        let session = |rewards: [f64; 3], gates: Vec<Option<GateVerdict>>| SessionResult {
+            stage_means: vec![rewards.iter().sum::<f64>() / 3.0],
+            stage_trial_rewards: vec![rewards.to_vec()],
+            evaluation_gates: gates,
+            ..Default::default()
+        };
+        let shut = session([-20.0, -30.0, -25.0], vec![Some(verdict(true))]);
+        let open = session([50.0, 70.0, 40.0], vec![Some(verdict(false))]);
+        let merged = merge_seeds(&[(1, &shut), (2, &open)], &baselines, false);
+        assert_eq!(merged.gated_sessions, Some(1));
+        assert_eq!(merged.gates_by_seed, vec![verdict(true), verdict(false)]);
+        assert_eq!(merged.normalised_scores_by_seed[0], Some(0.0), "a shut gate scores the autopilot's floor");
+        let json = serde_json::to_value(&merged).expect("json");
+        assert_eq!(json["gates_by_seed"][0]["gated"], serde_json::json!(true));
+        let ungated = session([50.0, 70.0, 40.0], vec![None]);
+        let plain = merge_seeds(&[(1, &ungated), (2, &ungated)], &baselines, false);
+        assert!(plain.gates_by_seed.is_empty() && plain.gated_sessions.is_none());
+        assert!(serde_json::to_value(&plain).expect("json").get("gated_sessions").is_none());
+    }
+
     #[test]
     fn the_per_session_interval_counts_the_trials() {
         let mut s = subject("a", true, &[50.0, 50.0, 50.0]);

@@ -17,7 +17,8 @@ use crate::subjects::baselines::trial_seed;
 use crate::subjects::trial::BlendingTrial;
 use crate::wire::latency::{LatencyStats, summarise};
 use crate::wire::protocol::{
-    ACT_DIM, AutopilotWindow, DecisionBody, GameStateBody, OBS_DIM, PolicyHeader, StationStatusBody, TransitionBody,
+    ACT_DIM, AutopilotWindow, DecisionBody, GameStateBody, GateChoice, OBS_DIM, PolicyHeader, StationStatusBody,
+    TransitionBody,
 };
 use crate::wire::record::{SessionResult, StageRecord, push_stage};
 use crate::wire::time::unix_now_s;
@@ -477,6 +478,7 @@ fn session_body<L: StationLink>(
                 training_reward: None,
                 evaluation_rewards: rewards,
                 policy_version: s.held.header.policy_version,
+                gate: s.held.header.gate.clone(),
             }
         } else {
             s.train_stage(t, &mut actions, &mut pacer, &mut result)?
@@ -556,6 +558,7 @@ fn empty_result(subject: &ResolvedSubject, first_stage: u32) -> SessionResult {
         decision_to_applied_ms: LatencyStats::default(),
         policy_adoption_ms: LatencyStats::default(),
         policy_delivery_ms: LatencyStats::default(),
+        evaluation_gates: Vec::new(),
     }
 }
 
@@ -590,6 +593,7 @@ impl<L: StationLink> Session<'_, L> {
             training_reward: Some(training_reward),
             evaluation_rewards: rewards,
             policy_version: self.held.header.policy_version,
+            gate: self.held.header.gate.clone(),
         })
     }
 
@@ -641,14 +645,40 @@ impl<L: StationLink> Session<'_, L> {
         result.human_decisions += u64::from(human);
         let potential_start = self.potential(trial);
         let disturbed = trial.disturbed();
-        let autopilot_window = if self.study.file.learner.learning_signal.needs_autopilot_window() {
-            let (reward, end) = trial.autopilot_window(period, self.autopilot).map_err(|e| self.err(e))?;
+        let signal = self.study.file.learner.learning_signal;
+        // A rollout goes no further than the trial itself would.
+        let rollout_steps = signal.needs_rollouts().then(|| {
+            let left = (dpt - u64::from(d) - 1) * u64::from(period);
+            u64::from(self.study.file.learner.autopilot_rollout_steps).min(left) as u32
+        });
+        // A window the autopilot flies is its own counterfactual, bit for bit: the rollout signal
+        // flies nothing more for it.
+        let own_counterfactual = rollout_steps.is_some() && !human;
+        let autopilot_window = if signal.needs_autopilot_window() && !own_counterfactual {
+            let (reward, end, continuation) =
+                trial.autopilot_flight(period, rollout_steps.unwrap_or(0), self.autopilot).map_err(|e| self.err(e))?;
             let potential_end = self.study.potential.as_ref().map_or(0.0, |p| p.value(&end));
-            Some(AutopilotWindow { reward, potential_end })
+            Some(AutopilotWindow { reward, potential_end, continuation_reward: rollout_steps.map(|_| continuation) })
         } else {
             None
         };
         let (reward, autopilot_steps) = self.window(trial, period, !human, "training", t, trial_reward, pacer)?;
+        let (autopilot_window, continuation_reward) = match rollout_steps {
+            None => (autopilot_window, None),
+            Some(_) if own_counterfactual => {
+                // The transition's reward travels as f32: the same bits here make the payment 0.
+                let window = AutopilotWindow {
+                    reward: f64::from(reward as f32),
+                    potential_end: self.potential(trial),
+                    continuation_reward: Some(0.0),
+                };
+                (Some(window), Some(0.0))
+            }
+            Some(steps) => {
+                let (_, _, own) = trial.autopilot_flight(0, steps, self.autopilot).map_err(|e| self.err(e))?;
+                (autopilot_window, Some(own))
+            }
+        };
         self.link.publish_transition(TransitionBody {
             agent: self.subject.agent.clone(),
             decision_index: index,
@@ -665,6 +695,7 @@ impl<L: StationLink> Session<'_, L> {
             potential_end: self.potential(trial),
             disturbed,
             autopilot_window,
+            continuation_reward,
         })
     }
 
@@ -700,10 +731,15 @@ impl<L: StationLink> Session<'_, L> {
 }
 
 /// The evaluation block after training stage `stage`: the deterministic policy on the study's
-/// evaluation trials (the baselines fly the same ones). Reward per trial, scaled to 1000 steps.
+/// evaluation trials (the baselines fly the same ones), or the autopilot where the agent's gate
+/// is shut. Reward per trial, scaled to 1000 steps.
 fn evaluate<L: StationLink>(s: &mut Session<'_, L>, pacer: &mut Pacer, stage: u32) -> Result<Vec<f64>, StationError> {
     let p = s.study.file.protocol.clone();
     let eval_seed = s.study.evaluation_seed();
+    let fixed = match s.held.header.gate.as_ref().map(|g| g.flies) {
+        None | Some(GateChoice::Learner) => None,
+        Some(GateChoice::Autopilot) => Some(vec![-1.0_f32]),
+    };
     let mut rewards = Vec::new();
     for i in 0..p.evaluation_trials {
         s.front.before_trial("evaluation", stage, i)?;
@@ -712,7 +748,10 @@ fn evaluate<L: StationLink>(s: &mut Session<'_, L>, pacer: &mut Pacer, stage: u3
         let mut done = 0;
         while done < p.evaluation_trial_steps {
             let steps = p.decision_period_steps.min(p.evaluation_trial_steps - done);
-            let action = s.held.policy.act(&s.emotion(&trial).0).map_err(|e| s.err(e))?;
+            let action = match &fixed {
+                Some(action) => action.clone(),
+                None => s.held.policy.act(&s.emotion(&trial).0).map_err(|e| s.err(e))?,
+            };
             s.decided_at = Some(Instant::now());
             let human = action.first().copied().unwrap_or(0.0) > 0.0;
             let mut running = total;

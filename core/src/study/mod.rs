@@ -20,10 +20,11 @@
 //! [learner]    # hidden, gradient_steps_per_transition, batch_size, learning_rate, gamma,
 //!              # reward_scale, learning_starts_transitions, seed, seeds, torch_threads, device,
 //!              # checkpoint_period_s, action_space = "continuous" | "binary", learning_signal =
-//!              # "potential_shaped" | "autopilot_relative" | "window_reward" | "time_priced" |
-//!              # "disturbance_label",
-//!              # autopilot_step_price, potential_file, initial_temperature, critics,
-//!              # bootstrap_critics, deviation_pessimism
+//!              # "potential_shaped" | "autopilot_relative" | "autopilot_rollout" | "window_reward" |
+//!              # "time_priced" | "disturbance_label",
+//!              # autopilot_step_price, autopilot_rollout_steps, potential_file, initial_temperature, critics,
+//!              # bootstrap_critics, deviation_pessimism, gate = "none" |
+//!              # "face_predicts_advantage", gate_alpha
 //! [learners.NAME] # a learner run beside [learner] on the same trials: any [learner] field,
 //!              # the rest inherited (`[learners.paper]` in studies/paper.toml is the paper's)
 //! [orchestrator] # on_station_loss = "reschedule" | "mark_interrupted", max_attempts,
@@ -267,15 +268,47 @@ pub struct LearnerSection {
     /// the window's reward plus the change in the lander potential over it), `window_reward`
     /// (the paper's: the window's summed standard reward), `autopilot_relative` (the potential-
     /// shaped reward less the autopilot's on the same noise, from a window the station flies on a
-    /// copy of its game), `time_priced` (the window's reward less `autopilot_step_price` per step
+    /// copy of its game), `autopilot_rollout` (the person's window against the autopilot's with
+    /// the autopilot flying on after both, no potential), `time_priced` (the window's reward less
+    /// `autopilot_step_price` per step
     /// the autopilot flew) or `disturbance_label` (the calibrated reference).
     pub learning_signal: LearningSignal,
     /// `time_priced`: standard reward charged for every step the autopilot flies.
     pub autopilot_step_price: f64,
+    /// `autopilot_rollout`: how far the station flies the autopilot on after each of the two
+    /// windows it compares (fewer steps where the trial ends sooner).
+    pub autopilot_rollout_steps: u32,
     /// `potential_shaped`: the potential (`blendlab subjects fit-potential`), relative to the
     /// study file; absent, the built-in one (10 steps/s, the default fog, 50-step decisions).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub potential_file: Option<PathBuf>,
+    /// `face_predicts_advantage`: before each evaluation block the agent tests, on its own
+    /// training windows held out fold by fold, whether the face predicts the person's advantage
+    /// over the autopilot (`core/src/run/gate.rs`); without that evidence the stations fly the
+    /// autopilot and the results say `gated: true`. Needs `learning_signal =
+    /// "autopilot_rollout"` or `"autopilot_relative"`, whose payment is that advantage. `none`:
+    /// the learnt policy always.
+    pub gate: Gate,
+    /// The gate's one-sided test level: how often a face without signal is read anyway.
+    pub gate_alpha: f64,
+}
+
+/// Whether the agent's evaluation policy is gated by evidence that the face carries signal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Gate {
+    #[default]
+    None,
+    FacePredictsAdvantage,
+}
+
+impl Gate {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::FacePredictsAdvantage => "face_predicts_advantage",
+        }
+    }
 }
 
 impl Default for LearnerSection {
@@ -328,7 +361,10 @@ impl Default for LearnerSection {
             deviation_pessimism: 0.5,
             learning_signal: LearningSignal::PotentialShaped,
             autopilot_step_price: 0.3,
+            autopilot_rollout_steps: 100,
             potential_file: None,
+            gate: Gate::None,
+            gate_alpha: 0.1,
         }
     }
 }
@@ -575,6 +611,9 @@ impl Study {
             l.learning_signal.name(),
             self.learner_seeds(),
         );
+        if l.gate != Gate::None {
+            text.push_str(&format!("; evaluation gated by {} at alpha {}", l.gate.name(), l.gate_alpha));
+        }
         for (name, section) in &self.compared {
             text.push_str(&format!(
                 "; beside it `{name}`: paid by {}, {:?} actions, {} critics",
@@ -1014,6 +1053,7 @@ fn check_numbers(file: &StudyFile) -> Result<(), (&'static str, String)> {
         ("evaluation_trial_steps", p.evaluation_trial_steps),
         ("decision_period_steps", p.decision_period_steps),
         ("gradient_steps_per_transition", file.learner.gradient_steps_per_transition),
+        ("autopilot_rollout_steps", file.learner.autopilot_rollout_steps),
         ("batch_size", file.learner.batch_size),
         ("game_state_period_steps", file.station.game_state_period_steps),
         ("max_attempts", file.orchestrator.max_attempts),
@@ -1079,6 +1119,20 @@ fn check_numbers(file: &StudyFile) -> Result<(), (&'static str, String)> {
     }
     if !(file.learner.autopilot_step_price.is_finite() && file.learner.autopilot_step_price >= 0.0) {
         return Err(("autopilot_step_price", format!("must be 0 or more, not {}", file.learner.autopilot_step_price)));
+    }
+    if file.learner.gate != Gate::None && !file.learner.learning_signal.needs_autopilot_window() {
+        return Err((
+            "gate",
+            format!(
+                "is \"{}\" and needs learning_signal = \"autopilot_rollout\" or \"autopilot_relative\" (the \
+                 person's advantage over the autopilot it tests is what those signals pay), not \"{}\"",
+                file.learner.gate.name(),
+                file.learner.learning_signal.name()
+            ),
+        ));
+    }
+    if !(file.learner.gate_alpha > 0.0 && file.learner.gate_alpha < 0.5) {
+        return Err(("gate_alpha", format!("must be in (0, 0.5), not {}", file.learner.gate_alpha)));
     }
     if file.learner.torch_threads < 1 {
         return Err(("torch_threads", "must be at least 1".into()));
@@ -1259,5 +1313,12 @@ mod tests {
         assert!(e.starts_with("bad.toml:9:"), "{e}");
         let twice = format!("{base}\n[[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n");
         assert!(error(&twice).contains("appears twice"), "{}", error(&twice));
+        let gate = format!("{base}\n[learner]\ngate = \"face_predicts_advantage\"\n");
+        let e = error(&gate);
+        assert!(e.starts_with("bad.toml:9:") && e.contains("needs learning_signal = \"autopilot_rollout\""), "{e}");
+        let gated = gate.replace("[learner]\n", "[learner]\nlearning_signal = \"autopilot_relative\"\n");
+        assert!(Study::parse(&gated, "ok.toml", None).is_ok());
+        let e = error(&format!("{gated}gate_alpha = 0.7\n"));
+        assert!(e.contains("gate_alpha") && e.contains("(0, 0.5)"), "{e}");
     }
 }

@@ -206,6 +206,7 @@ mod tests {
             training_reward: Some(reward),
             evaluation_rewards: vec![reward, reward + 2.0],
             policy_version: 1,
+            gate: None,
         }
     }
 

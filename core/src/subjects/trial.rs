@@ -354,14 +354,26 @@ impl BlendingTrial {
     /// copy of a person and works whoever flies; the station that runs the game can afford it
     /// at every decision.
     pub fn autopilot_window(&self, steps: u32, autopilot: &A2cPolicy) -> Result<(f64, [f32; 8]), SubjectError> {
+        let (total, end, _) = self.autopilot_flight(steps, 0, autopilot)?;
+        Ok((total, end))
+    }
+
+    /// [`autopilot_window`](Self::autopilot_window), then `then_steps` more steps of the autopilot
+    /// on the same copy: the window's reward, the lander at the window's end, and the reward of
+    /// the steps after it. From the trial as it stands after a window, `autopilot_flight(0, n, ..)`
+    /// is the autopilot flying on from where that window left the lander, on the same noise as
+    /// the counterfactual's continuation (the game's draws follow the step count, not the pilot).
+    pub fn autopilot_flight(
+        &self,
+        steps: u32,
+        then_steps: u32,
+        autopilot: &A2cPolicy,
+    ) -> Result<(f64, [f32; 8], f64), SubjectError> {
         let mut play = self.play.clone();
-        let mut total = 0.0;
-        for _ in 0..steps {
-            let obs = play.obs();
-            let a = discrete_actions(autopilot, &obs).map_err(|e| SubjectError::Autopilot(e.to_string()))?;
-            total += play.step(Action::Discrete(a.first().copied().unwrap_or(0)))?.step.reward;
-        }
-        Ok((total, play.obs()))
+        let window = fly_autopilot(&mut play, steps, autopilot)?;
+        let end = play.obs();
+        let continuation = fly_autopilot(&mut play, then_steps, autopilot)?;
+        Ok((window, end, continuation))
     }
 
     /// `steps` steps with the autopilot or the person flying; the summed standard reward.
@@ -372,6 +384,17 @@ impl BlendingTrial {
         }
         Ok(total)
     }
+}
+
+/// `steps` steps of the autopilot on `play`; their summed standard reward.
+fn fly_autopilot(play: &mut ContinuousPlay, steps: u32, autopilot: &A2cPolicy) -> Result<f64, SubjectError> {
+    let mut total = 0.0;
+    for _ in 0..steps {
+        let obs = play.obs();
+        let a = discrete_actions(autopilot, &obs).map_err(|e| SubjectError::Autopilot(e.to_string()))?;
+        total += play.step(Action::Discrete(a.first().copied().unwrap_or(0)))?.step.reward;
+    }
+    Ok(total)
 }
 
 #[cfg(test)]
@@ -411,6 +434,11 @@ mod tests {
             assert_eq!(reward.to_bits(), flown.to_bits(), "window {window}");
             assert_eq!(end, copy.lander_obs(), "window {window}");
             assert_eq!(before, (trial.game_step(), trial.lander_obs()), "the trial did not move");
+            // Flying on after the window is the trial's own autopilot flight on, too.
+            let (again, again_end, continuation) = trial.autopilot_flight(50, 30, &autopilot).expect("flight");
+            assert_eq!((again.to_bits(), again_end), (reward.to_bits(), end), "window {window}");
+            let flown_on = copy.window(30, true, &autopilot).expect("window");
+            assert_eq!(continuation.to_bits(), flown_on.to_bits(), "window {window}");
             // Go on with the person flying every other window, so the windows start anywhere.
             trial.window(50, window % 2 == 0, &autopilot).expect("window");
         }

@@ -7,6 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 pub use crate::wire::keyspace::{KeyError, ROOT, StudyKeys, limits, selfcheck, valid_id};
+pub use crate::wire::record::{GateChoice, GateVerdict};
 
 /// Version of the message schemas below; bumped on any incompatible change.
 pub const PROTOCOL_VERSION: u32 = 1;
@@ -149,14 +150,22 @@ pub struct TransitionBody {
     /// otherwise and from stations before it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub autopilot_window: Option<AutopilotWindow>,
+    /// `autopilot_rollout`: the autopilot's reward flying on from where this window left the
+    /// lander, for `autopilot_rollout_steps` (fewer at the trial's end), on a copy of the game.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub continuation_reward: Option<f64>,
 }
 
 /// The autopilot's counterfactual window: its summed standard reward and the lander potential
-/// at its end (0 when the study has no potential).
+/// at its end (0 when the study has no potential); under `autopilot_rollout`, also the
+/// autopilot's reward flying on from that end for the same steps as the transition's own
+/// `continuation_reward`, on the same noise.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AutopilotWindow {
     pub reward: f64,
     pub potential_end: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub continuation_reward: Option<f64>,
 }
 
 /// A station's game, every few steps.
@@ -441,6 +450,10 @@ pub struct PolicyHeader {
     /// resumes from a checkpoint with lower versions, and its frames still supersede.
     #[serde(default)]
     pub learner_started_unix_ms: u64,
+    /// The per-subject gate's verdict on the agent's training windows (`[learner] gate`):
+    /// stations fly `flies` in evaluation. Absent when the learner has no gate, or is warming up.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate: Option<GateVerdict>,
 }
 
 impl PolicyHeader {
@@ -775,6 +788,15 @@ mod tests {
             gradient_steps: 820,
             published_unix_s: 1.0,
             learner_started_unix_ms: 2,
+            gate: Some(GateVerdict {
+                gated: true,
+                flies: GateChoice::Autopilot,
+                windows: 31,
+                correlation: Some(-0.05),
+                t_statistic: Some(-0.27),
+                mean_advantage: Some(-12.5),
+                alpha: 0.05,
+            }),
         };
         let frame = encode_policy(&header, snapshot);
         let (h, s) = decode_policy("fog", &frame).expect("decode");

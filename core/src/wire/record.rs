@@ -48,6 +48,9 @@ pub struct SessionResult {
     /// wait for their next decision to fly it). Empty where the link does not measure it.
     #[serde(default)]
     pub policy_delivery_ms: LatencyStats,
+    /// The per-subject gate's verdict each evaluation block flew under (`null`: no gate).
+    #[serde(default)]
+    pub evaluation_gates: Vec<Option<GateVerdict>>,
 }
 
 /// One training stage as a station finished it: its training trial's reward (`None` when the
@@ -58,6 +61,9 @@ pub struct StageRecord {
     pub training_reward: Option<f64>,
     pub evaluation_rewards: Vec<f64>,
     pub policy_version: u64,
+    /// The gate's verdict the evaluation block flew under (absent: no gate).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate: Option<GateVerdict>,
 }
 
 /// Adds a finished stage to a session's result lists.
@@ -66,7 +72,39 @@ pub fn push_stage(result: &mut SessionResult, record: &StageRecord) {
     result.stage_means.push(rewards.iter().sum::<f64>() / rewards.len().max(1) as f64);
     result.stage_trial_rewards.push(rewards.clone());
     result.evaluation_policy_versions.push(record.policy_version);
+    result.evaluation_gates.push(record.gate.clone());
     if let Some(r) = record.training_reward {
         result.training_rewards.push(r);
     }
+}
+
+/// Who flies an evaluation block under the gate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GateChoice {
+    /// The learnt policy: the face predicted the person's advantage on held-out windows.
+    Learner,
+    /// The safe controller: no such evidence (`core::run::gate` says why not the person).
+    Autopilot,
+}
+
+/// The per-subject gate's test (`core::run::gate`) as published with a policy and kept with
+/// each evaluation block's results.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GateVerdict {
+    /// The face gave no held-out evidence that it predicts the person's advantage: the
+    /// autopilot flies the evaluation.
+    pub gated: bool,
+    pub flies: GateChoice,
+    /// Training windows the person flew: the test's evidence.
+    pub windows: u64,
+    /// Held-out predicted against paid advantage (`null` with too few windows to test).
+    pub correlation: Option<f64>,
+    pub t_statistic: Option<f64>,
+    /// The person's mean advantage over the autopilot per window on those windows (standard
+    /// reward with the potential's change).
+    pub mean_advantage: Option<f64>,
+    /// The one-sided test's level.
+    pub alpha: f64,
 }
