@@ -32,6 +32,11 @@
 //! after it, and on the tuning set a face that says nothing had a mean window advantage of +25
 //! in a session where always-human scores -1.1 on the normalised scale.
 //!
+//! What it cannot do is correct the credit it tests: `autopilot_relative`'s potential credits a
+//! window with progress the learner's later windows may never cash, and on the paper at study
+//! seed 2026 two of stoic's sessions whose evaluations lost 263 and 219 per 1000 steps were
+//! paid +26 per window on average and passed (held-out r 0.18 and 0.31).
+//!
 //! Every sum is a plain loop in a fixed order and the normal equations are solved by a
 //! hand-written Cholesky: a linear-algebra crate's kernels choose their instructions by the CPU
 //! (matrixmultiply's dispatch), and the verdict must be the same bits on every x86-64 machine.
