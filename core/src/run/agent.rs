@@ -165,6 +165,10 @@ struct Progress {
     /// takes data in at once and trains when its worker has the time, `pay_gradient_steps`).
     #[serde(default)]
     owed_gradient_steps: u64,
+    /// The gate's verdict as of the last offline phase (`None` without a gate): what evaluation
+    /// blocks fly by. Kept, not recomputed, so that a restored agent publishes the same one.
+    #[serde(default)]
+    gate: Option<GateVerdict>,
     /// Async: for each offline phase queued behind the owed steps, how many of them are still
     /// to be taken before it is complete (its steps included).
     #[serde(default)]
@@ -491,7 +495,7 @@ impl AgentLearner {
     fn queue_offline_phase(&mut self) {
         if self.sac.replay().is_empty() {
             // Nothing to learn from, as `extra_updates` finds: the phase is over at once.
-            self.progress.offline_done += 1;
+            self.offline_phase_done();
             return;
         }
         self.progress.owed_gradient_steps += u64::from(self.settings.offline_gradient_steps);
@@ -502,8 +506,15 @@ impl AgentLearner {
     fn complete_offline_phases(&mut self) {
         while self.progress.offline_due.first() == Some(&0) {
             self.progress.offline_due.remove(0);
-            self.progress.offline_done += 1;
+            self.offline_phase_done();
         }
+    }
+
+    /// A training trial's offline phase is behind the policy: the next evaluation block is due,
+    /// so the gate takes its verdict now (once per trial, not with every published policy).
+    fn offline_phase_done(&mut self) {
+        self.progress.offline_done += 1;
+        self.progress.gate = self.gate_verdict();
     }
 
     /// The replay's source number of a contributor: its place among them, from 1 (0 is unknown).
@@ -521,13 +532,16 @@ impl AgentLearner {
         let removed = self.sac.remove_replay_source(self.source_of(subject)) as u64;
         self.pending.retain(|key, _| key.1 != subject);
         self.progress.forgotten.insert(subject.into());
+        if self.progress.gate.is_some() {
+            self.progress.gate = self.gate_verdict();
+        }
         self.progress.version += 1;
         Some(AgentForgot { replay_removed: removed, replay_unattributed: self.sac.replay().count_from(0) as u64 })
     }
 
     fn offline_phase(&mut self) -> Result<(), AgentError> {
         self.extra_updates(self.settings.offline_gradient_steps)?;
-        self.progress.offline_done += 1;
+        self.offline_phase_done();
         Ok(())
     }
 
@@ -637,13 +651,13 @@ impl AgentLearner {
             gradient_steps: self.sac.gradient_steps(),
             published_unix_s: crate::wire::time::unix_now_s(),
             learner_started_unix_ms: self.started_unix_ms,
-            gate: self.gate_verdict(),
+            gate: self.progress.gate.clone(),
         }
     }
 
     /// The gate's verdict on the replay's windows the person flew (`None` without a gate, or
     /// before the agent's learning start: stations then act at random anyway).
-    pub fn gate_verdict(&self) -> Option<GateVerdict> {
+    fn gate_verdict(&self) -> Option<GateVerdict> {
         if self.settings.gate == Gate::None || self.sac.env_steps() < self.settings.sac.learning_starts_steps {
             return None;
         }
@@ -936,8 +950,8 @@ mod tests {
     }
 
     /// The gate reads the windows the agent gave the person: a face that tracks the advantage
-    /// the station measured against the autopilot opens it, one that does not keeps the better
-    /// fixed policy, and the verdict travels with the policy.
+    /// the station measured against the autopilot opens it, one that does not keeps the
+    /// autopilot, and the verdict of the offline phase travels with the policy.
     #[test]
     fn the_gate_opens_only_for_a_face_that_predicts_the_persons_advantage() {
         let text = "[study]\nid = \"t\"\n[protocol]\ntraining_trials = 1\ndecisions_per_trial = 80\n\

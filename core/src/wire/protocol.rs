@@ -451,7 +451,8 @@ pub struct PolicyHeader {
     #[serde(default)]
     pub learner_started_unix_ms: u64,
     /// The per-subject gate's verdict on the agent's training windows (`[learner] gate`):
-    /// stations fly `flies` in evaluation. Absent when the learner has no gate, or is warming up.
+    /// stations fly `flies` in evaluation. Taken at each offline phase; absent when the learner
+    /// has no gate, or before its first offline phase.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gate: Option<GateVerdict>,
 }
