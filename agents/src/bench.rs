@@ -37,6 +37,16 @@ pub struct SacRate {
     pub ceiling_products: String,
     /// `achieved_gflop_per_s / matmul_gflop_per_s`: how much of the step is arithmetic.
     pub fraction_of_matmul_peak: f64,
+    /// libtorch's products (MKL on CPU) at the same shapes, the critics stacked into one product
+    /// per layer as the autograd step stacks them, in the same run: the other implementation
+    /// this machine offers, so that a ceiling timed through our own kernel cannot flatter the
+    /// step by being slow itself. Equal to `matmul_gflop_per_s` where the step runs on libtorch.
+    #[serde(default)]
+    pub libtorch_matmul_gflop_per_s: f64,
+    /// `achieved_gflop_per_s` over the faster of the two ceilings: the step against the best
+    /// matrix products this machine has at its shapes (issue 40's figure).
+    #[serde(default)]
+    pub fraction_of_best_matmul_peak: f64,
 }
 
 /// GFLOP/s of the forward products `[batch, in] x [in, out]` of every layer of the actor and
@@ -194,6 +204,9 @@ pub fn sac_rate(config: SacConfig, threads: usize, gradient_steps: u64) -> Resul
     let (ours, sb3) = sac_step_flops(&config);
     let ceiling_products = agent.step_products().to_string();
     let matmul = matmul_gflop_per_s(&config, &ceiling_products, elapsed / 5);
+    let libtorch_matmul =
+        if ceiling_products == "libtorch" { matmul } else { matmul_gflop_per_s(&config, "libtorch", elapsed / 5) };
+    let best = matmul.max(libtorch_matmul);
     let achieved = rate * ours / 1e9;
     Ok(SacRate {
         hidden: config.hidden,
@@ -207,6 +220,8 @@ pub fn sac_rate(config: SacConfig, threads: usize, gradient_steps: u64) -> Resul
         matmul_gflop_per_s: matmul,
         ceiling_products,
         fraction_of_matmul_peak: if matmul > 0.0 { achieved / matmul } else { 0.0 },
+        libtorch_matmul_gflop_per_s: libtorch_matmul,
+        fraction_of_best_matmul_peak: if best > 0.0 { achieved / best } else { 0.0 },
     })
 }
 

@@ -417,10 +417,19 @@ fn agents_bench_of_a_study_measures_each_of_its_learners_at_its_shapes() {
     for l in learners {
         assert_eq!(l["rate"]["gradient_steps"], 20, "{report}");
         assert_eq!(l["rate"]["threads"], 1, "the study's torch_threads: {report}");
-        for key in ["gradient_steps_per_s", "fraction_of_matmul_peak", "matmul_gflop_per_s"] {
+        for key in [
+            "gradient_steps_per_s",
+            "fraction_of_matmul_peak",
+            "matmul_gflop_per_s",
+            "libtorch_matmul_gflop_per_s",
+            "fraction_of_best_matmul_peak",
+        ] {
             let v = l["rate"][key].as_f64().unwrap_or(f64::NAN);
             assert!(v > 0.0 && v.is_finite(), "{key}: {report}");
         }
+        // The figure against the better of the two ceilings can only be the lower one.
+        let (own, best) = (&l["rate"]["fraction_of_matmul_peak"], &l["rate"]["fraction_of_best_matmul_peak"]);
+        assert!(best.as_f64() <= own.as_f64(), "{report}");
         let seconds = l["learner_s_in_study"].as_f64().unwrap_or(f64::NAN);
         assert!(seconds > 0.0 && seconds.is_finite(), "{report}");
     }

@@ -351,8 +351,8 @@ fn study_bench(file: &Path, gradient_steps: u64, json: bool) -> anyhow::Result<E
         let rate = &r.rate;
         println!(
             "  {}: {:?} SAC {:?} x{} critics (target {}), batch {}, {} thread(s): {:>7.1} gradient steps/s, \
-             {:.4} GFLOP/step, {:>5.2} GFLOP/s ({:.0}% of plain {} matmuls' {:.1} at these shapes); \
-             {} gradient steps in the study: {:.0} s",
+             {:.4} GFLOP/step, {:>5.2} GFLOP/s ({:.0}% of plain {} matmuls' {:.1} at these shapes, \
+             {:.0}% of the better of them and libtorch's {:.1}); {} gradient steps in the study: {:.0} s",
             r.learner,
             r.action_space,
             rate.hidden,
@@ -366,6 +366,8 @@ fn study_bench(file: &Path, gradient_steps: u64, json: bool) -> anyhow::Result<E
             100.0 * rate.fraction_of_matmul_peak,
             rate.ceiling_products,
             rate.matmul_gflop_per_s,
+            100.0 * rate.fraction_of_best_matmul_peak,
+            rate.libtorch_matmul_gflop_per_s,
             r.gradient_steps_in_study,
             r.learner_s_in_study,
         );
