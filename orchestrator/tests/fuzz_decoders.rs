@@ -255,6 +255,8 @@ fn no_input_makes_a_decoder_panic() {
         }],
         result: None,
         error: None,
+        transitions: vec![r#"{"seq":0}"#.into()],
+        transitions_total: Some(1),
     });
     tried += fuzz("worker state", &worker, 15, |b| {
         serde_json::from_slice::<protocol::WorkerState>(b).map(|_| ()).map_err(|e| e.to_string())

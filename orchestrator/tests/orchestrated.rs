@@ -5,6 +5,7 @@
 //! SIGKILL, and a station SIGKILLed mid-session has its session re-run elsewhere, with nothing
 //! counted twice.
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -146,6 +147,20 @@ fn check_complete(cluster: &mut Cluster, study: &Study) -> (StudyState, serde_js
         assert_eq!(s.status, SessionStatus::Done, "{s:?}");
         assert_eq!(s.stages.keys().copied().collect::<Vec<_>>(), (0..trials).collect::<Vec<_>>(), "{}", s.subject);
         assert_eq!(s.attempts.iter().filter(|a| a.outcome == AttemptOutcome::Done).count(), 1, "{}", s.subject);
+        // Every transition of a finished attempt is recorded once, whether or not an orchestrator
+        // was up to hear it (a killed one's gap is filled in from the worker).
+        let done = s.attempts.iter().find(|a| a.outcome == AttemptOutcome::Done).expect("the done attempt");
+        let path = cluster.study_dir().join(format!("recordings/sessions/{}/transition.jsonl", done.session));
+        let text = std::fs::read_to_string(&path).unwrap_or_default();
+        let seqs: Vec<u64> = text
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).expect("a recorded line")["seq"].as_u64().expect("seq")
+            })
+            .collect();
+        let flown = u64::from(study.file.protocol.decisions_per_trial) * u64::from(trials - done.first_stage);
+        assert_eq!(seqs.iter().copied().collect::<BTreeSet<u64>>(), (0..flown).collect(), "{}", path.display());
+        assert_eq!(seqs.len() as u64, flown, "each once: {}", path.display());
     }
     let results: serde_json::Value =
         serde_json::from_slice(&std::fs::read(cluster.study_dir().join("results.json")).expect("results"))

@@ -43,6 +43,8 @@ pub fn idle(study: &str, worker: &str) -> WorkerState {
         result: None,
         error: None,
         job_results: None,
+        transitions: Vec::new(),
+        transitions_total: None,
     }
 }
 
@@ -108,6 +110,14 @@ pub fn answer_command(
             }
             Ok(None)
         }
+        // The server fills the answer in from what the session published.
+        WorkerCommand::Transitions { session, .. } => {
+            if state.session.as_deref() == Some(session.as_str()) {
+                Ok(None)
+            } else {
+                Err(format!("worker `{worker}` holds no session {session}"))
+            }
+        }
     }
 }
 
@@ -117,6 +127,23 @@ mod tests {
 
     fn assign(session: &str, subject: &str) -> WorkerCommand {
         WorkerCommand::Assign { session: session.into(), subject: subject.into(), first_stage: 0, learner_seed: None }
+    }
+
+    /// Only the session a worker holds can be asked for its transitions (the server fills them in).
+    #[test]
+    fn transitions_are_asked_of_the_session_the_worker_holds() {
+        let subjects = vec!["s01".to_string()];
+        let mut state = idle("fog", "w1");
+        let answer = |state: &mut WorkerState, c| answer_command(state, c, "fog", "w1", (&subjects, &[1]), None);
+        let ask = |session: &str| WorkerCommand::Transitions { session: session.into(), from: 0 };
+        let none = answer(&mut state, ask("s01-1")).expect_err("idle");
+        assert!(none.contains("holds no session s01-1"), "{none}");
+        answer(&mut state, assign("s01-1", "s01")).expect("assigned");
+        assert_eq!(answer(&mut state, ask("s01-1")), Ok(None));
+        assert_eq!(state.state, "running", "asking changes nothing");
+        assert!(answer(&mut state, ask("s01-2")).is_err());
+        let wire = serde_json::to_string(&ask("s01-1")).expect("json");
+        assert_eq!(wire, r#"{"command":"transitions","session":"s01-1","from":0}"#);
     }
 
     #[test]

@@ -487,6 +487,10 @@ pub enum WorkerCommand {
     RunJob { job: String, study_toml: String, run: SeedJob },
     /// The orchestrator has recorded `session`'s end: forget it and be free.
     Release { session: String },
+    /// `session`'s transitions as the worker published them, from the `from`-th on (as many as
+    /// fit one answer, in `WorkerState::transitions`; `transitions_total` says how many there
+    /// are): what an orchestrator that was down, or killed before it wrote them, did not record.
+    Transitions { session: String, from: u64 },
 }
 
 /// One learner seed's whole run of a study, as a worker is handed it: which learner (`None`:
@@ -520,6 +524,13 @@ pub struct WorkerState {
     pub job_results: Option<Vec<crate::wire::record::SessionResult>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
+    /// In the answer to `transitions` only: the session's transitions from the asked index, each
+    /// the message as it was published.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub transitions: Vec<String>,
+    /// In the answer to `transitions` only: how many the session published in all.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transitions_total: Option<u64>,
 }
 
 /// Withdraw a subject from the study: every machine deletes what it holds of them.

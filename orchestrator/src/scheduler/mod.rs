@@ -120,6 +120,8 @@ struct Orchestrator<'a> {
     /// When each worker was last seen alive.
     last_seen: HashMap<String, Instant>,
     progress: &'a (dyn Fn(&Progress) + Sync),
+    /// Until the study's end, when it is finished (written out).
+    recorder: Option<recorder::Recorder>,
 }
 
 impl Orchestrator<'_> {
@@ -130,6 +132,26 @@ impl Orchestrator<'_> {
     /// Sends `command` to `worker`; its state, or why not.
     fn command(&self, worker: &str, command: &WorkerCommand) -> Result<WorkerState, String> {
         ask(self.session, &self.keys, worker, command)
+    }
+
+    /// Records what of `session`'s transitions the recorder did not hear live, from the worker
+    /// that holds them until released.
+    fn fill_in_recording(&self, worker: &str, session: &str) -> Result<(), String> {
+        let key = self.keys.transition(worker).map_err(|e| e.to_string())?;
+        let mut from = 0_u64;
+        loop {
+            let answer = self.command(worker, &WorkerCommand::Transitions { session: session.into(), from })?;
+            let total = answer.transitions_total.unwrap_or(0);
+            let got = answer.transitions.len() as u64;
+            if got == 0 && from < total {
+                return Err(format!("worker `{worker}` sent none of {session}'s transitions from {from} of {total}"));
+            }
+            self.recorder.as_ref().ok_or("the recorder has finished")?.fill_in(&key, answer.transitions)?;
+            from += got;
+            if from >= total {
+                return Ok(());
+            }
+        }
     }
 
     fn save(&self) -> Result<(), OrchestratorError> {
@@ -205,6 +227,11 @@ impl Orchestrator<'_> {
             }
             match worker.state.as_str() {
                 "done" => {
+                    if let Err(e) = self.fill_in_recording(&attempt.station, &attempt.session) {
+                        // The worker keeps the session until released: again on the next tick.
+                        tracing::warn!("recording {}'s transitions: {e}", attempt.session);
+                        continue;
+                    }
                     if let Some(session) = self.state.sessions.get_mut(index) {
                         session.result = worker.result.map(|r| *r);
                     }
@@ -355,13 +382,15 @@ pub fn run_orchestrator(
         recorder::Recorder::start(session, study.id(), &dir.recordings()).map_err(OrchestratorError::Zenoh)?;
     let now = Instant::now();
     let last_seen = state.sessions.iter().filter_map(|s| s.running()).map(|a| (a.station.clone(), now)).collect();
-    let mut o = Orchestrator { session, study, keys, dir, state, last_seen, progress };
+    let mut o = Orchestrator { session, study, keys, dir, state, last_seen, progress, recorder: Some(recorder) };
     let period = Duration::from_secs_f64(study.file.orchestrator.poll_period_s);
     while o.state.remaining() > 0 && !stop.load(Ordering::Relaxed) {
         o.tick()?;
         std::thread::sleep(period);
     }
-    recorder.finish();
+    if let Some(recorder) = o.recorder.take() {
+        recorder.finish();
+    }
     if o.state.remaining() == 0 {
         blendlab_core::findings::report::finish_study(study, &o.dir, &o.state).map_err(OrchestratorError::Finish)?;
         o.state.complete = true;

@@ -5,9 +5,12 @@
 //! `pd.read_json(path, lines=True)`, `pl.read_ndjson(path)`.
 //!
 //! Writes are buffered and flushed every half second; a killed orchestrator can leave a torn
-//! last line, which the next start cuts off. What is published while no orchestrator runs is
-//! not in the recordings (the learner's checkpoint has every transition); each start is logged
-//! in `recordings/starts.jsonl`, so that a gap shows.
+//! last line, which the next start cuts off. What is published while no orchestrator runs, or
+//! was received and not yet written when one was killed, is not heard live; each start is logged
+//! in `recordings/starts.jsonl`, so that a gap shows. For transitions, which the cross-subject
+//! jobs train on, the gap is filled: a worker keeps its session's transitions until released,
+//! and the orchestrator asks for them when the session ends ([`Recorder::fill_in`]); a start
+//! reads back which transitions the directory already holds, so each is recorded once.
 
 use std::collections::HashMap;
 use std::io::Write as _;
@@ -30,7 +33,7 @@ const MAX_LINE_BYTES: usize = 64 * 1024;
 pub struct Recorder {
     _subscriber: zenoh::pubsub::Subscriber<()>,
     writer: Option<std::thread::JoinHandle<()>>,
-    stop: SyncSender<Message>,
+    to_writer: SyncSender<Message>,
     pub dropped: Arc<AtomicU64>,
 }
 
@@ -42,8 +45,13 @@ impl std::fmt::Debug for Recorder {
 
 enum Message {
     Sample(String, Vec<u8>),
+    /// Write out everything before it, then answer.
+    Flush(SyncSender<()>),
     Stop,
 }
+
+/// How long a fill-in waits for the writer to have written it.
+const FILL_IN_WRITTEN_WITHIN: Duration = Duration::from_secs(30);
 
 impl Recorder {
     pub fn start(session: &zenoh::Session, study: &str, dir: &Path) -> Result<Self, String> {
@@ -78,12 +86,23 @@ impl Recorder {
             .name("recorder".into())
             .spawn(move || write_loop(&dir, &study, &rx, &dropped_w))
             .map_err(|e| e.to_string())?;
-        Ok(Self { _subscriber: subscriber, writer: Some(writer), stop: tx, dropped })
+        Ok(Self { _subscriber: subscriber, writer: Some(writer), to_writer: tx, dropped })
+    }
+
+    /// Records `transitions` (messages as published on `key`) that were not heard live; those
+    /// already recorded are skipped. Returns once they are written to the files.
+    pub fn fill_in(&self, key: &str, transitions: Vec<String>) -> Result<(), String> {
+        for line in transitions {
+            self.to_writer.send(Message::Sample(key.to_string(), line.into_bytes())).map_err(|_| "recorder stopped")?;
+        }
+        let (ack, written) = sync_channel(1);
+        self.to_writer.send(Message::Flush(ack)).map_err(|_| "recorder stopped")?;
+        written.recv_timeout(FILL_IN_WRITTEN_WITHIN).map_err(|_| "the recorder did not write the fill-in".to_string())
     }
 
     /// Flushes everything received and closes the files.
     pub fn finish(mut self) {
-        let _ = self.stop.send(Message::Stop);
+        let _ = self.to_writer.send(Message::Stop);
         if let Some(w) = self.writer.take() {
             let _ = w.join();
         }
@@ -153,10 +172,16 @@ fn write_loop(dir: &Path, study: &str, rx: &Receiver<Message>, dropped: &AtomicU
     let Ok(keys) = StudyKeys::new(study) else { return };
     let mut files: HashMap<PathBuf, std::io::BufWriter<std::fs::File>> = HashMap::new();
     let mut last_flush = Instant::now();
-    let mut seen = protocol::SeqTracker::default();
+    let mut seen = recorded_transitions(dir);
     loop {
         let message = rx.recv_timeout(Duration::from_millis(100));
         match message {
+            Ok(Message::Flush(ack)) => {
+                for f in files.values_mut() {
+                    let _ = f.flush();
+                }
+                let _ = ack.send(());
+            }
             Ok(Message::Sample(key, payload)) => {
                 let Some((path, mut line)) = route(dir, &keys, &key, &payload, &mut seen) else { continue };
                 if !files.contains_key(&path) {
@@ -209,6 +234,30 @@ fn write_loop(dir: &Path, study: &str, rx: &Receiver<Message>, dropped: &AtomicU
     for f in files.values_mut() {
         let _ = f.flush();
     }
+}
+
+/// Which transitions the recordings under `dir` already hold (a restarted orchestrator's
+/// recorder must not write them again when they are resent or filled in).
+fn recorded_transitions(dir: &Path) -> protocol::SeqTracker {
+    #[derive(serde::Deserialize)]
+    struct Id<'a> {
+        #[serde(borrow)]
+        station: std::borrow::Cow<'a, str>,
+        #[serde(borrow)]
+        session: std::borrow::Cow<'a, str>,
+        seq: u64,
+    }
+    let mut seen = protocol::SeqTracker::default();
+    let Ok(entries) = std::fs::read_dir(dir.join("sessions")) else { return seen };
+    for entry in entries.flatten() {
+        let Ok(text) = std::fs::read(entry.path().join("transition.jsonl")) else { continue };
+        for line in text.split(|b| *b == b'\n') {
+            if let Ok(id) = serde_json::from_slice::<Id<'_>>(line) {
+                seen.accept(&id.station, &id.session, id.seq);
+            }
+        }
+    }
+    seen
 }
 
 /// Cuts every `.jsonl` under `dir` back to its last complete line.
@@ -265,6 +314,32 @@ mod tests {
         let pretty = b"{\n  \"session\": \"s01-a1\",\r\n  \"x\": [1, 2]\n}";
         let (_, line) = route(dir, &keys, key, pretty, seen).expect("routed");
         assert_eq!(line, br#"{"session":"s01-a1","x":[1,2]}"#.to_vec());
+    }
+
+    /// A restarted recorder knows what the directory holds: a transition heard before the kill
+    /// and filled in again after it is on one line, the one the kill cost is added.
+    #[test]
+    fn a_fill_in_after_a_restart_records_only_what_is_missing() {
+        let dir = tempfile::tempdir().expect("dir");
+        let file = dir.path().join("sessions/s01-a1/transition.jsonl");
+        std::fs::create_dir_all(file.parent().expect("parent")).expect("mkdir");
+        let line = |seq: u64| format!(r#"{{"station":"st-a","session":"s01-a1","seq":{seq}}}"#);
+        std::fs::write(&file, format!("{}\n{}\n", line(0), line(1))).expect("write");
+        let (tx, rx) = sync_channel(16);
+        let writer = {
+            let dir = dir.path().to_path_buf();
+            std::thread::spawn(move || write_loop(&dir, "x", &rx, &AtomicU64::new(0)))
+        };
+        let key = "blendlab/x/station/st-a/transition";
+        for seq in [1, 2, 2] {
+            tx.send(Message::Sample(key.into(), line(seq).into_bytes())).expect("send");
+        }
+        let (ack, written) = sync_channel(1);
+        tx.send(Message::Flush(ack)).expect("flush");
+        written.recv_timeout(Duration::from_secs(10)).expect("written");
+        assert_eq!(std::fs::read_to_string(&file).expect("read"), format!("{}\n{}\n{}\n", line(0), line(1), line(2)));
+        tx.send(Message::Stop).expect("stop");
+        writer.join().expect("writer");
     }
 
     #[test]

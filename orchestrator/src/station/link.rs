@@ -102,6 +102,8 @@ pub struct ZenohStationLink {
     clock: ClockSync,
     published_offset: Option<ClockOffset>,
     outbox: Arc<Outbox>,
+    /// Where every transition is also kept as published (a worker's, for its orchestrator).
+    kept_transitions: Option<Arc<std::sync::Mutex<Vec<String>>>>,
     /// Training trial this session starts at (a re-run of an interrupted one), for the learner.
     first_trial: u32,
     /// The learner's answer when it refused a registration.
@@ -249,6 +251,7 @@ impl ZenohStationLink {
             ),
             published_offset: None,
             outbox,
+            kept_transitions: None,
             first_trial: 0,
             register_refusal: std::sync::Mutex::new(None),
             registered: std::sync::atomic::AtomicBool::new(false),
@@ -342,6 +345,12 @@ impl ZenohStationLink {
     /// is told so when the station registers (see `AgentLearner::resume`).
     pub fn starting_at_trial(mut self, first_trial: u32) -> Self {
         self.first_trial = first_trial;
+        self
+    }
+
+    /// Every transition also pushed to `kept` as published.
+    pub fn keeping_transitions_in(mut self, kept: Arc<std::sync::Mutex<Vec<String>>>) -> Self {
+        self.kept_transitions = Some(kept);
         self
     }
 
@@ -455,6 +464,11 @@ impl StationLink for ZenohStationLink {
         let envelope = self.envelope(Stream::Transition, body);
         let seq = envelope.seq;
         let bytes = serde_json::to_vec(&envelope).map_err(|e| self.fail(e.to_string()))?;
+        if let Some(kept) = &self.kept_transitions
+            && let Ok(mut kept) = kept.lock()
+        {
+            kept.push(String::from_utf8_lossy(&bytes).into_owned());
+        }
         self.outbox
             .send(&self.session, &self.session_id, &self.subject, seq, &key, bytes)
             .map_err(|e| self.fail(e.to_string()))?;

@@ -25,7 +25,13 @@ pub enum WorkerError {
 
 struct Shared {
     state: Mutex<WorkerState>,
+    /// The session's transitions as published, kept until it is released: the orchestrator
+    /// fills in from them what it did not record (`WorkerCommand::Transitions`).
+    transitions: Arc<Mutex<Vec<String>>>,
 }
+
+/// What one answer to `transitions` carries at most, under the worker state's limit.
+const TRANSITIONS_PER_ANSWER_BYTES: usize = protocol::limits::WORKER_STATE / 2;
 
 /// What a worker runs with besides its study.
 #[derive(Debug, Default)]
@@ -63,7 +69,7 @@ pub fn run_worker(
             if r.torn_lines > 0 { format!(" ({} torn line cut off)", r.torn_lines) } else { String::new() }
         ));
     }
-    let shared = Arc::new(Shared { state: Mutex::new(idle(study.id(), worker)) });
+    let shared = Arc::new(Shared { state: Mutex::new(idle(study.id(), worker)), transitions: Arc::default() });
     let (assign_tx, assignments) = std::sync::mpsc::channel::<Assignment>();
     let queryable = declare_commands(session, &keys, study, worker, shared.clone(), assign_tx).map_err(fail)?;
     let face_root = human.as_ref().and_then(|h| h.options.face_record_dir.clone());
@@ -147,6 +153,10 @@ fn declare_commands(
                 serde_json::from_slice::<WorkerCommand>(&bytes).map_err(|e| format!("command: {e}"))
             };
             let Ok(mut state) = shared.state.lock() else { return };
+            let asked_from = match &command {
+                Ok(WorkerCommand::Transitions { from, .. }) => Some(*from),
+                _ => None,
+            };
             let answer = command.and_then(|c| {
                 answer_command(&mut state, c, &study_id, &worker, (&subjects, &seeds), base_dir.as_deref())
             });
@@ -155,13 +165,40 @@ fn declare_commands(
                     if let Some(assignment) = assigned {
                         let _ = assign.send(assignment);
                     }
-                    query.reply(query.key_expr().clone(), serde_json::to_vec(&*state).unwrap_or_default()).wait()
+                    if state.session.is_none()
+                        && let Ok(mut kept) = shared.transitions.lock()
+                    {
+                        kept.clear(); // released
+                    }
+                    let reply = match asked_from {
+                        Some(from) => serde_json::to_vec(&with_transitions(&state, &shared.transitions, from)),
+                        None => serde_json::to_vec(&*state),
+                    };
+                    query.reply(query.key_expr().clone(), reply.unwrap_or_default()).wait()
                 }
                 Err(e) => query.reply_err(e).wait(),
             };
         })
         .wait()
         .map_err(|e| format!("declaring the command queryable: {e}"))
+}
+
+/// The worker's state with the session's transitions from index `from`, as many as fit one answer.
+fn with_transitions(state: &WorkerState, kept: &Mutex<Vec<String>>, from: u64) -> WorkerState {
+    let mut answer = state.clone();
+    let Ok(kept) = kept.lock() else { return answer };
+    let mut bytes = 0;
+    answer.transitions = kept
+        .iter()
+        .skip(usize::try_from(from).unwrap_or(usize::MAX))
+        .take_while(|line| {
+            bytes += line.len() + 8;
+            bytes <= TRANSITIONS_PER_ANSWER_BYTES
+        })
+        .cloned()
+        .collect();
+    answer.transitions_total = Some(kept.len() as u64);
+    answer
 }
 
 /// The worker's part of `study forget`: its outbox's and face records' entries of the subject.
@@ -231,6 +268,9 @@ impl Flight<'_> {
             Some(_) => super::human::HumanWorker::study(study),
             None => study.clone(),
         };
+        if let Ok(mut kept) = self.shared.transitions.lock() {
+            kept.clear();
+        }
         let mut link = ZenohStationLink::open_with_outbox(
             self.session,
             &flown,
@@ -239,7 +279,8 @@ impl Flight<'_> {
             self.metrics.clone(),
             self.outbox.clone(),
         )?
-        .starting_at_trial(first_stage);
+        .starting_at_trial(first_stage)
+        .keeping_transitions_in(self.shared.transitions.clone());
         let mut person =
             self.human.as_ref().map(|h| h.front_end(self.session, &flown, subject, session_id)).transpose()?;
         let mut headless = Headless;
