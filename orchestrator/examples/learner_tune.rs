@@ -13,7 +13,7 @@
 //! `critics`, `tcrit` (REDQ), `tau`, `boot` (1: bootstrapped critics), `pess` (the deviation
 //! pessimism), `privileged` (1: the critics also read the lander's state and the fog flag, an
 //! asymmetric actor-critic). The learning signal's: `signal` (`window_reward` | `time_priced` |
-//! `potential_shaped` | `disturbance_label`), `price` (`time_priced`'s), `potential` (a potential
+//! `potential_shaped` | `disturbance_label`), `price` (`time_priced`'s), `potential_weight`, `potential` (a potential
 //! file; default the built-in one). `lcb=k` decides by the critics' lower bound instead of the
 //! actor (a diagnostic). The run's: `seeds`, `trials`, `decisions` (per
 //! training trial), `profiles` (a profile file), `features` (`probs` | `clr`: the learner reads
@@ -31,7 +31,7 @@ use blendlab_agents::replay::Transition;
 use blendlab_agents::sac::{Sac, SacConfig};
 use blendlab_agents::snapshot::Policy;
 use blendlab_core::learning_signal::potential::LanderPotential;
-use blendlab_core::learning_signal::{LearningSignal, WindowOutcome, learning_reward};
+use blendlab_core::learning_signal::{LearningSignal, SignalSettings, WindowOutcome, learning_reward};
 use blendlab_core::run::results::median;
 use blendlab_core::study::LearnerSection;
 use blendlab_core::subjects::baselines::{TrialSettings, estimate, profile_baselines, trial_seed};
@@ -79,6 +79,8 @@ struct Args {
     threshold: f64,
     signal: LearningSignal,
     price: f64,
+    /// The potential's weight in the signal's pay (`potential_weight`).
+    potential_weight: f64,
     /// `autopilot_rollout`: the autopilot's flight on after each compared window, in steps.
     rollout_steps: u32,
     /// `lcb=k`: evaluation decides by the critics instead of the actor, the person flying where
@@ -127,6 +129,7 @@ fn parse() -> Args {
         nstep_gamma: 1.0,
         signal: l.learning_signal,
         price: l.autopilot_step_price,
+        potential_weight: l.potential_weight,
         rollout_steps: l.autopilot_rollout_steps,
         lcb: None,
         potential: l
@@ -167,6 +170,7 @@ fn parse() -> Args {
             "ngamma" => a.nstep_gamma = num(),
             "signal" => a.signal = serde_json::from_value(serde_json::json!(value)).expect("signal"),
             "price" => a.price = num(),
+            "potential_weight" => a.potential_weight = num(),
             "lcb" => a.lcb = Some(num()),
             "potential" => a.potential = Some(LanderPotential::load(std::path::Path::new(value)).expect("potential")),
             "learner" => {
@@ -244,7 +248,11 @@ fn paid_window(
         continuation_reward: rollout
             .map(|n| trial.autopilot_flight(0, n, autopilot).expect("the autopilot flying on").2),
     };
-    learning_reward(args.signal, args.price, &outcome)
+    learning_reward(
+        args.signal,
+        SignalSettings { autopilot_step_price: args.price, potential_weight: args.potential_weight },
+        &outcome,
+    )
 }
 
 /// What the learner reads of a sample: the softmax, or its centred log-ratio (the logits up to

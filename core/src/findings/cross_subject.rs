@@ -192,7 +192,7 @@ fn train_fold(
         // With several learner seeds each seed's fold trains on that seed's sessions.
         let agent = study.subject(subject).map(|s| study.seeded_agent(&s.agent, seed));
         for t in data.get(subject).into_iter().flatten().filter(|t| Some(&t.agent) == agent.as_ref()) {
-            let reward = learning_reward(l.learning_signal, l.autopilot_step_price, &t.into()) * l.reward_scale;
+            let reward = learning_reward(l.learning_signal, l.signal_settings(), &t.into()) * l.reward_scale;
             let transition = Transition {
                 obs: &t.obs,
                 action: &t.action,

@@ -136,17 +136,33 @@ impl From<&TransitionBody> for WindowOutcome {
     }
 }
 
+/// The signal's numbers from the study file's `[learner]` (`time_priced`'s price, the potential's
+/// weight).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SignalSettings {
+    pub autopilot_step_price: f64,
+    pub potential_weight: f64,
+}
+
+impl Default for SignalSettings {
+    fn default() -> Self {
+        Self { autopilot_step_price: 0.3, potential_weight: 1.0 }
+    }
+}
+
 /// The learner's reward for a window, before its `reward_scale`. `autopilot_relative` without
 /// the autopilot's window is an error the caller reports ([`LearningSignal::needs_autopilot_window`]);
 /// here it pays `potential_shaped`'s.
-pub fn learning_reward(signal: LearningSignal, autopilot_step_price: f64, window: &WindowOutcome) -> f64 {
+pub fn learning_reward(signal: LearningSignal, settings: SignalSettings, window: &WindowOutcome) -> f64 {
+    // Each potential weighed on its own, so that weight 1 pays the unweighted bits exactly.
+    let weight = settings.potential_weight;
     let shaped = |reward: f64, potential_end: f64| {
         let end = if window.trial_end { 0.0 } else { potential_end };
-        reward + end - window.potential_start
+        reward + weight * end - weight * window.potential_start
     };
     match signal {
         LearningSignal::WindowReward => window.reward,
-        LearningSignal::TimePriced => window.reward - autopilot_step_price * f64::from(window.autopilot_steps),
+        LearningSignal::TimePriced => window.reward - settings.autopilot_step_price * f64::from(window.autopilot_steps),
         LearningSignal::PotentialShaped => shaped(window.reward, window.potential_end),
         LearningSignal::AutopilotRelative => {
             let own = shaped(window.reward, window.potential_end);
@@ -187,12 +203,17 @@ mod tests {
     #[test]
     fn each_signal_pays_what_it_says() {
         let w = window(12.5, 20, 30.0, 80.0, false);
-        assert_eq!(learning_reward(LearningSignal::WindowReward, 0.3, &w).to_bits(), 12.5f64.to_bits());
-        assert!((learning_reward(LearningSignal::TimePriced, 0.3, &w) - (12.5 - 6.0)).abs() < 1e-12);
-        assert_eq!(learning_reward(LearningSignal::PotentialShaped, 0.3, &w), 12.5 + 50.0);
+        assert_eq!(
+            learning_reward(LearningSignal::WindowReward, SignalSettings::default(), &w).to_bits(),
+            12.5f64.to_bits()
+        );
+        assert!(
+            (learning_reward(LearningSignal::TimePriced, SignalSettings::default(), &w) - (12.5 - 6.0)).abs() < 1e-12
+        );
+        assert_eq!(learning_reward(LearningSignal::PotentialShaped, SignalSettings::default(), &w), 12.5 + 50.0);
         // The trial's end is worth nothing more: the last window pays its reward less Φ(s).
         let last = window(12.5, 0, 30.0, 80.0, true);
-        assert_eq!(learning_reward(LearningSignal::PotentialShaped, 0.3, &last), 12.5 - 30.0);
+        assert_eq!(learning_reward(LearningSignal::PotentialShaped, SignalSettings::default(), &last), 12.5 - 30.0);
     }
 
     /// Shaped rewards telescope: over a trial they sum to the game's return less Φ(s₀), whatever
@@ -206,7 +227,7 @@ mod tests {
             .enumerate()
             .map(|(i, r)| {
                 let w = window(*r, 0, potentials[i], potentials[i + 1], i + 1 == rewards.len());
-                learning_reward(LearningSignal::PotentialShaped, 0.0, &w)
+                learning_reward(LearningSignal::PotentialShaped, SignalSettings::default(), &w)
             })
             .sum();
         assert!((shaped - (rewards.iter().sum::<f64>() - potentials[0])).abs() < 1e-9, "{shaped}");
@@ -220,16 +241,48 @@ mod tests {
             autopilot_window: Some(AutopilotWindow { reward: 12.5, potential_end: 80.0, continuation_reward: None }),
             ..window(12.5, 50, 30.0, 80.0, false)
         };
-        assert_eq!(learning_reward(LearningSignal::AutopilotRelative, 0.0, &same), 0.0);
+        assert_eq!(learning_reward(LearningSignal::AutopilotRelative, SignalSettings::default(), &same), 0.0);
         let person = WindowOutcome {
             autopilot_window: Some(AutopilotWindow { reward: 2.0, potential_end: 60.0, continuation_reward: None }),
             ..window(-10.0, 0, 30.0, 95.0, false)
         };
-        assert_eq!(learning_reward(LearningSignal::AutopilotRelative, 0.0, &person), (-10.0 + 95.0) - (2.0 + 60.0));
+        assert_eq!(
+            learning_reward(LearningSignal::AutopilotRelative, SignalSettings::default(), &person),
+            (-10.0 + 95.0) - (2.0 + 60.0)
+        );
         let last = WindowOutcome { trial_end: true, ..person };
-        assert_eq!(learning_reward(LearningSignal::AutopilotRelative, 0.0, &last), -10.0 - 2.0);
+        assert_eq!(learning_reward(LearningSignal::AutopilotRelative, SignalSettings::default(), &last), -10.0 - 2.0);
         assert!(LearningSignal::AutopilotRelative.needs_autopilot_window());
         assert!(!LearningSignal::PotentialShaped.needs_autopilot_window());
+    }
+
+    /// The potential's weight scales what either window's end is credited with; weight 0 pays the
+    /// windows' own rewards, and a weighted potential still telescopes over a trial.
+    #[test]
+    fn the_potential_weight_scales_the_credit_for_a_windows_end() {
+        let half = SignalSettings { potential_weight: 0.5, ..SignalSettings::default() };
+        let none = SignalSettings { potential_weight: 0.0, ..SignalSettings::default() };
+        let person = WindowOutcome {
+            autopilot_window: Some(AutopilotWindow { reward: 2.0, potential_end: 60.0, continuation_reward: None }),
+            ..window(-10.0, 0, 30.0, 95.0, false)
+        };
+        assert_eq!(
+            learning_reward(LearningSignal::AutopilotRelative, half, &person),
+            (-10.0 + 47.5 - 15.0) - (2.0 + 30.0 - 15.0)
+        );
+        assert_eq!(learning_reward(LearningSignal::AutopilotRelative, none, &person), -10.0 - 2.0);
+        assert_eq!(learning_reward(LearningSignal::PotentialShaped, none, &person), -10.0);
+        // The price is time_priced's alone.
+        assert_eq!(learning_reward(LearningSignal::WindowReward, none, &person), -10.0);
+        let potentials = [40.0, -3.0, 120.5, 7.25, 60.0];
+        let rewards = [5.0, -100.0, 18.0, 2.5];
+        let shaped: f64 = (0..rewards.len())
+            .map(|i| {
+                let w = window(rewards[i], 0, potentials[i], potentials[i + 1], i + 1 == rewards.len());
+                learning_reward(LearningSignal::PotentialShaped, half, &w)
+            })
+            .sum();
+        assert!((shaped - (rewards.iter().sum::<f64>() - 0.5 * potentials[0])).abs() < 1e-9, "{shaped}");
     }
 
     /// The rollout signal pays both windows with the autopilot flying on after them, and no
@@ -245,13 +298,16 @@ mod tests {
             continuation_reward: Some(-100.5),
             ..window(15.0, 0, 30.0, 95.0, false)
         };
-        assert_eq!(learning_reward(LearningSignal::AutopilotRollout, 0.0, &person), (15.0 - 100.5) - (2.0 - 4.0));
+        assert_eq!(
+            learning_reward(LearningSignal::AutopilotRollout, SignalSettings::default(), &person),
+            (15.0 - 100.5) - (2.0 - 4.0)
+        );
         let same = WindowOutcome {
             autopilot_window: Some(AutopilotWindow { reward: 7.0, potential_end: 0.0, continuation_reward: Some(0.0) }),
             continuation_reward: Some(0.0),
             ..window(7.0, 50, 30.0, 80.0, true)
         };
-        assert_eq!(learning_reward(LearningSignal::AutopilotRollout, 0.0, &same), 0.0);
+        assert_eq!(learning_reward(LearningSignal::AutopilotRollout, SignalSettings::default(), &same), 0.0);
         assert!(
             LearningSignal::AutopilotRollout.needs_autopilot_window()
                 && LearningSignal::AutopilotRollout.needs_rollouts()
@@ -265,7 +321,7 @@ mod tests {
     fn the_calibrated_signal_pays_a_decision_by_the_disturbance_it_was_taken_in() {
         let paid = |human, disturbed| {
             let w = WindowOutcome { human, disturbed, ..window(-80.0, 0, 0.0, 0.0, false) };
-            learning_reward(LearningSignal::DisturbanceLabel, 0.0, &w)
+            learning_reward(LearningSignal::DisturbanceLabel, SignalSettings::default(), &w)
         };
         assert_eq!((paid(true, false), paid(false, true)), (1.0, 1.0));
         assert_eq!((paid(true, true), paid(false, false)), (-1.0, -1.0));

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use tch::Device;
 
 use crate::cpu_split::{Part, charged};
-use crate::learning_signal::{LearningSignal, learning_reward};
+use crate::learning_signal::{LearningSignal, SignalSettings, learning_reward};
 use crate::run::gate::{Evidence, verdict};
 use crate::study::{Gate, Study, Timing};
 pub use crate::wire::protocol::PartialTrial;
@@ -71,9 +71,9 @@ pub struct AgentSettings {
     pub sac: SacConfig,
     pub timing: Timing,
     pub reward_scale: f64,
-    /// What a transition is paid (`learning_signal`), and `time_priced`'s price per step.
+    /// What a transition is paid (`learning_signal`), and the numbers it pays by.
     pub learning_signal: LearningSignal,
-    pub autopilot_step_price: f64,
+    pub signal_settings: SignalSettings,
     pub decisions_per_trial: u64,
     pub training_trials: u32,
     pub offline_gradient_steps: u32,
@@ -111,7 +111,7 @@ impl AgentSettings {
             timing: study.file.study.timing,
             reward_scale: l.reward_scale,
             learning_signal: l.learning_signal,
-            autopilot_step_price: l.autopilot_step_price,
+            signal_settings: l.signal_settings(),
             decisions_per_trial: u64::from(p.decisions_per_trial),
             training_trials: p.training_trials,
             offline_gradient_steps: p.offline_gradient_steps,
@@ -449,7 +449,7 @@ impl AgentLearner {
 
     /// What the study's learning signal pays for `body`'s window, before the reward scale.
     pub fn learning_reward(&self, body: &TransitionBody) -> f64 {
-        learning_reward(self.settings.learning_signal, self.settings.autopilot_step_price, &body.into())
+        learning_reward(self.settings.learning_signal, self.settings.signal_settings, &body.into())
     }
 
     fn train(&mut self, steps: u64) -> Result<(), AgentError> {

@@ -444,6 +444,9 @@ pub struct LearningSignalProvenance {
     pub learning_signal: crate::learning_signal::LearningSignal,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub autopilot_step_price: Option<f64>,
+    /// The potential's weight, where the signal adds the potential and the weight is not 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub potential_weight: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub potential_fingerprint: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -458,6 +461,8 @@ impl LearningSignalProvenance {
         Self {
             learning_signal: l.learning_signal,
             autopilot_step_price: (l.learning_signal == LearningSignal::TimePriced).then_some(l.autopilot_step_price),
+            potential_weight: (l.learning_signal.uses_potential() && l.potential_weight != 1.0)
+                .then_some(l.potential_weight),
             potential_fingerprint: shaped.map(|p| p.fingerprint()),
             potential_command: shaped.map(|p| p.provenance.command.clone()),
         }

@@ -22,7 +22,7 @@
 //!              # checkpoint_period_s, action_space = "continuous" | "binary", learning_signal =
 //!              # "potential_shaped" | "autopilot_relative" | "autopilot_rollout" | "window_reward" |
 //!              # "time_priced" | "disturbance_label",
-//!              # autopilot_step_price, autopilot_rollout_steps, potential_file, initial_temperature, critics,
+//!              # autopilot_step_price, potential_weight, autopilot_rollout_steps, potential_file, initial_temperature, critics,
 //!              # bootstrap_critics, deviation_pessimism, gate = "none" |
 //!              # "face_predicts_advantage", gate_alpha
 //! [learners.NAME] # a learner run beside [learner] on the same trials: any [learner] field,
@@ -51,6 +51,7 @@ use blendlab_env::rng::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::learning_signal::LearningSignal;
+use crate::learning_signal::SignalSettings;
 use crate::learning_signal::potential::LanderPotential;
 use crate::subjects::{SubjectProfile, builtin_profiles, load_profiles};
 use crate::wire::protocol::valid_id;
@@ -275,6 +276,12 @@ pub struct LearnerSection {
     pub learning_signal: LearningSignal,
     /// `time_priced`: standard reward charged for every step the autopilot flies.
     pub autopilot_step_price: f64,
+    /// `potential_shaped` and `autopilot_relative`: the potential's weight in a window's pay
+    /// (1: the fitted potential as it is; 0: none, the window's own reward). The potential values a
+    /// state as the oracle would fly on from it, so it credits progress that a learner flying on
+    /// may never cash; a weight below 1 credits less of it. Any weight is a potential of its own,
+    /// so `potential_shaped` still ranks policies as the trial does.
+    pub potential_weight: f64,
     /// `autopilot_rollout`: how far the station flies the autopilot on after each of the two
     /// windows it compares (fewer steps where the trial ends sooner).
     pub autopilot_rollout_steps: u32,
@@ -308,6 +315,13 @@ impl Gate {
             Self::None => "none",
             Self::FacePredictsAdvantage => "face_predicts_advantage",
         }
+    }
+}
+
+impl LearnerSection {
+    /// The numbers its learning signal pays by.
+    pub fn signal_settings(&self) -> SignalSettings {
+        SignalSettings { autopilot_step_price: self.autopilot_step_price, potential_weight: self.potential_weight }
     }
 }
 
@@ -361,6 +375,7 @@ impl Default for LearnerSection {
             deviation_pessimism: 0.5,
             learning_signal: LearningSignal::PotentialShaped,
             autopilot_step_price: 0.3,
+            potential_weight: 1.0,
             autopilot_rollout_steps: 100,
             potential_file: None,
             gate: Gate::None,
@@ -1120,6 +1135,9 @@ fn check_numbers(file: &StudyFile) -> Result<(), (&'static str, String)> {
     if !(file.learner.autopilot_step_price.is_finite() && file.learner.autopilot_step_price >= 0.0) {
         return Err(("autopilot_step_price", format!("must be 0 or more, not {}", file.learner.autopilot_step_price)));
     }
+    if !(file.learner.potential_weight.is_finite() && file.learner.potential_weight >= 0.0) {
+        return Err(("potential_weight", format!("must be 0 or more, not {}", file.learner.potential_weight)));
+    }
     if file.learner.gate != Gate::None && !file.learner.learning_signal.needs_autopilot_window() {
         return Err((
             "gate",
@@ -1320,5 +1338,9 @@ mod tests {
         assert!(Study::parse(&gated, "ok.toml", None).is_ok());
         let e = error(&format!("{gated}gate_alpha = 0.7\n"));
         assert!(e.contains("gate_alpha") && e.contains("(0, 0.5)"), "{e}");
+        let e = error(&format!("{base}\n[learner]\npotential_weight = -0.5\n"));
+        assert!(e.starts_with("bad.toml:9:") && e.contains("potential_weight") && e.contains("-0.5"), "{e}");
+        let weighed = Study::parse(&format!("{base}\n[learner]\npotential_weight = 0.5\n"), "ok.toml", None);
+        assert_eq!(weighed.expect("a weight").file.learner.signal_settings().potential_weight, 0.5);
     }
 }
