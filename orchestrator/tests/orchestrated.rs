@@ -158,8 +158,31 @@ fn check_complete(cluster: &mut Cluster, study: &Study) -> (StudyState, serde_js
                 serde_json::from_str::<serde_json::Value>(l).expect("a recorded line")["seq"].as_u64().expect("seq")
             })
             .collect();
-        let flown = u64::from(study.file.protocol.decisions_per_trial) * u64::from(trials - done.first_stage);
-        assert_eq!(seqs.iter().copied().collect::<BTreeSet<u64>>(), (0..flown).collect(), "{}", path.display());
+        // A re-run flies the trials the learner did not finish training on (only evaluates the rest).
+        let flown = s.result.as_ref().expect("the done attempt's result").decisions;
+        let most = u64::from(study.file.protocol.decisions_per_trial) * u64::from(trials - done.first_stage);
+        assert!(flown <= most && (done.first_stage > 0 || flown == most), "{} flew {flown}", done.session);
+        let listing = || {
+            let sessions = cluster.study_dir().join("recordings/sessions");
+            let mut dirs: Vec<String> = std::fs::read_dir(&sessions)
+                .into_iter()
+                .flatten()
+                .flatten()
+                .map(|e| {
+                    let lines = std::fs::read_to_string(e.path().join("transition.jsonl")).unwrap_or_default();
+                    format!("{}: {} transitions", e.file_name().to_string_lossy(), lines.lines().count())
+                })
+                .collect();
+            dirs.sort();
+            dirs.join(", ")
+        };
+        assert_eq!(
+            seqs.iter().copied().collect::<BTreeSet<u64>>(),
+            (0..flown).collect(),
+            "{} (recorded: {})",
+            path.display(),
+            listing()
+        );
         assert_eq!(seqs.len() as u64, flown, "each once: {}", path.display());
     }
     let results: serde_json::Value =
