@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 
 use zenoh::Wait as _;
 
+use blendlab_core::study_dir::recordings::read_lines;
 use blendlab_core::wire::keyspace::Stream;
 use blendlab_core::wire::protocol::{self, StudyKeys, valid_id};
 
@@ -172,7 +173,7 @@ fn write_loop(dir: &Path, study: &str, rx: &Receiver<Message>, dropped: &AtomicU
     let Ok(keys) = StudyKeys::new(study) else { return };
     let mut files: HashMap<PathBuf, std::io::BufWriter<std::fs::File>> = HashMap::new();
     let mut last_flush = Instant::now();
-    let mut seen = recorded_transitions(dir);
+    let mut seen = transitions_on_disk(dir);
     loop {
         let message = rx.recv_timeout(Duration::from_millis(100));
         match message {
@@ -238,23 +239,19 @@ fn write_loop(dir: &Path, study: &str, rx: &Receiver<Message>, dropped: &AtomicU
 
 /// Which transitions the recordings under `dir` already hold (a restarted orchestrator's
 /// recorder must not write them again when they are resent or filled in).
-fn recorded_transitions(dir: &Path) -> protocol::SeqTracker {
+fn transitions_on_disk(dir: &Path) -> protocol::SeqTracker {
     #[derive(serde::Deserialize)]
-    struct Id<'a> {
-        #[serde(borrow)]
-        station: std::borrow::Cow<'a, str>,
-        #[serde(borrow)]
-        session: std::borrow::Cow<'a, str>,
+    struct Id {
+        station: String,
+        session: String,
         seq: u64,
     }
     let mut seen = protocol::SeqTracker::default();
     let Ok(entries) = std::fs::read_dir(dir.join("sessions")) else { return seen };
     for entry in entries.flatten() {
-        let Ok(text) = std::fs::read(entry.path().join("transition.jsonl")) else { continue };
-        for line in text.split(|b| *b == b'\n') {
-            if let Ok(id) = serde_json::from_slice::<Id<'_>>(line) {
-                seen.accept(&id.station, &id.session, id.seq);
-            }
+        let (ids, _) = read_lines::<Id>(&entry.path().join("transition.jsonl"));
+        for id in ids {
+            seen.accept(&id.station, &id.session, id.seq);
         }
     }
     seen
@@ -283,7 +280,6 @@ fn repair_torn_lines(dir: &Path) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use blendlab_core::study_dir::recordings::read_lines;
 
     #[test]
     fn messages_go_to_their_session_and_hostile_ids_nowhere() {
