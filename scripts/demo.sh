@@ -11,7 +11,14 @@ cd "$repo"
 source scripts/lib.sh
 
 bash scripts/setup.sh
-timed "build blendlab" cargo build --locked --bin blendlab
+# The demo records nothing unless given --viz: without it, the binary is built without Rerun
+# (orchestrator's `viz` feature), a third less to compile on a fresh machine. The numbers are
+# the same either way.
+features=(--no-default-features)
+for arg in "$@"; do
+  case $arg in --viz*) features=() ;; esac
+done
+timed "build blendlab" cargo build --locked -p blendlab-orchestrator --bin blendlab "${features[@]}"
 blendlab=$(cargo_target_dir)/debug/blendlab
 run_blendlab "$blendlab" doctor
 run_blendlab "$blendlab" demo "$@"

@@ -2,6 +2,7 @@
 //! by what it produced, not by whether it returned.
 
 pub mod metrics;
+#[cfg(feature = "viz")]
 pub mod rerun;
 pub mod zenoh;
 
@@ -171,6 +172,12 @@ async fn zenoh_exchange(options: &SmokeOptions) -> Verdict {
     }
 }
 
+#[cfg(not(feature = "viz"))]
+fn recording(_options: &SmokeOptions) -> Verdict {
+    failed(crate::telemetry::viz::NOT_BUILT)
+}
+
+#[cfg(feature = "viz")]
 fn recording(options: &SmokeOptions) -> Verdict {
     let path = options.out_dir.join("smoke.rrd");
     let scalars = 50;
