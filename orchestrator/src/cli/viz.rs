@@ -38,6 +38,11 @@ pub struct VizArgs {
 }
 
 pub async fn run(args: VizArgs) -> anyhow::Result<ExitCode> {
+    // Before connecting to the router: a binary without Rerun would otherwise wait on the
+    // network only to refuse.
+    if cfg!(not(feature = "viz")) {
+        anyhow::bail!(blendlab_orchestrator::telemetry::NOT_BUILT);
+    }
     let study = Study::load(&args.study)?;
     if args.blueprint_only {
         let out = args.out.unwrap_or_else(|| PathBuf::from(format!("{}.rbl", study.id())));

@@ -175,6 +175,10 @@ pub fn run_in_process(
     options: &InProcessOptions,
     progress: &(dyn Fn(&SessionResult) + Sync),
 ) -> Result<(StudyResults, LearnerReport), RunError> {
+    // Before any job: the first seed's bridge would refuse only after the other seeds had run.
+    if let Some(rrd) = options.viz_rrd.as_ref().filter(|_| cfg!(not(feature = "viz"))) {
+        return Err(RunError::Output { path: rrd.display().to_string(), message: crate::telemetry::NOT_BUILT.into() });
+    }
     let started = Instant::now();
     let meter = blendlab_core::cpu_split::Meter::start();
     tch::set_num_threads(study.file.learner.torch_threads);

@@ -174,7 +174,7 @@ async fn zenoh_exchange(options: &SmokeOptions) -> Verdict {
 
 #[cfg(not(feature = "viz"))]
 fn recording(_options: &SmokeOptions) -> Verdict {
-    failed(crate::telemetry::viz::NOT_BUILT)
+    failed(crate::telemetry::NOT_BUILT)
 }
 
 #[cfg(feature = "viz")]

@@ -10,5 +10,9 @@ pub mod viz;
 #[path = "viz_absent.rs"]
 pub mod viz;
 
+/// What a binary built without the `viz` feature says when asked to record.
+pub const NOT_BUILT: &str = "this blendlab was built without Rerun (the `viz` feature, on by default; \
+     scripts/demo.sh leaves it out unless given --viz): rebuild with `cargo build --bin blendlab`";
+
 pub use metrics::Metrics;
 pub use serve::MetricsServer;

@@ -6,9 +6,7 @@ use std::path::Path;
 
 use blendlab_core::study::Study;
 
-/// What a lean binary says when asked to record.
-pub const NOT_BUILT: &str = "this blendlab was built without Rerun (the `viz` feature, on by default; \
-     scripts/demo.sh leaves it out unless given --viz): rebuild with `cargo build --bin blendlab`";
+use super::NOT_BUILT;
 
 #[derive(Debug, thiserror::Error)]
 pub enum VizError {
