@@ -68,7 +68,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
     }
     bar.finish_and_clear();
     let report = json!({
-        "build_profile": if cfg!(debug_assertions) { "dev (env, physics, agents, perception and core at opt-level 3)" } else { "release" },
+        "build_profile": if cfg!(debug_assertions) { "dev (env, physics, agents, perception and core at opt-level 3; agents and dependencies without overflow checks or debug assertions)" } else { "release" },
         "cores": std::thread::available_parallelism().map_or(1, usize::from),
         "cpu": blendlab_agents::numerics::cpu_model(),
         "load_average_before": load_before,

@@ -177,7 +177,11 @@ fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
         None
     };
     let ratio = gymnasium.map(|g| ours.steps_per_s / g);
-    let profile = if cfg!(debug_assertions) { "dev (env and physics at opt-level 3)" } else { "release" };
+    let profile = if cfg!(debug_assertions) {
+        "dev (env and physics at opt-level 3, physics without debug assertions)"
+    } else {
+        "release"
+    };
     if args.json {
         let report = serde_json::json!({
             "build_profile": profile,
