@@ -10,6 +10,12 @@
 //! AVX-512, chosen at run time) give the portable kernel's bits exactly:
 //! `every_kernel_gives_the_portable_bits` checks it.
 
+// Pointer reads and writes behind one bounds check per product, in the kernel that runs on the
+// study's machines.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx512;
+
 /// Rows of `c` computed together at the edge where fewer than a block's columns are left: one
 /// running sum per row, so that a product with one column (a Q head) is not one serial chain.
 const EDGE_ROWS: usize = 16;
@@ -44,7 +50,7 @@ impl<'a> Strided<'a> {
 // The one unsafe act: calling a kernel compiled for a feature the CPU was just seen to have.
 #[allow(unsafe_code)]
 pub fn product(a: Strided<'_>, b: &[f32], depth: usize, rows: usize, cols: usize, c: &mut [f32]) {
-    assert!(b.len() >= depth * cols && c.len() >= rows * cols, "product: operands smaller than their shapes");
+    check_operands(a, b, depth, rows, cols, c);
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx512f") {
@@ -59,13 +65,14 @@ pub fn product(a: Strided<'_>, b: &[f32], depth: usize, rows: usize, cols: usize
     product_portable(a, b, depth, rows, cols, c);
 }
 
-// Each kernel's block of `c` is as many running sums as its registers hold (32 of 512 bits,
-// 16 of 256, 16 of 128), less room for a row of `b`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 fn product_avx512(a: Strided<'_>, b: &[f32], depth: usize, rows: usize, cols: usize, c: &mut [f32]) {
-    product_blocks::<8, 32>(a, b, depth, rows, cols, c);
+    avx512::product(a, b, depth, rows, cols, c);
 }
+
+// Each generic kernel's block of `c` is as many running sums as its registers hold (16 of 256
+// bits, 16 of 128), less room for a row of `b`.
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
@@ -163,6 +170,29 @@ fn product_blocks<const R: usize, const C: usize>(
     }
 }
 
+/// Panics, naming the operand, unless `a` holds every `(row, step)` of `rows` and `depth`
+/// through its strides, `b` `depth * cols` values and `c` `rows * cols` (in checked arithmetic:
+/// this crate builds without overflow checks, and the AVX-512 kernel reads by pointer).
+fn check_operands(a: Strided<'_>, b: &[f32], depth: usize, rows: usize, cols: usize, c: &[f32]) {
+    let last_of_a = rows
+        .checked_sub(1)
+        .and_then(|row| row.checked_mul(a.row_stride))
+        .zip(depth.checked_sub(1).and_then(|step| step.checked_mul(a.depth_stride)))
+        .and_then(|(row, step)| row.checked_add(step));
+    assert!(
+        rows == 0 || depth == 0 || last_of_a.is_some_and(|last| last < a.values.len()),
+        "product: a holds {} values, fewer than {rows} rows of depth {depth} through strides ({}, {})",
+        a.values.len(),
+        a.row_stride,
+        a.depth_stride
+    );
+    assert!(
+        depth.checked_mul(cols).is_some_and(|n| b.len() >= n),
+        "product: b holds fewer than {depth} x {cols} values"
+    );
+    assert!(rows.checked_mul(cols).is_some_and(|n| c.len() >= n), "product: c holds fewer than {rows} x {cols} values");
+}
+
 /// `[rows][cols]` to `[cols][rows]`.
 pub fn transpose(values: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     let mut out = vec![0.0_f32; values.len()];
@@ -221,6 +251,13 @@ mod tests {
             (9, 128, 64),
             (128, 64, 1),
             (37, 11, 70),
+            // The one-column kernel's vectors of 64 and 16 rows, and the rows after them.
+            (200, 64, 1),
+            (17, 3, 1),
+            (5, 0, 3),
+            (64, 128, 7),
+            (128, 64, 8),
+            (33, 2, 48),
         ] {
             let (a, b) = (filled(rows * depth, 3), filled(depth * cols, 9));
             for a in [Strided::rows(&a, depth), Strided::transposed(&a, rows)] {
@@ -251,6 +288,13 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    #[should_panic(expected = "a holds 63 values, fewer than 8 rows of depth 8")]
+    fn a_short_operand_is_refused_by_name() {
+        let (a, b) = (filled(63, 1), filled(64, 2));
+        product(Strided::rows(&a, 8), &b, 8, 8, 8, &mut [0.0; 64]);
     }
 
     #[test]
