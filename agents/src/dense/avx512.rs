@@ -11,7 +11,7 @@ use std::arch::x86_64::{
     _mm512_setzero_ps, _mm512_storeu_ps,
 };
 
-use super::{Strided, check_operands};
+use super::strided::{Strided, check_operands};
 
 const LANES: usize = 16;
 /// Rows per block: 8 rows of two vectors are 16 running sums, half the registers, which left
