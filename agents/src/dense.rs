@@ -26,16 +26,20 @@ const EDGE_ROWS: usize = 16;
 
 /// `c[m][n] = sum over p of a(m, p) * b[p][n]` for `c` `[rows][cols]`, `b` row-major
 /// `[depth][cols]`; `c` is overwritten.
-// The one unsafe act: calling a kernel compiled for a feature the CPU was just seen to have.
+// The unsafe act here: calling a kernel compiled for a feature the CPU was just seen to have.
 #[allow(unsafe_code)]
 pub fn product(a: Strided<'_>, b: &[f32], depth: usize, rows: usize, cols: usize, c: &mut [f32]) {
-    check_operands(a, b, depth, rows, cols, c);
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F, the only feature the function enables.
+            // SAFETY: the CPU has AVX-512F, the only feature the function enables. The kernel
+            // checks the operands itself (it reads by pointer), so they are not checked here too.
             return unsafe { product_avx512(a, b, depth, rows, cols, c) };
         }
+    }
+    check_operands(a, b, depth, rows, cols, c);
+    #[cfg(target_arch = "x86_64")]
+    {
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2, the only feature the function enables.
             return unsafe { product_avx2(a, b, depth, rows, cols, c) };
