@@ -40,15 +40,23 @@ fn help_lists_the_commands() {
     }
 }
 
+/// Free disk is the one finding that belongs to the moment, not the machine: CI's shared disk
+/// once had 1.8 GiB free, below the 2 GiB bar, and failed two tests about other parts. Those
+/// tests lower the bar to zero, which still reads the free space and reports it;
+/// `doctor_requires_the_disk_a_study_needs` checks the bar itself.
+const ANY_FREE_DISK: [&str; 2] = ["--min-free-disk-gib", "0"];
+
 #[test]
 fn doctor_passes_on_this_machine_and_reports_the_optional_parts() {
-    let (code, report) = doctor_json(&[]);
+    let (code, report) = doctor_json(&ANY_FREE_DISK);
     assert_eq!(code, 0, "{report:#}");
     assert_eq!(report["passed"], true);
     for part in ["libtorch", "opencv", "haar cascade", "disk"] {
         let f = finding(&report, part);
         assert_eq!((f["ok"].as_bool(), f["required"].as_bool()), (Some(true), Some(true)), "{f}");
     }
+    let disk = finding(&report, "disk")["summary"].as_str().unwrap_or_default().to_string();
+    assert!(disk.contains("GiB free at"), "the free space is measured and named: {disk}");
     let libtorch = finding(&report, "libtorch")["summary"].as_str().unwrap_or_default().to_string();
     assert!(libtorch.starts_with("2.13.0"), "{libtorch}");
     for part in ["cuda", "camera", "zenoh router", "rerun viewer"] {
@@ -82,7 +90,7 @@ fn doctor_station_requires_a_camera() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn doctor_router_is_required_when_named() {
     let endpoint = net::tcp_endpoint(net::free_local_port().expect("port"));
-    let (code, report) = doctor_json(&["--router", &endpoint]);
+    let (code, report) = doctor_json(&[&ANY_FREE_DISK[..], &["--router", &endpoint]].concat());
     assert_eq!(code, 1, "nobody listens at {endpoint}: {report:#}");
     let f = finding(&report, "zenoh router");
     assert_eq!((f["ok"].as_bool(), f["required"].as_bool()), (Some(false), Some(true)));
@@ -90,7 +98,7 @@ async fn doctor_router_is_required_when_named() {
 
     let router =
         zenoh::open(net::router_config(std::slice::from_ref(&endpoint)).expect("config")).await.expect("router");
-    let (code, report) = doctor_json(&["--router", &endpoint]);
+    let (code, report) = doctor_json(&[&ANY_FREE_DISK[..], &["--router", &endpoint]].concat());
     assert_eq!(code, 0, "{report:#}");
     assert!(
         finding(&report, "zenoh router")["summary"].as_str().unwrap_or_default().contains(&router.zid().to_string())
