@@ -18,11 +18,11 @@ fn number(v: &serde_json::Value, what: &str) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("{what} is missing or null: {v}"))
 }
 
-/// The demo's learner bars (issue 29), each asserted at the level its spread supports: the
-/// demo is one training session per subject (`training_sessions = "shared"`), five learner seeds
-/// and ten evaluation trials, and a point estimate within that spread of its bar is not a
-/// verdict (the median stage rise was -0.08 on the portable path, +5.0 on one CPU's and -0.02 on
-/// another's). So each bar is on an interval: the platform's learner above the better fixed
+/// The demo's learner bars (issues 29 and 39), each asserted at the level its spread supports:
+/// the demo flies ten sessions of each subject (`training_sessions = "per_learner_seed"`, one per
+/// learner seed) with ten evaluation trials, and a point estimate within that spread of its bar
+/// is not a verdict (on one shared session the median stage rise was -0.08 on the portable path,
+/// +5.0 on one CPU's and -0.02 on another's). So each bar is on an interval: the platform's learner above the better fixed
 /// policy on the separable set beyond the bootstrap interval of its median, the face ceiling's
 /// 0.75 within that interval, most separable subjects above zero beyond their own intervals,
 /// no face harmed beyond its interval, no stage rise below zero beyond its interval. The
@@ -59,6 +59,11 @@ fn check_learner_bars(results: &serde_json::Value) {
         })
         .count();
     assert!(above >= 3, "{above} of the separable four have their interval above zero");
+    // For a person who plays again: each session's separable median over the face ceiling's,
+    // over ten sessions, its interval above the better fixed policy.
+    let ratio = &results["per_session_ratio"];
+    assert_eq!(ratio["sessions"], 10, "{ratio}");
+    assert!(number(&ratio["low"], "per_session_ratio.low") > 0.0, "per-session ratio {ratio}");
     for name in ["subtle", "stoic"] {
         let s = by_name(name);
         let (score, ci) = (number(&s["normalised_score"], name), number(&s["normalised_score_ci95"], name));
@@ -133,31 +138,25 @@ fn check_demo_figures(results: &serde_json::Value) {
     let scores = |r: &serde_json::Value| -> Vec<Option<f64>> {
         r["subjects"].as_array().into_iter().flatten().map(|s| s["normalised_score"].as_f64()).collect()
     };
-    assert_eq!(results["median_normalised_score_separable"].as_f64(), Some(0.7652827376495649));
+    assert_eq!(results["median_normalised_score_separable"].as_f64(), Some(0.5925977411630279));
     let platform = [
-        1.0116606375211081,
-        0.8623880966689601,
-        0.6681773786301697,
-        0.4038892443380431,
-        0.05648887401070731,
-        -6.821914336455187e-05,
+        1.0087987800189686,
+        0.8349551472470159,
+        0.35024033507903984,
+        0.28334610889235007,
+        0.1239252297434669,
+        -0.14899948161065876,
     ];
     assert_eq!(scores(results), platform.map(Some).to_vec(), "normalised scores, in the study's subject order");
     let paper = &results["learners"]["paper"];
-    assert_eq!(paper["median_normalised_score_separable"].as_f64(), Some(0.4802587888535729), "{paper}");
+    assert_eq!(paper["median_normalised_score_separable"].as_f64(), Some(0.33830369534791394), "{paper}");
     assert_eq!(
         paper["median_stage_means"],
-        serde_json::json!([-6.584555577463153, -18.470961364296492, -18.332802123432508]),
+        serde_json::json!([5.706056645117442, -13.767364900093595, -9.426710155335423]),
         "learners.paper median stage means"
     );
-    let before = [
-        1.0042292591378177,
-        0.8998616967912877,
-        0.06065588091585818,
-        -0.004331172016558995,
-        0.0009113535726330866,
-        0.0,
-    ];
+    let before =
+        [0.6171742135896323, 0.5864106980288666, 0.045258827187832404, 0.09019669266696126, 0.031342932665028675, 0.0];
     assert_eq!(
         scores(paper),
         before.map(Some).to_vec(),
@@ -217,10 +216,12 @@ fn the_demo_meets_its_bars_and_records_every_signal() {
         assert!(s["hindsight"]["mean"].as_f64() >= s["oracle"]["mean"].as_f64(), "hindsight below the oracle: {s}");
         assert!(s["normalised_score"].is_number() && s["normalised_score_ci95"].is_number(), "{s}");
         assert!(s["learner_seeds"].as_array().is_some_and(|seeds| seeds.len() >= 5), "{s}");
-        assert_eq!(s["normalised_score_interval"]["over"]["learner_seeds"], 5, "{s}");
+        assert_eq!(s["normalised_score_interval"]["over"]["learner_seeds"], 10, "{s}");
         assert_eq!(s["normalised_score_interval"]["over"]["evaluation_trials"], 10, "{s}");
     }
     assert!(results["median_normalised_score"].is_number(), "{results}");
+    let study = std::fs::read_to_string(dir.path().join("study.toml")).expect("the demo writes study.toml");
+    assert!(study.contains("training_sessions = \"per_learner_seed\""), "a session per learner seed:\n{study}");
     check_learner_bars(&results);
     check_demo_figures(&results);
     check_cpu_split(&results);

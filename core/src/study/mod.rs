@@ -1202,7 +1202,8 @@ mod tests {
     #[test]
     fn a_learner_seed_flies_its_own_session_only_when_the_protocol_says_so() {
         use crate::run::session::training_seed_block;
-        let shared = Study::paper().expect("paper");
+        let mut shared = Study::paper().expect("paper");
+        shared.file.protocol.training_sessions = TrainingSessions::Shared;
         let block = |study: &Study, seed: u64| training_seed_block(&study.with_learner_seed(seed), &study.subjects[0]);
         assert_eq!(block(&shared, 1), block(&shared, 2), "shared: one session per subject");
         let mut own = shared.clone();
