@@ -419,9 +419,10 @@ fn agents_bench_of_a_study_measures_each_of_its_learners_at_its_shapes() {
     for l in learners {
         assert_eq!(l["rate"]["ceiling_products"], "dense", "{report}");
     }
-    // 6 subjects x 5 seeds x (341 transitions x 5 + 3 x 500 offline).
-    assert_eq!(recommended["gradient_steps_in_study"], 6 * 5 * (341 * 5 + 1500), "{report}");
+    // 6 subjects x 10 seeds (a session each) x (341 transitions x 5 + 3 x 500 offline).
+    assert_eq!(recommended["gradient_steps_in_study"], 6 * 10 * (341 * 5 + 1500), "{report}");
     assert_eq!(learners[1]["gradient_steps_in_study"], 6 * 3 * (341 * 5 + 1500), "three seeds: {report}");
+    assert_eq!(learners[2]["gradient_steps_in_study"], 6 * 5 * (341 * 5 + 1500), "five seeds: {report}");
     for l in learners {
         assert_eq!(l["rate"]["gradient_steps"], 20, "{report}");
         assert_eq!(l["rate"]["threads"], 1, "the study's torch_threads: {report}");
