@@ -90,7 +90,8 @@ fn doctor_station_requires_a_camera() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn doctor_router_is_required_when_named() {
     let endpoint = net::tcp_endpoint(net::free_local_port().expect("port"));
-    let (code, report) = doctor_json(&[&ANY_FREE_DISK[..], &["--router", &endpoint]].concat());
+    let args = [&ANY_FREE_DISK[..], &["--router", &endpoint]].concat();
+    let (code, report) = doctor_json(&args);
     assert_eq!(code, 1, "nobody listens at {endpoint}: {report:#}");
     let f = finding(&report, "zenoh router");
     assert_eq!((f["ok"].as_bool(), f["required"].as_bool()), (Some(false), Some(true)));
@@ -98,7 +99,7 @@ async fn doctor_router_is_required_when_named() {
 
     let router =
         zenoh::open(net::router_config(std::slice::from_ref(&endpoint)).expect("config")).await.expect("router");
-    let (code, report) = doctor_json(&[&ANY_FREE_DISK[..], &["--router", &endpoint]].concat());
+    let (code, report) = doctor_json(&args);
     assert_eq!(code, 0, "{report:#}");
     assert!(
         finding(&report, "zenoh router")["summary"].as_str().unwrap_or_default().contains(&router.zid().to_string())
