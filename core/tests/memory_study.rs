@@ -111,3 +111,35 @@ fn a_shut_gate_flies_the_autopilot_in_evaluation_and_the_results_say_so() {
     assert_eq!(json["gates_by_seed"][1]["gated"], serde_json::json!(true));
     assert_eq!(json["gates_by_seed"][1]["flies"], serde_json::json!("autopilot"));
 }
+
+/// `face_and_trial`: every training trial reaches the agent with the autopilot's flight of the
+/// same trial (no transition refused), and every verdict carries the trial's gain over it.
+#[test]
+fn face_and_trial_measures_each_training_trial_against_the_autopilots_flight_of_it() {
+    let text = STUDY.replace(
+        "seeds = [3, 4]",
+        "seeds = [3, 4]\nlearning_signal = \"autopilot_relative\"\ngate = \"face_and_trial\"",
+    );
+    let study = Study::parse(&text, "trial-checked.toml", None).expect("the study parses");
+    let (sessions, _) = run_seed(&study.with_learner_seed(3)).expect("the study runs");
+    for s in &sessions {
+        assert_eq!(s.rejected_messages, 0, "{}: no message refused", s.subject);
+        assert_eq!(s.evaluation_gates.len(), 2, "{}: a verdict after each training trial", s.subject);
+        for gate in &s.evaluation_gates {
+            let gate = gate.as_ref().expect("a verdict once the agent learns");
+            let gain = gate.trial_gain_per_1000_steps.expect("a trial gain with every verdict");
+            assert!(gain.is_finite(), "{}: {gate:?}", s.subject);
+            assert!(gain >= 0.0 || gate.gated, "{}: a trial that lost shuts the gate: {gate:?}", s.subject);
+        }
+    }
+    // A personal agent's gain is its own trial's: the trial less the autopilot's flight of it.
+    let personal = sessions.iter().find(|s| s.subject == "p00").expect("p00's session");
+    let flights: Vec<f64> = personal
+        .training_rewards
+        .iter()
+        .zip(&personal.evaluation_gates)
+        .map(|(own, g)| own - g.as_ref().and_then(|g| g.trial_gain_per_1000_steps).unwrap_or(f64::NAN))
+        .collect();
+    assert!(flights.iter().all(|f| f.is_finite() && *f != 0.0), "{flights:?}");
+    assert_ne!(flights[0], flights[1], "each trial has its own noise: {flights:?}");
+}

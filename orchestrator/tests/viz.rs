@@ -74,7 +74,21 @@ fn check_learner_bars(results: &serde_json::Value) {
         let (mean, ci) = (number(&rise["mean"], n), number(&rise["ci95"], n));
         assert!(mean >= -ci, "{n}: stage rise {mean} ± {ci}");
     }
-    assert_eq!(results["learning_signal"]["learning_signal"], "potential_shaped");
+    assert_eq!(results["learning_signal"]["learning_signal"], "autopilot_relative");
+    // The gate: a verdict for each of every subject's ten sessions, the faces that read open in
+    // all of them, and a shut session flies the autopilot, so its score is the autopilot's.
+    for s in subjects {
+        let name = s["name"].as_str().unwrap_or("?");
+        let gates = s["gates_by_seed"].as_array().unwrap_or_else(|| panic!("{name}: no gates_by_seed"));
+        assert_eq!(gates.len(), 10, "{name}: {gates:?}");
+        let shut = gates.iter().filter(|g| g["gated"] == true).count();
+        assert_eq!(s["gated_sessions"].as_u64(), Some(shut as u64), "{name}");
+        if ["expressive", "smiler"].contains(&name) {
+            assert_eq!(shut, 0, "{name}: a face that reads was shut");
+        }
+    }
+    let stoic = by_name("stoic");
+    assert!(stoic["gated_sessions"].as_u64().is_some_and(|n| n >= 5), "stoic, whose face says nothing: {stoic}");
     for (learner, signal) in [("paper", "window_reward"), ("calibrated", "disturbance_label")] {
         let r = &results["learners"][learner];
         assert_eq!(r["learning_signal"]["learning_signal"], signal, "learners.{learner}");
@@ -138,14 +152,14 @@ fn check_demo_figures(results: &serde_json::Value) {
     let scores = |r: &serde_json::Value| -> Vec<Option<f64>> {
         r["subjects"].as_array().into_iter().flatten().map(|s| s["normalised_score"].as_f64()).collect()
     };
-    assert_eq!(results["median_normalised_score_separable"].as_f64(), Some(0.5925977411630279));
+    assert_eq!(results["median_normalised_score_separable"].as_f64(), Some(0.6857428617797299));
     let platform = [
-        1.0087987800189686,
-        0.8349551472470159,
-        0.35024033507903984,
-        0.28334610889235007,
-        0.1239252297434669,
-        -0.14899948161065876,
+        1.0123895631863324,
+        0.8827420827563077,
+        0.4887436408031519,
+        0.2802401793403823,
+        0.029718062526312327,
+        -0.20479408182823686,
     ];
     assert_eq!(scores(results), platform.map(Some).to_vec(), "normalised scores, in the study's subject order");
     let paper = &results["learners"]["paper"];

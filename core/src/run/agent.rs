@@ -16,10 +16,12 @@ use tch::Device;
 
 use crate::cpu_split::{Part, charged};
 use crate::learning_signal::{LearningSignal, SignalSettings, learning_reward};
-use crate::run::gate::{Evidence, verdict};
+use crate::run::gate::{Evidence, verdict, with_trial_check};
 use crate::study::{Gate, Study, Timing};
 pub use crate::wire::protocol::PartialTrial;
-use crate::wire::protocol::{self, ACT_DIM, GateVerdict, LearnerStatusBody, OBS_DIM, PolicyHeader, TransitionBody};
+use crate::wire::protocol::{
+    self, ACT_DIM, GateVerdict, LearnerStatusBody, OBS_DIM, PolicyHeader, TransitionBody, TrialCheck,
+};
 
 /// Why writing a checkpoint failed, whatever the step.
 #[derive(Debug)]
@@ -173,6 +175,10 @@ struct Progress {
     /// to be taken before it is complete (its steps included).
     #[serde(default)]
     offline_due: Vec<u64>,
+    /// `face_and_trial`: each contributor's latest training trial against the autopilot's
+    /// flight of it, with the trial's number.
+    #[serde(default)]
+    trial_checks: BTreeMap<String, (u32, TrialCheck)>,
 }
 
 /// What forgetting a subject did to an agent.
@@ -371,6 +377,21 @@ impl AgentLearner {
                 }
             }
         }
+        if self.settings.gate.checks_trials() && body.truncated {
+            match &body.trial_check {
+                None => {
+                    return bad(format!(
+                        "no trial_check with the trial's last transition: agent `{}` is gated by face_and_trial, \
+                         which needs the station to fly the autopilot's trial on a copy of its game",
+                        self.name
+                    ));
+                }
+                Some(c) if !(c.reward_per_1000_steps.is_finite() && c.autopilot_reward_per_1000_steps.is_finite()) => {
+                    return bad("trial_check: a value is not finite".into());
+                }
+                Some(_) => {}
+            }
+        }
         let total = self.settings.decisions_per_trial * u64::from(self.settings.training_trials);
         if body.decision_index >= total {
             return bad(format!("decision index {} beyond the study's {total}", body.decision_index));
@@ -431,6 +452,11 @@ impl AgentLearner {
     fn take(&mut self, body: &TransitionBody, subject: &str, session: &str) -> Result<usize, AgentError> {
         let trial = (body.decision_index / self.settings.decisions_per_trial) as u32;
         *self.trial_counts.entry((subject.into(), session.into(), trial)).or_default() += 1;
+        // A superseded session's trial says nothing about the policy its re-run trains.
+        let current = self.progress.current_session.get(subject).is_none_or(|c| c == session);
+        if let (Some(check), true) = (body.trial_check, current) {
+            self.progress.trial_checks.insert(subject.into(), (trial, check));
+        }
         let transition = Transition {
             obs: &body.obs,
             action: &body.action,
@@ -532,6 +558,7 @@ impl AgentLearner {
         let removed = self.sac.remove_replay_source(self.source_of(subject)) as u64;
         self.pending.retain(|key, _| key.1 != subject);
         self.progress.forgotten.insert(subject.into());
+        self.progress.trial_checks.remove(subject);
         if self.progress.gate.is_some() {
             self.progress.gate = self.gate_verdict();
         }
@@ -674,7 +701,16 @@ impl AgentLearner {
                 advantage: f64::from(reward) / self.settings.reward_scale,
             })
             .collect();
-        Some(verdict(&evidence, self.settings.gate_alpha))
+        let face = verdict(&evidence, self.settings.gate_alpha);
+        Some(if self.settings.gate.checks_trials() { with_trial_check(face, self.latest_trial_gain()) } else { face })
+    }
+
+    /// The mean over contributors of their latest training trial's gain over the autopilot's
+    /// flight of it, per 1000 steps; `None` before any trial was checked.
+    fn latest_trial_gain(&self) -> Option<f64> {
+        let checks = &self.progress.trial_checks;
+        (!checks.is_empty())
+            .then(|| checks.values().map(|(_, c)| c.gain_per_1000_steps()).sum::<f64>() / checks.len() as f64)
     }
 
     /// The current policy as a wire frame (header + snapshot).
@@ -949,46 +985,100 @@ mod tests {
         assert_eq!(agent.learning_reward(&b), (f64::from(b.reward) - 40.0) - (3.0 - 8.0));
     }
 
+    /// One training trial of 80 windows paid `advantage` against the autopilot, under `gate`,
+    /// the last window carrying `trial_check`: the verdict that travels with the policy.
+    fn gate_after_one_trial(
+        gate: &str,
+        advantage: &dyn Fn(u64, f32) -> f64,
+        trial_check: Option<TrialCheck>,
+    ) -> GateVerdict {
+        let text = format!(
+            "[study]\nid = \"t\"\n[protocol]\ntraining_trials = 1\ndecisions_per_trial = 80\n\
+             offline_gradient_steps = 3\n[learner]\nhidden = [8]\nbatch_size = 4\n\
+             learning_starts_transitions = 3\ngradient_steps_per_transition = 1\n\
+             learning_signal = \"autopilot_relative\"\ngate = \"{gate}\"\n\
+             [[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n"
+        );
+        let study = Study::parse(&text, "t.toml", None).expect("study");
+        let mut agent = AgentLearner::new("a", AgentSettings::from_study(&study, "a"), Device::Cpu).expect("agent");
+        agent.resume("st-x", "a", "a-1", 0).expect("registered");
+        assert!(agent.header("t", 0).gate.is_none(), "no verdict before the learning start");
+        for d in 0..80 {
+            let fear = ((d * 37) % 11) as f32 / 10.0;
+            let mut b = body(d, "a");
+            b.agent = "a".into();
+            b.obs = vec![fear, 1.0 - fear, 0.0, 0.0, 0.0, 0.0, 0.0];
+            b.action = vec![if d % 4 == 3 { -1.0 } else { 1.0 }];
+            b.reward = 0.0;
+            b.truncated = d == 79;
+            b.trial_check = trial_check.filter(|_| b.truncated);
+            let autopilot = if b.action[0] > 0.0 { -advantage(d, fear) } else { 0.0 };
+            b.autopilot_window = Some(crate::wire::protocol::AutopilotWindow {
+                reward: autopilot,
+                potential_end: 0.0,
+                continuation_reward: None,
+            });
+            agent.check("st-x", "a", "a-1", &b).expect("valid");
+            agent.offer("st-x", "a", "a-1", d, b).expect("offer");
+        }
+        agent.header("t", 0).gate.expect("a verdict with the policy")
+    }
+
+    fn face_noise(d: u64) -> f64 {
+        ((d * 7919) % 13) as f64 - 6.0
+    }
+
     /// The gate reads the windows the agent gave the person: a face that tracks the advantage
     /// the station measured against the autopilot opens it, one that does not keeps the
     /// autopilot, and the verdict of the offline phase travels with the policy.
     #[test]
     fn the_gate_opens_only_for_a_face_that_predicts_the_persons_advantage() {
-        let text = "[study]\nid = \"t\"\n[protocol]\ntraining_trials = 1\ndecisions_per_trial = 80\n\
-                    offline_gradient_steps = 3\n[learner]\nhidden = [8]\nbatch_size = 4\n\
-                    learning_starts_transitions = 3\ngradient_steps_per_transition = 1\n\
-                    learning_signal = \"autopilot_relative\"\ngate = \"face_predicts_advantage\"\n\
-                    [[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n";
-        let study = Study::parse(text, "t.toml", None).expect("study");
-        let run = |advantage: &dyn Fn(u64, f32) -> f64| {
-            let mut agent = AgentLearner::new("a", AgentSettings::from_study(&study, "a"), Device::Cpu).expect("agent");
-            agent.resume("st-x", "a", "a-1", 0).expect("registered");
-            assert!(agent.header("t", 0).gate.is_none(), "no verdict before the learning start");
-            for d in 0..80 {
-                let fear = ((d * 37) % 11) as f32 / 10.0;
-                let mut b = body(d, "a");
-                b.agent = "a".into();
-                b.obs = vec![fear, 1.0 - fear, 0.0, 0.0, 0.0, 0.0, 0.0];
-                b.action = vec![if d % 4 == 3 { -1.0 } else { 1.0 }];
-                b.reward = 0.0;
-                let autopilot = if b.action[0] > 0.0 { -advantage(d, fear) } else { 0.0 };
-                b.autopilot_window = Some(crate::wire::protocol::AutopilotWindow {
-                    reward: autopilot,
-                    potential_end: 0.0,
-                    continuation_reward: None,
-                });
-                agent.check("st-x", "a", "a-1", &b).expect("valid");
-                agent.offer("st-x", "a", "a-1", d, b).expect("offer");
-            }
-            agent.header("t", 0).gate.expect("a verdict with the policy")
-        };
-        let noise = |d: u64| ((d * 7919) % 13) as f64 - 6.0;
-        let reads = run(&|d, fear| 40.0 - 80.0 * f64::from(fear) + noise(d));
+        let reads = gate_after_one_trial(
+            "face_predicts_advantage",
+            &|d, fear| 40.0 - 80.0 * f64::from(fear) + face_noise(d),
+            None,
+        );
         assert!(!reads.gated && reads.flies == GateChoice::Learner, "{reads:?}");
         assert_eq!(reads.windows, 60, "the windows the person flew");
-        let blank = run(&|d, _| -20.0 + 3.0 * noise(d));
+        assert_eq!(reads.trial_gain_per_1000_steps, None, "no trial check asked");
+        let blank = gate_after_one_trial("face_predicts_advantage", &|d, _| -20.0 + 3.0 * face_noise(d), None);
         assert!(blank.gated && blank.flies == GateChoice::Autopilot, "{blank:?}");
         assert!(blank.mean_advantage.is_some_and(|m| (m + 20.0).abs() < 5.0), "{blank:?}");
+    }
+
+    /// `face_and_trial`: a face that reads still leaves the autopilot flying when the trial it
+    /// trained on lost to the autopilot's flight of the same trial, and a trial's last window
+    /// without that check is refused by name.
+    #[test]
+    fn face_and_trial_shuts_the_gate_on_a_trial_that_lost_to_the_autopilot() {
+        let reads = |d: u64, fear: f32| 40.0 - 80.0 * f64::from(fear) + face_noise(d);
+        let check = |reward: f64| TrialCheck { reward_per_1000_steps: reward, autopilot_reward_per_1000_steps: 100.0 };
+        let gained = gate_after_one_trial("face_and_trial", &reads, Some(check(130.0)));
+        assert!(!gained.gated && gained.flies == GateChoice::Learner, "{gained:?}");
+        assert_eq!(gained.trial_gain_per_1000_steps, Some(30.0));
+        let lost = gate_after_one_trial("face_and_trial", &reads, Some(check(60.0)));
+        assert!(lost.gated && lost.flies == GateChoice::Autopilot, "{lost:?}");
+        assert_eq!(lost.trial_gain_per_1000_steps, Some(-40.0));
+        assert_eq!(lost.correlation, gained.correlation, "the face test is the same");
+
+        let text = "[study]\nid = \"t\"\n[learner]\nlearning_signal = \"autopilot_relative\"\n\
+                    gate = \"face_and_trial\"\n[[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n";
+        let study = Study::parse(text, "t.toml", None).expect("study");
+        let mut agent = AgentLearner::new("a", AgentSettings::from_study(&study, "a"), Device::Cpu).expect("agent");
+        agent.resume("st-x", "a", "a-1", 0).expect("registered");
+        let mut b = body(4, "a");
+        (b.agent, b.truncated) = ("a".into(), true);
+        b.autopilot_window =
+            Some(crate::wire::protocol::AutopilotWindow { reward: 1.0, potential_end: 0.0, continuation_reward: None });
+        let refused = agent.check("st-x", "a", "a-1", &b).expect_err("no trial check");
+        assert!(refused.to_string().contains("trial_check"), "{refused}");
+        b.trial_check = Some(TrialCheck { reward_per_1000_steps: f64::NAN, autopilot_reward_per_1000_steps: 0.0 });
+        assert!(agent.check("st-x", "a", "a-1", &b).is_err(), "a non-finite check is refused");
+        b.trial_check = Some(check(90.0));
+        agent.check("st-x", "a", "a-1", &b).expect("valid with its check");
+        b.truncated = false;
+        b.trial_check = None;
+        agent.check("st-x", "a", "a-1", &b).expect("only a trial's last window carries one");
     }
 
     #[test]

@@ -75,6 +75,7 @@ pub fn verdict(windows: &[Evidence], alpha: f64) -> GateVerdict {
         t_statistic,
         mean_advantage,
         alpha,
+        trial_gain_per_1000_steps: None,
     };
     if n < MIN_WINDOWS {
         return decided(GateChoice::Autopilot, None, None);
@@ -89,6 +90,16 @@ pub fn verdict(windows: &[Evidence], alpha: f64) -> GateVerdict {
     let t = if r >= 1.0 { f64::INFINITY } else { r * dof.sqrt() / (1.0 - r * r).sqrt() };
     let flies = if t > critical_t(alpha, dof) { GateChoice::Learner } else { GateChoice::Autopilot };
     decided(flies, Some(r), Some(t))
+}
+
+/// `face_and_trial`: the face test's verdict `face`, shut as well unless the latest training
+/// trial (`trial_gain_per_1000_steps`: its reward less the autopilot's flight of the same trial
+/// on the same noise) did not lose. No trial measured is no evidence.
+pub fn with_trial_check(face: GateVerdict, trial_gain_per_1000_steps: Option<f64>) -> GateVerdict {
+    let trial_passes = trial_gain_per_1000_steps.is_some_and(|gain| gain >= 0.0);
+    let flies =
+        if face.flies == GateChoice::Learner && trial_passes { GateChoice::Learner } else { GateChoice::Autopilot };
+    GateVerdict { gated: flies != GateChoice::Learner, flies, trial_gain_per_1000_steps, ..face }
 }
 
 /// The one-sided `1 - alpha` quantile of Student's t.
@@ -309,5 +320,23 @@ mod tests {
             .collect();
         let v = verdict(&exact, 0.05);
         assert!(v.correlation.is_some_and(|r| r > 0.95), "{v:?}");
+    }
+
+    #[test]
+    fn a_trial_that_lost_to_the_autopilot_shuts_a_gate_the_face_opened() {
+        let open = verdict(&windows(150, 20.0, -5.0, 1), 0.05);
+        assert!(!open.gated);
+        let kept = with_trial_check(open.clone(), Some(12.5));
+        assert!(!kept.gated && kept.flies == GateChoice::Learner, "{kept:?}");
+        assert_eq!(kept.trial_gain_per_1000_steps, Some(12.5));
+        assert_eq!(kept.correlation, open.correlation, "the face test's figures stay");
+        assert!(with_trial_check(open.clone(), Some(0.0)).flies == GateChoice::Learner, "a tie is not a loss");
+        for gain in [Some(-0.5), None, Some(f64::NAN)] {
+            let shut = with_trial_check(open.clone(), gain);
+            assert!(shut.gated && shut.flies == GateChoice::Autopilot, "{gain:?}: {shut:?}");
+        }
+        // A trial that gained opens nothing the face test shut.
+        let blank = verdict(&windows(120, 0.0, -30.0, 7), 0.05);
+        assert!(with_trial_check(blank, Some(80.0)).gated);
     }
 }

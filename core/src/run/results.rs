@@ -679,6 +679,7 @@ mod tests {
             t_statistic: Some(if gated { 0.06 } else { 2.6 }),
             mean_advantage: Some(-3.0),
             alpha: 0.1,
+            trial_gain_per_1000_steps: None,
         };
         let session = |rewards: [f64; 3], gates: Vec<Option<GateVerdict>>| SessionResult {
             stage_means: vec![rewards.iter().sum::<f64>() / 3.0],

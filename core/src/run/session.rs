@@ -18,7 +18,7 @@ use crate::subjects::trial::BlendingTrial;
 use crate::wire::latency::{LatencyStats, summarise};
 use crate::wire::protocol::{
     ACT_DIM, AutopilotWindow, DecisionBody, GameStateBody, GateChoice, OBS_DIM, PolicyHeader, StationStatusBody,
-    TransitionBody,
+    TransitionBody, TrialCheck,
 };
 use crate::wire::record::{SessionResult, StageRecord, push_stage};
 use crate::wire::time::unix_now_s;
@@ -576,11 +576,19 @@ impl<L: StationLink> Session<'_, L> {
         self.set_state("training")?;
         self.front.before_trial("training", t, t)?;
         let mut trial = self.new_trial(trial_seed(training_seed_block(self.study, self.subject), t), false)?;
+        let steps = u64::from(p.decisions_per_trial) * u64::from(p.decision_period_steps);
+        // The autopilot's flight of the whole trial, flown before the person touches it: the
+        // game's draws follow the step count, so the copy meets the trial's own noise.
+        let autopilot_trial = if self.study.file.learner.gate.checks_trials() {
+            let (reward, _, _) = trial.autopilot_flight(steps as u32, 0, self.autopilot).map_err(|e| self.err(e))?;
+            Some(reward * 1000.0 / steps as f64)
+        } else {
+            None
+        };
         let mut trial_reward = 0.0;
         for d in 0..p.decisions_per_trial {
-            self.training_window(&mut trial, t, d, actions, pacer, result, &mut trial_reward)?;
+            self.training_window(&mut trial, t, d, actions, pacer, result, &mut trial_reward, autopilot_trial)?;
         }
-        let steps = u64::from(p.decisions_per_trial) * u64::from(p.decision_period_steps);
         let training_reward = trial_reward * 1000.0 / steps as f64;
 
         self.set_state("offline_wait")?;
@@ -609,6 +617,7 @@ impl<L: StationLink> Session<'_, L> {
         pacer: &mut Pacer,
         result: &mut SessionResult,
         trial_reward: &mut f64,
+        autopilot_trial_per_1000_steps: Option<f64>,
     ) -> Result<(), StationError> {
         let p = &self.study.file.protocol;
         let (dpt, period) = (u64::from(p.decisions_per_trial), p.decision_period_steps);
@@ -679,6 +688,7 @@ impl<L: StationLink> Session<'_, L> {
                 (autopilot_window, Some(own))
             }
         };
+        let last_of_trial = u64::from(d) + 1 == dpt;
         self.link.publish_transition(TransitionBody {
             agent: self.subject.agent.clone(),
             decision_index: index,
@@ -688,7 +698,7 @@ impl<L: StationLink> Session<'_, L> {
             next_obs: self.emotion(trial).0.to_vec(),
             // The blending task never terminates: landers restart inside the trial.
             terminated: false,
-            truncated: u64::from(d) + 1 == dpt,
+            truncated: last_of_trial,
             partial_trial: false,
             autopilot_steps,
             potential_start,
@@ -696,6 +706,10 @@ impl<L: StationLink> Session<'_, L> {
             disturbed,
             autopilot_window,
             continuation_reward,
+            trial_check: autopilot_trial_per_1000_steps.filter(|_| last_of_trial).map(|autopilot| TrialCheck {
+                reward_per_1000_steps: *trial_reward * 1000.0 / (dpt * u64::from(period)) as f64,
+                autopilot_reward_per_1000_steps: autopilot,
+            }),
         })
     }
 

@@ -24,7 +24,7 @@
 //!              # "time_priced" | "disturbance_label",
 //!              # autopilot_step_price, potential_weight, autopilot_rollout_steps, potential_file, initial_temperature, critics,
 //!              # bootstrap_critics, deviation_pessimism, gate = "none" |
-//!              # "face_predicts_advantage", gate_alpha
+//!              # "face_predicts_advantage" | "face_and_trial", gate_alpha
 //! [learners.NAME] # a learner run beside [learner] on the same trials: any [learner] field,
 //!              # the rest inherited (`[learners.paper]` in studies/paper.toml is the paper's)
 //! [orchestrator] # on_station_loss = "reschedule" | "mark_interrupted", max_attempts,
@@ -293,8 +293,11 @@ pub struct LearnerSection {
     /// training windows held out fold by fold, whether the face predicts the person's advantage
     /// over the autopilot (`core/src/run/gate.rs`); without that evidence the stations fly the
     /// autopilot and the results say `gated: true`. Needs `learning_signal =
-    /// "autopilot_rollout"` or `"autopilot_relative"`, whose payment is that advantage. `none`:
-    /// the learnt policy always.
+    /// "autopilot_rollout"` or `"autopilot_relative"`, whose payment is that advantage.
+    /// `face_and_trial`: that test, and the latest training trial must not have lost to the
+    /// autopilot's flight of the same trial on the same noise (the station flies it on a copy of
+    /// its game): a check on the whole trial that no window's credit can bias. `none`: the learnt
+    /// policy always.
     pub gate: Gate,
     /// The gate's one-sided test level: how often a face without signal is read anyway.
     pub gate_alpha: f64,
@@ -307,6 +310,7 @@ pub enum Gate {
     #[default]
     None,
     FacePredictsAdvantage,
+    FaceAndTrial,
 }
 
 impl Gate {
@@ -314,7 +318,13 @@ impl Gate {
         match self {
             Self::None => "none",
             Self::FacePredictsAdvantage => "face_predicts_advantage",
+            Self::FaceAndTrial => "face_and_trial",
         }
+    }
+
+    /// The station flies each training trial's autopilot counterpart and sends `TrialCheck`.
+    pub fn checks_trials(self) -> bool {
+        self == Self::FaceAndTrial
     }
 }
 

@@ -154,6 +154,26 @@ pub struct TransitionBody {
     /// lander, for `autopilot_rollout_steps` (fewer at the trial's end), on a copy of the game.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub continuation_reward: Option<f64>,
+    /// On a training trial's last transition, under `gate = "face_and_trial"`: the trial as
+    /// flown against the autopilot's flight of the same trial on the same noise, which the
+    /// station flies on a copy of its game when the trial starts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trial_check: Option<TrialCheck>,
+}
+
+/// A training trial's standard reward per 1000 steps as the blend flew it, and the autopilot's
+/// alone on the same trial (its landers, terrain, wind and fog): what the trial gained by
+/// handing windows to the person, a real one included, measured without simulating them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrialCheck {
+    pub reward_per_1000_steps: f64,
+    pub autopilot_reward_per_1000_steps: f64,
+}
+
+impl TrialCheck {
+    pub fn gain_per_1000_steps(&self) -> f64 {
+        self.reward_per_1000_steps - self.autopilot_reward_per_1000_steps
+    }
 }
 
 /// The autopilot's counterfactual window: its summed standard reward and the lander potential
@@ -757,6 +777,12 @@ mod tests {
         assert!(bytes.len() < limits::TRANSITION);
         let back: Envelope<TransitionBody> = decode("fog", &bytes, limits::TRANSITION).expect("decode");
         assert_eq!(back, msg);
+        let mut checked = msg.clone();
+        checked.body.trial_check =
+            Some(TrialCheck { reward_per_1000_steps: -40.25, autopilot_reward_per_1000_steps: 112.5 });
+        let checked_bytes = serde_json::to_vec(&checked).expect("json");
+        assert!(checked_bytes.len() < limits::TRANSITION);
+        assert_eq!(decode::<TransitionBody>("fog", &checked_bytes, limits::TRANSITION).expect("decode"), checked);
         let reason = |payload: &[u8], study: &str| {
             decode::<TransitionBody>(study, payload, limits::TRANSITION).expect_err("refused").reason()
         };
@@ -808,6 +834,7 @@ mod tests {
                 t_statistic: Some(-0.27),
                 mean_advantage: Some(-12.5),
                 alpha: 0.05,
+                trial_gain_per_1000_steps: Some(-12.5),
             }),
         };
         let frame = encode_policy(&header, snapshot);

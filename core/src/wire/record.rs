@@ -107,4 +107,9 @@ pub struct GateVerdict {
     pub mean_advantage: Option<f64>,
     /// The one-sided test's level.
     pub alpha: f64,
+    /// `face_and_trial`: the latest training trial's reward less the autopilot's flight of the
+    /// same trial on the same noise, per 1000 steps (the mean over the agent's contributors); a
+    /// loss shuts the gate whatever the face test says. Absent under `face_predicts_advantage`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trial_gain_per_1000_steps: Option<f64>,
 }
