@@ -176,9 +176,9 @@ struct Progress {
     #[serde(default)]
     offline_due: Vec<u64>,
     /// `face_and_trial`: each contributor's latest training trial against the autopilot's
-    /// flight of it, with the trial's number.
+    /// flight of it.
     #[serde(default)]
-    trial_checks: BTreeMap<String, (u32, TrialCheck)>,
+    trial_checks: BTreeMap<String, TrialCheck>,
 }
 
 /// What forgetting a subject did to an agent.
@@ -455,7 +455,7 @@ impl AgentLearner {
         // A superseded session's trial says nothing about the policy its re-run trains.
         let current = self.progress.current_session.get(subject).is_none_or(|c| c == session);
         if let (Some(check), true) = (body.trial_check, current) {
-            self.progress.trial_checks.insert(subject.into(), (trial, check));
+            self.progress.trial_checks.insert(subject.into(), check);
         }
         let transition = Transition {
             obs: &body.obs,
@@ -710,7 +710,7 @@ impl AgentLearner {
     fn latest_trial_gain(&self) -> Option<f64> {
         let checks = &self.progress.trial_checks;
         (!checks.is_empty())
-            .then(|| checks.values().map(|(_, c)| c.gain_per_1000_steps()).sum::<f64>() / checks.len() as f64)
+            .then(|| checks.values().map(TrialCheck::gain_per_1000_steps).sum::<f64>() / checks.len() as f64)
     }
 
     /// The current policy as a wire frame (header + snapshot).
