@@ -420,8 +420,9 @@ fn agents_bench_of_a_study_measures_each_of_its_learners_at_its_shapes() {
     for l in learners {
         assert_eq!(l["rate"]["ceiling_products"], "dense", "{report}");
     }
-    // 6 subjects x 10 seeds (a session each) x (341 transitions x 5 + 3 x 500 offline).
-    assert_eq!(recommended["gradient_steps_in_study"], 6 * 10 * (341 * 5 + 1500), "{report}");
+    // 6 subjects x 10 seeds (a session each) x (341 transitions x 2 + 3 x 500 offline); the
+    // paper and calibrated learners at five gradient steps per transition.
+    assert_eq!(recommended["gradient_steps_in_study"], 6 * 10 * (341 * 2 + 1500), "{report}");
     assert_eq!(learners[1]["gradient_steps_in_study"], 6 * 3 * (341 * 5 + 1500), "three seeds: {report}");
     assert_eq!(learners[2]["gradient_steps_in_study"], 6 * 5 * (341 * 5 + 1500), "five seeds: {report}");
     for l in learners {

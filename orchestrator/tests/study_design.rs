@@ -126,6 +126,18 @@ fn the_recommended_learners_power_rises_with_the_subjects_and_a_forced_autopilot
     assert!(last.2 > first.3, "the power at 16 subjects is above the power at 2, intervals apart: {points:?}");
     let smallest = report["smallest_subjects_for_80_percent"].as_u64();
     assert_eq!(smallest, points.iter().find(|p| p.1 >= 0.8).map(|p| p.0), "{report}");
+    // Over the pool drawn again: an interval of its own at every size, and the size a lab can
+    // plan on is the first whose lower end reaches 0.8.
+    let pool_bounds: Vec<(f64, f64)> = report["curve"]
+        .as_array()
+        .expect("curve")
+        .iter()
+        .map(|p| (p["pool_low"].as_f64().expect("pool_low"), p["pool_high"].as_f64().expect("pool_high")))
+        .collect();
+    assert!(pool_bounds.iter().all(|&(low, high)| (0.0..=1.0).contains(&low) && low <= high), "{pool_bounds:?}");
+    assert!(pool_bounds.iter().any(|&(low, high)| low < high), "the pool's sessions differ: {pool_bounds:?}");
+    let planned = points.iter().zip(&pool_bounds).find(|(_, b)| b.0 >= 0.8).map(|(p, _)| p.0);
+    assert_eq!(report["smallest_subjects_for_80_percent_pool_low"].as_u64(), planned, "{report}");
     assert_eq!(report["pool"].as_array().map(Vec::len), Some(6), "every shipped profile in the pool");
     let dom = common::browser_dom(&dir.path().join("power/power.html"));
     assert!(dom.contains("<figure class=\"plot\" id=\"power\"><svg"), "the curve is drawn inline");

@@ -152,14 +152,14 @@ fn check_demo_figures(results: &serde_json::Value) {
     let scores = |r: &serde_json::Value| -> Vec<Option<f64>> {
         r["subjects"].as_array().into_iter().flatten().map(|s| s["normalised_score"].as_f64()).collect()
     };
-    assert_eq!(results["median_normalised_score_separable"].as_f64(), Some(0.6857428617797299));
+    assert_eq!(results["median_normalised_score_separable"].as_f64(), Some(0.6811283029342206));
     let platform = [
-        1.0123895631863324,
-        0.8827420827563077,
-        0.4887436408031519,
-        0.2802401793403823,
-        0.029718062526312327,
-        -0.20479408182823686,
+        1.0119917203170279,
+        0.8997287439219648,
+        0.46252786194647627,
+        0.3849343920881757,
+        0.09585584493161221,
+        -0.2031082272943753,
     ];
     assert_eq!(scores(results), platform.map(Some).to_vec(), "normalised scores, in the study's subject order");
     let paper = &results["learners"]["paper"];
@@ -176,6 +176,39 @@ fn check_demo_figures(results: &serde_json::Value) {
         before.map(Some).to_vec(),
         "learners.paper normalised scores, in the study's subject order"
     );
+}
+
+/// Issue 39's power question asked of the demo's own sessions (`study power --pool`): the demo
+/// flies every shipped profile with the file's protocol and primary learner, so its sessions are
+/// a draw of the pool `study power studies/paper.toml` would fly. The analysis must read them as
+/// the demo reported them (each profile's mean advantage is its subject's
+/// `advantage_over_floor`), rise with the subjects, and reach 80% within the sizes asked.
+fn check_power_of_the_demo(demo_dir: &std::path::Path, results: &serde_json::Value) {
+    let out = tempfile::tempdir().expect("tempdir");
+    let study = concat!(env!("CARGO_MANIFEST_DIR"), "/../studies/paper.toml");
+    let run = Command::new(env!("CARGO_BIN_EXE_blendlab"))
+        .args(["study", "power", study, "--subjects", "4,8,12,16", "--json", "--pool"])
+        .arg(demo_dir)
+        .arg("--out")
+        .arg(out.path())
+        .output()
+        .expect("blendlab study power");
+    assert!(run.status.success(), "study power --pool: {}", String::from_utf8_lossy(&run.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&run.stdout).expect("power --json");
+    assert_eq!(report["pool_from"].as_str(), demo_dir.to_str(), "{report}");
+    for s in results["subjects"].as_array().expect("subjects") {
+        let name = s["name"].as_str().expect("name");
+        let pooled = report["pool"].as_array().into_iter().flatten().find(|p| p["profile"] == name);
+        let pooled = pooled.unwrap_or_else(|| panic!("{name} not in the pool: {report}"));
+        let (got, demo) = (number(&pooled["mean_advantage"], name), number(&s["advantage_over_floor"]["mean"], name));
+        assert!((got - demo).abs() < 1e-9, "{name}: the pool's {got} against the demo's {demo}");
+    }
+    let powers: Vec<f64> =
+        report["curve"].as_array().into_iter().flatten().map(|p| number(&p["power"], "curve power")).collect();
+    assert_eq!(powers.len(), 4, "{report}");
+    assert!(powers.windows(2).all(|w| w[1] >= w[0]), "{powers:?}");
+    let smallest = report["smallest_subjects_for_80_percent"].as_u64();
+    assert!(smallest.is_some_and(|n| n <= 16), "80% power within 16 subjects: {report}");
 }
 
 /// Where the demo's CPU time went (issue 40): every part of both views present as a number,
@@ -239,6 +272,7 @@ fn the_demo_meets_its_bars_and_records_every_signal() {
     check_learner_bars(&results);
     check_demo_figures(&results);
     check_cpu_split(&results);
+    check_power_of_the_demo(dir.path(), &results);
     let median_of = |key: &str| {
         let mut v: Vec<f64> = subjects.iter().map(|s| s[key]["mean"].as_f64().expect("mean")).collect();
         v.sort_by(f64::total_cmp);

@@ -22,6 +22,7 @@ use crate::run::results::{StudyResults, SubjectResult};
 use crate::study::{Study, StudyError};
 
 const POWER_STREAM: u64 = 0x90E5;
+const POOL_STREAM: u64 = 0x90E6;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PowerError {
@@ -115,6 +116,63 @@ pub fn pool_study(
     Ok(study)
 }
 
+/// Whether `run` (a study already flown, with its `results`) can stand for the pool `pool` would
+/// fly: the same protocol, stations, timing and primary learner, and one subject per pool
+/// profile, each with the pool's profile. The subjects' ids, and so their trials' seeds, may
+/// differ: the pool is then another draw of the same population, as a second pool run would be.
+pub fn check_reused_pool(pool: &Study, run: &Study, results: &StudyResults) -> Result<(), PowerError> {
+    let scored: Vec<&str> = results.subjects.iter().map(|s| s.subject.as_str()).collect();
+    check_reused_design(pool, run, &scored)
+}
+
+/// [`check_reused_pool`] with the ids of the subjects the run's results score.
+fn check_reused_design(pool: &Study, run: &Study, scored: &[&str]) -> Result<(), PowerError> {
+    let differs = |what: &str| {
+        PowerError::Pool(format!(
+            "{}: its {what} differs from the pool's, {}, so its sessions are not the pool's (without --pool the pool is flown)",
+            run.source, pool.source
+        ))
+    };
+    if run.file.protocol != pool.file.protocol {
+        return Err(differs("[protocol]"));
+    }
+    if run.file.station != pool.file.station {
+        return Err(differs("[station]"));
+    }
+    if run.file.learner != pool.file.learner {
+        return Err(differs("[learner]"));
+    }
+    if run.file.study.timing != pool.file.study.timing {
+        return Err(differs("timing"));
+    }
+    let (wanted, flown) = (profile_names(&pool.subjects), profile_names(&run.subjects));
+    if wanted != flown {
+        return Err(PowerError::Pool(format!(
+            "{}: its subjects' profiles {flown:?} are not the pool's, one subject per profile {wanted:?}",
+            run.source
+        )));
+    }
+    for subject in &run.subjects {
+        let expected = pool.subjects.iter().find(|p| p.profile.name == subject.profile.name).map(|p| &p.profile);
+        if expected != Some(&subject.profile) {
+            return Err(PowerError::Pool(format!(
+                "{}: subject {}'s profile `{}` is not the pool's profile of that name",
+                run.source, subject.id, subject.profile.name
+            )));
+        }
+    }
+    if let Some(missing) = run.subjects.iter().find(|s| !scored.contains(&s.id.as_str())) {
+        return Err(PowerError::Pool(format!("{}: no results for subject {}", run.source, missing.id)));
+    }
+    Ok(())
+}
+
+fn profile_names(subjects: &[crate::study::ResolvedSubject]) -> Vec<&str> {
+    let mut names: Vec<&str> = subjects.iter().map(|s| s.profile.name.as_str()).collect();
+    names.sort_unstable();
+    names
+}
+
 /// One size's power.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PowerPoint {
@@ -127,7 +185,17 @@ pub struct PowerPoint {
     pub studies: usize,
     /// The median over the studies of the subjects' mean advantage (reward per 1000 steps).
     pub median_mean_advantage: f64,
+    /// The power's 95% interval over the pool itself: each of `POOL_RESAMPLES` pools draws every
+    /// profile's sessions again with replacement and gives the power at this size over
+    /// `studies / 4` simulated studies. `low`/`high` count only the Monte Carlo's error; these
+    /// count that the pool is a few sessions of each profile, the larger error: two pools of the
+    /// same design (the demo's sessions and `study power`'s, 2026-12-25) put 80% at 16 and at 8.
+    pub pool_low: f64,
+    pub pool_high: f64,
 }
+
+/// Pools drawn again for each size's `pool_low` and `pool_high`.
+pub const POOL_RESAMPLES: usize = 100;
 
 /// What each pool profile contributes: its advantage over its better fixed policy.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -150,6 +218,12 @@ pub struct PowerReport {
     pub curve: Vec<PowerPoint>,
     /// The smallest size whose power reaches 0.8; `None` when none of those asked does.
     pub smallest_subjects_for_80_percent: Option<usize>,
+    /// The smallest size whose power is 0.8 or more in 97.5% of the pools drawn again
+    /// (`pool_low`): the size a lab can plan on, as far as the pool's own sessions tell.
+    pub smallest_subjects_for_80_percent_pool_low: Option<usize>,
+    /// `--pool DIR`: the run whose results were the pool (nothing flown); `None`: flown here,
+    /// into `pool/`.
+    pub pool_from: Option<String>,
     pub wall_s: f64,
 }
 
@@ -212,18 +286,69 @@ pub fn analyse(
             evaluation_trials: trials,
         })
         .collect();
-    let largest = settings.subjects.iter().copied().max().unwrap_or(2);
+    let identity: Vec<Vec<usize>> = subjects.iter().map(|_| (0..seeds).collect()).collect();
     let mut rng = Rng::derived(seed, POWER_STREAM);
+    let (found, means) = simulate(&subjects, &identity, settings, settings.studies, trials, &mut rng);
+    let resample_studies = (settings.studies / 4).max(10);
+    let mut pool_rng = Rng::derived(seed, POOL_STREAM);
+    let mut pooled: Vec<Vec<f64>> = vec![Vec::with_capacity(POOL_RESAMPLES); settings.subjects.len()];
+    for _ in 0..POOL_RESAMPLES {
+        let sessions: Vec<Vec<usize>> = subjects
+            .iter()
+            .map(|_| (0..seeds).map(|_| pool_rng.integers(0, seeds as i64) as usize).collect())
+            .collect();
+        let (found, _) = simulate(&subjects, &sessions, settings, resample_studies, trials, &mut pool_rng);
+        for (i, k) in found.into_iter().enumerate() {
+            pooled[i].push(k as f64 / resample_studies as f64);
+        }
+    }
+    let curve = settings
+        .subjects
+        .iter()
+        .zip(found)
+        .zip(means)
+        .zip(pooled)
+        .map(|(((&n, k), m), mut pool)| {
+            let (low, high) = wilson(k, settings.studies);
+            pool.sort_by(f64::total_cmp);
+            let at = |q: f64| pool[((pool.len() - 1) as f64 * q).round() as usize];
+            PowerPoint {
+                subjects: n,
+                power: k as f64 / settings.studies as f64,
+                low,
+                high,
+                studies: settings.studies,
+                median_mean_advantage: crate::run::results::median(&m),
+                pool_low: at(0.025),
+                pool_high: at(0.975),
+            }
+        })
+        .collect();
+    Ok((profiles, curve))
+}
+
+/// `studies` simulated studies of each size, each subject a profile, one of `sessions[profile]`
+/// and the trials drawn from `rng`: per size, the studies that found the learner better and
+/// each study's mean advantage.
+fn simulate(
+    subjects: &[&SubjectResult],
+    sessions: &[Vec<usize>],
+    settings: &PowerSettings,
+    studies: usize,
+    trials: usize,
+    rng: &mut Rng,
+) -> (Vec<usize>, Vec<Vec<f64>>) {
+    let largest = settings.subjects.iter().copied().max().unwrap_or(2);
     let mut found = vec![0_usize; settings.subjects.len()];
     let mut means: Vec<Vec<f64>> = vec![Vec::new(); settings.subjects.len()];
-    for _ in 0..settings.studies {
+    for _ in 0..studies {
         // One draw of the largest study; each smaller one is its first subjects.
         let mut advantages = Vec::with_capacity(largest);
         for _ in 0..largest {
-            let s = subjects[rng.integers(0, subjects.len() as i64) as usize];
-            let k = rng.integers(0, seeds as i64) as usize;
+            let profile = rng.integers(0, subjects.len() as i64) as usize;
+            let k = sessions[profile][rng.integers(0, sessions[profile].len() as i64) as usize];
             let drawn: Vec<usize> = (0..trials).map(|_| rng.integers(0, trials as i64) as usize).collect();
-            advantages.push(advantage(s, k, &drawn).unwrap_or(f64::NAN));
+            advantages.push(advantage(subjects[profile], k, &drawn).unwrap_or(f64::NAN));
         }
         for (i, &n) in settings.subjects.iter().enumerate() {
             let sample = &advantages[..n];
@@ -233,24 +358,7 @@ pub fn analyse(
             means[i].push(sample.iter().sum::<f64>() / n as f64);
         }
     }
-    let curve = settings
-        .subjects
-        .iter()
-        .zip(found)
-        .zip(means)
-        .map(|((&n, k), m)| {
-            let (low, high) = wilson(k, settings.studies);
-            PowerPoint {
-                subjects: n,
-                power: k as f64 / settings.studies as f64,
-                low,
-                high,
-                studies: settings.studies,
-                median_mean_advantage: crate::run::results::median(&m),
-            }
-        })
-        .collect();
-    Ok((profiles, curve))
+    (found, means)
 }
 
 /// The smallest size of the curve whose power reaches 0.8.
@@ -258,32 +366,42 @@ pub fn smallest_for_80_percent(curve: &[PowerPoint]) -> Option<usize> {
     curve.iter().filter(|p| p.power >= 0.8).map(|p| p.subjects).min()
 }
 
+/// The smallest size whose power reaches 0.8 in 97.5% of the pools drawn again.
+pub fn smallest_for_80_percent_pool_low(curve: &[PowerPoint]) -> Option<usize> {
+    curve.iter().filter(|p| p.pool_low >= 0.8).map(|p| p.subjects).min()
+}
+
 pub fn power_markdown(r: &PowerReport) -> String {
     let mut md = format!("# Power of `{}` ({})\n\n", r.study, r.file);
     let _ = writeln!(
         md,
         "{}; {} simulated studies per size, {:.1} training minutes per subject, alpha {}. The pool: every profile \
-         flown with the study's protocol and learner over {} learner seeds and {} evaluation trials ({:.0} s).\n",
+         flown with the study's protocol and learner over {} learner seeds and {} evaluation trials ({}).\n",
         r.test,
         r.settings.studies,
         r.training_minutes_per_subject,
         r.settings.alpha,
         r.pool.first().map_or(0, |p| p.learner_seeds),
         r.pool.first().map_or(0, |p| p.evaluation_trials),
-        r.wall_s
+        r.pool_from.as_ref().map_or_else(|| format!("{:.0} s", r.wall_s), |dir| format!("the run in {dir}, reused"))
     );
-    let _ = writeln!(md, "| subjects | power | 95% interval | median mean advantage |\n|---|---|---|---|");
+    let _ = writeln!(
+        md,
+        "| subjects | power | 95% interval | over the pool, drawn again | median mean advantage |\n|---|---|---|---|---|"
+    );
     for p in &r.curve {
         let _ = writeln!(
             md,
-            "| {} | {:.3} | [{:.3}, {:.3}] | {:.1} |",
-            p.subjects, p.power, p.low, p.high, p.median_mean_advantage
+            "| {} | {:.3} | [{:.3}, {:.3}] | [{:.3}, {:.3}] | {:.1} |",
+            p.subjects, p.power, p.low, p.high, p.pool_low, p.pool_high, p.median_mean_advantage
         );
     }
+    let none = || "none of the sizes asked".to_string();
     let _ = writeln!(
         md,
-        "\nSmallest number of subjects reaching 80% power: {}.\n",
-        r.smallest_subjects_for_80_percent.map_or_else(|| "none of the sizes asked".into(), |n| n.to_string())
+        "\nSmallest number of subjects reaching 80% power: {}; in 97.5% of the pools drawn again: {}.\n",
+        r.smallest_subjects_for_80_percent.map_or_else(none, |n| n.to_string()),
+        r.smallest_subjects_for_80_percent_pool_low.map_or_else(none, |n| n.to_string())
     );
     let _ = writeln!(md, "| pool profile | mean advantage over its better fixed policy |\n|---|---|");
     for p in &r.pool {
@@ -356,6 +474,42 @@ mod tests {
         let (lo, hi) = wilson(8, 10);
         assert!((lo - 0.490).abs() < 1e-3 && (hi - 0.943).abs() < 1e-3, "{lo} {hi}");
         assert!(wilson(0, 50).0 < 1e-12, "no successes: from 0");
+    }
+
+    const POOL_STUDY: &str = "[study]\nid = \"p\"\nseed = 5\n[protocol]\ntraining_trials = 1\n\
+                              [learner]\nseeds = [1, 2]\n[[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n";
+
+    fn reused_check(pool_text: &str, run_text: &str) -> Result<(), PowerError> {
+        let pool = pool_study(pool_text, "file.toml", None, None, None).expect("pool");
+        let run = Study::parse(run_text, "run/study.toml", None).expect("run");
+        let scored: Vec<&str> = run.subjects.iter().map(|s| s.id.as_str()).collect();
+        check_reused_design(&pool, &run, &scored)
+    }
+
+    /// A run of every shipped profile under `learner`, as `study run` would have flown it.
+    fn run_text(learner: &str) -> String {
+        let mut text =
+            format!("[study]\nid = \"demo\"\nseed = 9\n[protocol]\ntraining_trials = 1\n[learner]\n{learner}\n");
+        for (i, p) in crate::subjects::builtin_profiles().expect("profiles").iter().enumerate() {
+            text += &format!("[[subjects]]\nid = \"s{i}\"\nprofile = \"{}\"\n", p.name);
+        }
+        text
+    }
+
+    #[test]
+    fn a_run_stands_for_the_pool_only_with_its_protocol_learner_and_every_profile() {
+        reused_check(POOL_STUDY, &run_text("seeds = [1, 2]")).expect("the same design, other subject ids and seed");
+        let err = reused_check(POOL_STUDY, &run_text("seeds = [1, 2, 3]")).expect_err("another learner");
+        assert!(err.to_string().contains("[learner]") && err.to_string().contains("run/study.toml"), "{err}");
+        let other_protocol = run_text("seeds = [1, 2]").replace("training_trials = 1", "training_trials = 2");
+        let err = reused_check(POOL_STUDY, &other_protocol).expect_err("another protocol");
+        assert!(err.to_string().contains("[protocol]"), "{err}");
+        let err = reused_check(POOL_STUDY, &POOL_STUDY.replace("id = \"p\"", "id = \"q\"")).expect_err("one profile");
+        assert!(err.to_string().contains("profiles") && err.to_string().contains("stoic"), "{err}");
+        let pool = pool_study(POOL_STUDY, "file.toml", None, None, None).expect("pool");
+        let run = Study::parse(&run_text("seeds = [1, 2]"), "run/study.toml", None).expect("run");
+        let err = check_reused_design(&pool, &run, &["s0", "s1"]).expect_err("a subject without results");
+        assert!(err.to_string().contains("no results for subject s2"), "{err}");
     }
 
     #[test]

@@ -106,6 +106,12 @@ pub struct StudyPowerArgs {
     /// Simulated studies per size.
     #[arg(long, default_value_t = 2000)]
     studies: usize,
+    /// Reuse a run already flown as the pool instead of flying one: DIR holds its results.json
+    /// and resolved study.toml (`study run --out DIR`, `demo --out DIR`, or an earlier power's
+    /// `pool/`). Refused unless its protocol, stations and primary learner are the file's and
+    /// its subjects are the pool's profiles, one each.
+    #[arg(long, value_name = "DIR")]
+    pool: Option<PathBuf>,
     #[command(flatten)]
     output: DesignOutputArgs,
 }
@@ -455,7 +461,8 @@ fn sweep(args: &StudySweepArgs) -> anyhow::Result<ExitCode> {
 /// `study power`: the pool flown once as `study run` flies it, then resampled.
 fn power(args: &StudyPowerArgs) -> anyhow::Result<ExitCode> {
     use blendlab_core::design::power::{
-        PowerReport, PowerSettings, TEST, analyse, pool_study, smallest_for_80_percent, write_power,
+        PowerReport, PowerSettings, TEST, analyse, pool_study, smallest_for_80_percent,
+        smallest_for_80_percent_pool_low, write_power,
     };
     let settings = PowerSettings { subjects: args.subjects.clone(), alpha: args.alpha, studies: args.studies };
     settings.check()?;
@@ -463,11 +470,18 @@ fn power(args: &StudyPowerArgs) -> anyhow::Result<ExitCode> {
     let source = args.file.display().to_string();
     let pool = pool_study(&text, &source, args.file.parent(), args.profiles.as_deref(), args.minutes)?;
     let out = args.output.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("{}-power", pool.id())));
-    let bar = progress_bar(!args.output.json, (pool.subjects.len() * pool.learner_runs()) as u64, "pool sessions");
     let started = std::time::Instant::now();
-    let options = quiet_options(out.join("pool/checkpoints"), args.output.threads);
-    let (results, _) = run_into(&pool, &out.join("pool"), &options, &bar, "pool: ")?;
-    bar.finish_and_clear();
+    let results = match &args.pool {
+        Some(dir) => reused_pool(&pool, dir)?,
+        None => {
+            let sessions = (pool.subjects.len() * pool.learner_runs()) as u64;
+            let bar = progress_bar(!args.output.json, sessions, "pool sessions");
+            let options = quiet_options(out.join("pool/checkpoints"), args.output.threads);
+            let (results, _) = run_into(&pool, &out.join("pool"), &options, &bar, "pool: ")?;
+            bar.finish_and_clear();
+            results
+        }
+    };
     let (profiles, curve) = analyse(&results, &settings, pool.file.study.seed)?;
     let p = &pool.file.protocol;
     let report = PowerReport {
@@ -479,6 +493,8 @@ fn power(args: &StudyPowerArgs) -> anyhow::Result<ExitCode> {
         test: TEST.into(),
         pool: profiles,
         smallest_subjects_for_80_percent: smallest_for_80_percent(&curve),
+        smallest_subjects_for_80_percent_pool_low: smallest_for_80_percent_pool_low(&curve),
+        pool_from: args.pool.as_ref().map(|dir| dir.display().to_string()),
         curve,
         settings,
         wall_s: started.elapsed().as_secs_f64(),
@@ -486,6 +502,20 @@ fn power(args: &StudyPowerArgs) -> anyhow::Result<ExitCode> {
     let path =
         write_power(&out, &report).map_err(|e| anyhow::anyhow!("writing the analysis into {}: {e}", out.display()))?;
     print_page(args.output.json, &report, &blendlab_core::design::power::power_markdown(&report), &path, "power")
+}
+
+/// `study power --pool DIR`: the run in `dir`, checked to be a draw of `pool`'s design.
+fn reused_pool(pool: &Study, dir: &std::path::Path) -> anyhow::Result<StudyResults> {
+    let read = |name: &str| {
+        let path = dir.join(name);
+        std::fs::read_to_string(&path).with_context(|| format!("--pool: reading {}", path.display()))
+    };
+    let study_path = dir.join("study.toml");
+    let run = Study::parse(&read("study.toml")?, &study_path.display().to_string(), Some(dir))?;
+    let results: StudyResults = serde_json::from_str(&read("results.json")?)
+        .with_context(|| format!("--pool: {} is not a run's results", dir.join("results.json").display()))?;
+    blendlab_core::design::power::check_reused_pool(pool, &run, &results)?;
+    Ok(results)
 }
 
 pub fn print_results(results: &StudyResults, json: bool) -> anyhow::Result<()> {
