@@ -18,7 +18,7 @@ use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::findings::plots::Plot;
-use crate::run::results::{StudyResults, SubjectResult};
+use crate::run::results::{StudyResults, SubjectResult, resampled_bound};
 use crate::study::{Study, StudyError};
 
 const POWER_STREAM: u64 = 0x90E5;
@@ -186,8 +186,8 @@ pub struct PowerPoint {
     /// The median over the studies of the subjects' mean advantage (reward per 1000 steps).
     pub median_mean_advantage: f64,
     /// The power's 95% interval over the pool itself: each of `POOL_RESAMPLES` pools draws every
-    /// profile's sessions again with replacement and gives the power at this size over
-    /// `studies / 4` simulated studies. `low`/`high` count only the Monte Carlo's error; these
+    /// profile's sessions again with replacement and gives the power at this size over a
+    /// quarter of `studies` simulated studies (at least 10). `low`/`high` count only the Monte Carlo's error; these
     /// count that the pool is a few sessions of each profile, the larger error: two pools of the
     /// same design (the demo's sessions and `study power`'s, 2026-12-25) put 80% at 16 and at 8.
     pub pool_low: f64,
@@ -311,7 +311,6 @@ pub fn analyse(
         .map(|(((&n, k), m), mut pool)| {
             let (low, high) = wilson(k, settings.studies);
             pool.sort_by(f64::total_cmp);
-            let at = |q: f64| pool[((pool.len() - 1) as f64 * q).round() as usize];
             PowerPoint {
                 subjects: n,
                 power: k as f64 / settings.studies as f64,
@@ -319,8 +318,8 @@ pub fn analyse(
                 high,
                 studies: settings.studies,
                 median_mean_advantage: crate::run::results::median(&m),
-                pool_low: at(0.025),
-                pool_high: at(0.975),
+                pool_low: resampled_bound(&pool, 0.025).unwrap_or(f64::NAN),
+                pool_high: resampled_bound(&pool, 0.975).unwrap_or(f64::NAN),
             }
         })
         .collect();

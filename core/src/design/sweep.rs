@@ -327,11 +327,10 @@ pub fn separable_median(results: &StudyResults, seed: u64) -> Option<MedianInter
         }
     }
     medians.sort_by(f64::total_cmp);
-    let at = |q: f64| medians.get(((medians.len() - 1) as f64 * q).round() as usize).copied();
     Some(MedianInterval {
         median,
-        low: at(0.025)?,
-        high: at(0.975)?,
+        low: crate::run::results::resampled_bound(&medians, 0.025)?,
+        high: crate::run::results::resampled_bound(&medians, 0.975)?,
         resamples: medians.len(),
         over: Over { learner_seeds: n_seeds, evaluation_trials: n_trials },
         subjects: scored.len(),

@@ -216,6 +216,12 @@ fn median_of(values: impl Iterator<Item = f64>) -> Option<f64> {
     (!values.is_empty()).then(|| median(&values))
 }
 
+/// The `q` quantile of bootstrap statistics `sorted` (ascending) at rank `round((n - 1) q)`, the
+/// bound every interval over resamples here is read at; `None` when there are none.
+pub fn resampled_bound(sorted: &[f64], q: f64) -> Option<f64> {
+    sorted.get(((sorted.len().checked_sub(1)?) as f64 * q).round() as usize).copied()
+}
+
 pub fn median(values: &[f64]) -> f64 {
     let mut sorted: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
     sorted.sort_by(f64::total_cmp);
@@ -331,15 +337,11 @@ impl SessionRatio {
                 means.push(ratios.iter().sum::<f64>() / sessions as f64);
             }
         }
-        if means.is_empty() {
-            return None;
-        }
         means.sort_by(f64::total_cmp);
-        let at = |q: f64| means[((means.len() - 1) as f64 * q).round() as usize];
         Some(Self {
             mean,
-            low: at(0.025),
-            high: at(0.975),
+            low: resampled_bound(&means, 0.025)?,
+            high: resampled_bound(&means, 0.975)?,
             by_session,
             sessions,
             evaluation_trials: trials,
