@@ -11,9 +11,9 @@ cd "$repo"
 source scripts/lib.sh
 
 bash scripts/setup.sh
-# The demo records nothing unless given --viz: without it, the binary is built without Rerun
-# (orchestrator's `viz` feature), a third less to compile on a fresh machine. The numbers are
-# the same either way.
+# The demo records nothing unless given --viz and opens no network link: without --viz, the
+# binary is built without Rerun and TLS (orchestrator's `viz` and `tls` features), a third less
+# to compile on a fresh machine. The numbers are the same either way.
 features=(--no-default-features)
 for arg in "$@"; do
   case $arg in --viz*) features=() ;; esac

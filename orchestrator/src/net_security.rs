@@ -40,7 +40,8 @@ impl Credentials {
 }
 
 /// rustls needs one process-wide crypto provider before any TLS; the dependency tree has two.
-pub fn install_crypto_provider() {
+#[cfg(feature = "tls")]
+fn install_crypto_provider() {
     let _ = rustls::crypto::aws_lc_rs::default_provider().install_default();
 }
 
@@ -52,6 +53,20 @@ fn path_json(path: &Path) -> String {
     serde_json::to_string(&path.display().to_string()).unwrap_or_default()
 }
 
+#[cfg(not(feature = "tls"))]
+fn tls(deployment: &DeploymentSection, _: &mut zenoh::Config, _: bool) -> Result<(), NetError> {
+    match &deployment.tls_root_ca_file {
+        None => Ok(()),
+        Some(_) => Err(NetError::Config {
+            key: "deployment.tls_root_ca_file".into(),
+            message: "this blendlab was built without TLS (the orchestrator's `tls` feature, which \
+                      `scripts/demo.sh` leaves out): build it with default features"
+                .into(),
+        }),
+    }
+}
+
+#[cfg(feature = "tls")]
 fn tls(deployment: &DeploymentSection, config: &mut zenoh::Config, router: bool) -> Result<(), NetError> {
     let Some(ca) = &deployment.tls_root_ca_file else { return Ok(()) };
     install_crypto_provider();

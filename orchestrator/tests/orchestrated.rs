@@ -299,6 +299,15 @@ fn a_six_subject_study_runs_across_three_station_processes_and_reports() {
     for profile in ["expressive", "smiler", "noisy-detections", "confused-fearful"] {
         assert!(scored.iter().any(|p| p == profile), "{profile} is scored: {scored:?}");
     }
+    // Issue 39's bar for the README's flow: the separable median at three quarters of what the
+    // face alone allows (0.680 of a 0.733 ceiling at the shipped seed 2027; the learner the
+    // crate defaults to reached 0.335).
+    let separable_median = results["median_normalised_score_separable"].as_f64();
+    let ceiling = results["median_face_ceiling_score_separable"].as_f64();
+    let (Some(median), Some(ceiling)) = (separable_median, ceiling) else {
+        panic!("the separable median and its face ceiling are reported: {separable_median:?} {ceiling:?}");
+    };
+    assert!(ceiling > 0.0 && median >= 0.75 * ceiling, "separable median {median} against a face ceiling {ceiling}");
     // The one legend under the panels says what the learner's bands (one per subject, above)
     // are over, and a band exists over three seeds or more only.
     let curves = std::fs::read_to_string(cluster.study_dir().join("plots/learning_curves.svg")).expect("curves");

@@ -9,12 +9,13 @@ pub mod haar;
 pub mod opencv_info;
 pub mod pipeline;
 pub mod replay;
-pub mod separability;
 pub mod source;
 pub mod ssd;
-pub mod synthetic_face;
 pub mod tracker;
 
+// The faces live in their own crate (the study core needs them without OpenCV); re-exported
+// so that `perception::synthetic_face` and `perception::separability` still name them.
+pub use blendlab_faces::{separability, synthetic_face};
 pub use error::PerceptionError;
 pub use haar::{DEFAULT_HAAR_CASCADE, FaceBox, HaarDetector};
 pub use opencv_info::{OpencvInfo, opencv_info};

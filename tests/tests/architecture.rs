@@ -10,7 +10,8 @@ use blendlab_tests::repo_root;
 
 /// Packages the sync core must never depend on, directly or through anything it uses.
 const NETWORK_AND_SHELL: [&str; 5] = ["zenoh", "tokio", "rerun", "prometheus", "minifb"];
-const SYNC_CORE: [&str; 4] = ["blendlab-core", "blendlab-env", "blendlab-agents", "blendlab-perception"];
+const SYNC_CORE: [&str; 5] =
+    ["blendlab-core", "blendlab-env", "blendlab-agents", "blendlab-faces", "blendlab-perception"];
 
 fn forbidden(name: &str) -> bool {
     NETWORK_AND_SHELL
@@ -60,6 +61,11 @@ fn dependency_graph() -> (BTreeMap<String, String>, BTreeMap<String, Vec<String>
 
 /// Every forbidden package `root` reaches, each with the chain that reaches it.
 fn forbidden_reached(root: &str) -> Vec<String> {
+    reached(root, forbidden)
+}
+
+/// Every package matching `wanted` that `root` reaches, each with the chain that reaches it.
+fn reached(root: &str, wanted: impl Fn(&str) -> bool) -> Vec<String> {
     let (names, deps) = dependency_graph();
     let Some(start) = names.iter().find(|(_, n)| n.as_str() == root).map(|(id, _)| id.clone()) else {
         panic!("no package `{root}` in the workspace");
@@ -75,7 +81,7 @@ fn forbidden_reached(root: &str) -> Vec<String> {
             let mut chain = chains[&id].clone();
             let name = names.get(dep).cloned().unwrap_or_default();
             chain.push(name.clone());
-            if forbidden(&name) {
+            if wanted(&name) {
                 found.insert(chain.join(" -> "));
             }
             chains.insert(dep.clone(), chain);
@@ -91,6 +97,17 @@ fn the_sync_core_never_depends_on_the_network_or_the_shell() {
     assert!(offending.is_empty(), "the sync core reaches packages it must not:\n{}", offending.join("\n"));
 }
 
+/// The study core compiles while OpenCV's bindings are generated (the longest step of a fresh
+/// build) only while it reaches neither OpenCV nor `perception`; the faces need no libtorch.
+#[test]
+fn the_core_and_the_faces_never_reach_the_vision_stack() {
+    let vision = |name: &str| ["opencv", "opencv-binding-generator", "blendlab-perception"].contains(&name);
+    let mut offending = reached("blendlab-core", vision);
+    offending.extend(reached("blendlab-faces", |name| vision(name) || name == "tch" || name == "torch-sys"));
+    assert!(offending.is_empty(), "reaches the vision stack:\n{}", offending.join("\n"));
+    assert!(!reached("blendlab-perception", |name| name == "opencv").is_empty(), "the guard sees OpenCV where it is");
+}
+
 #[test]
 fn the_shell_does_depend_on_the_network() {
     // The guard above is only worth something if it sees what it looks for where it is.
@@ -101,10 +118,11 @@ fn the_shell_does_depend_on_the_network() {
 }
 
 /// Every crate root of the workspace (the binary's own modules under `cli/` included).
-const CRATE_ROOTS: [&str; 10] = [
+const CRATE_ROOTS: [&str; 11] = [
     "rng/src/lib.rs",
     "env/src/lib.rs",
     "agents/src/lib.rs",
+    "faces/src/lib.rs",
     "perception/src/lib.rs",
     "core/src/lib.rs",
     "orchestrator/src/lib.rs",

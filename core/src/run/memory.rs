@@ -10,7 +10,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use blendlab_agents::autopilot::builtin_policy;
-use blendlab_perception::synthetic_face::FaceSample;
+use blendlab_faces::synthetic_face::FaceSample;
 
 use crate::run::agent::{AgentLearner, AgentSettings};
 use crate::run::results::StudyResults;

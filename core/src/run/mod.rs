@@ -24,7 +24,7 @@ pub mod worker;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use blendlab_agents::autopilot::builtin_policy;
-use blendlab_perception::separability::face_separability;
+use blendlab_faces::separability::face_separability;
 
 use crate::run::results::{StudyResults, merge_seeds};
 use crate::study::{ResolvedSubject, Study};

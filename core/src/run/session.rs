@@ -10,7 +10,7 @@ use blendlab_agents::a2c::A2cPolicy;
 use blendlab_agents::snapshot::Policy;
 use blendlab_env::Outcome;
 use blendlab_env::rng::Rng;
-use blendlab_perception::synthetic_face::FaceSample;
+use blendlab_faces::synthetic_face::FaceSample;
 
 use crate::study::{EmotionSource, Pace, ResolvedSubject, Study, Timing, TrainingSessions};
 use crate::subjects::baselines::trial_seed;

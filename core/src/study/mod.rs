@@ -265,7 +265,7 @@ pub struct LearnerSection {
     /// autopilot, the safe controller, only where the data shows the person is better (safe
     /// policy improvement; 0: SAC's own rule).
     pub deviation_pessimism: f64,
-    /// What a decision is paid (`core/src/learning_signal`): `potential_shaped` (the platform's:
+    /// What a decision is paid (`core/src/learning_signal`): `potential_shaped` (the default:
     /// the window's reward plus the change in the lander potential over it), `window_reward`
     /// (the paper's: the window's summed standard reward), `autopilot_relative` (the potential-
     /// shaped reward less the autopilot's on the same noise, from a window the station flies on a
@@ -337,10 +337,14 @@ impl LearnerSection {
 
 impl Default for LearnerSection {
     fn default() -> Self {
-        // The platform's learner, chosen with `orchestrator/examples/learner_tune.rs` on the
-        // tuning profiles and seeds only (`core/profiles/tuning.json`: four faces unlike every
-        // shipped one, tune-blank among them, a face that shows almost nothing), 10 learner
-        // seeds and 20 evaluation trials per option; the table and its commands are in the
+        // The platform's learner before issue 39 (studies/paper.toml's `[learner]` now pays
+        // `autopilot_relative` at gamma 0.2, gated, two gradient steps per transition, and
+        // studies/six-subjects.toml copies it; these defaults stay so that the test
+        // studies and the figures below keep their meaning). Chosen with
+        // `orchestrator/examples/learner_tune.rs` on the tuning profiles and seeds only
+        // (`core/profiles/tuning.json`: four faces unlike every shipped one, tune-blank among
+        // them, a face that shows almost nothing), 10 learner seeds and 20 evaluation trials
+        // per option; the table and its commands are in the
         // README's "Choosing the learner". The paper's window reward scores a median 0.28 over
         // the three tuning faces with a signal; the potential-shaped reward 0.72-0.80 with the
         // paper's continuous SAC or the binary one, but every learner that reads a face at even

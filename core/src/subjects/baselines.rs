@@ -21,7 +21,7 @@ use blendlab_env::DisturbanceKind;
 use blendlab_env::rng::Rng;
 use serde::Serialize;
 
-use blendlab_perception::separability::{Logistic, auc};
+use blendlab_faces::separability::{Logistic, auc};
 
 use super::SubjectProfile;
 use super::error::SubjectError;

@@ -9,7 +9,7 @@
 //! ```
 //!
 //! Every field of `face` and `pilot` is optional and defaults as documented on
-//! `blendlab_perception::synthetic_face::FaceProfile` and `blendlab_agents::pilot::PilotProfile`;
+//! `blendlab_faces::synthetic_face::FaceProfile` and `blendlab_agents::pilot::PilotProfile`;
 //! unknown fields are errors. `provenance` maps a field (`pilot.reaction_delay_s`) to where its
 //! value came from. The built-in six are `core/profiles/subjects.json`.
 
@@ -22,7 +22,7 @@ pub mod trial;
 use std::path::Path;
 
 use blendlab_agents::pilot::PilotProfile;
-use blendlab_perception::synthetic_face::FaceProfile;
+use blendlab_faces::synthetic_face::FaceProfile;
 use serde::{Deserialize, Serialize};
 
 pub const PROFILES_FORMAT_VERSION: u32 = 1;
@@ -127,7 +127,7 @@ mod tests {
 
 #[cfg(test)]
 mod separability_tests {
-    use blendlab_perception::separability::face_separability;
+    use blendlab_faces::separability::face_separability;
 
     #[test]
     fn the_builtin_faces_span_easy_to_hard() {

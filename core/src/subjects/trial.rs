@@ -11,7 +11,7 @@ use blendlab_env::continuous::ContinuousPlay;
 use blendlab_env::{
     Action, DisturbanceConfig, DisturbanceKind, DisturbanceSchedule, LanderConfig, LunarLander, Outcome, ScheduleConfig,
 };
-use blendlab_perception::synthetic_face::{LatentState, SyntheticFace};
+use blendlab_faces::synthetic_face::{LatentState, SyntheticFace};
 
 use super::SubjectProfile;
 use super::error::SubjectError;
@@ -93,7 +93,7 @@ pub struct BlendingTrial {
     /// Game time of the newest sample that had a face (the staleness clock of a station).
     newest_face_t_s: f64,
     /// Samples the face produced since the last [`take_face_samples`](Self::take_face_samples).
-    fresh_samples: Vec<blendlab_perception::synthetic_face::FaceSample>,
+    fresh_samples: Vec<blendlab_faces::synthetic_face::FaceSample>,
     /// What the subject went through on the last step (the face shows it after its latency).
     latent: LatentState,
 }
@@ -245,7 +245,7 @@ impl BlendingTrial {
     }
 
     /// The face's samples since the last call, for publishing on the station's emotion key.
-    pub fn take_face_samples(&mut self) -> Vec<blendlab_perception::synthetic_face::FaceSample> {
+    pub fn take_face_samples(&mut self) -> Vec<blendlab_faces::synthetic_face::FaceSample> {
         std::mem::take(&mut self.fresh_samples)
     }
 

@@ -20,7 +20,7 @@ use std::collections::VecDeque;
 use blendlab_rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::emotion::EmotionProbs;
+use crate::emotion_probs::EmotionProbs;
 
 /// What the subject is going through, as the station knows it from the game.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
