@@ -9,6 +9,9 @@ set -euo pipefail
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
 source scripts/lib.sh
+# Set-up, build and doctor report on stderr: stdout is the demo's alone, so that `--json` gives
+# one JSON object a script can read.
+exec 3>&1 1>&2
 
 bash scripts/setup.sh
 # The demo records nothing unless given --viz and opens no network link: without --viz, the
@@ -21,4 +24,4 @@ done
 timed "build blendlab" cargo build --locked -p blendlab-orchestrator --bin blendlab "${features[@]}"
 blendlab=$(cargo_target_dir)/debug/blendlab
 run_blendlab "$blendlab" doctor
-run_blendlab "$blendlab" demo "$@"
+run_blendlab "$blendlab" demo "$@" 1>&3

@@ -9,7 +9,7 @@ source scripts/lib.sh
 bash scripts/setup.sh
 timed "rustfmt" cargo fmt --all -- --check
 timed "clippy" cargo clippy --locked --workspace --all-targets -- -D warnings
-# The binary scripts/demo.sh builds, without Rerun (orchestrator's `viz` feature off).
+# The binary scripts/demo.sh builds, without Rerun and TLS (orchestrator's `viz` and `tls` off).
 timed "clippy without viz" cargo clippy --locked -p blendlab-orchestrator --no-default-features --lib --bins -- -D warnings
 # cargo-nextest (installed by setup.sh): each test in a process of its own, with the time limit
 # of .config/nextest.toml, so that a hung test fails by name within minutes.
