@@ -12,7 +12,8 @@
 //! `action` (`continuous` | `binary`), `alpha0` (initial temperature), `entropy` (its target),
 //! `critics`, `tcrit` (REDQ), `tau`, `boot` (1: bootstrapped critics), `pess` (the deviation
 //! pessimism), `privileged` (1: the critics also read the lander's state and the fog flag, an
-//! asymmetric actor-critic). The learning signal's: `signal` (`window_reward` | `time_priced` |
+//! asymmetric actor-critic; `state`: the lander's state alone, what the study's
+//! `critics_read_lander_state` gives them). The learning signal's: `signal` (`window_reward` | `time_priced` |
 //! `potential_shaped` | `disturbance_label`), `price` (`time_priced`'s), `potential_weight`, `potential` (a potential
 //! file; default the built-in one). `lcb=k` decides by the critics' lower bound instead of the
 //! actor (a diagnostic). The run's: `seeds`, `trials`, `decisions` (per
@@ -157,6 +158,9 @@ fn parse() -> Args {
             "tau" => a.sac.tau = num(),
             "boot" => a.sac.bootstrap_critics = num() > 0.0,
             "pess" => a.sac.deviation_pessimism = num(),
+            "privileged" if value == "state" => {
+                a.sac.privileged_dim = PRIVILEGED_DIM - 1;
+            }
             "privileged" => a.sac.privileged_dim = if num() > 0.0 { PRIVILEGED_DIM } else { 0 },
             "seeds" => a.seeds = num() as u64,
             "trials" => a.settings.trials = num() as u32,
@@ -289,7 +293,9 @@ fn learn_sac(profile: &SubjectProfile, autopilot: &A2cPolicy, args: &Args, seed:
         let mut v = features(args, &trial.newest_probs()).to_vec();
         if args.sac.privileged_dim > 0 {
             v.extend(trial.lander_obs());
-            v.push(if trial.disturbed() { 1.0 } else { 0.0 });
+            if args.sac.privileged_dim == PRIVILEGED_DIM {
+                v.push(if trial.disturbed() { 1.0 } else { 0.0 });
+            }
         }
         v
     };

@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use tch::Device;
 
 use crate::cpu_split::{Part, charged};
+use crate::learning_signal::potential::LANDER_OBS_DIM;
 use crate::learning_signal::{LearningSignal, SignalSettings, learning_reward};
 use crate::run::gate::{Evidence, verdict, with_trial_check};
 use crate::study::{Gate, Study, Timing};
@@ -108,6 +109,7 @@ impl AgentSettings {
                 target_critics: 2,
                 bootstrap_critics: l.bootstrap_critics,
                 deviation_pessimism: l.deviation_pessimism,
+                privileged_dim: if l.critics_read_lander_state { LANDER_OBS_DIM } else { 0 },
                 ..SacConfig::default()
             },
             timing: study.file.study.timing,
@@ -377,6 +379,28 @@ impl AgentLearner {
                 }
             }
         }
+        if self.settings.sac.privileged_dim > 0 {
+            match &body.lander_state {
+                None => {
+                    return bad(format!(
+                        "no lander_state: agent `{}`'s critics read the lander's state \
+                         (critics_read_lander_state), which a station of this study file sends",
+                        self.name
+                    ));
+                }
+                Some(s) if s.start.len() != LANDER_OBS_DIM || s.end.len() != LANDER_OBS_DIM => {
+                    return bad(format!(
+                        "lander_state of {} and {} values, {LANDER_OBS_DIM} expected",
+                        s.start.len(),
+                        s.end.len()
+                    ));
+                }
+                Some(s) if s.start.iter().chain(&s.end).any(|v| !v.is_finite()) => {
+                    return bad("lander_state: a value is not finite".into());
+                }
+                Some(_) => {}
+            }
+        }
         if self.settings.gate.checks_trials() && body.truncated {
             match &body.trial_check {
                 None => {
@@ -457,11 +481,20 @@ impl AgentLearner {
         if let (Some(check), true) = (body.trial_check, current) {
             self.progress.trial_checks.insert(subject.into(), check);
         }
+        // The critics' extra inputs go after the face in each stored observation (the replay's
+        // privileged part); the policy reads the first OBS_DIM values alone.
+        let (obs, next_obs) = match (&body.lander_state, self.settings.sac.privileged_dim > 0) {
+            (Some(s), true) => (
+                std::borrow::Cow::Owned(body.obs.iter().chain(&s.start).copied().collect::<Vec<f32>>()),
+                std::borrow::Cow::Owned(body.next_obs.iter().chain(&s.end).copied().collect::<Vec<f32>>()),
+            ),
+            _ => (std::borrow::Cow::Borrowed(&body.obs[..]), std::borrow::Cow::Borrowed(&body.next_obs[..])),
+        };
         let transition = Transition {
-            obs: &body.obs,
+            obs: &obs,
             action: &body.action,
             reward: (self.learning_reward(body) * self.settings.reward_scale) as f32,
-            next_obs: &body.next_obs,
+            next_obs: &next_obs,
             terminated: body.terminated,
             truncated: body.truncated,
         };
@@ -696,8 +729,8 @@ impl AgentLearner {
             .replay()
             .rows_oldest_first()
             .filter(|(_, action, _)| action.first().is_some_and(|a| *a > 0.0))
-            .map(|(face, _, reward)| Evidence {
-                face: face.to_vec(),
+            .map(|(stored, _, reward)| Evidence {
+                face: stored[..OBS_DIM].to_vec(),
                 advantage: f64::from(reward) / self.settings.reward_scale,
             })
             .collect();
@@ -1004,24 +1037,31 @@ mod tests {
         agent.resume("st-x", "a", "a-1", 0).expect("registered");
         assert!(agent.header("t", 0).gate.is_none(), "no verdict before the learning start");
         for d in 0..80 {
-            let fear = ((d * 37) % 11) as f32 / 10.0;
-            let mut b = body(d, "a");
-            b.agent = "a".into();
-            b.obs = vec![fear, 1.0 - fear, 0.0, 0.0, 0.0, 0.0, 0.0];
-            b.action = vec![if d % 4 == 3 { -1.0 } else { 1.0 }];
-            b.reward = 0.0;
-            b.truncated = d == 79;
+            let mut b = gate_window(d, advantage);
             b.trial_check = trial_check.filter(|_| b.truncated);
-            let autopilot = if b.action[0] > 0.0 { -advantage(d, fear) } else { 0.0 };
-            b.autopilot_window = Some(crate::wire::protocol::AutopilotWindow {
-                reward: autopilot,
-                potential_end: 0.0,
-                continuation_reward: None,
-            });
             agent.check("st-x", "a", "a-1", &b).expect("valid");
             agent.offer("st-x", "a", "a-1", d, b).expect("offer");
         }
         agent.header("t", 0).gate.expect("a verdict with the policy")
+    }
+
+    /// Window `d` of [`gate_after_one_trial`]'s trial: a face of fear `(37 d mod 11) / 10`, given
+    /// to the person three windows in four, paid `advantage` against the autopilot when it was.
+    fn gate_window(d: u64, advantage: &dyn Fn(u64, f32) -> f64) -> TransitionBody {
+        let fear = ((d * 37) % 11) as f32 / 10.0;
+        let mut b = body(d, "a");
+        b.agent = "a".into();
+        b.obs = vec![fear, 1.0 - fear, 0.0, 0.0, 0.0, 0.0, 0.0];
+        b.action = vec![if d % 4 == 3 { -1.0 } else { 1.0 }];
+        b.reward = 0.0;
+        b.truncated = d == 79;
+        let autopilot = if b.action[0] > 0.0 { -advantage(d, fear) } else { 0.0 };
+        b.autopilot_window = Some(crate::wire::protocol::AutopilotWindow {
+            reward: autopilot,
+            potential_end: 0.0,
+            continuation_reward: None,
+        });
+        b
     }
 
     fn face_noise(d: u64) -> f64 {
@@ -1079,6 +1119,55 @@ mod tests {
         b.truncated = false;
         b.trial_check = None;
         agent.check("st-x", "a", "a-1", &b).expect("only a trial's last window carries one");
+    }
+
+    /// `critics_read_lander_state`: a transition without the lander's two states (or with the
+    /// wrong number of values) is refused by name; with them the replay keeps them after the
+    /// face, the policy the stations get still reads the face alone, and the gate still tests
+    /// the face (a face that predicts the advantage opens it).
+    #[test]
+    fn critics_that_read_the_lander_need_its_state_and_leave_the_policy_and_the_gate_to_the_face() {
+        use crate::wire::protocol::LanderStates;
+        let text = "[study]\nid = \"t\"\n[protocol]\ntraining_trials = 1\ndecisions_per_trial = 80\n\
+                    offline_gradient_steps = 3\n[learner]\nhidden = [8]\nbatch_size = 4\n\
+                    learning_starts_transitions = 3\ngradient_steps_per_transition = 1\n\
+                    learning_signal = \"autopilot_relative\"\ngate = \"face_predicts_advantage\"\n\
+                    critics_read_lander_state = true\n[[subjects]]\nid = \"a\"\nprofile = \"stoic\"\n";
+        let study = Study::parse(text, "t.toml", None).expect("study");
+        let mut agent = AgentLearner::new("a", AgentSettings::from_study(&study, "a"), Device::Cpu).expect("agent");
+        agent.resume("st-x", "a", "a-1", 0).expect("registered");
+        let state =
+            |d: u64, at: f32| (0..LANDER_OBS_DIM).map(|i| (d as f32 + at) * 0.01 + i as f32).collect::<Vec<_>>();
+        let reads = |d: u64, fear: f32| 40.0 - 80.0 * f64::from(fear) + face_noise(d);
+        for d in 0..80 {
+            let mut b = gate_window(d, &reads);
+            if d == 0 {
+                let refused = agent.check("st-x", "a", "a-1", &b).expect_err("no lander state");
+                assert!(refused.to_string().contains("lander_state"), "{refused}");
+                b.lander_state = Some(LanderStates { start: state(d, 0.0), end: vec![0.0; 3] });
+                let refused = agent.check("st-x", "a", "a-1", &b).expect_err("a short end state");
+                assert!(refused.to_string().contains("lander_state of 8 and 3 values"), "{refused}");
+                b.lander_state = Some(LanderStates { start: vec![f32::NAN; LANDER_OBS_DIM], end: state(d, 1.0) });
+                assert!(agent.check("st-x", "a", "a-1", &b).is_err(), "a non-finite state is refused");
+            }
+            b.lander_state = Some(LanderStates { start: state(d, 0.0), end: state(d, 1.0) });
+            agent.check("st-x", "a", "a-1", &b).expect("valid");
+            agent.offer("st-x", "a", "a-1", d, b).expect("offer");
+        }
+        let rows: Vec<_> = agent.sac.replay().rows_oldest_first().map(|(o, _, _)| o.to_vec()).collect();
+        assert_eq!(rows.len(), 80);
+        assert_eq!(rows[5][..OBS_DIM], [0.9, 1.0 - 0.9_f32, 0.0, 0.0, 0.0, 0.0, 0.0], "the face first");
+        assert_eq!(rows[5][OBS_DIM..], state(5, 0.0)[..], "then the lander at the decision instant");
+        let policy = blendlab_agents::snapshot::Policy::from_snapshot(
+            &agent.sac.policy_snapshot(),
+            OBS_DIM,
+            ACT_DIM,
+            Device::Cpu,
+        )
+        .expect("the stations' policy reads the face alone");
+        assert_eq!(policy.act(&[0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0]).expect("act").len(), ACT_DIM);
+        let gate = agent.header("t", 0).gate.expect("a verdict with the policy");
+        assert!(!gate.gated && gate.flies == GateChoice::Learner && gate.windows == 60, "{gate:?}");
     }
 
     #[test]

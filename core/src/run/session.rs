@@ -17,8 +17,8 @@ use crate::subjects::baselines::trial_seed;
 use crate::subjects::trial::BlendingTrial;
 use crate::wire::latency::{LatencyStats, summarise};
 use crate::wire::protocol::{
-    ACT_DIM, AutopilotWindow, DecisionBody, GameStateBody, GateChoice, OBS_DIM, PolicyHeader, StationStatusBody,
-    TransitionBody, TrialCheck,
+    ACT_DIM, AutopilotWindow, DecisionBody, GameStateBody, GateChoice, LanderStates, OBS_DIM, PolicyHeader,
+    StationStatusBody, TransitionBody, TrialCheck,
 };
 use crate::wire::record::{SessionResult, StageRecord, push_stage};
 use crate::wire::time::unix_now_s;
@@ -653,6 +653,7 @@ impl<L: StationLink> Session<'_, L> {
         result.decisions += 1;
         result.human_decisions += u64::from(human);
         let potential_start = self.potential(trial);
+        let lander_start = self.study.file.learner.critics_read_lander_state.then(|| trial.lander_obs().to_vec());
         let disturbed = trial.disturbed();
         let signal = self.study.file.learner.learning_signal;
         // A rollout goes no further than the trial itself would.
@@ -710,6 +711,7 @@ impl<L: StationLink> Session<'_, L> {
                 reward_per_1000_steps: *trial_reward * 1000.0 / (dpt * u64::from(period)) as f64,
                 autopilot_reward_per_1000_steps: autopilot,
             }),
+            lander_state: lander_start.map(|start| LanderStates { start, end: trial.lander_obs().to_vec() }),
         })
     }
 

@@ -24,7 +24,8 @@
 //!              # "time_priced" | "disturbance_label",
 //!              # autopilot_step_price, potential_weight, autopilot_rollout_steps, potential_file, initial_temperature, critics,
 //!              # bootstrap_critics, deviation_pessimism, gate = "none" |
-//!              # "face_predicts_advantage" | "face_and_trial", gate_alpha
+//!              # "face_predicts_advantage" | "face_and_trial", gate_alpha,
+//!              # critics_read_lander_state
 //! [learners.NAME] # a learner run beside [learner] on the same trials: any [learner] field,
 //!              # the rest inherited (`[learners.paper]` in studies/paper.toml is the paper's)
 //! [orchestrator] # on_station_loss = "reschedule" | "mark_interrupted", max_attempts,
@@ -301,6 +302,12 @@ pub struct LearnerSection {
     pub gate: Gate,
     /// The gate's one-sided test level: how often a face without signal is read anyway.
     pub gate_alpha: f64,
+    /// The critics also read the lander's state at the decision instant and at the window's end,
+    /// which the station knows from the game it runs (an asymmetric actor-critic, Pinto et al.
+    /// 2018): a window's pay varies with where the lander was as much as with the person, and a
+    /// critic that sees it leaves less of that to the face. The policy still reads the face
+    /// alone; no label of the disturbance is read. false: the critics read what the policy reads.
+    pub critics_read_lander_state: bool,
 }
 
 /// Whether the agent's evaluation policy is gated by evidence that the face carries signal.
@@ -394,6 +401,7 @@ impl Default for LearnerSection {
             potential_file: None,
             gate: Gate::None,
             gate_alpha: 0.1,
+            critics_read_lander_state: false,
         }
     }
 }
@@ -642,6 +650,9 @@ impl Study {
         );
         if l.gate != Gate::None {
             text.push_str(&format!("; evaluation gated by {} at alpha {}", l.gate.name(), l.gate_alpha));
+        }
+        if l.critics_read_lander_state {
+            text.push_str("; the critics also read the lander's state");
         }
         for (name, section) in &self.compared {
             text.push_str(&format!(

@@ -159,6 +159,18 @@ pub struct TransitionBody {
     /// station flies on a copy of its game when the trial starts.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trial_check: Option<TrialCheck>,
+    /// The lander's observation at the decision instant and at the window's end, from the game
+    /// the station runs: what the critics also read under `critics_read_lander_state`. Absent
+    /// otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lander_state: Option<LanderStates>,
+}
+
+/// A window's lander observations (`LANDER_OBS_DIM` values each) for critics that read them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LanderStates {
+    pub start: Vec<f32>,
+    pub end: Vec<f32>,
 }
 
 /// A training trial's standard reward per 1000 steps as the blend flew it, and the autopilot's
