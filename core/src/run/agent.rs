@@ -6,6 +6,7 @@
 //! by its offline phase before the policy is published. So the agent's numbers depend on the
 //! seeds alone, whatever the timing of the stations.
 
+use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
@@ -483,12 +484,10 @@ impl AgentLearner {
         }
         // The critics' extra inputs go after the face in each stored observation (the replay's
         // privileged part); the policy reads the first OBS_DIM values alone.
-        let (obs, next_obs) = match (&body.lander_state, self.settings.sac.privileged_dim > 0) {
-            (Some(s), true) => (
-                std::borrow::Cow::Owned(body.obs.iter().chain(&s.start).copied().collect::<Vec<f32>>()),
-                std::borrow::Cow::Owned(body.next_obs.iter().chain(&s.end).copied().collect::<Vec<f32>>()),
-            ),
-            _ => (std::borrow::Cow::Borrowed(&body.obs[..]), std::borrow::Cow::Borrowed(&body.next_obs[..])),
+        let with = |face: &[f32], lander: &[f32]| -> Cow<'_, [f32]> { face.iter().chain(lander).copied().collect() };
+        let (obs, next_obs) = match body.lander_state.as_ref().filter(|_| self.settings.sac.privileged_dim > 0) {
+            Some(s) => (with(&body.obs, &s.start), with(&body.next_obs, &s.end)),
+            None => (Cow::Borrowed(&body.obs[..]), Cow::Borrowed(&body.next_obs[..])),
         };
         let transition = Transition {
             obs: &obs,
