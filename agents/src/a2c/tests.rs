@@ -19,7 +19,16 @@ fn evaluate(agent: &A2c, mut env: IdentityVecEnv, episodes: u32) -> f64 {
     total / f64::from(episodes) / env.num_envs() as f64
 }
 
+/// A2C's one libtorch thread (`TORCH_THREADS`), as the product trains it. Left to libtorch's
+/// default (one per core), the idle thread spins in OpenMP's wait: with two other tests on the
+/// two cores, `truncation_bootstraps_and_termination_does_not` took 40 s and 39 CPU s instead
+/// of 8 s and 5.
+fn one_torch_thread() {
+    tch::set_num_threads(TORCH_THREADS);
+}
+
 fn identity_agent(space: ActionSpace, seed: u64) -> A2c {
+    one_torch_thread();
     // SB3's identity tests: gamma 0.4, otherwise A2C's defaults.
     let obs_dim = if let ActionSpace::Discrete { n } = space { n } else { 1 };
     A2c::new(A2cConfig { obs_dim, action_space: space, gamma: 0.4, seed, ..Default::default() }, Device::Cpu)
@@ -109,6 +118,7 @@ fn constant_task_value(terminate_at_limit: bool) -> f32 {
         seed: 5,
         ..Default::default()
     };
+    one_torch_thread();
     let mut agent = A2c::new(config, Device::Cpu).expect("agent");
     let mut env = ConstantTask { steps: vec![0, 3, 5, 6], terminate_at_limit };
     agent.learn(&mut env, 40_000, |_| {}).expect("learn");
