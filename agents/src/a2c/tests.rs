@@ -19,7 +19,7 @@ fn evaluate(agent: &A2c, mut env: IdentityVecEnv, episodes: u32) -> f64 {
     total / f64::from(episodes) / env.num_envs() as f64
 }
 
-/// A2C's one libtorch thread (`TORCH_THREADS`), as the product trains it. Left to libtorch's
+/// A2C's one libtorch thread (`TORCH_THREADS`, what `agents bench` trains on). Left to libtorch's
 /// default (one per core), the idle thread spins in OpenMP's wait: with two other tests on the
 /// two cores, `truncation_bootstraps_and_termination_does_not` took 40 s and 39 CPU s instead
 /// of 8 s and 5.
